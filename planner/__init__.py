@@ -1,0 +1,39 @@
+"""vsplan.planner -- image-space path planning for visual servoing.
+
+One entry point, :func:`plan`, from a :class:`PlanRequest` (or its JSON form) to a
+:class:`Plan`.  The modules follow the paper, one idea each:
+
+========================  ==========================================================
+``camera``                intrinsics ``A``, the one projection, pixel conventions
+``parameterization``      ``Υ = [t/d*, uθ]`` and ``M`` (eq. 20)
+``scaled_reconstruction`` homography / essential matrix, decomposition (§3.1, eq. 16)
+``image_trajectories``    pixels and ``ρ = Z/d*`` along a camera path (§3.3, eqs. 13-15)
+``interaction_matrix``    ``L`` in pixels (eqs. 9, 20), ``∂s/∂Υ = L M``
+``barriers``              V1 visibility, V2 self-occlusion (§3.5, eqs. 18-22)
+``potential_field``       the modified potential field and its escape (§2, §3.4)
+``timing_law``            sample times and C2 splines (§4, eq. 23)
+``pipeline``              request / response value objects and the JSON contract
+========================  ==========================================================
+"""
+
+from .camera import Camera
+from .errors import (
+    DegenerateConfiguration,
+    InvalidInput,
+    PlanningError,
+    PlanningFailed,
+    ReconstructionFailed,
+)
+from .pipeline import Plan, PlanRequest, plan
+
+__all__ = [
+    "Camera",
+    "DegenerateConfiguration",
+    "InvalidInput",
+    "Plan",
+    "PlanRequest",
+    "PlanningError",
+    "PlanningFailed",
+    "ReconstructionFailed",
+    "plan",
+]

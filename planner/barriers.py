@@ -1,0 +1,258 @@
+"""Repulsive potentials in the image (§3.5): visibility V1 (eq. 18) and self-occlusion V2
+(eq. 22), with their gradients with respect to the pixels.
+
+The printed eq. 18 divides by the image limits ``u_m, v_m`` (0 for a usual image) and its
+normalising factor ``v_1s`` is a product over all marks of degree 4n.  We implement what the
+text requires of both potentials instead (``docs/paper-notes.md``): a sum, over every mark
+and every constraint, of the one-dimensional barrier profile
+
+    ψ_w(δ) = (w - δ)² / δ   for 0 < δ < w,      0 for δ >= w,      +∞ for δ <= 0,
+
+where ``δ`` is the clearance in pixels (distance to an image limit minus 0, or distance to
+the polygon minus ζ) and ``w`` the width of the zone of influence (``α`` for V1, ``l`` for
+V2).  ``ψ`` is zero while the clearance is at least ``w``, continuously differentiable
+everywhere it is finite (``ψ'(w) = 0``), decreasing, and infinite at the constraint.
+Both potentials are in pixels.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Up to this many polygon edges, one image is evaluated in plain floats (faster).
+_SCALAR_EDGES = 64
+
+
+@dataclass(frozen=True)
+class OcclusionConstraint:
+    """Self-occlusion constraint (eq. 21): mark ``point`` keeps at least ``min_distance`` (ζ,
+    pixels) outside the image polygon of the marks ``polygon`` (in that order).
+
+    influence: the width ``l`` (pixels) of the zone ``ζ <= d < ζ + l`` where V2 acts;
+    weight: ``χ`` (dimensionless).
+    """
+
+    point: int
+    polygon: tuple[int, ...]
+    min_distance: float
+    influence: float = 20.0
+    weight: float = 1.0
+
+
+def barrier_profile(delta: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """``ψ_w(δ)`` and ``dψ/dδ`` elementwise; delta (...,) pixels, width > 0 pixels.
+
+    Returns ``(psi, dpsi)`` of the shape of ``delta``; ``+inf`` / ``-inf`` where ``δ <= 0``.
+    """
+    d = np.asarray(delta, dtype=float)
+    active = d < width
+    psi = np.zeros_like(d)
+    dpsi = np.zeros_like(d)
+    if np.any(active):
+        da = d[active]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            p = np.where(da > 0, (width - da) ** 2 / da, np.inf)
+            dp = np.where(da > 0, 1.0 - (width / da) ** 2, -np.inf)
+        psi[active] = p
+        dpsi[active] = dp
+    return psi, dpsi
+
+
+def border_clearances(pixels: np.ndarray, width: float, height: float) -> np.ndarray:
+    """Distances (pixels) of each mark to the four image limits ``u=0, u=W, v=0, v=H``.
+
+    pixels: (..., 2).  Returns (..., 4): ``[u, W - u, v, H - v]``; negative outside.
+    """
+    p = np.asarray(pixels, dtype=float)
+    u, v = p[..., 0], p[..., 1]
+    return np.stack([u, width - u, v, height - v], axis=-1)
+
+
+def visibility_potential(pixels: np.ndarray, width: float, height: float,
+                         margin: float) -> tuple[float, np.ndarray]:
+    """V1 and its gradient (§3.5.1, eq. 18 as its text defines it).
+
+    pixels: (n, 2); width, height: image size (pixels); margin: ``α`` (pixels).
+    Returns ``(V1 [pixels], dV1/ds (n, 2) [dimensionless])``.  ``V1 = 0`` while every mark is
+    at least ``α`` inside the image; ``+inf`` once a mark reaches an image limit.
+    """
+    clear = border_clearances(pixels, width, height)
+    if float(clear.min()) >= margin:  # every mark acceptable: V1 = 0 (the common case)
+        return 0.0, np.zeros((len(clear), 2))
+    # inactive clearances are replaced by the margin itself, where ψ = ψ' = 0
+    c = np.minimum(clear, margin)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        psi = np.where(c > 0, (margin - c) ** 2 / c, np.inf)
+        dpsi = np.where(c > 0, 1.0 - (margin / c) ** 2, -np.inf)
+    grad = np.stack([dpsi[:, 0] - dpsi[:, 1], dpsi[:, 2] - dpsi[:, 3]], axis=-1)
+    return float(psi.sum()), grad
+
+
+class OcclusionGeometry:
+    """The polygons of a set of occlusion constraints, flattened once for fast evaluation.
+
+    Evaluates the signed point-polygon distance (``scene-format.md``) of every constraint in
+    one vectorised pass over all polygon edges (the planner calls this at every step).
+    """
+
+    def __init__(self, constraints: Sequence[OcclusionConstraint]) -> None:
+        self.constraints = tuple(constraints)
+        pt, ea, eb, owner = [], [], [], []
+        starts = []
+        for k, c in enumerate(self.constraints):
+            poly = list(c.polygon)
+            starts.append(len(ea))
+            for i in range(len(poly)):
+                pt.append(c.point)
+                ea.append(poly[i])
+                eb.append(poly[(i + 1) % len(poly)])
+                owner.append(k)
+        self.pt = np.array(pt, dtype=int)
+        self.ea = np.array(ea, dtype=int)
+        self.eb = np.array(eb, dtype=int)
+        self.starts = np.array(starts, dtype=int)
+        self.zeta = np.array([c.min_distance for c in self.constraints])
+        self._lists = (pt, ea, eb)
+        self._bounds = [*starts, len(pt)]
+
+    def __len__(self) -> int:
+        return len(self.constraints)
+
+    def _edges(self, px: np.ndarray):
+        """Per edge (last axis E): distance, edge parameter, offset; per constraint: inside.
+
+        px: (..., n, 2); leading axes are carried through (batches of images).
+        """
+        P = px[..., self.pt, :]
+        A = px[..., self.ea, :]
+        B = px[..., self.eb, :]
+        E = B - A
+        ee = np.einsum("...i,...i->...", E, E)
+        tau = np.einsum("...i,...i->...", P - A, E) / np.where(ee > 0, ee, 1.0)
+        np.clip(tau, 0.0, 1.0, out=tau)
+        D = P - (A + tau[..., None] * E)
+        dist = np.sqrt(np.einsum("...i,...i->...", D, D))
+        # even-odd rule: does the horizontal ray from P to +x cross the edge?
+        ay, by, py = A[..., 1], B[..., 1], P[..., 1]
+        straddle = (ay > py) != (by > py)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xc = A[..., 0] + (py - ay) * (B[..., 0] - A[..., 0]) / (by - ay)
+        cross = straddle & (xc > P[..., 0])
+        inside = (np.add.reduceat(cross.astype(int), self.starts, axis=-1) % 2) == 1
+        return dist, tau, D, inside
+
+    def distances(self, pixels: np.ndarray) -> np.ndarray:
+        """Signed distance (pixels) of each constraint's mark to its polygon.
+
+        pixels: (..., n, 2) -- one image or a batch.  Returns (..., K).
+        """
+        px = np.asarray(pixels, dtype=float)
+        if not self.constraints:
+            return np.zeros(px.shape[:-2] + (0,))
+        if px.ndim == 2 and len(self.pt) <= _SCALAR_EDGES:
+            return np.array([d for d, *_ in self._nearest_edges(px)])
+        dist, _, _, inside = self._edges(px)
+        d = np.minimum.reduceat(dist, self.starts, axis=-1)
+        return np.where(inside, -d, d)
+
+    def _nearest_edges(self, px: np.ndarray) -> list[tuple[float, int, float, float, float]]:
+        """One image, in plain floats (faster than numpy for a few small polygons).
+
+        Per constraint: ``(signed distance, nearest edge, τ, offset x, offset y)``.
+        """
+        pts = px.tolist()
+        pt, ea, eb = self._lists
+        out = []
+        bounds = self._bounds
+        for k in range(len(bounds) - 1):
+            best, best_e, best_tau, bdx, bdy = math.inf, -1, 0.0, 0.0, 0.0
+            inside = False
+            for e in range(bounds[k], bounds[k + 1]):
+                x, y = pts[pt[e]]
+                ax, ay = pts[ea[e]]
+                bx, by = pts[eb[e]]
+                ex, ey = bx - ax, by - ay
+                ee = ex * ex + ey * ey
+                tau = ((x - ax) * ex + (y - ay) * ey) / ee if ee > 0.0 else 0.0
+                tau = 0.0 if tau < 0.0 else (1.0 if tau > 1.0 else tau)
+                dx, dy = x - ax - tau * ex, y - ay - tau * ey
+                d2 = dx * dx + dy * dy
+                if d2 < best:
+                    best, best_e, best_tau, bdx, bdy = d2, e, tau, dx, dy
+                if (ay > y) != (by > y) and ax + (y - ay) * ex / ey > x:
+                    inside = not inside
+            d = math.sqrt(best)
+            out.append((-d if inside else d, best_e, best_tau, bdx, bdy))
+        return out
+
+    def distance_gradients(self, pixels: np.ndarray
+                           ) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Signed distances (K,) and, per constraint, ``∂d_k/∂s`` as an (n, 2) array.
+
+        pixels: (n, 2), one image.  The gradient is that of the nearest edge (exact wherever
+        the nearest boundary point is unique; the distance to a convex polygon is C1
+        outside it).
+        """
+        px = np.asarray(pixels, dtype=float)
+        ds, grads = np.empty(len(self)), []
+        for k, (d, e, tau, dx, dy) in enumerate(self._nearest_edges(px)):
+            ds[k] = d
+            g = np.zeros_like(px)
+            if d != 0.0:
+                nrm = np.array([dx, dy]) / d  # unit offset, times the sign of d
+                g[self.pt[e]] += nrm
+                g[self.ea[e]] -= (1.0 - tau) * nrm
+                g[self.eb[e]] -= tau * nrm
+            grads.append(g)
+        return ds, grads
+
+    def potential(self, pixels: np.ndarray, widths: Sequence[float],
+                  distances: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+        """V2 = Σ_k χ_k ψ_{l_k}(d_k - ζ_k) and its gradient (§3.5.2, eq. 22 as its text says).
+
+        pixels: (n, 2); widths: the influence ``l_k`` (pixels) of each constraint;
+        distances: ``self.distances(pixels)`` if already known.
+        Returns ``(V2 [pixels], dV2/ds (n, 2), d (K,) signed distances)``.
+        """
+        px = np.asarray(pixels, dtype=float)
+        d = self.distances(px) if distances is None else distances
+        grad = np.zeros_like(px)
+        w = np.asarray(widths, dtype=float)
+        active = d - self.zeta < w
+        if not np.any(active):
+            return 0.0, grad, d
+        _, grads = self.distance_gradients(px)
+        total = 0.0
+        for k in np.flatnonzero(active):
+            c = self.constraints[k]
+            psi, dpsi = barrier_profile(np.array([d[k] - c.min_distance]), w[k])
+            total += c.weight * float(psi[0])
+            if np.isfinite(dpsi[0]):  # at or past ζ the potential is +inf: no gradient
+                grad += c.weight * dpsi[0] * grads[k]
+        return total, grad, d
+
+
+def polygon_distance(point: np.ndarray,
+                     polygon: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Signed distance of a point to a polygon's boundary (``scene-format.md``).
+
+    point: (2,) pixels; polygon: (m, 2) vertices in order, pixels.
+    Returns ``(d, dd/dpoint (2,), dd/dvertices (m, 2))``: ``d`` is the Euclidean distance to
+    the boundary, negative inside.
+    """
+    poly = np.asarray(polygon, dtype=float)
+    m = len(poly)
+    geo = OcclusionGeometry([OcclusionConstraint(m, tuple(range(m)), 0.0)])
+    px = np.vstack([poly, np.asarray(point, dtype=float)[None, :]])
+    d, grads = geo.distance_gradients(px)
+    return float(d[0]), grads[0][m], grads[0][:m]
+
+
+def occlusion_distances(pixels: np.ndarray,
+                        constraints: Sequence[OcclusionConstraint]) -> np.ndarray:
+    """Signed distance (pixels) of each constraint's mark to its polygon; (K,)."""
+    return OcclusionGeometry(constraints).distances(pixels)

@@ -1,0 +1,131 @@
+"""Pinhole camera: intrinsics and the one projection of the project.
+
+Pixel convention (``scene-format.md``): ``u = fx*x + skew*y + cx``, ``v = fy*y + cy`` with
+``x = X/Z``, ``y = Y/Z`` in the camera frame (+z optical axis, +x right, +y down); the image
+spans ``0 <= u <= width``, ``0 <= v <= height``.  This is the paper's matrix ``A``; its
+upper-left 2x2 block is the paper's ``a`` (eq. 9).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import InvalidInput
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Intrinsics in pixels and the image size in pixels."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: float
+    height: float
+    skew: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("fx", "fy", "cx", "cy", "width", "height", "skew"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise InvalidInput(f"camera.{name} must be a number, got {value!r}",
+                                   field=f"camera.{name}")
+            if not math.isfinite(value):
+                raise InvalidInput(f"camera.{name} must be finite, got {value!r}",
+                                   field=f"camera.{name}")
+            object.__setattr__(self, name, float(value))
+        for name in ("fx", "fy", "width", "height"):
+            if getattr(self, name) <= 0:
+                raise InvalidInput(f"camera.{name} must be positive, got {getattr(self, name)}",
+                                   field=f"camera.{name}")
+
+    # -- matrices -------------------------------------------------------------------------
+    @property
+    def K(self) -> np.ndarray:
+        """The intrinsic matrix ``A`` (3, 3) (a read-only array, built once)."""
+        K = self.__dict__.get("_K")
+        if K is None:
+            K = np.array([[self.fx, self.skew, self.cx], [0.0, self.fy, self.cy],
+                          [0.0, 0.0, 1.0]])
+            K.flags.writeable = False
+            object.__setattr__(self, "_K", K)
+        return K
+
+    @property
+    def K_inv(self) -> np.ndarray:
+        """``A^-1`` (3, 3)."""
+        return np.array([
+            [1.0 / self.fx, -self.skew / (self.fx * self.fy),
+             (self.skew * self.cy - self.cx * self.fy) / (self.fx * self.fy)],
+            [0.0, 1.0 / self.fy, -self.cy / self.fy],
+            [0.0, 0.0, 1.0],
+        ])
+
+    @property
+    def a(self) -> np.ndarray:
+        """The 2x2 block ``a`` of ``A`` that maps normalised to pixel displacements (eq. 9)."""
+        return np.array([[self.fx, self.skew], [0.0, self.fy]])
+
+    # -- conversions ----------------------------------------------------------------------
+    def normalize(self, pixels: np.ndarray) -> np.ndarray:
+        """Pixels ``(..., 2)`` -> normalised image coordinates ``(..., 2)`` (``A^-1 p``)."""
+        p = np.asarray(pixels, dtype=float)
+        y = (p[..., 1] - self.cy) / self.fy
+        x = (p[..., 0] - self.cx - self.skew * y) / self.fx
+        return np.stack([x, y], axis=-1)
+
+    def to_pixels(self, normalized: np.ndarray) -> np.ndarray:
+        """Normalised coordinates ``(..., 2)`` -> pixels ``(..., 2)`` (``A m``)."""
+        m = np.asarray(normalized, dtype=float)
+        u = self.fx * m[..., 0] + self.skew * m[..., 1] + self.cx
+        v = self.fy * m[..., 1] + self.cy
+        return np.stack([u, v], axis=-1)
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project points given in the camera frame.
+
+        points: ``(..., 3)`` any length unit, camera frame.
+        Returns ``(pixels (..., 2), depth (...,))``; depth is ``Z`` in the unit of ``points``.
+        Points with ``Z <= 0`` get non-finite or meaningless pixels: callers check depth.
+        """
+        P = np.asarray(points, dtype=float)
+        Z = P[..., 2]
+        uvw = P @ self.K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return uvw[..., :2] / Z[..., None], Z
+
+    def border_distance(self, pixels: np.ndarray) -> np.ndarray:
+        """Signed distance (pixels) of each pixel ``(..., 2)`` to the nearest image limit.
+
+        Positive inside the image, negative outside; shape ``(...,)``.
+        """
+        p = np.asarray(pixels, dtype=float)
+        return np.minimum(
+            np.minimum(p[..., 0], self.width - p[..., 0]),
+            np.minimum(p[..., 1], self.height - p[..., 1]),
+        )
+
+    # -- JSON -----------------------------------------------------------------------------
+    @classmethod
+    def from_dict(cls, data: Any) -> Camera:
+        """Build from the contract's ``camera`` object (``skew`` optional, default 0)."""
+        if not isinstance(data, dict):
+            raise InvalidInput("camera must be an object with fx, fy, cx, cy, width, height",
+                               field="camera")
+        missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in data]
+        if missing:
+            raise InvalidInput(f"camera is missing {', '.join(missing)}", field="camera")
+        unknown = sorted(set(data) - {"fx", "fy", "cx", "cy", "width", "height", "skew"})
+        if unknown:
+            raise InvalidInput(f"camera has unknown fields {unknown}", field="camera")
+        return cls(fx=data["fx"], fy=data["fy"], cx=data["cx"], cy=data["cy"],
+                   width=data["width"], height=data["height"], skew=data.get("skew", 0.0))
+
+    def to_dict(self) -> dict[str, float]:
+        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "skew": self.skew,
+                "width": self.width, "height": self.height}

@@ -1,0 +1,53 @@
+"""Image trajectories from the scaled camera path (§3.3, eqs. 13-15).
+
+Eqs. 13-15 give the pixels of mark ``j`` at configuration ``Υ_k`` through the homography
+``G_k`` of the reference plane plus the parallax term ``(d_j/Z*_j) A *R_k^T t_k/d*``.  That
+is algebraically the projection of the *scaled* marks ``P_j = X*_j/d*`` (recovered once by
+the reconstruction, eq. 16) from the scaled pose ``(R_k, t_k/d*)``:
+
+    X_jk / d* = R_k^T (P_j - t_k/d*),    ρ_jk = Z_jk / d*,    p_jk = A (X_jk / Z_jk)
+
+which is what this module computes (one projection, :meth:`Camera.project`).  The test suite
+checks the equivalence with the homography form of eqs. 13-15 independently.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .camera import Camera
+from .parameterization import rotation_from_utheta
+
+
+def camera_frame_points(points: np.ndarray, upsilon: np.ndarray) -> np.ndarray:
+    """Scaled marks in the camera frame at ``Υ``.
+
+    points: (n, 3) ``X*_j/d*`` in ``F*``; upsilon: (6,) ``[t/d*, uθ]``.
+    Returns (n, 3) ``X_j/d*`` in the current camera frame ``F_c``.
+    """
+    ups = np.asarray(upsilon, dtype=float)
+    R = rotation_from_utheta(ups[3:])
+    return (np.asarray(points, dtype=float) - ups[:3]) @ R  # row-wise R^T (P - t)
+
+
+def image_features(camera: Camera, points: np.ndarray,
+                   upsilon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels and depth ratios of every mark at one configuration (eqs. 13-15).
+
+    camera: intrinsics; points: (n, 3) scaled marks ``X*_j/d*`` in ``F*``;
+    upsilon: (6,) ``Υ = [t/d*, uθ]`` of the current frame in ``F*``.
+    Returns ``(pixels (n, 2), rho (n,))`` with ``ρ_j = Z_j/d*`` (dimensionless).
+    """
+    return camera.project(camera_frame_points(points, upsilon))
+
+
+def image_trajectories(camera: Camera, points: np.ndarray,
+                       path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Image trajectories along a camera path.
+
+    path: (N, 6) configurations ``Υ_k``.  Returns ``(features (N, n, 2) pixels,
+    rho (N, n))``.
+    """
+    path = np.asarray(path, dtype=float)
+    out = [image_features(camera, points, ups) for ups in path]
+    return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])

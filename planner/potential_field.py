@@ -1,0 +1,319 @@
+"""Camera path from the modified potential field (§2, §3.4-3.5, eqs. 1, 6-8, 17-22).
+
+The path ``Υ_0 = Υ_i, Υ_1, ..., Υ_N = 0`` follows the transition equation (eq. 1)
+
+    Υ_{k+1} = Υ_k + ε_k F(Υ_k) / ||F(Υ_k)||,   F = F_a + γ F_1s + χ F_2s
+
+with the attractive force ``F_a = -Υ`` (eq. 17) and the repulsive forces of the image
+potentials mapped through the modified-force rule (eq. 8): ``F_r = -(∂s/∂Υ)^+ ∇_s V`` with
+``∂s/∂Υ = L M`` (pixels).  The image gradients are scaled by the mean focal length so that
+the weights γ, χ are dimensionless (``docs/potential-field.md``).
+
+Guarantees (what this module adds to the paper's rules):
+
+* **No sample violates a constraint.**  Every candidate ``Υ_{k+1}`` is checked (every mark at
+  least ``safety_px`` inside the image and in front of the camera; every occlusion distance
+  at least ``ζ + safety_px``); an infeasible candidate halves ``ε_k`` (backtracking).
+* **The goal is an equilibrium.**  A barrier whose zone of influence would contain the
+  initial or the desired image is narrowed to half the clearance there.
+* **Escape from local minima** (the paper: "a motion is executed to take out of it by
+  favouring the repulsive force").  When the Cartesian field stalls, the attraction is
+  switched to a *target-centred* potential -- built with the same modified-force rule (eq. 6)
+  on the features ``f = (x_g, y_g, log ρ_g, uθ)`` of the marks' centroid ``g``, the features
+  of 2½-D visual servoing -- which pulls the target's image toward the image of the goal
+  instead of pulling the camera centre straight; the Cartesian attraction is restored as
+  soon as the straight segment to the goal is free.  If that stalls too, a short motion
+  along the repulsive force with a seeded random tangential component is made before trying
+  again.  A plan either reaches ``Υ = 0`` with every sample feasible, or raises
+  :class:`PlanningFailed` with reason ``local_minimum`` or ``max_iterations``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .barriers import (
+    OcclusionConstraint,
+    OcclusionGeometry,
+    border_clearances,
+    visibility_potential,
+)
+from .camera import Camera
+from .errors import PlanningFailed
+from .image_trajectories import camera_frame_points
+from .interaction_matrix import feature_jacobian
+from .parameterization import right_jacobian, right_jacobian_inverse, rotation_from_utheta
+
+CARTESIAN, CENTRED, REPULSE = "cartesian", "centred", "repulse"
+
+
+@dataclass(frozen=True)
+class FieldSettings:
+    """Settings of the potential field (defaults documented in ``docs/potential-field.md``).
+
+    step: ε, the length of a full step in Υ units; max_iterations: bound on steps;
+    visibility: V1 on/off; margin: α (pixels); visibility_weight: γ;
+    occlusions: the V2 constraints (each with ζ, l, χ); safety_px: the clearance every sample
+    keeps from an image limit or from ζ; stall_window: steps without progress that make a
+    local minimum; max_escapes: escapes tried before giving up; seed: of the random
+    component of the repulsive escape; escape: allow escapes at all.
+    """
+
+    step: float = 0.01
+    max_iterations: int = 20000
+    visibility: bool = True
+    margin: float = 40.0
+    visibility_weight: float = 1.0
+    occlusions: tuple[OcclusionConstraint, ...] = ()
+    safety_px: float = 0.5
+    stall_window: int = 40
+    max_escapes: int = 12
+    seed: int = 0
+    escape: bool = True
+
+
+@dataclass(frozen=True)
+class CameraPath:
+    """A feasible discrete camera path and what the camera sees along it.
+
+    path: (N, 6) ``Υ_k`` (``Υ_0 = Υ_i``, ``Υ_{N-1} = 0``); features: (N, n, 2) pixels;
+    rho: (N, n) ``Z/d*``; iterations: steps taken; escapes: escape motions made;
+    margin: the α actually used (pixels); influences: the l actually used, one per occlusion.
+    """
+
+    path: np.ndarray
+    features: np.ndarray
+    rho: np.ndarray
+    iterations: int
+    escapes: int
+    margin: float
+    influences: tuple[float, ...]
+
+
+_NO_OCC = np.zeros(0)
+
+
+@dataclass(frozen=True)
+class _State:
+    """One evaluated configuration: Υ (6,), pixels (n, 2), ρ (n,), smallest border
+    clearance (pixels), occlusion distances (K,)."""
+
+    ups: np.ndarray
+    px: np.ndarray
+    rho: np.ndarray
+    border: float
+    occ_d: np.ndarray
+
+
+class _Field:
+    """The potentials of one request (built once per plan)."""
+
+    def __init__(self, camera: Camera, points: np.ndarray, settings: FieldSettings,
+                 initial_px: np.ndarray, goal_px: np.ndarray) -> None:
+        self.cam = camera
+        self.P = np.asarray(points, dtype=float)
+        self.s = settings
+        self.occ = settings.occlusions
+        self.geo = OcclusionGeometry(self.occ)
+        self.zeta_safe = self.geo.zeta + settings.safety_px
+        self.scale = 0.5 * (camera.fx + camera.fy)
+        ends = np.stack([initial_px, goal_px])
+        # a zone of influence never contains an end of the path (the goal stays a minimum)
+        clear_end = float(border_clearances(ends, camera.width, camera.height).min())
+        self.margin = min(settings.margin, 0.5 * clear_end) if settings.visibility else 0.0
+        d_end = np.minimum(self.geo.distances(initial_px), self.geo.distances(goal_px))
+        self.influences = tuple(min(c.influence, 0.5 * (float(d) - c.min_distance))
+                                for c, d in zip(self.occ, d_end, strict=True))
+        self.influences_arr = np.array(self.influences)
+        g = self.P.mean(axis=0)
+        self.centroid = g
+        self.f_goal = self._centred_features(np.zeros(6))
+
+    # -- geometry ----------------------------------------------------------------------
+    def evaluate(self, ups: np.ndarray) -> _State:
+        """Pixels, depth ratios and clearances of the configuration ``ups``."""
+        px, rho = self.cam.project(camera_frame_points(self.P, ups))
+        lo, hi = px.min(axis=0), px.max(axis=0)
+        border = min(lo[0], lo[1], self.cam.width - hi[0], self.cam.height - hi[1])
+        occ_d = self.geo.distances(px) if self.occ else _NO_OCC
+        return _State(ups, px, rho, border, occ_d)
+
+    def feasible(self, st: _State) -> bool:
+        """Every mark in front of the camera, in the image and clear of every polygon."""
+        if not (st.rho.min() > 1e-9 and math.isfinite(st.border)):
+            return False
+        if self.s.visibility and st.border < self.s.safety_px:
+            return False
+        return not (self.occ and np.any(st.occ_d < self.zeta_safe))
+
+    def segment_free(self, a: np.ndarray, b: np.ndarray, samples: int = 16) -> bool:
+        """Is the straight segment from ``a`` to ``b`` (Υ) feasible at ``samples`` points?"""
+        # coarse to fine, so that a blocked segment is rejected after few evaluations
+        lams = np.linspace(0.0, 1.0, samples + 1)[1:]
+        order = np.concatenate([lams[1::2], lams[0::2]])
+        return all(self.feasible(self.evaluate((1.0 - lam) * a + lam * b)) for lam in order)
+
+    # -- forces ------------------------------------------------------------------------
+    def image_gradient(self, st: _State) -> np.ndarray | None:
+        """γ ∇V1 + Σ χ ∇V2 (n, 2), dimensionless; ``None`` when no barrier is active."""
+        g = None
+        if self.s.visibility and st.border < self.margin:
+            _, g1 = visibility_potential(st.px, self.cam.width, self.cam.height, self.margin)
+            g = self.s.visibility_weight * g1
+        if self.occ and np.any(st.occ_d - self.geo.zeta < self.influences_arr):
+            _, g2, _ = self.geo.potential(st.px, self.influences, st.occ_d)
+            g = g2 if g is None else g + g2
+        return g
+
+    def repulsive_force(self, st: _State) -> np.ndarray:
+        """``-(∂s/∂Υ)^+ f ∇_s V`` (6,), eq. 8 (``f``: mean focal length, pixels)."""
+        g = self.image_gradient(st)
+        if g is None:
+            return np.zeros(6)
+        J = feature_jacobian(self.cam, st.px, st.rho, st.ups)
+        # (∂s/∂Υ)^+ g through the 6x6 normal equations (J has full column rank for n >= 3
+        # marks in general position); lstsq only as a fallback
+        try:
+            return -np.linalg.solve(J.T @ J, J.T @ (self.scale * g.ravel()))
+        except np.linalg.LinAlgError:
+            return -np.linalg.lstsq(J, self.scale * g.ravel(), rcond=None)[0]
+
+    def _centred_features(self, ups: np.ndarray) -> np.ndarray:
+        """``f = (x_g, y_g, log ρ_g, uθ)`` of the marks' centroid ``g`` at ``Υ`` (6,)."""
+        gc = camera_frame_points(self.centroid[None, :], ups)[0]
+        return np.array([gc[0] / gc[2], gc[1] / gc[2], np.log(gc[2]), *ups[3:]])
+
+    def centred_attraction(self, ups: np.ndarray) -> np.ndarray:
+        """``-(∂f/∂Υ)^-1 (f - f*)`` (6,): the modified force (eq. 6) of ``½||f - f*||²``."""
+        gc = camera_frame_points(self.centroid[None, :], ups)[0]
+        x, y, Z = gc[0] / gc[2], gc[1] / gc[2], gc[2]
+        Lf = np.zeros((6, 6))
+        Lf[0] = [-1 / Z, 0, x / Z, x * y, -(1 + x * x), y]
+        Lf[1] = [0, -1 / Z, y / Z, 1 + y * y, -x * y, -x]
+        Lf[2] = [0, 0, -1 / Z, -y * Z / Z, x, 0]
+        Lf[2, 3:] = [-y, x, 0]
+        Lf[3:, 3:] = right_jacobian_inverse(ups[3:])
+        R = rotation_from_utheta(ups[3:])
+        M = np.zeros((6, 6))
+        M[:3, :3] = R.T
+        M[3:, 3:] = right_jacobian(ups[3:])
+        e = np.array([x, y, np.log(Z), *ups[3:]]) - self.f_goal
+        return -np.linalg.solve(Lf @ M, e)
+
+
+def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.ndarray,
+                     settings: FieldSettings) -> CameraPath:
+    """Plan the discrete camera path from ``Υ_i`` to ``Υ* = 0`` (§3.2-3.5).
+
+    camera: intrinsics and image size; points: (n, 3) scaled marks ``X*/d*`` in ``F*``;
+    upsilon_initial: (6,) ``Υ_i = [t_i/d*, (uθ)_i]``; settings: :class:`FieldSettings`.
+    Returns a :class:`CameraPath` whose every sample is feasible.
+    Raises :class:`PlanningFailed` (reason ``local_minimum``, ``max_iterations`` or
+    ``infeasible_endpoint``).
+    """
+    ups = np.asarray(upsilon_initial, dtype=float).copy()
+    px0, _ = camera.project(camera_frame_points(points, ups))
+    pxg, _ = camera.project(camera_frame_points(points, np.zeros(6)))
+    fld = _Field(camera, points, settings, px0, pxg)
+    for c, l_eff in zip(fld.occ, fld.influences, strict=True):
+        if l_eff <= 0:
+            raise PlanningFailed(
+                f"mark {c.point} is already within min_distance={c.min_distance} px of polygon "
+                f"{list(c.polygon)} in the initial or desired image", reason="infeasible_endpoint")
+    st = fld.evaluate(ups)
+    if not fld.feasible(st):
+        raise PlanningFailed("the initial image violates a constraint (a mark within "
+                             f"{settings.safety_px} px of the image limit or of an occlusion)",
+                             reason="infeasible_endpoint")
+
+    rng = np.random.default_rng(settings.seed)
+    eps = settings.step
+    states = [st]
+    mode = CARTESIAN
+    escapes = 0
+    repulse_left = 0
+    repulse_dir = np.zeros(6)
+    zero = np.zeros(6)
+
+    def progress_metric() -> float:
+        if mode == CENTRED:
+            return float(np.linalg.norm(fld._centred_features(st.ups) - fld.f_goal))
+        return float(np.linalg.norm(st.ups))
+
+    def result(it: int) -> CameraPath:
+        return CameraPath(np.array([s.ups for s in states]), np.array([s.px for s in states]),
+                          np.array([s.rho for s in states]), it, escapes, fld.margin,
+                          fld.influences)
+
+    best, best_it = progress_metric(), 0
+    it = 0
+    while it < settings.max_iterations:
+        it += 1
+        ups = st.ups
+        dist = float(np.linalg.norm(ups))
+        if dist <= eps and fld.segment_free(ups, zero, 4):
+            states.append(fld.evaluate(zero))
+            return result(it)
+        # -- the force of the current mode -------------------------------------------------
+        Fr = fld.repulsive_force(st)
+        if mode == CARTESIAN:
+            F = -ups + Fr
+        elif mode == CENTRED:
+            Fa = fld.centred_attraction(ups)
+            Fa *= dist / max(float(np.linalg.norm(Fa)), 1e-12)  # same magnitude as -Υ
+            F = Fa + Fr
+        else:
+            F = repulse_dir + Fr / max(1.0, float(np.linalg.norm(Fr)))
+        nF = float(np.linalg.norm(F))
+        if not np.isfinite(nF) or nF < 1e-12:
+            F, nF = -ups, dist
+        direction = F / nF
+        # -- backtracking: never accept an infeasible sample ----------------------------
+        step = min(eps, dist)
+        cand = fld.evaluate(ups + step * direction)
+        while not fld.feasible(cand):
+            step *= 0.5
+            if step < eps / 256:
+                cand = None
+                break
+            cand = fld.evaluate(ups + step * direction)
+        stalled = cand is None
+        if cand is not None:
+            st = cand
+            states.append(st)
+        # -- mode logic ---------------------------------------------------------------------
+        if mode == REPULSE:
+            repulse_left -= 1
+            if repulse_left <= 0 or stalled:
+                mode = CENTRED
+                best, best_it = progress_metric(), it
+            continue
+        metric = progress_metric()
+        if metric < best - 0.25 * eps:
+            best, best_it = metric, it
+        elif it - best_it > settings.stall_window:
+            stalled = True
+        if mode == CENTRED and it % 5 == 0 and fld.segment_free(st.ups, zero):
+            mode = CARTESIAN
+            best, best_it = progress_metric(), it
+            continue
+        if stalled:
+            if not settings.escape or escapes >= settings.max_escapes:
+                raise PlanningFailed(
+                    f"the potential field is stuck in a local minimum at |Υ| = {dist:.3f} after "
+                    f"{it} steps and {escapes} escapes", reason="local_minimum",
+                    iterations=it, escapes=escapes)
+            escapes += 1
+            if mode == CARTESIAN:
+                mode = CENTRED
+            else:
+                mode = REPULSE
+                repulse_left = settings.stall_window // 2
+                r = rng.normal(size=6)
+                repulse_dir = 0.5 * r / np.linalg.norm(r)
+            best, best_it = progress_metric(), it
+    raise PlanningFailed(f"no convergence within max_iterations={settings.max_iterations}",
+                         reason="max_iterations", iterations=it, escapes=escapes)

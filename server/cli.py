@@ -1,0 +1,114 @@
+"""The ``vsplan`` command line.
+
+    vsplan plan REQUEST.json               print the response (or the error object)
+    vsplan plan --scene A.json [B.json ...] --out DIR
+                                           plan each scene, write DIR/<scene name>.json
+    vsplan --version
+
+Exit status: 0 when every request planned, 1 when one was refused or failed, 2 on usage
+errors.  Heavy modules are imported only by the command that needs them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+#: The scene fields that make a planning request (nothing else of a scene is read).
+SCENE_REQUEST_FIELDS = ("camera", "initial", "desired", "plane", "occlusions")
+
+
+def _version() -> str:
+    try:
+        return version("vsplan")
+    except PackageNotFoundError:  # running from a source tree without installing
+        return "0+unknown"
+
+
+def request_from_scene(scene: dict[str, Any]) -> dict[str, Any]:
+    """The planning request of a scene file: only ``SCENE_REQUEST_FIELDS`` are read."""
+    return {k: scene[k] for k in SCENE_REQUEST_FIELDS if k in scene}
+
+
+def _plan_one(request: Any) -> tuple[bool, dict[str, Any]]:
+    from vsplan.planner.errors import PlanningError
+    from vsplan.planner.pipeline import plan
+
+    try:
+        return True, plan(request).to_dict()
+    except PlanningError as exc:
+        return False, {"status": "error", **exc.to_dict()}
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    if args.scene:
+        if args.request is not None:
+            print("vsplan plan: give either REQUEST.json or --scene, not both", file=sys.stderr)
+            return 2
+        if args.out is None:
+            print("vsplan plan: --scene needs --out DIR", file=sys.stderr)
+            return 2
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        all_ok = True
+        for path in args.scene:
+            scene = json.loads(Path(path).read_text())
+            name = scene.get("name") or Path(path).stem
+            ok, body = _plan_one(request_from_scene(scene))
+            all_ok &= ok
+            (out / f"{name}.json").write_text(json.dumps(body))
+            if ok:
+                d = body["diagnostics"]
+                print(f"{name}: ok  N={len(body['times'])}  {d['planning_ms']:.1f} ms  "
+                      f"min_border={d['min_border_px']:.1f} px  escapes={d['escapes']}")
+            else:
+                print(f"{name}: {body['code']} {body.get('reason', '')}: {body['message']}")
+        return 0 if all_ok else 1
+    if args.request is None:
+        print("vsplan plan: give REQUEST.json or --scene FILE ... --out DIR", file=sys.stderr)
+        return 2
+    text = sys.stdin.read() if args.request == "-" else Path(args.request).read_text()
+    try:
+        request = json.loads(text)
+    except json.JSONDecodeError as exc:
+        print(json.dumps({"status": "error", "code": "invalid_input",
+                          "message": f"the request is not valid JSON: {exc}"}))
+        return 1
+    ok, body = _plan_one(request)
+    print(json.dumps(body, indent=args.indent))
+    return 0 if ok else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="vsplan", description=__doc__.split("\n\n")[0])
+    p.add_argument("--version", action="version", version=f"vsplan {_version()}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    pp = sub.add_parser("plan", help="plan image trajectories from a request or scene files",
+                        description="Plan from a JSON request (printed response) or from "
+                                    "scene files (one response file each in --out).")
+    pp.add_argument("request", nargs="?", help="request JSON file ('-' for stdin)")
+    pp.add_argument("--scene", nargs="+", metavar="SCENE.json",
+                    help="scene files; the request is built from their camera, initial, "
+                         "desired, plane and occlusions")
+    pp.add_argument("--out", metavar="DIR", help="output folder for --scene")
+    pp.add_argument("--indent", type=int, default=None, help="indent the printed JSON")
+    pp.set_defaults(func=_cmd_plan)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    return int(args.func(args))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,120 @@
+"""Shared fixtures: the scenes and their ground truth, computed independently of the planner.
+
+Scenes are read from ``../shared/scenes`` when present (CI), else from the shipped copy.
+The truth helpers use scipy's Rotation, never the planner's own rotation code.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "scenes"
+SCENE_DIR = SHARED if SHARED.is_dir() and any(SHARED.glob("*.json")) else ROOT / "scenes"
+SCENE_FILES = sorted(SCENE_DIR.glob("*.json"))
+SCENE_NAMES = [p.stem for p in SCENE_FILES]
+
+
+def load_scene(name: str) -> dict:
+    return json.loads((SCENE_DIR / f"{name}.json").read_text())
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth of a scene for the reference plane through ``plane``."""
+
+    scene: dict
+    K: np.ndarray
+    X: np.ndarray          # (n, 3) marks in F*, metres
+    R: np.ndarray          # *R_i
+    t: np.ndarray          # *t_i, metres
+    normal: np.ndarray     # n*
+    d_star: float          # metres
+
+    @property
+    def t_scaled(self) -> np.ndarray:
+        return self.t / self.d_star
+
+    @property
+    def parallax(self) -> np.ndarray:
+        return (self.X @ self.normal - self.d_star) / self.X[:, 2]
+
+    def project(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (n, 2) and depths Z (n,) metres of the true marks from the pose (R, t)."""
+        Xc = (self.X - t) @ R
+        uvw = Xc @ self.K.T
+        return uvw[:, :2] / uvw[:, 2:3], Xc[:, 2]
+
+    def pose_of(self, upsilon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The metric pose of a planned configuration Υ = [t/d*, uθ] (scipy rotation)."""
+        ups = np.asarray(upsilon, dtype=float)
+        return Rotation.from_rotvec(ups[3:]).as_matrix(), ups[:3] * self.d_star
+
+
+def truth_of(scene: dict, plane: list[int] | None = None) -> Truth:
+    cam = scene["camera"]
+    K = np.array([[cam["fx"], cam["skew"], cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1.0]])
+    X = np.array(scene["points"], dtype=float)
+    idx = scene["plane"] if plane is None else plane
+    P = X[idx]
+    c = P.mean(axis=0)
+    n = np.linalg.svd(P - c)[2][-1]
+    d = float(n @ c)
+    if d < 0:
+        n, d = -n, -d
+    pose = scene["initial_pose"]
+    return Truth(scene, K, X, np.array(pose["R"], dtype=float), np.array(pose["t"], dtype=float),
+                 n, d)
+
+
+def request_of(scene: dict, **overrides) -> dict:
+    """The planning request of a scene: only the fields a planner may read."""
+    req = {k: scene[k] for k in ("camera", "initial", "desired", "plane", "occlusions")}
+    req.update(overrides)
+    return req
+
+
+@pytest.fixture(params=SCENE_NAMES)
+def scene(request) -> dict:
+    return load_scene(request.param)
+
+
+def scene_precision_px(scene: dict) -> float:
+    """How far the scene's stored pixels are from the projection of its stored marks.
+
+    The scene files round ``points`` to 1e-6 m and ``R`` to 1e-9, so their ``initial`` and
+    ``desired`` agree with the truth only to ~1e-3 px: no planner can match the stored truth
+    better than that.
+    """
+    tr = truth_of(scene)
+    pi, _ = tr.project(tr.R, tr.t)
+    pd, _ = tr.project(np.eye(3), np.zeros(3))
+    return float(max(np.abs(pi - scene["initial"]).max(), np.abs(pd - scene["desired"]).max()))
+
+
+def exact_scene(scene: dict) -> dict:
+    """The scene with its images recomputed exactly from its truth (R orthonormalised, plane
+    marks projected onto their least-squares plane).
+
+    Feeding these images to the planner allows checks at 1e-6 px against the truth.
+    """
+    tr = truth_of(scene)
+    U, _, Vt = np.linalg.svd(tr.R)
+    R = U @ Vt
+    ex = dict(scene)
+    ex["initial_pose"] = {"R": R.tolist(), "t": tr.t.tolist()}
+    # the stored plane marks are coplanar only to ~5e-7 m (rounding): put them on their plane
+    X = tr.X.copy()
+    idx = list(scene["plane"])
+    X[idx] -= np.outer(X[idx] @ tr.normal - tr.d_star, tr.normal)
+    ex["points"] = X.tolist()
+    ex_tr = truth_of(ex)
+    ex["initial"] = ex_tr.project(R, tr.t)[0].tolist()
+    ex["desired"] = ex_tr.project(np.eye(3), np.zeros(3))[0].tolist()
+    return ex

@@ -1,0 +1,45 @@
+"""A plain (non-editable) install carries every sub-package and the shipped scenes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("wheel")
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out),
+                    str(ROOT)], check=True, capture_output=True)
+    (whl,) = out.glob("vsplan-*.whl")
+    return whl
+
+
+def test_wheel_contains_the_namespace_sub_packages(wheel):
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for must in ("vsplan/planner/pipeline.py", "vsplan/server/cli.py", "vsplan/control/__init__.py",
+                 "vsplan/client/__init__.py", "vsplan/scenes/paper-like.json"):
+        assert must in names, must
+    assert not any(n.startswith(("planner/", "server/", "control/", "tests/")) for n in names)
+    entry = [n for n in names if n.endswith("entry_points.txt")]
+    text = zipfile.ZipFile(wheel).read(entry[0]).decode()
+    assert "vsplan = vsplan.server.cli:main" in text
+
+
+def test_installed_wheel_plans_a_scene(wheel, tmp_path):
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target",
+                    str(target), str(wheel)], check=True, capture_output=True)
+    code = ("import vsplan.planner.pipeline as m, vsplan.scenes as s; "
+            "p = m.plan(s.planner_view(s.load('mixed-1-007'))); "
+            "print(m.__file__); print(len(p.times))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                         text=True, check=True, env={"PYTHONPATH": str(target)})
+    file, n = out.stdout.split()
+    assert file.startswith(str(target)) and int(n) > 10

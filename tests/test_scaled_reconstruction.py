@@ -1,0 +1,504 @@
+"""Tests of the scaled Euclidean reconstruction (paper §3.1-3.3) against the scenes' truth.
+
+The reconstruction only ever gets pixels; the truth (``points``, ``initial_pose``) is used here
+to synthesise images and to check the result.  Two kinds of exact data:
+
+* ``exact`` images: the scene's truth made exactly consistent (rotation re-orthonormalised,
+  plane marks projected onto their best-fit plane, ~5e-7 m) and projected in float64;
+  everything must match to ``ATOL`` (measured error ~1e-14).
+* the scene file's own ``initial``/``desired`` pixels: the file stores the points rounded to
+  1e-6 m and the plane marks are coplanar only to ~5e-7 m, so the truth itself is only good to
+  a few 1e-6 in scaled units; tolerance ``FILE_ATOL`` (measured error <= 9e-6).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vsplan import scenes
+from vsplan.planner import scaled_reconstruction as sr
+from vsplan.planner.camera import Camera
+from vsplan.planner.errors import DegenerateConfiguration, InvalidInput, ReconstructionFailed
+from vsplan.planner.scaled_reconstruction import (
+    Reconstruction,
+    compose_homography,
+    decompose_homography,
+    estimate_homography,
+    reconstruct,
+)
+
+NAMES = scenes.names()
+ATOL = 1e-9          # exact synthetic data (measured max 3e-14)
+RES_EXACT_PX = 1e-9  # measured max 4e-12 px
+FILE_ATOL = 5e-5     # scene-file pixels vs rounded truth (measured max 8.6e-6)
+SIGMA = 0.5          # pixel noise of the noisy tests
+# Per-run bounds at 0.5 px noise: (rotation deg, t-direction deg, normal deg, |t_d| relative).
+# Measured over 100 seeds x 3 routes per scene (docs/reconstruction.md): max 7.0 / 6.8 / 8.7 deg
+# and 0.14 on every scene but mixed-1-005, whose short baseline (|t_d| = 0.31) with a 103 deg
+# rotation leaves the translation direction and the plane poorly determined by 0.5 px noise
+# (max 7.6 / 31.5 / 73 deg, |t_d| off by up to 5x; the reprojection-error optimum itself is
+# that far from the truth, the solver is not at fault).
+NOISY_BOUNDS = (10.0, 10.0, 12.0, 0.25)
+NOISY_BOUNDS_SCENE = {"mixed-1-005": (10.0, 40.0, 90.0, math.inf)}
+NOISY_ROT_MEDIAN_DEG, NOISY_TDIR_MEDIAN_DEG = 2.0, 2.0   # measured 1.0 / 0.9 deg
+NOISY_RES_PX = 0.75                                      # measured max 0.49 px
+
+
+# ------------------------------------------------------------------------------------------
+# truth
+# ------------------------------------------------------------------------------------------
+def _plane_through(X: np.ndarray) -> tuple[np.ndarray, float]:
+    c = X.mean(axis=0)
+    n = np.linalg.svd(X - c)[2][2]
+    d = float(n @ c)
+    return (-n, -d) if d < 0 else (n, d)
+
+
+def _scene(name: str, exact: bool = True, coplanar: bool = True):
+    """camera, truth points (n, 3, F*), R, t, initial and desired pixels, plane.
+
+    exact: images recomputed in float64 from the truth with ``R`` re-orthonormalised;
+    coplanar: the plane marks first projected onto their least-squares plane (~5e-7 m).
+    """
+    sc = scenes.load(name)
+    cam = Camera.from_dict(sc["camera"])
+    X = np.array(sc["points"], dtype=float)
+    R = np.array(sc["initial_pose"]["R"], dtype=float)
+    t = np.array(sc["initial_pose"]["t"], dtype=float)
+    plane = list(sc["plane"])
+    if not exact:
+        return cam, X, R, t, np.array(sc["initial"]), np.array(sc["desired"]), plane
+    u, _, vt = np.linalg.svd(R)
+    R = u @ vt
+    if coplanar:
+        n, d = _plane_through(X[plane])
+        X[plane] -= np.outer(X[plane] @ n - d, n)
+    pi, zi = cam.project((X - t) @ R)
+    ps, zs = cam.project(X)
+    assert np.all(zi > 0) and np.all(zs > 0)
+    return cam, X, R, t, pi, ps, plane
+
+
+def _truth(X: np.ndarray, R: np.ndarray, t: np.ndarray, plane) -> dict:
+    n, d = _plane_through(X[list(plane)])
+    return {"R": R, "t": t / d, "n": n, "kappa": (X @ n - d) / X[:, 2], "P": X / d}
+
+
+def _check(r: Reconstruction, tr: dict, atol: float) -> None:
+    np.testing.assert_allclose(r.rotation, tr["R"], rtol=0, atol=atol)
+    np.testing.assert_allclose(r.translation, tr["t"], rtol=0, atol=atol)
+    np.testing.assert_allclose(r.normal, tr["n"], rtol=0, atol=atol)
+    np.testing.assert_allclose(r.parallax, tr["kappa"], rtol=0, atol=atol)
+    np.testing.assert_allclose(r.points, tr["P"], rtol=0, atol=atol)
+    assert abs(np.linalg.det(r.rotation) - 1.0) < 1e-12
+    np.testing.assert_allclose(r.rotation.T @ r.rotation, np.eye(3), atol=1e-12)
+    assert abs(np.linalg.norm(r.normal) - 1.0) < 1e-12
+    if len(r.plane) == 3:
+        np.testing.assert_array_equal(r.parallax[list(r.plane)], 0.0)
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    c = float(a @ b) / (np.linalg.norm(a) * np.linalg.norm(b))
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def _rot_deg(R1: np.ndarray, R2: np.ndarray) -> float:
+    return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(R1.T @ R2) - 1.0) / 2.0))))
+
+
+# ------------------------------------------------------------------------------------------
+# exact data
+# ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", NAMES)
+def test_plane_route_exact(name: str) -> None:
+    cam, X, R, t, pi, ps, plane = _scene(name)
+    r = reconstruct(cam, pi, ps, plane)
+    assert r.method == "homography" and r.plane == tuple(plane) and r.warnings == ()
+    _check(r, _truth(X, R, t, plane), ATOL)
+    assert r.residual_px < RES_EXACT_PX
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_three_plane_marks_exact(name: str) -> None:
+    cam, X, R, t, pi, ps, plane = _scene(name)
+    r = reconstruct(cam, pi, ps, plane[:3])
+    assert r.method == "essential" and r.plane == tuple(plane[:3])
+    _check(r, _truth(X, R, t, plane[:3]), ATOL)
+    assert r.residual_px < RES_EXACT_PX
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_plane_chosen_exact(name: str) -> None:
+    cam, X, R, t, pi, ps, _ = _scene(name)
+    r = reconstruct(cam, pi, ps, None)
+    assert r.method == "essential"
+    assert len(r.plane) == 3 and len(set(r.plane)) == 3
+    assert all(0 <= i < len(X) for i in r.plane)
+    _check(r, _truth(X, R, t, r.plane), ATOL)
+    assert r.residual_px < RES_EXACT_PX
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_scene_file_pixels(name: str) -> None:
+    cam, X, R, t, pi, ps, plane = _scene(name, exact=False)
+    for pl in (plane, plane[:3]):
+        r = reconstruct(cam, pi, ps, pl)
+        _check(r, _truth(X, R, t, pl), FILE_ATOL)
+        assert r.residual_px < 1e-5
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_homography_and_reprojection(name: str) -> None:
+    cam, X, R, t, pi, ps, plane = _scene(name)
+    for pl in (plane, plane[:3]):
+        r = reconstruct(cam, pi, ps, pl)
+        G = r.homography
+        # p_i ~ +G p* for the marks of the plane
+        q = np.column_stack([ps, np.ones(len(ps))]) @ G.T
+        assert np.all(q[list(pl), 2] > 0)
+        np.testing.assert_allclose(q[list(pl), :2] / q[list(pl), 2:], pi[list(pl)], atol=1e-7)
+        H = cam.K_inv @ G @ cam.K
+        assert abs(np.linalg.svd(H, compute_uv=False)[1] - 1.0) < 1e-12
+        np.testing.assert_allclose(H, compose_homography(r.rotation, r.translation, r.normal),
+                                   atol=1e-12)
+        # X_c / d* = R^T (P - t_d) reproduces the initial image, P the desired one
+        pix_i, z_i = cam.project((r.points - r.translation) @ r.rotation)
+        pix_s, z_s = cam.project(r.points)
+        assert np.all(z_i > 0) and np.all(z_s > 0)
+        np.testing.assert_allclose(pix_i, pi, atol=1e-8)
+        np.testing.assert_allclose(pix_s, ps, atol=1e-8)
+        # P_j = m*_j / (n*^T m*_j - kappa_j)
+        m = np.column_stack([cam.normalize(ps), np.ones(len(ps))])
+        np.testing.assert_allclose(r.points, m / (m @ r.normal - r.parallax)[:, None],
+                                   atol=1e-10)
+    G_dlt, rms = estimate_homography(ps[plane], pi[plane])
+    assert rms < 1e-8
+    np.testing.assert_allclose(G_dlt / G_dlt[2, 2], G / G[2, 2], atol=1e-8)
+
+
+def test_estimate_homography_reports_transfer_error() -> None:
+    cam, X, R, t, pi, ps, plane = _scene("paper-like")
+    _, rms = estimate_homography(ps[plane + [4]], pi[plane + [4]])
+    assert rms > sr.COPLANAR_TOL_PX
+
+
+# ------------------------------------------------------------------------------------------
+# homography decomposition
+# ------------------------------------------------------------------------------------------
+def _random_pose(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_rotvec(rng.normal(size=3) * rng.uniform(0.1, 1.5)).as_matrix()
+    t = rng.normal(size=3) * rng.uniform(0.05, 1.5)
+    n = rng.normal(size=3)
+    n[2] = abs(n[2]) + 0.5
+    return R, t, n / np.linalg.norm(n)
+
+
+def test_decompose_homography_round_trip() -> None:
+    rng = np.random.default_rng(20240611)
+    for _ in range(200):
+        R, t, n = _random_pose(rng)
+        H = compose_homography(R, t, n)
+        sols = decompose_homography(H * rng.uniform(0.1, 10.0))   # positive scale allowed
+        assert len(sols) == 4
+        for Rs, ts, ns in sols:                                    # all explain H
+            assert abs(np.linalg.det(Rs) - 1.0) < 1e-9
+            np.testing.assert_allclose(compose_homography(Rs, ts, ns), H, atol=1e-9)
+        err = min(max(np.abs(Rs - R).max(), np.abs(ts - t).max(), np.abs(ns - n).max())
+                  for Rs, ts, ns in sols)
+        assert err < 1e-8
+
+
+def test_decompose_homography_pure_rotation() -> None:
+    rng = np.random.default_rng(7)
+    R, _, _ = _random_pose(rng)
+    sols = decompose_homography(2.5 * R.T)
+    assert len(sols) == 1
+    np.testing.assert_allclose(sols[0][0], R, atol=1e-12)
+    np.testing.assert_array_equal(sols[0][1], 0.0)
+
+
+def test_decompose_homography_rejects_bad_matrix() -> None:
+    with pytest.raises(InvalidInput, match="3x3"):
+        decompose_homography(np.eye(2))
+    with pytest.raises(DegenerateConfiguration, match="rank"):
+        decompose_homography(np.outer([1.0, 2, 3], [0.0, 0, 1]))
+
+
+# ------------------------------------------------------------------------------------------
+# noisy data
+# ------------------------------------------------------------------------------------------
+_NOISY: dict[str, list[float]] = {"rot": [], "tdir": []}
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_noisy(name: str) -> None:
+    cam, X, R, t, pi, ps, plane = _scene(name)
+    for seed in (0, 1):
+        rng = np.random.default_rng(seed)
+        ni = pi + rng.normal(0.0, SIGMA, pi.shape)
+        ns = ps + rng.normal(0.0, SIGMA, ps.shape)
+        for pl in (plane, plane[:3], None):
+            r = reconstruct(cam, ni, ns, pl)
+            tr = _truth(X, R, t, r.plane)
+            rot, tdir = _rot_deg(r.rotation, tr["R"]), _angle(r.translation, tr["t"])
+            b_rot, b_tdir, b_n, b_tn = NOISY_BOUNDS_SCENE.get(name, NOISY_BOUNDS)
+            assert rot < b_rot, (pl, seed)
+            assert tdir < b_tdir, (pl, seed)
+            assert _angle(r.normal, tr["n"]) < b_n, (pl, seed)
+            assert abs(np.linalg.norm(r.translation) / np.linalg.norm(tr["t"]) - 1) < b_tn
+            assert 0.05 < r.residual_px < NOISY_RES_PX, (pl, seed)
+            _NOISY["rot"].append(rot)
+            _NOISY["tdir"].append(tdir)
+
+
+def test_noisy_medians() -> None:
+    if len(_NOISY["rot"]) < 6 * len(NAMES):
+        pytest.skip("needs the per-scene noisy tests to have run first")
+    assert np.median(_NOISY["rot"]) < NOISY_ROT_MEDIAN_DEG
+    assert np.median(_NOISY["tdir"]) < NOISY_TDIR_MEDIAN_DEG
+
+
+def test_refinement_improves_noisy_and_keeps_exact() -> None:
+    lin, ref = [], []
+    for name in NAMES[::3]:
+        cam, X, R, t, pi, ps, plane = _scene(name)
+        for pl in (plane, plane[:3]):
+            a = sr._reconstruct(cam, pi, ps, pl, refine=False)
+            b = reconstruct(cam, pi, ps, pl)
+            assert b.residual_px <= a.residual_px + 1e-12
+            _check(b, _truth(X, R, t, pl), ATOL)
+            rng = np.random.default_rng(11)
+            ni = pi + rng.normal(0.0, SIGMA, pi.shape)
+            ns = ps + rng.normal(0.0, SIGMA, ps.shape)
+            a = sr._reconstruct(cam, ni, ns, pl, refine=False)
+            b = reconstruct(cam, ni, ns, pl)
+            assert b.residual_px < a.residual_px
+            lin.append(_rot_deg(a.rotation, R))
+            ref.append(_rot_deg(b.rotation, R))
+    assert np.mean(ref) < np.mean(lin)
+
+
+# ------------------------------------------------------------------------------------------
+# special configurations
+# ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("plane", [[0, 1, 2, 3], [0, 1, 2], None])
+def test_coincident_images(plane) -> None:
+    cam, X, R, t, pi, ps, _ = _scene("paper-like")
+    r = reconstruct(cam, ps, ps.copy(), plane)
+    np.testing.assert_array_equal(r.rotation, np.eye(3))
+    np.testing.assert_array_equal(r.translation, 0.0)
+    np.testing.assert_array_equal(r.normal, [0.0, 0.0, 1.0])
+    np.testing.assert_array_equal(r.parallax, 0.0)
+    m = cam.normalize(ps)
+    np.testing.assert_allclose(r.points, np.column_stack([m, np.ones(len(m))]))
+    np.testing.assert_array_equal(r.homography, np.eye(3))
+    assert r.residual_px == 0.0
+    assert any("coincide" in w for w in r.warnings)
+    assert len(r.plane) == (3 if plane is None else len(plane))
+
+
+def test_planar_only_target_is_ambiguous() -> None:
+    seen = 0
+    for name in NAMES:
+        cam, X, R, t, pi, ps, plane = _scene(name)
+        r = reconstruct(cam, pi[plane], ps[plane], [0, 1, 2, 3])
+        assert r.residual_px < 1e-9
+        if not r.warnings:          # only one physically valid solution: it is the truth
+            _check(r, _truth(X[plane], R, t, [0, 1, 2, 3]), ATOL)
+            continue
+        seen += 1
+        assert "ambiguous" in r.warnings[0] and "planar" in r.warnings[0]
+        H = cam.K_inv @ r.homography @ cam.K
+        m = np.column_stack([cam.normalize(ps[plane]), np.ones(4)])
+        valid_nz = [n[2] for _, _, n in decompose_homography(H) if np.all(m @ n > 0)]
+        assert r.normal[2] >= max(valid_nz) - 1e-12
+    assert seen > 0
+
+
+def test_pure_rotation() -> None:
+    cam, X, R, t, pi, ps, plane = _scene("paper-like")
+    pi_rot, _ = cam.project(X @ R)                     # camera rotated about the F* origin
+    r = reconstruct(cam, pi_rot, ps, plane)
+    np.testing.assert_allclose(r.rotation, R, atol=1e-9)
+    np.testing.assert_array_equal(r.translation, 0.0)
+    assert any("pure rotation" in w for w in r.warnings)
+    r = reconstruct(cam, pi_rot, ps, None)             # general route falls back
+    assert r.method == "homography"
+    np.testing.assert_allclose(r.rotation, R, atol=1e-9)
+    assert r.residual_px < 1e-9
+
+
+def test_all_marks_coplanar_without_plane() -> None:
+    cam, X, R, t, pi, ps, plane = _scene("mixed-1-002")
+    rng = np.random.default_rng(5)
+    n, d = _plane_through(X[plane])
+    e1 = np.cross(n, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    Y = n * d + rng.uniform(-0.1, 0.1, (10, 1)) * e1 + rng.uniform(-0.1, 0.1, (10, 1)) * e2
+    qi, _ = cam.project((Y - t) @ R)
+    qs, _ = cam.project(Y)
+    r = reconstruct(cam, qi, qs, None)
+    assert r.method == "homography" and r.plane == tuple(range(10))
+    assert any("one homography" in w for w in r.warnings)
+    assert r.residual_px < 1e-9
+    np.testing.assert_allclose(r.parallax, 0.0, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------------
+# bad inputs
+# ------------------------------------------------------------------------------------------
+@pytest.fixture()
+def good():
+    cam, X, R, t, pi, ps, plane = _scene("paper-like")
+    return cam, pi, ps, plane
+
+
+def test_error_wrong_shape_initial(good) -> None:
+    cam, pi, ps, plane = good
+    with pytest.raises(InvalidInput, match="shape") as e:
+        reconstruct(cam, np.column_stack([pi, pi[:, :1]]), ps, plane)
+    assert e.value.details["field"] == "initial"
+
+
+def test_error_wrong_shape_desired(good) -> None:
+    cam, pi, ps, plane = good
+    with pytest.raises(InvalidInput, match="shape") as e:
+        reconstruct(cam, pi, ps.ravel(), plane)
+    assert e.value.details["field"] == "desired"
+
+
+def test_error_not_numbers(good) -> None:
+    cam, pi, ps, plane = good
+    with pytest.raises(InvalidInput, match="pixel") as e:
+        reconstruct(cam, [["a", "b"]] * len(ps), ps, plane)
+    assert e.value.details["field"] == "initial"
+
+
+def test_error_non_finite(good) -> None:
+    cam, pi, ps, plane = good
+    bad = ps.copy()
+    bad[5, 1] = np.nan
+    with pytest.raises(InvalidInput, match="non-finite") as e:
+        reconstruct(cam, pi, bad, plane)
+    assert e.value.details["field"] == "desired" and "[5]" in e.value.message
+
+
+def test_error_count_mismatch(good) -> None:
+    cam, pi, ps, plane = good
+    with pytest.raises(InvalidInput, match="same marks"):
+        reconstruct(cam, pi, ps[:-1], plane)
+
+
+def test_error_not_a_camera(good) -> None:
+    _, pi, ps, plane = good
+    with pytest.raises(InvalidInput, match="Camera"):
+        reconstruct({"fx": 800}, pi, ps, plane)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("plane", [[0, 1, 2, 11], [-1, 0, 1, 2]])
+def test_error_plane_out_of_range(good, plane) -> None:
+    cam, pi, ps, _ = good
+    with pytest.raises(InvalidInput, match="out of range") as e:
+        reconstruct(cam, pi, ps, plane)
+    assert e.value.details["field"] == "plane"
+
+
+def test_error_plane_repeated(good) -> None:
+    cam, pi, ps, _ = good
+    with pytest.raises(InvalidInput, match="repeated") as e:
+        reconstruct(cam, pi, ps, [0, 1, 2, 2])
+    assert e.value.details["field"] == "plane"
+
+
+def test_error_plane_not_integers(good) -> None:
+    cam, pi, ps, _ = good
+    with pytest.raises(InvalidInput, match="integers"):
+        reconstruct(cam, pi, ps, [0, 1, 2.5, 3])
+    with pytest.raises(InvalidInput, match="list"):
+        reconstruct(cam, pi, ps, 3)  # type: ignore[arg-type]
+
+
+def test_error_too_few_marks(good) -> None:
+    cam, pi, ps, _ = good
+    with pytest.raises(DegenerateConfiguration, match="at least 4 marks"):
+        reconstruct(cam, pi[:3], ps[:3], [0, 1, 2])
+
+
+def test_error_plane_too_small(good) -> None:
+    cam, pi, ps, _ = good
+    with pytest.raises(DegenerateConfiguration, match="at least 3"):
+        reconstruct(cam, pi, ps, [0, 1])
+
+
+@pytest.mark.parametrize("plane", [None, [0, 1, 2]])
+def test_error_general_route_needs_eight(good, plane) -> None:
+    cam, pi, ps, _ = good
+    with pytest.raises(DegenerateConfiguration, match="at least 8"):
+        reconstruct(cam, pi[:7], ps[:7], plane)
+
+
+@pytest.mark.parametrize("image", ["initial", "desired"])
+def test_error_duplicate_marks(good, image) -> None:
+    cam, pi, ps, plane = good
+    pi, ps = pi.copy(), ps.copy()
+    target = pi if image == "initial" else ps
+    target[7] = target[2] + 1e-7
+    with pytest.raises(DegenerateConfiguration, match="duplicate") as e:
+        reconstruct(cam, pi, ps, plane)
+    assert image in e.value.message and "2 and 7" in e.value.message
+
+
+def test_error_plane_collinear(good) -> None:
+    cam, pi, ps, plane = good
+    sc = scenes.load("paper-like")
+    X = np.array(sc["points"])
+    R = np.array(sc["initial_pose"]["R"])
+    t = np.array(sc["initial_pose"]["t"])
+    X[[1, 2, 3]] = X[0] + np.outer([0.3, 0.6, 1.0], X[2] - X[0])   # a 3-D line
+    qi, _ = cam.project((X - t) @ R)
+    qs, _ = cam.project(X)
+    with pytest.raises(DegenerateConfiguration, match="collinear"):
+        reconstruct(cam, qi, qs, plane)
+    with pytest.raises(DegenerateConfiguration, match="collinear"):
+        reconstruct(cam, qi, qs, [0, 1, 2])
+
+
+def test_error_three_of_four_plane_marks_collinear(good) -> None:
+    cam, pi, ps, plane = good
+    sc = scenes.load("paper-like")
+    X = np.array(sc["points"])
+    R = np.array(sc["initial_pose"]["R"])
+    t = np.array(sc["initial_pose"]["t"])
+    X[3] = 0.5 * (X[0] + X[2])
+    qi, _ = cam.project((X - t) @ R)
+    qs, _ = cam.project(X)
+    with pytest.raises(DegenerateConfiguration, match="three of the four plane marks"):
+        reconstruct(cam, qi, qs, plane)
+
+
+def test_error_plane_not_coplanar(good) -> None:
+    cam, pi, ps, plane = good
+    with pytest.raises(DegenerateConfiguration, match="not coplanar") as e:
+        reconstruct(cam, pi, ps, plane + [4])
+    assert "[0, 1, 2, 3, 4]" in e.value.message
+
+
+@pytest.mark.parametrize("plane", [[0, 1, 2, 3], [0, 1, 2]])
+def test_error_no_physical_solution(plane) -> None:
+    sc = scenes.load("paper-like")
+    cam = Camera.from_dict(sc["camera"])
+    X = np.array(sc["points"])
+    R = np.array(sc["initial_pose"]["R"])
+    t = np.array(sc["initial_pose"]["t"])
+    X[5] = -X[5]                      # same desired pixel, but behind the desired camera
+    qi, _ = cam.project((X - t) @ R)
+    qs, _ = cam.project(X)
+    with pytest.raises(ReconstructionFailed, match="no physically valid") as e:
+        reconstruct(cam, qi, qs, plane)
+    assert e.value.code == "reconstruction_failed"
