@@ -39,13 +39,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix
-from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from .camera import Camera
 from .errors import DegenerateConfiguration, InvalidInput, ReconstructionFailed
+from .parameterization import right_jacobian, rotation_from_utheta, skew
 
 __all__ = [
     "Reconstruction",
@@ -174,10 +171,6 @@ def _angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
     """Angle (degrees) of the rotation ``R1^T R2``."""
     c = (float(np.trace(R1.T @ R2)) - 1.0) / 2.0
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _project_initial(camera: Camera, R: np.ndarray, t_d: np.ndarray, P: np.ndarray
@@ -453,17 +446,6 @@ def _valid(state: _State) -> bool:
         return bool(np.all(np.isfinite(P)) and np.all(Zs > 0) and np.all(Zc > 0))
 
 
-def _right_jacobian(w: np.ndarray) -> np.ndarray:
-    """Right Jacobian ``J_r`` of SO(3) at rotation vector ``w``: ``exp(w + d) ~ exp(w)
-    exp(J_r d)``."""
-    th = float(np.linalg.norm(w))
-    W = _skew(w)
-    if th < 1e-5:
-        return np.eye(3) - 0.5 * W + W @ W / 6.0
-    return (np.eye(3) - (1.0 - math.cos(th)) / th**2 * W
-            + (th - math.sin(th)) / th**3 * (W @ W))
-
-
 def _refine(camera: Camera, initial: np.ndarray, desired: np.ndarray, state: _State,
             on_plane: np.ndarray) -> _State:
     """Bundle adjustment (see ``_bundle_adjust``), floating-point warnings silenced: trial
@@ -483,6 +465,8 @@ def _bundle_adjust(camera: Camera, initial: np.ndarray, desired: np.ndarray, sta
     ``kappa = 0``: they stay on ``Pi`` (``n*^T P = 1``).  Residuals: pixels, desired image then
     initial image.  Returns the input state unless the optimum is better and valid.
     """
+    from scipy.optimize import least_squares
+    from scipy.sparse import coo_matrix
     n = len(initial)
     free = np.flatnonzero(~on_plane)
     nf = len(free)
@@ -503,7 +487,7 @@ def _bundle_adjust(camera: Camera, initial: np.ndarray, desired: np.ndarray, sta
     ck = 8 + 2 * n + np.arange(nf)
 
     def unpack(x: np.ndarray) -> _State:
-        R = R0 @ Rotation.from_rotvec(x[:3]).as_matrix()
+        R = R0 @ rotation_from_utheta(x[:3])
         nn = n0 + x[6:8] @ basis
         nn = nn / np.linalg.norm(nn)
         ms = x[8:8 + 2 * n].reshape(n, 2)
@@ -532,7 +516,7 @@ def _bundle_adjust(camera: Camera, initial: np.ndarray, desired: np.ndarray, sta
         Jp[:, :, 2] = -Xc[:, :2] / Z[:, None] ** 2
         Jp = np.einsum("ab,nbc->nac", a, Jp)                             # d pixel / d Xc
         JpRt = Jp @ s.R.T                                                # d pixel / d P
-        Jr = _right_jacobian(x[:3])
+        Jr = right_jacobian(x[:3])
         skX = np.zeros((n, 3, 3))
         skX[:, 0, 1], skX[:, 0, 2] = -Xc[:, 2], Xc[:, 1]
         skX[:, 1, 0], skX[:, 1, 2] = Xc[:, 2], -Xc[:, 0]
@@ -621,6 +605,7 @@ def _as_plane(plane: Sequence[int] | None, n: int) -> tuple[int, ...] | None:
 
 
 def _check_duplicates(pts: np.ndarray, tol: float, image: str) -> None:
+    from scipy.spatial import cKDTree
     pairs = cKDTree(pts).query_pairs(tol)
     if pairs:
         a, b = min(pairs)
@@ -784,7 +769,7 @@ def _essential_points(camera: Camera, initial: np.ndarray, desired: np.ndarray,
 def _sampson_px(camera: Camera, R: np.ndarray, t: np.ndarray, initial: np.ndarray,
                 desired: np.ndarray) -> np.ndarray:
     """Sampson distances (pixels, (n,)) of the marks to the epipolar geometry of ``(R, t)``."""
-    E = _skew(-R.T @ t) @ R.T                       # m_i^T E m* = 0
+    E = skew(-R.T @ t) @ R.T                       # m_i^T E m* = 0
     F = camera.K_inv.T @ E @ camera.K_inv
     pi, ps = _homog(initial), _homog(desired)
     Fx = ps @ F.T
@@ -802,12 +787,13 @@ def _refine_epipolar(camera: Camera, initial: np.ndarray, desired: np.ndarray, R
     cannot fall into the degenerate minima (marks sent to infinity or onto a camera centre)
     that a bundle adjustment started from a poor 8-point estimate sometimes reaches.
     """
+    from scipy.optimize import least_squares
     t0 = t / np.linalg.norm(t)
     basis = np.linalg.svd(t0[None, :])[2][1:]
 
     def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         tt = t0 + x[3:5] @ basis
-        return R @ Rotation.from_rotvec(x[:3]).as_matrix(), tt / np.linalg.norm(tt)
+        return R @ rotation_from_utheta(x[:3]), tt / np.linalg.norm(tt)
 
     def fun(x: np.ndarray) -> np.ndarray:
         return _sampson_px(camera, *unpack(x), initial, desired)
