@@ -73,15 +73,16 @@ def border_clearances(pixels: np.ndarray, width: float, height: float) -> np.nda
 
 
 def visibility_potential(pixels: np.ndarray, width: float, height: float,
-                         margin: float) -> tuple[float, np.ndarray]:
+                         margin: float | np.ndarray) -> tuple[float, np.ndarray]:
     """V1 and its gradient (§3.5.1, eq. 18 as its text defines it).
 
-    pixels: (n, 2); width, height: image size (pixels); margin: ``α`` (pixels).
+    pixels: (n, 2); width, height: image size (pixels); margin: ``α`` (pixels), a scalar or
+    one per mark and image limit, (n, 4) in the order of :func:`border_clearances`.
     Returns ``(V1 [pixels], dV1/ds (n, 2) [dimensionless])``.  ``V1 = 0`` while every mark is
     at least ``α`` inside the image; ``+inf`` once a mark reaches an image limit.
     """
     clear = border_clearances(pixels, width, height)
-    if float(clear.min()) >= margin:  # every mark acceptable: V1 = 0 (the common case)
+    if np.all(clear >= margin):  # every mark acceptable: V1 = 0 (the common case)
         return 0.0, np.zeros((len(clear), 2))
     # inactive clearances are replaced by the margin itself, where ψ = ψ' = 0
     c = np.minimum(clear, margin)

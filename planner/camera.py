@@ -16,6 +16,9 @@ import numpy as np
 
 from .errors import InvalidInput
 
+#: Bound on every intrinsic and image dimension (pixels); beyond it floats lose the geometry.
+MAX_PIXELS = 1e6
+
 
 @dataclass(frozen=True)
 class Camera:
@@ -42,6 +45,11 @@ class Camera:
         for name in ("fx", "fy", "width", "height"):
             if getattr(self, name) <= 0:
                 raise InvalidInput(f"camera.{name} must be positive, got {getattr(self, name)}",
+                                   field=f"camera.{name}")
+        for name in ("fx", "fy", "cx", "cy", "width", "height", "skew"):
+            if abs(getattr(self, name)) > MAX_PIXELS:
+                raise InvalidInput(f"camera.{name} = {getattr(self, name):g} is beyond "
+                                   f"{MAX_PIXELS:g} px: not a camera this planner supports",
                                    field=f"camera.{name}")
 
     # -- matrices -------------------------------------------------------------------------
@@ -98,17 +106,6 @@ class Camera:
         uvw = P @ self.K.T
         with np.errstate(divide="ignore", invalid="ignore"):
             return uvw[..., :2] / Z[..., None], Z
-
-    def border_distance(self, pixels: np.ndarray) -> np.ndarray:
-        """Signed distance (pixels) of each pixel ``(..., 2)`` to the nearest image limit.
-
-        Positive inside the image, negative outside; shape ``(...,)``.
-        """
-        p = np.asarray(pixels, dtype=float)
-        return np.minimum(
-            np.minimum(p[..., 0], self.width - p[..., 0]),
-            np.minimum(p[..., 1], self.height - p[..., 1]),
-        )
 
     # -- JSON -----------------------------------------------------------------------------
     @classmethod

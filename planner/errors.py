@@ -11,7 +11,9 @@ Every error a user can provoke is one of these; each has a stable machine-readab
     │                                                              scaled reconstruction)
     └── PlanningFailed            code "planning_failed" + reason ("local_minimum",
                                                                    "max_iterations",
-                                                                   "infeasible_start", ...)
+                                                                   "infeasible_endpoint",
+                                                                   "spline_violation",
+                                                                   "numerical_error")
 """
 
 from __future__ import annotations

@@ -18,10 +18,12 @@ import numpy as np
 
 from .barriers import OcclusionConstraint, border_clearances, occlusion_distances
 from .camera import Camera
-from .errors import InvalidInput, PlanningFailed
+from .errors import InvalidInput, PlanningFailed, ReconstructionFailed
+from .image_trajectories import image_trajectories
+from .parameterization import upsilon_from_pose
 from .potential_field import FieldSettings, plan_camera_path
 from .scaled_reconstruction import Reconstruction, reconstruct
-from .timing_law import BOUNDARIES, TimingLaw, timing_law
+from .timing_law import BOUNDARIES, TimingLaw, bernstein_bounds, sample_times, timing_law
 
 #: Defaults of the request (documented in docs/api.md).
 DEFAULTS: dict[str, Any] = {
@@ -32,23 +34,33 @@ DEFAULTS: dict[str, Any] = {
     "boundary": "natural",
     "max_iterations": 20000,
     "seed": 0,
+    "max_residual_px": 1.0,
 }
 MAX_MARKS = 256
 MAX_ITERATIONS = 100_000
-#: Sub-samples per spline interval at which the returned splines are verified.
-SPLINE_CHECK_FACTOR = 8
+#: Points per spline interval at which the occlusion constraints are verified.
+OCCLUSION_CHECK_POINTS = 16
+#: Rounds of sample insertion allowed to repair a spline that may break a constraint.
+MAX_SPLINE_REFINEMENTS = 6
+#: A mark closer than this (pixels) to an image limit at an end lies on it (V1 infinite).
+ON_LIMIT_PX = 1e-6
+#: Images closer than this (pixels, every mark) are the same image: a zero-length plan.
+COINCIDE_PX = 1e-9
+#: Accepted ranges of the numeric request fields (beyond them floats lose the plan).
+STEP_RANGE = (1e-4, 0.25)
+FRAME_PERIOD_RANGE = (1e-4, 10.0)
 
 
 @dataclass(frozen=True)
 class Visibility:
     """V1 settings: ``enabled``; ``margin`` α (pixels); ``weight`` γ (dimensionless)."""
 
-    enabled: bool = True
-    margin: float = 40.0
-    weight: float = 1.0
+    enabled: bool = DEFAULTS["visibility"]["enabled"]
+    margin: float = DEFAULTS["visibility"]["margin"]
+    weight: float = DEFAULTS["visibility"]["weight"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PlanRequest:
     """A planning request.
 
@@ -57,7 +69,10 @@ class PlanRequest:
     target with that plane; None: general target, triple chosen by the planner);
     visibility: V1 settings; occlusions: V2 constraints; step: ε (Υ units);
     frame_period: T (seconds per full step); boundary: "natural" | "clamped";
-    max_iterations: bound on potential-field steps; seed: of the escape's random component.
+    max_iterations: bound on potential-field steps; seed: of the escape's random component;
+    max_residual_px: largest RMS reprojection residual (pixels) of the reconstruction that is
+    accepted as a rigid motion (above: ``reconstruction_failed``).
+    Validated on construction; the pixel arrays are stored as read-only copies.
     """
 
     camera: Camera
@@ -66,11 +81,12 @@ class PlanRequest:
     plane: tuple[int, ...] | None = None
     visibility: Visibility = field(default_factory=Visibility)
     occlusions: tuple[OcclusionConstraint, ...] = ()
-    step: float = 0.01
-    frame_period: float = 0.04
-    boundary: str = "natural"
-    max_iterations: int = 20000
-    seed: int = 0
+    step: float = DEFAULTS["step"]
+    frame_period: float = DEFAULTS["frame_period"]
+    boundary: str = DEFAULTS["boundary"]
+    max_iterations: int = DEFAULTS["max_iterations"]
+    seed: int = DEFAULTS["seed"]
+    max_residual_px: float = DEFAULTS["max_residual_px"]
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -81,7 +97,7 @@ class PlanRequest:
         if not isinstance(data, dict):
             raise InvalidInput("the request must be a JSON object", field="")
         known = {"camera", "initial", "desired", "plane", "visibility", "occlusions", "step",
-                 "frame_period", "boundary", "max_iterations", "seed"}
+                 "frame_period", "boundary", "max_iterations", "seed", "max_residual_px"}
         unknown = sorted(set(data) - known)
         if unknown:
             raise InvalidInput(f"unknown request fields {unknown}", field=unknown[0])
@@ -139,7 +155,10 @@ class PlanRequest:
                    step=_number(data.get("step", DEFAULTS["step"]), "step"),
                    frame_period=_number(data.get("frame_period", DEFAULTS["frame_period"]),
                                         "frame_period"),
-                   boundary=boundary, max_iterations=max_it, seed=seed)
+                   boundary=boundary, max_iterations=max_it, seed=seed,
+                   max_residual_px=_number(data.get("max_residual_px",
+                                                    DEFAULTS["max_residual_px"]),
+                                           "max_residual_px"))
 
 
 @dataclass(frozen=True)
@@ -147,7 +166,8 @@ class Diagnostics:
     """iterations: potential-field steps; planning_ms: wall time; min_border_px: smallest
     distance of any mark to the image limits over the path (samples and spline);
     min_occlusion_px: per occlusion, the smallest signed distance over the path; escapes:
-    local-minimum escapes made; margin_px, influence_px: the α and l actually used."""
+    local-minimum escapes made; margin_px, influence_px: the (smallest) α and the l actually
+    used; inserted_samples: samples added so that the splines keep every constraint."""
 
     iterations: int
     planning_ms: float
@@ -156,15 +176,18 @@ class Diagnostics:
     escapes: int
     margin_px: float
     influence_px: tuple[float, ...]
+    inserted_samples: int = 0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Plan:
     """A feasible plan.
 
     times: (N,) s; features: (N, n, 2) pixels; rho: (N, n) ``Z/d*``; camera_path: (N, 6)
     ``Υ_k = [t_k/d*, (uθ)_k]`` of the planned frame in ``F*``; timing: the C2 splines;
-    reconstruction: the scaled Euclidean reconstruction; diagnostics; method.
+    reconstruction: the scaled Euclidean reconstruction; diagnostics; method; warnings.
+    The arrays are the plan's own copies (left writeable: scipy's ``Rotation.from_rotvec``
+    rejects read-only input).
     """
 
     times: np.ndarray
@@ -211,6 +234,7 @@ class Plan:
                 "escapes": d.escapes,
                 "margin_px": d.margin_px,
                 "influence_px": list(d.influence_px),
+                "inserted_samples": d.inserted_samples,
             },
             "warnings": list(self.warnings),
         }
@@ -220,89 +244,144 @@ def plan(request: PlanRequest | dict[str, Any]) -> Plan:
     """Plan image trajectories from ``request.initial`` to ``request.desired``.
 
     Accepts a :class:`PlanRequest` or its JSON form.  Returns a :class:`Plan` whose every
-    sample and spline (checked at ``SPLINE_CHECK_FACTOR`` points per interval) keeps every
-    mark in the image and every occlusion constraint.  Raises a
-    :class:`~vsplan.planner.errors.PlanningError` subclass otherwise.
+    sample keeps every constraint, and whose splines provably stay in the image (Bernstein
+    hull of every cubic piece) and keep every occlusion constraint at
+    ``OCCLUSION_CHECK_POINTS`` points per interval -- samples are inserted where needed.
+    Raises a :class:`~vsplan.planner.errors.PlanningError` subclass otherwise.
     """
     t0 = time.perf_counter()
     req = request if isinstance(request, PlanRequest) else PlanRequest.from_dict(request)
     cam = req.camera
+    if req.visibility.enabled:
+        clear = border_clearances(np.stack([req.initial, req.desired]), cam.width, cam.height)
+        if float(clear.min()) < ON_LIMIT_PX:
+            e, j, _ = np.unravel_index(int(np.argmin(clear)), clear.shape)
+            raise PlanningFailed(
+                f"mark {j} lies on the image limit (within {ON_LIMIT_PX:g} px) in the "
+                f"{('initial', 'desired')[e]} image, where the visibility barrier is infinite",
+                reason="infeasible_endpoint")
     rec = reconstruct(cam, req.initial, req.desired, req.plane)
+    if rec.residual_px > req.max_residual_px:
+        raise ReconstructionFailed(
+            f"the two images are not consistent with a rigid motion of a static target: the "
+            f"best scaled reconstruction leaves an RMS reprojection residual of "
+            f"{rec.residual_px:.3g} px (max_residual_px = {req.max_residual_px:g}); check the "
+            "mark correspondences", residual_px=float(rec.residual_px))
     warnings = list(rec.warnings)
-    if np.max(np.abs(req.initial - req.desired)) <= 1e-9:
+    if np.max(np.abs(req.initial - req.desired)) <= COINCIDE_PX:
         # the camera is already at the goal: a zero-length plan of two equal samples
-        path = np.zeros((2, 6))
-        feats = np.stack([req.desired, req.desired])
-        rho = np.stack([_goal_rho(rec)] * 2)
-        iterations, escapes = 0, 0
-        margin = req.visibility.margin if req.visibility.enabled else 0.0
-        influences = tuple(c.influence for c in req.occlusions)
-        times = np.array([0.0, req.frame_period])
         for c, d in zip(req.occlusions, occlusion_distances(req.desired, req.occlusions),
                         strict=True):
             if d < c.min_distance:
-                raise PlanningFailed(f"mark {c.point} is within min_distance of polygon "
-                                     f"{list(c.polygon)} at the goal",
-                                     reason="infeasible_endpoint")
+                raise PlanningFailed(f"mark {c.point} is {d:.3g} px from polygon "
+                                     f"{list(c.polygon)} at the goal, less than min_distance="
+                                     f"{c.min_distance:g} px", reason="infeasible_endpoint")
+        path = np.zeros((2, 6))
+        feats = np.stack([req.desired, req.desired])
+        rho = np.stack([np.asarray(rec.points)[:, 2]] * 2)
+        iterations, escapes = 0, 0
+        margin = req.visibility.margin if req.visibility.enabled else 0.0
+        influences = tuple(c.influence for c in req.occlusions)
     else:
         settings = FieldSettings(step=req.step, max_iterations=req.max_iterations,
                                  visibility=req.visibility.enabled,
                                  margin=req.visibility.margin,
                                  visibility_weight=req.visibility.weight,
                                  occlusions=req.occlusions, seed=req.seed)
-        ups0 = np.concatenate([rec.translation, _utheta(rec.rotation)])
+        ups0 = upsilon_from_pose(rec.rotation, rec.translation)
         cp = plan_camera_path(cam, rec.points, ups0, settings)
-        path, feats, rho = cp.path, cp.features, cp.rho
-        feats[0], feats[-1] = req.initial, req.desired  # exact ends (equal to < 1e-9 px)
+        warnings += cp.warnings
+        path, feats, rho = cp.path, cp.features.copy(), cp.rho
+        # the plan starts and ends at the measured images; they differ from the projections
+        # of the reconstruction by at most the residual (0 on exact data)
+        feats[0], feats[-1] = req.initial, req.desired
         iterations, escapes = cp.iterations, cp.escapes
         margin, influences = cp.margin, cp.influences
-        from .timing_law import sample_times
-        times = sample_times(path, req.step, req.frame_period)
-    law = timing_law(times, feats, rho, req.boundary)
-    min_border, min_occ = _verify(req, law, feats)
+    path, feats, rho, law, check = _feasible_splines(req, rec.points, path, feats, rho)
     diag = Diagnostics(iterations=iterations,
                        planning_ms=(time.perf_counter() - t0) * 1e3,
-                       min_border_px=min_border, min_occlusion_px=min_occ, escapes=escapes,
-                       margin_px=margin, influence_px=tuple(influences))
-    return Plan(times=times, features=feats, rho=rho, camera_path=path, timing=law,
+                       min_border_px=check.min_border, min_occlusion_px=check.min_occlusion,
+                       escapes=escapes, margin_px=margin, influence_px=tuple(influences),
+                       inserted_samples=check.inserted)
+    return Plan(times=law.times, features=feats, rho=rho, camera_path=path, timing=law,
                 reconstruction=rec, diagnostics=diag, warnings=tuple(warnings))
 
 
 # -- helpers --------------------------------------------------------------------------------
-def _utheta(R: np.ndarray) -> np.ndarray:
-    from .parameterization import utheta_from_rotation
-    return utheta_from_rotation(R)
+@dataclass(frozen=True)
+class _SplineCheck:
+    bad: np.ndarray              # (N-1,) intervals whose spline may break a constraint
+    min_border: float
+    min_occlusion: tuple[float, ...]
+    inserted: int = 0
 
 
-def _goal_rho(rec: Reconstruction) -> np.ndarray:
-    return np.asarray(rec.points)[:, 2].copy()
+def _check_splines(req: PlanRequest, law: TimingLaw, feats: np.ndarray) -> _SplineCheck:
+    """Which spline intervals may leave the image or break an occlusion constraint.
 
-
-def _verify(req: PlanRequest, law: TimingLaw,
-            feats: np.ndarray) -> tuple[float, tuple[float, ...]]:
-    """Check samples and splines; return (min border distance, min occlusion distances)."""
-    t = law.times
-    if len(t) > 1:
-        sub = np.linspace(0.0, 1.0, SPLINE_CHECK_FACTOR + 1)[:-1]
-        tt = np.concatenate([(t[:-1, None] + sub[None, :] * np.diff(t)[:, None]).ravel(),
-                             t[-1:]])
-        dense = law.features(tt).reshape(len(tt), -1, 2)
-        allf = np.concatenate([feats, dense])
-    else:
-        allf = feats
+    Image limits: the Bernstein hull of each cubic piece must lie in the image (a proof);
+    occlusions: the distance at ``OCCLUSION_CHECK_POINTS`` points per interval must be >= ζ.
+    Also returns the smallest clearances over the samples and those points.
+    """
     cam = req.camera
-    min_border = float(border_clearances(allf, cam.width, cam.height).min())
-    min_occ = tuple(float(d) for d in occlusion_distances(allf, req.occlusions).min(axis=0)) \
-        if req.occlusions else ()
-    if req.visibility.enabled and min_border < 0.0:
-        raise PlanningFailed(f"the interpolating spline leaves the image by {-min_border:.3f} px"
-                             " between samples; try a smaller step", reason="spline_violation")
-    for c, d in zip(req.occlusions, min_occ, strict=True):
-        if d < c.min_distance:
-            raise PlanningFailed(f"the interpolating spline brings mark {c.point} within "
-                                 f"{d:.3f} px < min_distance of its polygon; try a smaller step",
-                                 reason="spline_violation")
-    return min_border, min_occ
+    t = law.times
+    coef = law.features.c
+    if not (np.all(np.isfinite(coef)) and np.all(np.isfinite(law.rho.c))):
+        raise PlanningFailed("the splines have non-finite coefficients (step or frame_period "
+                             "out of a usable range)", reason="numerical_error")
+    sub = np.linspace(0.0, 1.0, OCCLUSION_CHECK_POINTS + 1)[1:-1]
+    tt = t[:-1, None] + sub[None, :] * np.diff(t)[:, None]          # (N-1, m)
+    dense = law.features(tt.ravel()).reshape(tt.shape + feats.shape[1:])
+    bad = np.zeros(len(t) - 1, dtype=bool)
+    if req.visibility.enabled:
+        lo, hi = bernstein_bounds(law.features)
+        bad |= (lo[:, 0::2] < 0.0).any(axis=1) | (hi[:, 0::2] > cam.width).any(axis=1)
+        bad |= (lo[:, 1::2] < 0.0).any(axis=1) | (hi[:, 1::2] > cam.height).any(axis=1)
+    min_border = min(float(border_clearances(feats, cam.width, cam.height).min()),
+                     float(border_clearances(dense, cam.width, cam.height).min()))
+    min_occ: tuple[float, ...] = ()
+    if req.occlusions:
+        zeta = np.array([c.min_distance for c in req.occlusions])
+        d = occlusion_distances(dense, req.occlusions)               # (N-1, m, K)
+        bad |= (d < zeta).any(axis=(1, 2))
+        ds = occlusion_distances(feats, req.occlusions)              # (N, K)
+        min_occ = tuple(float(v) for v in np.minimum(d.min(axis=(0, 1)), ds.min(axis=0)))
+    return _SplineCheck(bad, min_border, min_occ)
+
+
+def _feasible_splines(req: PlanRequest, points: np.ndarray, path: np.ndarray,
+                      feats: np.ndarray, rho: np.ndarray):
+    """Fit the timing law; where a spline interval may break a constraint, insert the exact
+    sample of the midpoint configuration (a point of the same piecewise-linear camera path,
+    so the times of the other samples do not change) and fit again."""
+    inserted = 0
+    for _ in range(MAX_SPLINE_REFINEMENTS + 1):
+        if len(path) == 2 and not np.any(path):
+            times = np.array([0.0, req.frame_period])
+        else:
+            times = sample_times(path, req.step, req.frame_period)
+        law = timing_law(times, feats, rho, req.boundary)
+        check = _check_splines(req, law, feats)
+        if not check.bad.any():
+            return path, feats, rho, law, _SplineCheck(check.bad, check.min_border,
+                                                       check.min_occlusion, inserted)
+        idx = np.flatnonzero(check.bad)
+        mids = 0.5 * (path[idx] + path[idx + 1])
+        mf, mr = image_trajectories(req.camera, points, mids)
+        if (req.visibility.enabled
+                and float(border_clearances(mf, req.camera.width, req.camera.height).min()) < 0
+                or (req.occlusions and np.any(
+                    occlusion_distances(mf, req.occlusions)
+                    < np.array([c.min_distance for c in req.occlusions])))):
+            break
+        path = np.insert(path, idx + 1, mids, axis=0)
+        feats = np.insert(feats, idx + 1, mf, axis=0)
+        rho = np.insert(rho, idx + 1, mr, axis=0)
+        inserted += len(idx)
+    raise PlanningFailed(
+        "the interpolating spline leaves the image or breaks an occlusion constraint between "
+        "samples and inserting samples did not repair it; try a smaller step",
+        reason="spline_violation")
 
 
 def _list(value: Any, name: str) -> list[Any]:
@@ -349,6 +428,8 @@ def _validate(req: PlanRequest) -> None:
             j = int(outside[0])
             raise InvalidInput(f"{name}[{j}] = {p[j].tolist()} lies outside the "
                                f"{cam.width:g}x{cam.height:g} image", field=f"{name}[{j}]")
+        p = p.copy()
+        p.flags.writeable = False
         object.__setattr__(req, name, p)
     n = len(req.initial)
     if len(req.desired) != n:
@@ -374,14 +455,19 @@ def _validate(req: PlanRequest) -> None:
         if c.point in c.polygon:
             raise InvalidInput(f"{name}.point {c.point} is a vertex of its own polygon",
                                field=f"{name}.point")
-        if c.min_distance < 0 or c.influence <= 0 or c.weight <= 0:
-            raise InvalidInput(f"{name}: min_distance must be >= 0, influence and weight > 0",
-                               field=name)
-    if not req.step > 0 or req.step > 1.0:
-        raise InvalidInput(f"step must be in (0, 1], got {req.step}", field="step")
-    if not req.frame_period > 0:
-        raise InvalidInput(f"frame_period must be positive, got {req.frame_period}",
-                           field="frame_period")
+        if c.min_distance < 0:
+            raise InvalidInput(f"{name}.min_distance must be >= 0", field=f"{name}.min_distance")
+        for attr in ("influence", "weight"):
+            if not getattr(c, attr) > 0:
+                raise InvalidInput(f"{name}.{attr} must be positive", field=f"{name}.{attr}")
+    for name, (lo, hi) in (("step", STEP_RANGE), ("frame_period", FRAME_PERIOD_RANGE)):
+        value = getattr(req, name)
+        if not lo <= value <= hi:
+            raise InvalidInput(f"{name} must be in [{lo:g}, {hi:g}], got {value}", field=name)
+    if not 0 <= req.seed < 2**63:
+        raise InvalidInput(f"seed must be in [0, 2**63), got {req.seed}", field="seed")
+    if not req.max_residual_px > 0:
+        raise InvalidInput("max_residual_px must be positive", field="max_residual_px")
     if req.boundary not in BOUNDARIES:
         raise InvalidInput(f"boundary must be one of {list(BOUNDARIES)}, got {req.boundary!r}",
                            field="boundary")

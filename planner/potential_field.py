@@ -7,7 +7,7 @@ The path ``Υ_0 = Υ_i, Υ_1, ..., Υ_N = 0`` follows the transition equation (e
 with the attractive force ``F_a = -Υ`` (eq. 17) and the repulsive forces of the image
 potentials mapped through the modified-force rule (eq. 8): ``F_r = -(∂s/∂Υ)^+ ∇_s V`` with
 ``∂s/∂Υ = L M`` (pixels).  The image gradients are scaled by the mean focal length so that
-the weights γ, χ are dimensionless (``docs/potential-field.md``).
+the weights γ, χ are dimensionless (``docs/paper-notes.md``).
 
 Guarantees (what this module adds to the paper's rules):
 
@@ -52,7 +52,7 @@ CARTESIAN, CENTRED, REPULSE = "cartesian", "centred", "repulse"
 
 @dataclass(frozen=True)
 class FieldSettings:
-    """Settings of the potential field (defaults documented in ``docs/potential-field.md``).
+    """Settings of the potential field (defaults documented in ``docs/paper-notes.md``).
 
     step: ε, the length of a full step in Υ units; max_iterations: bound on steps;
     visibility: V1 on/off; margin: α (pixels); visibility_weight: γ;
@@ -81,7 +81,8 @@ class CameraPath:
 
     path: (N, 6) ``Υ_k`` (``Υ_0 = Υ_i``, ``Υ_{N-1} = 0``); features: (N, n, 2) pixels;
     rho: (N, n) ``Z/d*``; iterations: steps taken; escapes: escape motions made;
-    margin: the α actually used (pixels); influences: the l actually used, one per occlusion.
+    margin: the smallest α actually used (pixels); influences: the l actually used, one per
+    occlusion; warnings: zones narrowed because a constraint is nearly active at an end.
     """
 
     path: np.ndarray
@@ -91,6 +92,7 @@ class CameraPath:
     escapes: int
     margin: float
     influences: tuple[float, ...]
+    warnings: tuple[str, ...] = ()
 
 
 _NO_OCC = np.zeros(0)
@@ -118,19 +120,65 @@ class _Field:
         self.s = settings
         self.occ = settings.occlusions
         self.geo = OcclusionGeometry(self.occ)
-        self.zeta_safe = self.geo.zeta + settings.safety_px
         self.scale = 0.5 * (camera.fx + camera.fy)
-        ends = np.stack([initial_px, goal_px])
-        # a zone of influence never contains an end of the path (the goal stays a minimum)
-        clear_end = float(border_clearances(ends, camera.width, camera.height).min())
-        self.margin = min(settings.margin, 0.5 * clear_end) if settings.visibility else 0.0
-        d_end = np.minimum(self.geo.distances(initial_px), self.geo.distances(goal_px))
-        self.influences = tuple(min(c.influence, 0.5 * (float(d) - c.min_distance))
-                                for c, d in zip(self.occ, d_end, strict=True))
-        self.influences_arr = np.array(self.influences)
+        self.warnings: list[str] = []
+        self._endpoint_zones(np.stack([initial_px, goal_px]))
         g = self.P.mean(axis=0)
         self.centroid = g
         self.f_goal = self._centred_features(np.zeros(6))
+
+    def _endpoint_zones(self, ends: np.ndarray) -> None:
+        """Zones of influence and safety clearances that never contain an end of the path.
+
+        ends: (2, n, 2) pixels of the initial and the desired image.  A barrier acting at the
+        goal would make it a non-equilibrium (the path would stall short of it), and a safety
+        clearance larger than an end's clearance would make that end infeasible; both are
+        narrowed, per mark and image limit (V1) or per constraint (V2), to half the clearance
+        at the ends.  A constraint already broken at an end raises ``infeasible_endpoint``.
+        """
+        s = self.s
+        which = ("initial", "desired")
+        self.margins = np.zeros((ends.shape[1], 4))
+        self.safety = s.safety_px
+        if s.visibility:
+            clear = border_clearances(ends, self.cam.width, self.cam.height)  # (2, n, 4)
+            if float(clear.min()) <= 0.0:
+                e, j, _ = np.unravel_index(int(np.argmin(clear)), clear.shape)
+                raise PlanningFailed(
+                    f"mark {j} lies on the image limit in the {which[e]} image, where the "
+                    "visibility barrier is infinite", reason="infeasible_endpoint")
+            clear_end = clear.min(axis=0)
+            self.margins = np.minimum(s.margin, 0.5 * clear_end)
+            self.safety = min(s.safety_px, 0.5 * float(clear_end.min()))
+            narrowed = sorted({int(j) for j in np.flatnonzero(
+                (self.margins < s.margin).any(axis=1))})
+            if narrowed:
+                self.warnings.append(
+                    f"marks {narrowed} are closer than the margin {s.margin:g} px to an image "
+                    "limit in the initial or desired image: their visibility margin was narrowed "
+                    f"to half that clearance (smallest {float(self.margins.min()):.3g} px)")
+        self.margin_max = float(self.margins.max())
+        d = self.geo.distances(ends)  # (2, K)
+        d_end = d.min(axis=0) if len(self.occ) else np.zeros(0)
+        influences, safety = [], []
+        for k, c in enumerate(self.occ):
+            clearance = float(d_end[k]) - c.min_distance
+            if clearance <= 0.0:
+                e = int(np.argmin(d[:, k]))
+                raise PlanningFailed(
+                    f"mark {c.point} is {float(d[e, k]):.3g} px from polygon {list(c.polygon)} in "
+                    f"the {which[e]} image, less than min_distance={c.min_distance:g} px",
+                    reason="infeasible_endpoint")
+            influences.append(min(c.influence, 0.5 * clearance))
+            safety.append(min(s.safety_px, 0.5 * clearance))
+            if influences[-1] < c.influence:
+                self.warnings.append(
+                    f"occlusion {k}: mark {c.point} is within min_distance + influence of its "
+                    f"polygon in the initial or desired image; influence narrowed to "
+                    f"{influences[-1]:.3g} px")
+        self.influences = tuple(influences)
+        self.influences_arr = np.array(influences)
+        self.zeta_safe = self.geo.zeta + np.array(safety)
 
     # -- geometry ----------------------------------------------------------------------
     def evaluate(self, ups: np.ndarray) -> _State:
@@ -145,7 +193,7 @@ class _Field:
         """Every mark in front of the camera, in the image and clear of every polygon."""
         if not (st.rho.min() > 1e-9 and math.isfinite(st.border)):
             return False
-        if self.s.visibility and st.border < self.s.safety_px:
+        if self.s.visibility and st.border < self.safety:
             return False
         return not (self.occ and np.any(st.occ_d < self.zeta_safe))
 
@@ -160,8 +208,8 @@ class _Field:
     def image_gradient(self, st: _State) -> np.ndarray | None:
         """γ ∇V1 + Σ χ ∇V2 (n, 2), dimensionless; ``None`` when no barrier is active."""
         g = None
-        if self.s.visibility and st.border < self.margin:
-            _, g1 = visibility_potential(st.px, self.cam.width, self.cam.height, self.margin)
+        if self.s.visibility and st.border < self.margin_max:
+            _, g1 = visibility_potential(st.px, self.cam.width, self.cam.height, self.margins)
             g = self.s.visibility_weight * g1
         if self.occ and np.any(st.occ_d - self.geo.zeta < self.influences_arr):
             _, g2, _ = self.geo.potential(st.px, self.influences, st.occ_d)
@@ -193,8 +241,7 @@ class _Field:
         Lf = np.zeros((6, 6))
         Lf[0] = [-1 / Z, 0, x / Z, x * y, -(1 + x * x), y]
         Lf[1] = [0, -1 / Z, y / Z, 1 + y * y, -x * y, -x]
-        Lf[2] = [0, 0, -1 / Z, -y * Z / Z, x, 0]
-        Lf[2, 3:] = [-y, x, 0]
+        Lf[2] = [0, 0, -1 / Z, -y, x, 0]
         Lf[3:, 3:] = right_jacobian_inverse(ups[3:])
         R = rotation_from_utheta(ups[3:])
         M = np.zeros((6, 6))
@@ -218,16 +265,10 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
     px0, _ = camera.project(camera_frame_points(points, ups))
     pxg, _ = camera.project(camera_frame_points(points, np.zeros(6)))
     fld = _Field(camera, points, settings, px0, pxg)
-    for c, l_eff in zip(fld.occ, fld.influences, strict=True):
-        if l_eff <= 0:
-            raise PlanningFailed(
-                f"mark {c.point} is already within min_distance={c.min_distance} px of polygon "
-                f"{list(c.polygon)} in the initial or desired image", reason="infeasible_endpoint")
     st = fld.evaluate(ups)
-    if not fld.feasible(st):
-        raise PlanningFailed("the initial image violates a constraint (a mark within "
-                             f"{settings.safety_px} px of the image limit or of an occlusion)",
-                             reason="infeasible_endpoint")
+    if not fld.feasible(st):  # only a mark behind the camera can get here
+        raise PlanningFailed("the reconstructed initial configuration puts a mark behind the "
+                             "camera", reason="infeasible_endpoint")
 
     rng = np.random.default_rng(settings.seed)
     eps = settings.step
@@ -245,8 +286,9 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
 
     def result(it: int) -> CameraPath:
         return CameraPath(np.array([s.ups for s in states]), np.array([s.px for s in states]),
-                          np.array([s.rho for s in states]), it, escapes, fld.margin,
-                          fld.influences)
+                          np.array([s.rho for s in states]), it, escapes,
+                          float(fld.margins.min()) if settings.visibility else 0.0,
+                          fld.influences, tuple(fld.warnings))
 
     best, best_it = progress_metric(), 0
     it = 0

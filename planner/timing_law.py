@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import CubicSpline, PPoly
 
 BOUNDARIES = ("natural", "clamped")
 
@@ -57,3 +57,17 @@ def timing_law(times: np.ndarray, features: np.ndarray, rho: np.ndarray,
     bc = "natural" if boundary == "natural" else "clamped"
     return TimingLaw(times=t, features=CubicSpline(t, s, bc_type=bc),
                      rho=CubicSpline(t, np.asarray(rho, dtype=float), bc_type=bc))
+
+
+def bernstein_bounds(spline: PPoly) -> tuple[np.ndarray, np.ndarray]:
+    """Guaranteed bounds of every cubic piece of ``spline`` over its interval.
+
+    Each piece ``c0 x³ + c1 x² + c2 x + c3`` on ``[0, h]`` is rewritten in the Bernstein basis
+    of ``τ = x/h``; by the convex-hull property the piece lies between the smallest and the
+    largest of its 4 Bernstein coefficients.  Returns ``(lo, hi)``, each (N-1, m).
+    """
+    c = np.asarray(spline.c, dtype=float)
+    h = np.diff(spline.x).reshape((-1,) + (1,) * (c.ndim - 2))
+    a3, a2, a1, a0 = c[0] * h**3, c[1] * h**2, c[2] * h, c[3]
+    b = np.stack([a0, a0 + a1 / 3.0, a0 + (2.0 * a1 + a2) / 3.0, a0 + a1 + a2 + a3])
+    return b.min(axis=0), b.max(axis=0)

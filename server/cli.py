@@ -45,6 +45,36 @@ def _plan_one(request: Any) -> tuple[bool, dict[str, Any]]:
         return False, {"status": "error", **exc.to_dict()}
 
 
+def _error(code: str, message: str, **extra: Any) -> dict[str, Any]:
+    return {"status": "error", "code": code, "message": message, **extra}
+
+
+def _read_json(path: str) -> tuple[Any, dict[str, Any] | None]:
+    """(document, None) or (None, error object) for a file path ('-' is stdin)."""
+    try:
+        text = sys.stdin.read() if path == "-" else Path(path).read_text()
+    except OSError as exc:
+        return None, _error("invalid_input", f"cannot read {path}: {exc.strerror or exc}")
+    try:
+        return json.loads(text), None
+    except json.JSONDecodeError as exc:
+        return None, _error("invalid_input", f"{path} is not valid JSON: {exc}")
+
+
+def _output_name(scene: Any, path: str, taken: set[str]) -> str:
+    """A safe, unique file stem: the scene's name without any directory part."""
+    raw = scene.get("name") if isinstance(scene, dict) else None
+    name = Path(raw).name if isinstance(raw, str) else ""
+    if name in ("", ".", ".."):
+        name = Path(path).stem
+    stem, k = name, 2
+    while name in taken:
+        name = f"{stem}-{k}"
+        k += 1
+    taken.add(name)
+    return name
+
+
 def _cmd_plan(args: argparse.Namespace) -> int:
     if args.scene:
         if args.request is not None:
@@ -54,12 +84,21 @@ def _cmd_plan(args: argparse.Namespace) -> int:
             print("vsplan plan: --scene needs --out DIR", file=sys.stderr)
             return 2
         out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        all_ok = True
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            print(f"vsplan plan: cannot create the output folder {out}: {exc}", file=sys.stderr)
+            return 2
+        all_ok, taken = True, set()
         for path in args.scene:
-            scene = json.loads(Path(path).read_text())
-            name = scene.get("name") or Path(path).stem
-            ok, body = _plan_one(request_from_scene(scene))
+            scene, err = _read_json(path)
+            if err is None and not isinstance(scene, dict):
+                err = _error("invalid_input", f"{path} is not a scene object")
+            name = _output_name(scene, path, taken)
+            if err is None:
+                ok, body = _plan_one(request_from_scene(scene))
+            else:
+                ok, body = False, err
             all_ok &= ok
             (out / f"{name}.json").write_text(json.dumps(body))
             if ok:
@@ -72,14 +111,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     if args.request is None:
         print("vsplan plan: give REQUEST.json or --scene FILE ... --out DIR", file=sys.stderr)
         return 2
-    text = sys.stdin.read() if args.request == "-" else Path(args.request).read_text()
-    try:
-        request = json.loads(text)
-    except json.JSONDecodeError as exc:
-        print(json.dumps({"status": "error", "code": "invalid_input",
-                          "message": f"the request is not valid JSON: {exc}"}))
-        return 1
-    ok, body = _plan_one(request)
+    request, err = _read_json(args.request)
+    ok, body = (False, err) if err is not None else _plan_one(request)
     print(json.dumps(body, indent=args.indent))
     return 0 if ok else 1
 

@@ -65,3 +65,60 @@ def test_console_script_version_and_help():
     assert out.stdout.startswith("vsplan ")
     out = subprocess.run([*cmd, "plan", "--help"], capture_output=True, text=True, check=True)
     assert "--scene" in out.stdout
+
+
+def test_missing_request_file_is_an_error_object(tmp_path, capsys):
+    assert main(["plan", str(tmp_path / "nope.json")]) == 1
+    body = json.loads(capsys.readouterr().out)
+    assert body["code"] == "invalid_input" and "cannot read" in body["message"]
+
+
+def test_bad_json_is_an_error_object(tmp_path, capsys):
+    f = tmp_path / "bad.json"
+    f.write_text("{not json")
+    assert main(["plan", str(f)]) == 1
+    assert "not valid JSON" in json.loads(capsys.readouterr().out)["message"]
+
+
+def test_scene_names_cannot_escape_the_output_folder(tmp_path):
+    """Regression (review): a scene named '../../escape' was written outside --out."""
+    scene = load_scene("mixed-1-007")
+    files = []
+    for k, name in enumerate(["../../escape", "/abs/evil", "mixed-1-007"]):
+        f = tmp_path / f"s{k}.json"
+        f.write_text(json.dumps(dict(scene, name=name)))
+        files.append(str(f))
+    out = tmp_path / "a" / "b"
+    assert main(["plan", "--scene", *files, "--out", str(out)]) == 0
+    written = sorted(p.name for p in out.iterdir())
+    assert written == ["escape.json", "evil.json", "mixed-1-007.json"]
+    assert not (tmp_path / "escape.json").exists()
+
+
+def test_duplicate_scene_names_do_not_overwrite(tmp_path):
+    f = tmp_path / "s.json"
+    f.write_text(json.dumps(load_scene("mixed-1-007")))
+    assert main(["plan", "--scene", str(f), str(f), "--out", str(tmp_path / "o")]) == 0
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["mixed-1-007-2.json",
+                                                                  "mixed-1-007.json"]
+
+
+def test_unreadable_scene_does_not_abandon_the_batch(tmp_path):
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps(load_scene("mixed-1-007")))
+    broken = tmp_path / "broken.json"
+    broken.write_text("[1, 2")
+    out = tmp_path / "o"
+    code = main(["plan", "--scene", str(tmp_path / "missing.json"), str(broken), str(good),
+                 "--out", str(out)])
+    assert code == 1
+    assert json.loads((out / "missing.json").read_text())["code"] == "invalid_input"
+    assert json.loads((out / "broken.json").read_text())["code"] == "invalid_input"
+    assert json.loads((out / "mixed-1-007.json").read_text())["status"] == "ok"
+
+
+def test_out_is_a_file(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["plan", "--scene", str(SCENE_FILES[0]), "--out", str(f)]) == 2
+    assert "output folder" in capsys.readouterr().err

@@ -200,3 +200,104 @@ def test_reconstruction_failure_is_typed():
     with pytest.raises(PlanningError) as info:
         plan(req)
     assert isinstance(info.value, ReconstructionFailed | DegenerateConfiguration)
+
+
+def test_inconsistent_images_are_rejected_not_planned(req):
+    """Regression (review): a mirrored desired image, which no rigid motion explains, used to
+    return an 'ok' plan with a 1.9 px residual."""
+    req["desired"] = [[640.0 - u, v] for u, v in req["desired"]]
+    err = _raises(req, ReconstructionFailed, words=["residual"])
+    assert err.details["residual_px"] > 1.0
+
+
+def test_one_wrong_correspondence_is_rejected(req):
+    req["initial"][5] = [req["initial"][5][0] + 65.0, req["initial"][5][1]]
+    _raises(req, ReconstructionFailed, words=["correspondences"])
+
+
+def test_max_residual_px_is_a_request_option(req):
+    req["initial"][5] = [req["initial"][5][0] + 65.0, req["initial"][5][1]]
+    req["max_residual_px"] = 50.0
+    assert plan(req).reconstruction.residual_px > 1.0
+
+
+@pytest.mark.parametrize("seed", [-1, 2**63])
+def test_seed_out_of_range(req, seed):
+    """Regression (review): a negative seed crashed with numpy's bare ValueError."""
+    req["seed"] = seed
+    _raises(req, InvalidInput, "seed")
+
+
+@pytest.mark.parametrize("value", [1e300, 1e-200, 0.0, -1.0])
+def test_frame_period_out_of_range(req, value):
+    """Regression (review): 1e-200 returned an 'ok' plan full of NaN, 1e300 crashed."""
+    req["frame_period"] = value
+    _raises(req, InvalidInput, "frame_period")
+
+
+@pytest.mark.parametrize("value", [1e-300, 0.5, 2.0])
+def test_step_out_of_range(req, value):
+    req["step"] = value
+    _raises(req, InvalidInput, "step")
+
+
+def test_negative_min_distance(req):
+    req["occlusions"][0]["min_distance"] = -1.0
+    _raises(req, InvalidInput, "occlusions[0].min_distance")
+
+
+@pytest.mark.parametrize("attr", ["influence", "weight"])
+def test_non_positive_occlusion_influence_or_weight(req, attr):
+    req["occlusions"][0][attr] = 0.0
+    _raises(req, InvalidInput, f"occlusions[0].{attr}", ["positive"])
+
+
+def test_absurd_camera(req):
+    req["camera"]["width"] = 1e300
+    _raises(req, InvalidInput, "camera.width")
+
+
+def test_general_target_needs_eight_marks(req):
+    for key in ("initial", "desired"):
+        req[key] = req[key][:7]
+    req["occlusions"] = []
+    req["plane"] = None
+    _raises(req, DegenerateConfiguration, words=["8"])
+
+
+def test_three_plane_marks_need_eight_marks(req):
+    for key in ("initial", "desired"):
+        req[key] = req[key][:7]
+    req["occlusions"] = []
+    req["plane"] = [0, 1, 2]
+    _raises(req, DegenerateConfiguration, words=["8"])
+
+
+def test_mark_on_the_image_limit_at_an_end_is_infeasible(req):
+    req = _shifted(req, truth_of(load_scene("mixed-1-000")), 1e-9)
+    err = _raises(req, PlanningFailed, words=["image limit"])
+    assert err.reason == "infeasible_endpoint"
+
+
+def _shifted(req, tr, u_min):
+    """The scene seen by a camera whose cx is shifted so that the leftmost mark of the
+    desired image (projected exactly from the truth) lands at u = u_min."""
+    du = u_min - tr.project(np.eye(3), np.zeros(3))[0][:, 0].min()
+    cam = dict(req["camera"], cx=req["camera"]["cx"] + du)
+    K = np.array([[cam["fx"], cam["skew"], cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1.0]])
+    tr2 = type(tr)(tr.scene, K, tr.X, tr.R, tr.t, tr.normal, tr.d_star)
+    out = dict(req, camera=cam)
+    out["initial"] = tr2.project(tr.R, tr.t)[0].tolist()
+    out["desired"] = tr2.project(np.eye(3), np.zeros(3))[0].tolist()
+    return out
+
+
+def test_goal_mark_very_close_to_the_border_still_plans(req):
+    """Regression (review): a desired mark 0.4 px inside the image made the goal fail the
+    0.5 px safety check, and the plan ended in a misleading local_minimum."""
+    req = _shifted(req, truth_of(load_scene("mixed-1-000")), 0.4)
+    p = plan(req)
+    assert p.diagnostics.min_border_px >= 0
+    assert p.diagnostics.margin_px == pytest.approx(0.2, abs=0.05)
+    assert any("narrowed" in w for w in p.warnings)
+    np.testing.assert_allclose(p.features[-1], req["desired"])

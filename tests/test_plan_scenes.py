@@ -9,7 +9,9 @@ import pytest
 from scipy.interpolate import PPoly
 
 from vsplan.planner.barriers import OcclusionGeometry
+from vsplan.planner.camera import Camera
 from vsplan.planner.errors import PlanningFailed
+from vsplan.planner.image_trajectories import image_features
 from vsplan.planner.pipeline import plan
 
 from conftest import (
@@ -43,13 +45,60 @@ def _ok(name: str, exact: bool = False):
     return p
 
 
-def test_at_least_14_of_16_scenes_plan_with_both_barriers():
+def test_every_shipped_scene_plans_with_both_barriers():
+    """The issue asks for >= 14 of 16; all 16 plan, and this guards that."""
     results = {n: _plan(n) for n in SCENE_NAMES}
     failed = {n: r.details["reason"] for n, r in results.items()
               if isinstance(r, PlanningFailed)}
-    assert len(SCENE_NAMES) - len(failed) >= 14, failed
-    for reason in failed.values():
-        assert reason in ("local_minimum", "max_iterations")
+    assert not failed, failed
+    # the scenes whose straight line leaves the image needed the escape
+    for n, p in results.items():
+        if load_scene(n)["truth"]["straight_line_leaves_image"] and n != "mixed-1-001":
+            assert p.diagnostics.escapes >= 1, n
+
+
+def test_regression_goal_inside_an_occlusion_zone_no_longer_stalls():
+    """mixed-1-000: the mark is 31.4 px (initial) and 31.5 px (desired) from its polygon,
+    inside ζ + l = 38.9 px, so V2 did not vanish at the goal and the field stalled at
+    |Υ| = 0.26.  The zone is now narrowed to half the clearance at the ends."""
+    scene = load_scene("mixed-1-000")
+    p = _ok("mixed-1-000")
+    o = scene["occlusions"][0]
+    clearance = min(_brute_distance(np.array(scene[k]), o) for k in ("initial", "desired"))
+    assert clearance - o["min_distance"] < 20.0
+    assert p.diagnostics.influence_px[0] == pytest.approx(
+        0.5 * (clearance - o["min_distance"]), abs=1e-3)
+    np.testing.assert_allclose(p.camera_path[-1], 0.0)
+
+
+def _brute_distance(px, occ):
+    """Unsigned point-polygon boundary distance by dense sampling of the edges."""
+    poly = px[occ["polygon"]]
+    s = np.linspace(0, 1, 20001)[:, None]
+    edges = [a + s * (b - a) for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True)]
+    return float(np.min(np.linalg.norm(np.vstack(edges) - px[occ["point"]], axis=1)))
+
+
+def test_large_steps_get_samples_inserted_so_the_splines_stay_feasible():
+    """step = 0.1: the natural spline through sparse samples can overshoot the image limits
+    (seen in review); the planner inserts exact samples until every piece is proven inside.
+    Checked on every scene at 256 points per interval, against the truth."""
+    inserted = 0
+    for name in SCENE_NAMES:
+        scene = load_scene(name)
+        p = plan(request_of(scene, step=0.1))
+        inserted += p.diagnostics.inserted_samples
+        dense = _dense(p, 256)
+        W, H = scene["camera"]["width"], scene["camera"]["height"]
+        assert dense[..., 0].min() >= 0 and dense[..., 0].max() <= W, name
+        assert dense[..., 1].min() >= 0 and dense[..., 1].max() <= H, name
+        geo = OcclusionGeometry(_constraints(scene))
+        zeta = np.array([o["min_distance"] for o in scene["occlusions"]])
+        assert np.all(geo.distances(dense) >= zeta), name
+        tr = truth_of(scene)
+        for ups, feats in zip(p.camera_path, p.features, strict=True):
+            assert np.abs(feats - tr.project(*tr.pose_of(ups))[0]).max() < 5e-3
+    assert inserted > 0  # the repair was exercised
 
 
 @pytest.mark.parametrize("name", SCENE_NAMES)
@@ -87,6 +136,13 @@ def test_ends_are_the_initial_and_desired_images(name):
     np.testing.assert_allclose(p.camera_path[-1], 0.0, atol=0)
     np.testing.assert_allclose(p.timing.features(p.times[[0, -1]]).reshape(2, -1, 2),
                                p.features[[0, -1]], atol=1e-9)
+    # the ends are not just copied in: the reconstruction projected at the first and last
+    # configurations gives the same images (to the precision of the scene file)
+    P = p.reconstruction.points
+    cam = Camera.from_dict(scene["camera"])
+    for k, key in ((0, "initial"), (-1, "desired")):
+        px, _ = image_features(cam, P, p.camera_path[k])
+        np.testing.assert_allclose(px, scene[key], atol=1e-5)
 
 
 def _dense(p, factor):
@@ -183,10 +239,14 @@ def test_barriers_that_never_act_leave_the_straight_line():
 @pytest.mark.parametrize("name", ["paper-like", "occlusion-3-013", "mixed-1-006"])
 def test_the_straight_line_breaks_constraints_that_the_plan_keeps(name):
     scene = load_scene(name)
-    assert scene["truth"]["straight_line_leaves_image"]
+    straight = plan(request_of(scene, visibility={"enabled": False}, occlusions=[]))
+    W, H = scene["camera"]["width"], scene["camera"]["height"]
+    f = straight.features
+    assert min(f[..., 0].min(), f[..., 1].min(), W - f[..., 0].max(), H - f[..., 1].max()) < 0
     p = _ok(name)
-    assert p.diagnostics.min_border_px > 0
-    assert p.diagnostics.escapes >= 0
+    assert p.diagnostics.min_border_px > 0 and p.diagnostics.escapes >= 1
+    zeta = [o["min_distance"] for o in scene["occlusions"]]
+    assert all(d >= z for d, z in zip(p.diagnostics.min_occlusion_px, zeta, strict=True))
 
 
 @pytest.mark.parametrize("name", ["paper-like", "mixed-1-000"])

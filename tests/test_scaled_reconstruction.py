@@ -13,6 +13,7 @@ to synthesise images and to check the result.  Two kinds of exact data:
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -232,35 +233,40 @@ def test_decompose_homography_rejects_bad_matrix() -> None:
 # ------------------------------------------------------------------------------------------
 # noisy data
 # ------------------------------------------------------------------------------------------
-_NOISY: dict[str, list[float]] = {"rot": [], "tdir": []}
-
-
-@pytest.mark.parametrize("name", NAMES)
-def test_noisy(name: str) -> None:
+@functools.cache
+def _noisy_runs(name: str) -> tuple:
+    """Reconstructions of the scene with 0.5 px noise: (plane, seed, result, truth) per run
+    (cached, so that the medians below do not depend on the test order)."""
     cam, X, R, t, pi, ps, plane = _scene(name)
+    runs = []
     for seed in (0, 1):
         rng = np.random.default_rng(seed)
         ni = pi + rng.normal(0.0, SIGMA, pi.shape)
         ns = ps + rng.normal(0.0, SIGMA, ps.shape)
         for pl in (plane, plane[:3], None):
             r = reconstruct(cam, ni, ns, pl)
-            tr = _truth(X, R, t, r.plane)
-            rot, tdir = _rot_deg(r.rotation, tr["R"]), _angle(r.translation, tr["t"])
-            b_rot, b_tdir, b_n, b_tn = NOISY_BOUNDS_SCENE.get(name, NOISY_BOUNDS)
-            assert rot < b_rot, (pl, seed)
-            assert tdir < b_tdir, (pl, seed)
-            assert _angle(r.normal, tr["n"]) < b_n, (pl, seed)
-            assert abs(np.linalg.norm(r.translation) / np.linalg.norm(tr["t"]) - 1) < b_tn
-            assert 0.05 < r.residual_px < NOISY_RES_PX, (pl, seed)
-            _NOISY["rot"].append(rot)
-            _NOISY["tdir"].append(tdir)
+            runs.append((pl, seed, r, _truth(X, R, t, r.plane)))
+    return tuple(runs)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_noisy(name: str) -> None:
+    for pl, seed, r, tr in _noisy_runs(name):
+        rot, tdir = _rot_deg(r.rotation, tr["R"]), _angle(r.translation, tr["t"])
+        b_rot, b_tdir, b_n, b_tn = NOISY_BOUNDS_SCENE.get(name, NOISY_BOUNDS)
+        assert rot < b_rot, (pl, seed)
+        assert tdir < b_tdir, (pl, seed)
+        assert _angle(r.normal, tr["n"]) < b_n, (pl, seed)
+        assert abs(np.linalg.norm(r.translation) / np.linalg.norm(tr["t"]) - 1) < b_tn
+        assert 0.05 < r.residual_px < NOISY_RES_PX, (pl, seed)
 
 
 def test_noisy_medians() -> None:
-    if len(_NOISY["rot"]) < 6 * len(NAMES):
-        pytest.skip("needs the per-scene noisy tests to have run first")
-    assert np.median(_NOISY["rot"]) < NOISY_ROT_MEDIAN_DEG
-    assert np.median(_NOISY["tdir"]) < NOISY_TDIR_MEDIAN_DEG
+    runs = [run for name in NAMES for run in _noisy_runs(name)]
+    rot = [_rot_deg(r.rotation, tr["R"]) for _, _, r, tr in runs]
+    tdir = [_angle(r.translation, tr["t"]) for _, _, r, tr in runs]
+    assert np.median(rot) < NOISY_ROT_MEDIAN_DEG
+    assert np.median(tdir) < NOISY_TDIR_MEDIAN_DEG
 
 
 def test_refinement_improves_noisy_and_keeps_exact() -> None:
