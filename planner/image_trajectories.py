@@ -19,14 +19,16 @@ from .camera import Camera
 from .parameterization import rotation_from_utheta
 
 
-def camera_frame_points(points: np.ndarray, upsilon: np.ndarray) -> np.ndarray:
+def camera_frame_points(points: np.ndarray, upsilon: np.ndarray,
+                        rotation: np.ndarray | None = None) -> np.ndarray:
     """Scaled marks in the camera frame at ``Υ``.
 
-    points: (n, 3) ``X*_j/d*`` in ``F*``; upsilon: (6,) ``[t/d*, uθ]``.
+    points: (n, 3) ``X*_j/d*`` in ``F*``; upsilon: (6,) ``[t/d*, uθ]``; rotation: ``*R_c``
+    (3, 3) of ``Υ`` if already known.
     Returns (n, 3) ``X_j/d*`` in the current camera frame ``F_c``.
     """
     ups = np.asarray(upsilon, dtype=float)
-    R = rotation_from_utheta(ups[3:])
+    R = rotation_from_utheta(ups[3:]) if rotation is None else rotation
     return (np.asarray(points, dtype=float) - ups[:3]) @ R  # row-wise R^T (P - t)
 
 

@@ -14,32 +14,35 @@ from .camera import Camera
 from .parameterization import right_jacobian, rotation_from_utheta
 
 
-def interaction_blocks(camera: Camera, pixels: np.ndarray,
-                       rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def interaction_blocks(camera: Camera, pixels: np.ndarray, rho: np.ndarray,
+                       normalized: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The blocks ``S`` and ``Q`` of eq. 20, each (2n, 3), pixel units.
 
-    pixels: (n, 2); rho: (n,) ``Z_j/d*``.  ``S`` multiplies ``v/d*``, ``Q`` multiplies ``ω``.
+    pixels: (n, 2); rho: (n,) ``Z_j/d*``; normalized: ``A^-1 p`` (n, 2) if already known.
+    ``S`` multiplies ``v/d*``, ``Q`` multiplies ``ω``; rows ``u_1, v_1, u_2, ...``.  The
+    normalised-coordinate matrix of eq. 9 is premultiplied by ``a = [[fx, skew], [0, fy]]``.
     """
-    m = camera.normalize(pixels)
+    m = camera.normalize(pixels) if normalized is None else normalized
     x, y = m[:, 0], m[:, 1]
     inv = 1.0 / np.asarray(rho, dtype=float)
+    fx, fy, sk = camera.fx, camera.fy, camera.skew
     n = len(x)
-    Sn = np.zeros((n, 2, 3))
-    Sn[:, 0, 0] = -inv
-    Sn[:, 0, 2] = x * inv
-    Sn[:, 1, 1] = -inv
-    Sn[:, 1, 2] = y * inv
-    Qn = np.empty((n, 2, 3))
-    Qn[:, 0, 0] = x * y
-    Qn[:, 0, 1] = -(1.0 + x * x)
-    Qn[:, 0, 2] = y
-    Qn[:, 1, 0] = 1.0 + y * y
-    Qn[:, 1, 1] = -x * y
-    Qn[:, 1, 2] = -x
-    a = camera.a
-    S = np.einsum("ij,njk->nik", a, Sn).reshape(2 * n, 3)
-    Q = np.einsum("ij,njk->nik", a, Qn).reshape(2 * n, 3)
-    return S, Q
+    xy, xx1, yy1 = x * y, 1.0 + x * x, 1.0 + y * y
+    S = np.empty((n, 2, 3))
+    S[:, 0, 0] = -fx * inv
+    S[:, 0, 1] = -sk * inv
+    S[:, 0, 2] = (fx * x + sk * y) * inv
+    S[:, 1, 0] = 0.0
+    S[:, 1, 1] = -fy * inv
+    S[:, 1, 2] = fy * y * inv
+    Q = np.empty((n, 2, 3))
+    Q[:, 0, 0] = fx * xy + sk * yy1
+    Q[:, 0, 1] = -fx * xx1 - sk * xy
+    Q[:, 0, 2] = fx * y - sk * x
+    Q[:, 1, 0] = fy * yy1
+    Q[:, 1, 1] = -fy * xy
+    Q[:, 1, 2] = -fy * x
+    return S.reshape(2 * n, 3), Q.reshape(2 * n, 3)
 
 
 def interaction_matrix(camera: Camera, pixels: np.ndarray, rho: np.ndarray,
@@ -54,12 +57,17 @@ def interaction_matrix(camera: Camera, pixels: np.ndarray, rho: np.ndarray,
 
 
 def feature_jacobian(camera: Camera, pixels: np.ndarray, rho: np.ndarray,
-                     upsilon: np.ndarray) -> np.ndarray:
+                     upsilon: np.ndarray, normalized: np.ndarray | None = None,
+                     rotation: np.ndarray | None = None) -> np.ndarray:
     """``∂s/∂Υ = L M`` (2n, 6), pixels per unit ``Υ`` (eq. 8); independent of ``d*``.
 
-    pixels: (n, 2) and rho: (n,) at ``Υ``; upsilon: (6,) ``[t/d*, uθ]``.
+    pixels: (n, 2) and rho: (n,) at ``Υ``; upsilon: (6,) ``[t/d*, uθ]``; normalized
+    (n, 2) and rotation (3, 3) ``*R_c``: pass them if already known (the planner's loop).
     """
     ups = np.asarray(upsilon, dtype=float)
-    S, Q = interaction_blocks(camera, pixels, rho)
-    R = rotation_from_utheta(ups[3:])
-    return np.hstack([S @ R.T, Q @ right_jacobian(ups[3:])])
+    S, Q = interaction_blocks(camera, pixels, rho, normalized)
+    R = rotation_from_utheta(ups[3:]) if rotation is None else rotation
+    J = np.empty((len(S), 6))
+    J[:, :3] = S @ R.T
+    J[:, 3:] = Q @ right_jacobian(ups[3:])
+    return J

@@ -101,13 +101,15 @@ _NO_OCC = np.zeros(0)
 @dataclass(frozen=True)
 class _State:
     """One evaluated configuration: Υ (6,), pixels (n, 2), ρ (n,), smallest border
-    clearance (pixels), occlusion distances (K,)."""
+    clearance (pixels), occlusion distances (K,), and what the forces reuse."""
 
     ups: np.ndarray
     px: np.ndarray
     rho: np.ndarray
     border: float
     occ_d: np.ndarray
+    R: np.ndarray        # *R_c (3, 3)
+    xn: np.ndarray       # normalised image coordinates (n, 2)
 
 
 class _Field:
@@ -183,11 +185,16 @@ class _Field:
     # -- geometry ----------------------------------------------------------------------
     def evaluate(self, ups: np.ndarray) -> _State:
         """Pixels, depth ratios and clearances of the configuration ``ups``."""
-        px, rho = self.cam.project(camera_frame_points(self.P, ups))
+        R = rotation_from_utheta(ups[3:])
+        Xc = camera_frame_points(self.P, ups, R)
+        px, rho = self.cam.project(Xc)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn = Xc[:, :2] / rho[:, None]
         lo, hi = px.min(axis=0), px.max(axis=0)
+        # = border_clearances(px, W, H).min(), without the (n, 4) array (hot loop)
         border = min(lo[0], lo[1], self.cam.width - hi[0], self.cam.height - hi[1])
         occ_d = self.geo.distances(px) if self.occ else _NO_OCC
-        return _State(ups, px, rho, border, occ_d)
+        return _State(ups, px, rho, border, occ_d, R, xn)
 
     def feasible(self, st: _State) -> bool:
         """Every mark in front of the camera, in the image and clear of every polygon."""
@@ -221,7 +228,7 @@ class _Field:
         g = self.image_gradient(st)
         if g is None:
             return np.zeros(6)
-        J = feature_jacobian(self.cam, st.px, st.rho, st.ups)
+        J = feature_jacobian(self.cam, st.px, st.rho, st.ups, st.xn, st.R)
         # (∂s/∂Υ)^+ g through the 6x6 normal equations (J has full column rank for n >= 3
         # marks in general position); lstsq only as a fallback
         try:
