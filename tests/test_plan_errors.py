@@ -12,7 +12,6 @@ from vsplan.planner.camera import Camera
 from vsplan.planner.errors import (
     DegenerateConfiguration,
     InvalidInput,
-    PlanningError,
     PlanningFailed,
     ReconstructionFailed,
 )
@@ -197,9 +196,9 @@ def test_reconstruction_failure_is_typed():
     scene = load_scene("mixed-1-000")
     req = request_of(scene)
     req["desired"] = [[640.0 - u, v] for u, v in req["initial"]]
-    with pytest.raises(PlanningError) as info:
+    with pytest.raises(ReconstructionFailed) as info:
         plan(req)
-    assert isinstance(info.value, ReconstructionFailed | DegenerateConfiguration)
+    assert info.value.code == "reconstruction_failed" and info.value.message
 
 
 def test_inconsistent_images_are_rejected_not_planned(req):
