@@ -222,19 +222,33 @@ class OcclusionGeometry:
         px = np.asarray(pixels, dtype=float)
         d = self.distances(px) if distances is None else distances
         grad = np.zeros_like(px)
-        w = np.asarray(widths, dtype=float)
-        active = d - self.zeta < w
-        if not np.any(active):
+        active = np.flatnonzero(d - self.zeta < np.asarray(widths, dtype=float))
+        if not active.size:
             return 0.0, grad, d
-        _, grads = self.distance_gradients(px)
+        nearest = self._nearest_edges(px)
         total = 0.0
-        for k in np.flatnonzero(active):
+        for k in active:
             c = self.constraints[k]
-            psi, dpsi = barrier_profile(np.array([d[k] - c.min_distance]), w[k])
-            total += c.weight * float(psi[0])
-            if np.isfinite(dpsi[0]):  # at or past ζ the potential is +inf: no gradient
-                grad += c.weight * dpsi[0] * grads[k]
+            psi, dpsi = _profile(float(d[k]) - c.min_distance, float(widths[k]))
+            total += c.weight * psi
+            dk, e, tau, dx, dy = nearest[k]
+            if math.isfinite(dpsi) and dk != 0.0:  # at or past ζ: V2 = +inf, no gradient
+                g = c.weight * dpsi / dk            # times the unit offset (sign of d included)
+                gx, gy = g * dx, g * dy
+                grad[self.pt[e]] += (gx, gy)
+                grad[self.ea[e]] -= ((1.0 - tau) * gx, (1.0 - tau) * gy)
+                grad[self.eb[e]] -= (tau * gx, tau * gy)
         return total, grad, d
+
+
+def _profile(delta: float, width: float) -> tuple[float, float]:
+    """``ψ_w(δ)`` and ``dψ/dδ`` for one clearance, in plain floats (see ``barrier_profile``)."""
+    if delta >= width:
+        return 0.0, 0.0
+    if delta <= 0.0:
+        return math.inf, -math.inf
+    r = width / delta
+    return (width - delta) ** 2 / delta, 1.0 - r * r
 
 
 def polygon_distance(point: np.ndarray,
