@@ -43,22 +43,19 @@ class OcclusionConstraint:
     weight: float = 1.0
 
 
-def barrier_profile(delta: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
-    """``ψ_w(δ)`` and ``dψ/dδ`` elementwise; delta (...,) pixels, width > 0 pixels.
+def barrier_profile(delta: np.ndarray,
+                    width: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``ψ_w(δ)`` and ``dψ/dδ`` elementwise; delta (...,) pixels, width > 0 pixels (a scalar or
+    an array broadcasting against ``delta``).
 
     Returns ``(psi, dpsi)`` of the shape of ``delta``; ``+inf`` / ``-inf`` where ``δ <= 0``.
     """
     d = np.asarray(delta, dtype=float)
-    active = d < width
-    psi = np.zeros_like(d)
-    dpsi = np.zeros_like(d)
-    if np.any(active):
-        da = d[active]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            p = np.where(da > 0, (width - da) ** 2 / da, np.inf)
-            dp = np.where(da > 0, 1.0 - (width / da) ** 2, -np.inf)
-        psi[active] = p
-        dpsi[active] = dp
+    # clearances beyond the zone are replaced by the width itself, where ψ = ψ' = 0
+    c = np.minimum(d, width)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        psi = np.where(c > 0, (width - c) ** 2 / c, np.inf)
+        dpsi = np.where(c > 0, 1.0 - (width / c) ** 2, -np.inf)
     return psi, dpsi
 
 
@@ -84,11 +81,7 @@ def visibility_potential(pixels: np.ndarray, width: float, height: float,
     clear = border_clearances(pixels, width, height)
     if np.all(clear >= margin):  # every mark acceptable: V1 = 0 (the common case)
         return 0.0, np.zeros((len(clear), 2))
-    # inactive clearances are replaced by the margin itself, where ψ = ψ' = 0
-    c = np.minimum(clear, margin)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        psi = np.where(c > 0, (margin - c) ** 2 / c, np.inf)
-        dpsi = np.where(c > 0, 1.0 - (margin / c) ** 2, -np.inf)
+    psi, dpsi = barrier_profile(clear, margin)
     grad = np.stack([dpsi[:, 0] - dpsi[:, 1], dpsi[:, 2] - dpsi[:, 3]], axis=-1)
     return float(psi.sum()), grad
 
@@ -242,7 +235,8 @@ class OcclusionGeometry:
 
 
 def _profile(delta: float, width: float) -> tuple[float, float]:
-    """``ψ_w(δ)`` and ``dψ/dδ`` for one clearance, in plain floats (see ``barrier_profile``)."""
+    """``ψ_w(δ)`` and ``dψ/dδ`` for one clearance in plain floats: ``barrier_profile`` for the
+    few active occlusion constraints of one image (numpy's overhead dominates there)."""
     if delta >= width:
         return 0.0, 0.0
     if delta <= 0.0:
@@ -253,7 +247,8 @@ def _profile(delta: float, width: float) -> tuple[float, float]:
 
 def polygon_distance(point: np.ndarray,
                      polygon: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Signed distance of a point to a polygon's boundary (``scene-format.md``).
+    """Signed distance of a point to a polygon's boundary (``scene-format.md``; the
+    ``||P_j - P_i||`` of eq. 21).
 
     point: (2,) pixels; polygon: (m, 2) vertices in order, pixels.
     Returns ``(d, dd/dpoint (2,), dd/dvertices (m, 2))``: ``d`` is the Euclidean distance to
@@ -269,5 +264,6 @@ def polygon_distance(point: np.ndarray,
 
 def occlusion_distances(pixels: np.ndarray,
                         constraints: Sequence[OcclusionConstraint]) -> np.ndarray:
-    """Signed distance (pixels) of each constraint's mark to its polygon; (K,)."""
+    """Signed distance (pixels) of each constraint's mark to its polygon (eq. 21 with the
+    distance of ``scene-format.md``).  pixels: (..., n, 2); returns (..., K)."""
     return OcclusionGeometry(constraints).distances(pixels)

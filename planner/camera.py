@@ -8,13 +8,12 @@ upper-left 2x2 block is the paper's ``a`` (eq. 9).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from .errors import InvalidInput
+from .errors import InvalidInput, finite_number
 
 #: Bound on every intrinsic and image dimension (pixels); beyond it floats lose the geometry.
 MAX_PIXELS = 1e6
@@ -34,14 +33,7 @@ class Camera:
 
     def __post_init__(self) -> None:
         for name in ("fx", "fy", "cx", "cy", "width", "height", "skew"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise InvalidInput(f"camera.{name} must be a number, got {value!r}",
-                                   field=f"camera.{name}")
-            if not math.isfinite(value):
-                raise InvalidInput(f"camera.{name} must be finite, got {value!r}",
-                                   field=f"camera.{name}")
-            object.__setattr__(self, name, float(value))
+            object.__setattr__(self, name, finite_number(getattr(self, name), f"camera.{name}"))
         for name in ("fx", "fy", "width", "height"):
             if getattr(self, name) <= 0:
                 raise InvalidInput(f"camera.{name} must be positive, got {getattr(self, name)}",
@@ -124,5 +116,6 @@ class Camera:
                    width=data["width"], height=data["height"], skew=data.get("skew", 0.0))
 
     def to_dict(self) -> dict[str, float]:
+        """The contract's ``camera`` object."""
         return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "skew": self.skew,
                 "width": self.width, "height": self.height}

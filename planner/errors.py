@@ -18,6 +18,7 @@ Every error a user can provoke is one of these; each has a stable machine-readab
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 
@@ -67,3 +68,20 @@ class PlanningFailed(PlanningError):
     def __init__(self, message: str, reason: str, **details: Any) -> None:
         super().__init__(message, reason=reason, **details)
         self.reason = reason
+
+
+def finite_number(value: Any, field: str) -> float:
+    """``value`` as a finite float, or :class:`InvalidInput` naming ``field``.
+
+    Rejects booleans, non-numbers, NaN, infinities and integers too large for a float (JSON
+    integers have no size limit).
+    """
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InvalidInput(f"{field} must be a number, got {value!r}", field=field)
+    try:
+        out = float(value)
+    except OverflowError:
+        raise InvalidInput(f"{field} is too large a number", field=field) from None
+    if not math.isfinite(out):
+        raise InvalidInput(f"{field} must be finite, got {value!r}", field=field)
+    return out

@@ -45,10 +45,10 @@ def image_features(camera: Camera, points: np.ndarray,
 
 def image_trajectories(camera: Camera, points: np.ndarray,
                        path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Image trajectories along a camera path.
+    """Image trajectories along a camera path (eqs. 13-15 at every sample).
 
-    path: (N, 6) configurations ``Υ_k``.  Returns ``(features (N, n, 2) pixels,
-    rho (N, n))``.
+    camera: intrinsics; points: (n, 3) scaled marks ``X*_j/d*``; path: (N, 6) ``Υ_k``.
+    Returns ``(features (N, n, 2) pixels, rho (N, n))``.
     """
     path = np.asarray(path, dtype=float)
     out = [image_features(camera, points, ups) for ups in path]

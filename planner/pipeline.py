@@ -8,7 +8,6 @@ law (§4).  Request and response are frozen value objects; ``PlanRequest.from_di
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -18,10 +17,16 @@ import numpy as np
 
 from .barriers import OcclusionConstraint, border_clearances, occlusion_distances
 from .camera import Camera
-from .errors import InvalidInput, PlanningFailed, ReconstructionFailed
+from .errors import (
+    DegenerateConfiguration,
+    InvalidInput,
+    PlanningFailed,
+    ReconstructionFailed,
+    finite_number,
+)
 from .image_trajectories import image_trajectories
 from .parameterization import upsilon_from_pose
-from .potential_field import FieldSettings, plan_camera_path
+from .potential_field import FieldSettings, feasible_configurations, plan_camera_path
 from .scaled_reconstruction import Reconstruction, reconstruct
 from .timing_law import BOUNDARIES, TimingLaw, bernstein_bounds, sample_times, timing_law
 
@@ -46,6 +51,8 @@ MAX_SPLINE_REFINEMENTS = 6
 ON_LIMIT_PX = 1e-6
 #: Images closer than this (pixels, every mark) are the same image: a zero-length plan.
 COINCIDE_PX = 1e-9
+#: Distance (relative to d*) beyond which a 'plane' mark is off the plane of the others.
+COPLANAR_TOL = 0.01
 #: Accepted ranges of the numeric request fields (beyond them floats lose the plan).
 STEP_RANGE = (1e-4, 0.25)
 FRAME_PERIOD_RANGE = (1e-4, 10.0)
@@ -260,13 +267,7 @@ def plan(request: PlanRequest | dict[str, Any]) -> Plan:
                 f"mark {j} lies on the image limit (within {ON_LIMIT_PX:g} px) in the "
                 f"{('initial', 'desired')[e]} image, where the visibility barrier is infinite",
                 reason="infeasible_endpoint")
-    rec = reconstruct(cam, req.initial, req.desired, req.plane)
-    if rec.residual_px > req.max_residual_px:
-        raise ReconstructionFailed(
-            f"the two images are not consistent with a rigid motion of a static target: the "
-            f"best scaled reconstruction leaves an RMS reprojection residual of "
-            f"{rec.residual_px:.3g} px (max_residual_px = {req.max_residual_px:g}); check the "
-            "mark correspondences", residual_px=float(rec.residual_px))
+    rec = _reconstruction(req)
     warnings = list(rec.warnings)
     if np.max(np.abs(req.initial - req.desired)) <= COINCIDE_PX:
         # the camera is already at the goal: a zero-length plan of two equal samples
@@ -282,6 +283,7 @@ def plan(request: PlanRequest | dict[str, Any]) -> Plan:
         iterations, escapes = 0, 0
         margin = req.visibility.margin if req.visibility.enabled else 0.0
         influences = tuple(c.influence for c in req.occlusions)
+        settings = None
     else:
         settings = FieldSettings(step=req.step, max_iterations=req.max_iterations,
                                  visibility=req.visibility.enabled,
@@ -297,7 +299,8 @@ def plan(request: PlanRequest | dict[str, Any]) -> Plan:
         feats[0], feats[-1] = req.initial, req.desired
         iterations, escapes = cp.iterations, cp.escapes
         margin, influences = cp.margin, cp.influences
-    path, feats, rho, law, check = _feasible_splines(req, rec.points, path, feats, rho)
+    path, feats, rho, law, check = _feasible_splines(req, rec.points, path, feats, rho,
+                                                     settings)
     diag = Diagnostics(iterations=iterations,
                        planning_ms=(time.perf_counter() - t0) * 1e3,
                        min_border_px=check.min_border, min_occlusion_px=check.min_occlusion,
@@ -308,6 +311,51 @@ def plan(request: PlanRequest | dict[str, Any]) -> Plan:
 
 
 # -- helpers --------------------------------------------------------------------------------
+def _reconstruction(req: PlanRequest) -> Reconstruction:
+    """The scaled reconstruction (§3.1), rejected when it does not explain the images."""
+    try:
+        rec = reconstruct(req.camera, req.initial, req.desired, req.plane)
+    except ReconstructionFailed:
+        _check_plane_is_coplanar(req)
+        raise
+    if rec.residual_px > req.max_residual_px:
+        _check_plane_is_coplanar(req)
+        raise ReconstructionFailed(
+            f"the two images are not consistent with a rigid motion of a static target: the "
+            f"best scaled reconstruction leaves an RMS reprojection residual of "
+            f"{rec.residual_px:.3g} px (max_residual_px = {req.max_residual_px:g}); check the "
+            "mark correspondences", residual_px=float(rec.residual_px))
+    return rec
+
+
+def _check_plane_is_coplanar(req: PlanRequest) -> None:
+    """Explain a failed homography route by non-coplanar ``plane`` marks, if that is the cause.
+
+    Four marks always fit a homography, so the homography route cannot see that they are not
+    coplanar.  With n >= 8 marks the general route (plane through the first three) measures
+    the distance of the other plane marks to that plane; beyond ``COPLANAR_TOL`` x d* this
+    raises :class:`DegenerateConfiguration` naming the mark.
+    """
+    plane = req.plane
+    if plane is None or len(plane) < 4 or len(req.initial) < 8:
+        return
+    try:
+        rec3 = reconstruct(req.camera, req.initial, req.desired, plane[:3])
+    except (DegenerateConfiguration, ReconstructionFailed):
+        return
+    if rec3.residual_px > req.max_residual_px:
+        return
+    others = list(plane[3:])
+    off = rec3.parallax[others] * rec3.points[others, 2]       # d_j / d*  (κ_j Z*_j / d*)
+    k = int(np.argmax(np.abs(off)))
+    if abs(off[k]) > COPLANAR_TOL:
+        raise DegenerateConfiguration(
+            f"the marks given as the plane {list(plane)} are not coplanar: mark {others[k]} "
+            f"lies {100 * abs(off[k]):.1f} % of the plane's distance d* away from the plane "
+            f"through marks {list(plane[:3])} (tolerance {100 * COPLANAR_TOL:g} %)",
+            field="plane")
+
+
 @dataclass(frozen=True)
 class _SplineCheck:
     bad: np.ndarray              # (N-1,) intervals whose spline may break a constraint
@@ -350,13 +398,15 @@ def _check_splines(req: PlanRequest, law: TimingLaw, feats: np.ndarray) -> _Spli
 
 
 def _feasible_splines(req: PlanRequest, points: np.ndarray, path: np.ndarray,
-                      feats: np.ndarray, rho: np.ndarray):
+                      feats: np.ndarray, rho: np.ndarray, settings: FieldSettings | None):
     """Fit the timing law; where a spline interval may break a constraint, insert the exact
     sample of the midpoint configuration (a point of the same piecewise-linear camera path,
-    so the times of the other samples do not change) and fit again."""
+    so the times of the other samples do not change) and fit again, at most
+    ``MAX_SPLINE_REFINEMENTS`` times.  Inserted samples pass the same test as the samples of
+    the potential field (:func:`feasible_configurations`)."""
     inserted = 0
-    for _ in range(MAX_SPLINE_REFINEMENTS + 1):
-        if len(path) == 2 and not np.any(path):
+    for refinement in range(MAX_SPLINE_REFINEMENTS + 1):
+        if settings is None:  # the zero-length plan
             times = np.array([0.0, req.frame_period])
         else:
             times = sample_times(path, req.step, req.frame_period)
@@ -365,15 +415,13 @@ def _feasible_splines(req: PlanRequest, points: np.ndarray, path: np.ndarray,
         if not check.bad.any():
             return path, feats, rho, law, _SplineCheck(check.bad, check.min_border,
                                                        check.min_occlusion, inserted)
+        if settings is None or refinement == MAX_SPLINE_REFINEMENTS:
+            break
         idx = np.flatnonzero(check.bad)
         mids = 0.5 * (path[idx] + path[idx + 1])
-        mf, mr = image_trajectories(req.camera, points, mids)
-        if (req.visibility.enabled
-                and float(border_clearances(mf, req.camera.width, req.camera.height).min()) < 0
-                or (req.occlusions and np.any(
-                    occlusion_distances(mf, req.occlusions)
-                    < np.array([c.min_distance for c in req.occlusions])))):
+        if not feasible_configurations(req.camera, points, path[0], settings, mids).all():
             break
+        mf, mr = image_trajectories(req.camera, points, mids)
         path = np.insert(path, idx + 1, mids, axis=0)
         feats = np.insert(feats, idx + 1, mf, axis=0)
         rho = np.insert(rho, idx + 1, mr, axis=0)
@@ -391,11 +439,7 @@ def _list(value: Any, name: str) -> list[Any]:
 
 
 def _number(value: Any, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise InvalidInput(f"{name} must be a number, got {value!r}", field=name)
-    if not math.isfinite(value):
-        raise InvalidInput(f"{name} must be finite, got {value!r}", field=name)
-    return float(value)
+    return finite_number(value, name)
 
 
 def _index(value: Any, name: str) -> int:
@@ -440,12 +484,14 @@ def _validate(req: PlanRequest) -> None:
     if req.plane is not None:
         _check_indices(req.plane, n, "plane")
     v = req.visibility
-    if v.margin <= 0 or v.weight <= 0:
-        raise InvalidInput("visibility.margin and visibility.weight must be positive",
-                           field="visibility.margin" if v.margin <= 0 else "visibility.weight")
-    if 2 * v.margin >= min(cam.width, cam.height):
-        raise InvalidInput(f"visibility.margin={v.margin} leaves no acceptable image region",
-                           field="visibility.margin")
+    if v.enabled:  # margin and weight matter only when V1 acts
+        if v.margin <= 0 or v.weight <= 0:
+            raise InvalidInput("visibility.margin and visibility.weight must be positive",
+                               field="visibility.margin" if v.margin <= 0
+                               else "visibility.weight")
+        if 2 * v.margin >= min(cam.width, cam.height):
+            raise InvalidInput(f"visibility.margin={v.margin} leaves no acceptable image region",
+                               field="visibility.margin")
     for k, c in enumerate(req.occlusions):
         name = f"occlusions[{k}]"
         _check_indices((c.point,), n, f"{name}.point")

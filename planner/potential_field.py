@@ -204,12 +204,17 @@ class _Field:
             return False
         return not (self.occ and np.any(st.occ_d < self.zeta_safe))
 
-    def segment_free(self, a: np.ndarray, b: np.ndarray, samples: int = 16) -> bool:
-        """Is the straight segment from ``a`` to ``b`` (Υ) feasible at ``samples`` points?"""
+    def segment_free(self, a: np.ndarray, b: np.ndarray, samples: int = 16,
+                     clear: bool = False) -> bool:
+        """Is the straight segment from ``a`` to ``b`` (Υ) feasible at ``samples`` points --
+        and, with ``clear``, outside every barrier's zone of influence there too?"""
         # coarse to fine, so that a blocked segment is rejected after few evaluations
         lams = np.linspace(0.0, 1.0, samples + 1)[1:]
-        order = np.concatenate([lams[1::2], lams[0::2]])
-        return all(self.feasible(self.evaluate((1.0 - lam) * a + lam * b)) for lam in order)
+        for lam in np.concatenate([lams[1::2], lams[0::2]]):
+            st = self.evaluate((1.0 - lam) * a + lam * b)
+            if not self.feasible(st) or (clear and self.image_gradient(st) is not None):
+                return False
+        return True
 
     # -- forces ------------------------------------------------------------------------
     def image_gradient(self, st: _State) -> np.ndarray | None:
@@ -258,6 +263,27 @@ class _Field:
         return -np.linalg.solve(Lf @ M, e)
 
 
+def _field_of(camera: Camera, points: np.ndarray, upsilon_initial: np.ndarray,
+              settings: FieldSettings) -> _Field:
+    px0, _ = camera.project(camera_frame_points(points, upsilon_initial))
+    pxg, _ = camera.project(camera_frame_points(points, np.zeros(6)))
+    return _Field(camera, points, settings, px0, pxg)
+
+
+def feasible_configurations(camera: Camera, points: np.ndarray, upsilon_initial: np.ndarray,
+                            settings: FieldSettings, configurations: np.ndarray) -> np.ndarray:
+    """Which configurations pass the test every sample of :func:`plan_camera_path` passes.
+
+    configurations: (M, 6) ``Υ``; the other arguments as for :func:`plan_camera_path` (the
+    safety clearances depend on the ends of the path).  Returns (M,) bools: every mark in
+    front of the camera, at least the safety clearance inside the image (with V1 on) and
+    from ζ of every occlusion constraint.
+    """
+    fld = _field_of(camera, points, np.asarray(upsilon_initial, dtype=float), settings)
+    return np.array([fld.feasible(fld.evaluate(np.asarray(u, dtype=float)))
+                     for u in configurations], dtype=bool)
+
+
 def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.ndarray,
                      settings: FieldSettings) -> CameraPath:
     """Plan the discrete camera path from ``Υ_i`` to ``Υ* = 0`` (§3.2-3.5).
@@ -269,9 +295,7 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
     ``infeasible_endpoint``).
     """
     ups = np.asarray(upsilon_initial, dtype=float).copy()
-    px0, _ = camera.project(camera_frame_points(points, ups))
-    pxg, _ = camera.project(camera_frame_points(points, np.zeros(6)))
-    fld = _Field(camera, points, settings, px0, pxg)
+    fld = _field_of(camera, points, ups, settings)
     st = fld.evaluate(ups)
     if not fld.feasible(st):  # only a mark behind the camera can get here
         raise PlanningFailed("the reconstructed initial configuration puts a mark behind the "
@@ -345,7 +369,7 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
             best, best_it = metric, it
         elif it - best_it > settings.stall_window:
             stalled = True
-        if mode == CENTRED and it % 5 == 0 and fld.segment_free(st.ups, zero):
+        if mode == CENTRED and it % 5 == 0 and fld.segment_free(st.ups, zero, clear=True):
             mode = CARTESIAN
             best, best_it = progress_metric(), it
             continue

@@ -3,7 +3,7 @@
 Sample times are spaced in proportion to the camera displacement of each step:
 ``t_{k+1} - t_k = T ||Υ_{k+1} - Υ_k|| / ε`` with ``t_0 = 0`` -- a full step of length ``ε``
 lasts one frame period ``T``, so a constant ``ε`` gives ``t_k = k T`` as in the paper.  (The
-ratio printed after eq. 22, ``Δt_k/Δt_{k+1} = ||ΔΥ_{k+1}||/||ΔΥ_k||``, is inverted: it would
+recurrence printed after eq. 22, ``Δt_{k+1} = (ε_k/ε_{k+1}) Δt_k``, is inverted: it would
 make long steps short; see ``docs/paper-notes.md``.)
 
 The splines are scipy ``CubicSpline`` objects, i.e. ``PPoly`` with coefficients
@@ -23,7 +23,8 @@ BOUNDARIES = ("natural", "clamped")
 
 
 def sample_times(path: np.ndarray, step: float, frame_period: float) -> np.ndarray:
-    """Times (N,) seconds of the samples of ``path`` (N, 6), for step ``ε`` and period ``T``."""
+    """Times (N,) seconds of the samples of ``path`` (N, 6) ``Υ_k``, for the full step ``ε``
+    (Υ units) and the frame period ``T`` (s): ``Δt_k = T ||Υ_{k+1} - Υ_k|| / ε`` (§4)."""
     dU = np.linalg.norm(np.diff(np.asarray(path, dtype=float), axis=0), axis=1)
     return np.concatenate([[0.0], np.cumsum(dU) * (frame_period / step)])
 
@@ -39,6 +40,7 @@ class TimingLaw:
 
     @property
     def duration(self) -> float:
+        """Length of the plan in seconds (``times[-1]``)."""
         return float(self.times[-1])
 
 

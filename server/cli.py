@@ -19,9 +19,6 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
-#: The scene fields that make a planning request (nothing else of a scene is read).
-SCENE_REQUEST_FIELDS = ("camera", "initial", "desired", "plane", "occlusions")
-
 
 def _version() -> str:
     try:
@@ -31,8 +28,11 @@ def _version() -> str:
 
 
 def request_from_scene(scene: dict[str, Any]) -> dict[str, Any]:
-    """The planning request of a scene file: only ``SCENE_REQUEST_FIELDS`` are read."""
-    return {k: scene[k] for k in SCENE_REQUEST_FIELDS if k in scene}
+    """The planning request of a scene file: only the fields a planner may read
+    (``vsplan.scenes.PLANNER_FIELDS``: camera, initial, desired, plane, occlusions)."""
+    from vsplan.scenes import planner_view
+
+    return planner_view(scene)
 
 
 def _plan_one(request: Any) -> tuple[bool, dict[str, Any]]:
@@ -118,6 +118,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``vsplan`` (one sub-command per job)."""
     p = argparse.ArgumentParser(prog="vsplan", description=__doc__.split("\n\n")[0])
     p.add_argument("--version", action="version", version=f"vsplan {_version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
@@ -135,6 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``vsplan`` with ``argv`` (default: the command line); returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

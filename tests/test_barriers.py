@@ -140,3 +140,35 @@ def test_batched_distances_equal_the_single_image_ones():
         for c, d in zip(cons, row, strict=True):
             ref = _boundary_distance_brute(b[c.point], b[list(c.polygon)], samples=5000)
             assert abs(abs(d) - ref) < 0.1
+
+
+def test_visibility_gradient_with_per_mark_margins():
+    """The planner narrows α per mark and image limit: (n, 4) margins."""
+    rng = np.random.default_rng(4)
+    px = np.column_stack([rng.uniform(2, W - 2, 8), rng.uniform(2, HGT - 2, 8)])
+    px[0] = [5.0, 7.0]
+    px[1] = [635.0, 300.0]
+    margins = rng.uniform(5, 60, (8, 4))
+    V, g = visibility_potential(px, W, HGT, margins)
+    assert V > 0
+    h = 1e-6
+    for j in range(len(px)):
+        for k in range(2):
+            e = np.zeros_like(px)
+            e[j, k] = h
+            fd = (visibility_potential(px + e, W, HGT, margins)[0]
+                  - visibility_potential(px - e, W, HGT, margins)[0]) / (2 * h)
+            assert g[j, k] == pytest.approx(fd, rel=1e-5, abs=1e-6)
+    # each mark's own margin decides whether it is in the zone
+    one = np.array([[20.0, 240.0]])
+    assert visibility_potential(one, W, HGT, np.array([[19.0, 40, 40, 40]]))[0] == 0.0
+    assert visibility_potential(one, W, HGT, np.array([[21.0, 40, 40, 40]]))[0] > 0.0
+
+
+def test_scalar_and_vector_profiles_agree():
+    from vsplan.planner.barriers import _profile
+
+    d = np.array([-1.0, 0.0, 1e-3, 3.0, 19.9, 20.0, 50.0])
+    psi, dpsi = barrier_profile(d, 20.0)
+    for x, p, dp in zip(d, psi, dpsi, strict=True):
+        assert _profile(float(x), 20.0) == (p, dp)

@@ -88,7 +88,7 @@ def test_too_few_marks(req):
     req["initial"], req["desired"] = req["initial"][:3], req["desired"][:3]
     req["plane"], req["occlusions"] = None, []
     err = _raises(req, DegenerateConfiguration)
-    assert "4" in err.message or "marks" in err.message
+    assert "at least 4 marks" in err.message and "3" in err.message
 
 
 def test_duplicate_marks(req):
@@ -300,3 +300,30 @@ def test_goal_mark_very_close_to_the_border_still_plans(req):
     assert p.diagnostics.margin_px == pytest.approx(0.2, abs=0.05)
     assert any("narrowed" in w for w in p.warnings)
     np.testing.assert_allclose(p.features[-1], req["desired"])
+
+
+@pytest.mark.parametrize("where", ["pixel", "fx", "step"])
+def test_huge_json_integer_is_invalid_input_not_a_crash(req, where):
+    """Regression (review): a 400-digit JSON integer raised OverflowError."""
+    huge = 10**400
+    if where == "pixel":
+        req["initial"][0][0] = huge
+        field = "initial[0][0]"
+    elif where == "fx":
+        req["camera"]["fx"] = huge
+        field = "camera.fx"
+    else:
+        req["step"] = huge
+        field = "step"
+    _raises(req, InvalidInput, field, ["too large"])
+
+
+@pytest.mark.parametrize("name", ["mixed-1-000", "paper-like", "hard-2-000"])
+def test_four_plane_marks_that_are_not_coplanar(name):
+    """Regression (review): 4 marks always fit a homography, so [0, 1, 2, 4] (mark 4 on
+    another face) failed with a misleading reconstruction_failed."""
+    req = request_of(load_scene(name), plane=[0, 1, 2, 4])
+    err = _raises(req, DegenerateConfiguration, "plane", ["not coplanar", "mark 4"])
+    tr = truth_of(load_scene(name), plane=[0, 1, 2])
+    true_off = abs(tr.X[4] @ tr.normal - tr.d_star) / tr.d_star
+    assert f"{100 * true_off:.1f} %" in err.message

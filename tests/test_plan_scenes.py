@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import json
 
 import numpy as np
 import pytest
@@ -197,6 +198,7 @@ def test_splines_are_c2_at_the_breaks(name):
 def test_json_spline_coefficients_rebuild_the_trajectory(name):
     p = _ok(name)
     body = p.to_dict()
+    json.loads(json.dumps(body, allow_nan=False))  # strict JSON: no NaN or infinity
     sp = body["spline"]
     n = len(body["features"][0])
     c = np.array(sp["features_coefficients"])
@@ -321,3 +323,22 @@ def test_noisy_images_still_give_feasible_plans(name):
     np.testing.assert_allclose(p.features[0], req["initial"], atol=1e-9)
     np.testing.assert_allclose(p.features[-1], req["desired"], atol=1e-9)
     assert 0.05 < p.reconstruction.residual_px < 0.75
+
+
+@pytest.mark.parametrize("name", ["paper-like", "mixed-1-005", "hard-2-001"])
+def test_omitted_plane_reports_the_best_conditioned_triple(name):
+    """The documented criterion (docs/reconstruction.md), evaluated on the true marks:
+    the reported triple minimises max(cond[X*_a X*_b X*_c], cond[X_a X_b X_c])."""
+    import itertools
+
+    scene = _scene(name, True)
+    p = plan(request_of(scene, plane=None))
+    tr = truth_of(scene)
+    Xi = (tr.X - tr.t) @ tr.R
+
+    def cost(tri):
+        return max(np.linalg.cond(tr.X[list(tri)]), np.linalg.cond(Xi[list(tri)]))
+
+    best = min(itertools.combinations(range(len(tr.X)), 3), key=cost)
+    assert cost(p.reconstruction.plane) == pytest.approx(cost(best), rel=1e-6)
+    assert p.to_dict()["reconstruction"]["plane"] == list(p.reconstruction.plane)
