@@ -48,15 +48,20 @@ def test_visibility_gradient_matches_finite_differences():
     px = np.column_stack([rng.uniform(2, W - 2, 12), rng.uniform(2, HGT - 2, 12)])
     px[0] = [3.0, 200.0]
     px[1] = [630.0, 470.0]
-    V, g = visibility_potential(px, W, HGT, 40.0)
+    _check_visibility_gradient(px, 40.0)
+
+
+def _check_visibility_gradient(px, margin):
+    """dV1/ds against central finite differences, for a configuration where V1 acts."""
+    V, g = visibility_potential(px, W, HGT, margin)
     assert V > 0
     h = 1e-6
     for j in range(len(px)):
         for k in range(2):
             e = np.zeros_like(px)
             e[j, k] = h
-            fd = (visibility_potential(px + e, W, HGT, 40.0)[0]
-                  - visibility_potential(px - e, W, HGT, 40.0)[0]) / (2 * h)
+            fd = (visibility_potential(px + e, W, HGT, margin)[0]
+                  - visibility_potential(px - e, W, HGT, margin)[0]) / (2 * h)
             assert g[j, k] == pytest.approx(fd, rel=1e-5, abs=1e-6)
 
 
@@ -148,17 +153,7 @@ def test_visibility_gradient_with_per_mark_margins():
     px = np.column_stack([rng.uniform(2, W - 2, 8), rng.uniform(2, HGT - 2, 8)])
     px[0] = [5.0, 7.0]
     px[1] = [635.0, 300.0]
-    margins = rng.uniform(5, 60, (8, 4))
-    V, g = visibility_potential(px, W, HGT, margins)
-    assert V > 0
-    h = 1e-6
-    for j in range(len(px)):
-        for k in range(2):
-            e = np.zeros_like(px)
-            e[j, k] = h
-            fd = (visibility_potential(px + e, W, HGT, margins)[0]
-                  - visibility_potential(px - e, W, HGT, margins)[0]) / (2 * h)
-            assert g[j, k] == pytest.approx(fd, rel=1e-5, abs=1e-6)
+    _check_visibility_gradient(px, rng.uniform(5, 60, (8, 4)))
     # each mark's own margin decides whether it is in the zone
     one = np.array([[20.0, 240.0]])
     assert visibility_potential(one, W, HGT, np.array([[19.0, 40, 40, 40]]))[0] == 0.0

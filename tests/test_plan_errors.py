@@ -327,3 +327,8 @@ def test_four_plane_marks_that_are_not_coplanar(name):
     tr = truth_of(load_scene(name), plane=[0, 1, 2])
     true_off = abs(tr.X[4] @ tr.normal - tr.d_star) / tr.d_star
     assert f"{100 * true_off:.1f} %" in err.message
+
+
+def test_margin_is_not_validated_when_visibility_is_off(req):
+    req["visibility"] = {"enabled": False, "margin": 400.0}
+    assert plan(req).diagnostics.margin_px == 0.0

@@ -460,15 +460,23 @@ def test_error_duplicate_marks(good, image) -> None:
     assert image in e.value.message and "2 and 7" in e.value.message
 
 
-def test_error_plane_collinear(good) -> None:
-    cam, pi, ps, plane = good
+def _paper_like_images(cam, edit):
+    """Initial and desired pixels of paper-like's marks after ``edit(X)`` moved some."""
     sc = scenes.load("paper-like")
     X = np.array(sc["points"])
     R = np.array(sc["initial_pose"]["R"])
     t = np.array(sc["initial_pose"]["t"])
-    X[[1, 2, 3]] = X[0] + np.outer([0.3, 0.6, 1.0], X[2] - X[0])   # a 3-D line
-    qi, _ = cam.project((X - t) @ R)
-    qs, _ = cam.project(X)
+    edit(X)
+    return cam.project((X - t) @ R)[0], cam.project(X)[0]
+
+
+def test_error_plane_collinear(good) -> None:
+    cam, pi, ps, plane = good
+
+    def line(X):
+        X[[1, 2, 3]] = X[0] + np.outer([0.3, 0.6, 1.0], X[2] - X[0])   # a 3-D line
+
+    qi, qs = _paper_like_images(cam, line)
     with pytest.raises(DegenerateConfiguration, match="collinear"):
         reconstruct(cam, qi, qs, plane)
     with pytest.raises(DegenerateConfiguration, match="collinear"):
@@ -477,13 +485,11 @@ def test_error_plane_collinear(good) -> None:
 
 def test_error_three_of_four_plane_marks_collinear(good) -> None:
     cam, pi, ps, plane = good
-    sc = scenes.load("paper-like")
-    X = np.array(sc["points"])
-    R = np.array(sc["initial_pose"]["R"])
-    t = np.array(sc["initial_pose"]["t"])
-    X[3] = 0.5 * (X[0] + X[2])
-    qi, _ = cam.project((X - t) @ R)
-    qs, _ = cam.project(X)
+
+    def midpoint(X):
+        X[3] = 0.5 * (X[0] + X[2])
+
+    qi, qs = _paper_like_images(cam, midpoint)
     with pytest.raises(DegenerateConfiguration, match="three of the four plane marks"):
         reconstruct(cam, qi, qs, plane)
 
