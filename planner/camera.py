@@ -93,11 +93,19 @@ class Camera:
         Returns ``(pixels (..., 2), depth (...,))``; depth is ``Z`` in the unit of ``points``.
         Points with ``Z <= 0`` get non-finite or meaningless pixels: callers check depth.
         """
+        pixels, depth, _ = self.project_normalized(points)
+        return pixels, depth
+
+    def project_normalized(self, points: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`project`, plus the normalised coordinates ``(X/Z, Y/Z)`` (..., 2)."""
         P = np.asarray(points, dtype=float)
         Z = P[..., 2]
-        uvw = P @ self.K.T
         with np.errstate(divide="ignore", invalid="ignore"):
-            return uvw[..., :2] / Z[..., None], Z
+            m = P[..., :2] / Z[..., None]
+        K = self.K
+        pixels = m @ K[:2, :2].T + K[:2, 2]
+        return pixels, Z, m
 
     # -- JSON -----------------------------------------------------------------------------
     @classmethod

@@ -187,9 +187,7 @@ class _Field:
         """Pixels, depth ratios and clearances of the configuration ``ups``."""
         R = rotation_from_utheta(ups[3:])
         Xc = camera_frame_points(self.P, ups, R)
-        px, rho = self.cam.project(Xc)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xn = Xc[:, :2] / rho[:, None]
+        px, rho, xn = self.cam.project_normalized(Xc)
         lo, hi = px.min(axis=0), px.max(axis=0)
         # = border_clearances(px, W, H).min(), without the (n, 4) array (hot loop)
         border = min(lo[0], lo[1], self.cam.width - hi[0], self.cam.height - hi[1])
@@ -202,7 +200,7 @@ class _Field:
             return False
         if self.s.visibility and st.border < self.safety:
             return False
-        return not (self.occ and np.any(st.occ_d < self.zeta_safe))
+        return not (self.occ and bool((st.occ_d < self.zeta_safe).any()))
 
     def segment_free(self, a: np.ndarray, b: np.ndarray, samples: int = 16,
                      clear: bool = False) -> bool:
@@ -223,7 +221,7 @@ class _Field:
         if self.s.visibility and st.border < self.margin_max:
             _, g1 = visibility_potential(st.px, self.cam.width, self.cam.height, self.margins)
             g = self.s.visibility_weight * g1
-        if self.occ and np.any(st.occ_d - self.geo.zeta < self.influences_arr):
+        if self.occ and bool((st.occ_d - self.geo.zeta < self.influences_arr).any()):
             _, g2, _ = self.geo.potential(st.px, self.influences, st.occ_d)
             g = g2 if g is None else g + g2
         return g
@@ -313,7 +311,7 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
     def progress_metric() -> float:
         if mode == CENTRED:
             return float(np.linalg.norm(fld._centred_features(st.ups) - fld.f_goal))
-        return float(np.linalg.norm(st.ups))
+        return math.sqrt(float(st.ups @ st.ups))
 
     def result(it: int) -> CameraPath:
         return CameraPath(np.array([s.ups for s in states]), np.array([s.px for s in states]),
@@ -326,7 +324,7 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
     while it < settings.max_iterations:
         it += 1
         ups = st.ups
-        dist = float(np.linalg.norm(ups))
+        dist = math.sqrt(float(ups @ ups))
         if dist <= eps and fld.segment_free(ups, zero, 4):
             states.append(fld.evaluate(zero))
             return result(it)
@@ -340,7 +338,7 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
             F = Fa + Fr
         else:
             F = repulse_dir + Fr / max(1.0, float(np.linalg.norm(Fr)))
-        nF = float(np.linalg.norm(F))
+        nF = math.sqrt(float(F @ F))
         if not np.isfinite(nF) or nF < 1e-12:
             F, nF = -ups, dist
         direction = F / nF
