@@ -342,3 +342,18 @@ def test_omitted_plane_reports_the_best_conditioned_triple(name):
     best = min(itertools.combinations(range(len(tr.X)), 3), key=cost)
     assert cost(p.reconstruction.plane) == pytest.approx(cost(best), rel=1e-6)
     assert p.to_dict()["reconstruction"]["plane"] == list(p.reconstruction.plane)
+
+
+@pytest.mark.parametrize("name", SCENE_NAMES)
+def test_swapped_scenes_plan_and_keep_every_constraint(name):
+    """The way back: initial and desired images exchanged (the goal frame changes)."""
+    scene = load_scene(name)
+    p = plan(request_of(scene, initial=scene["desired"], desired=scene["initial"]))
+    W, H = scene["camera"]["width"], scene["camera"]["height"]
+    geo = OcclusionGeometry(_constraints(scene))
+    zeta = np.array([o["min_distance"] for o in scene["occlusions"]])
+    for frames in (p.features, _dense(p, 4)):
+        assert frames[..., 0].min() >= 0 and frames[..., 0].max() <= W
+        assert frames[..., 1].min() >= 0 and frames[..., 1].max() <= H
+        assert np.all(geo.distances(frames) >= zeta)
+    np.testing.assert_allclose(p.features[-1], scene["initial"], atol=1e-9)
