@@ -89,13 +89,7 @@ def test_large_steps_get_samples_inserted_so_the_splines_stay_feasible():
         scene = load_scene(name)
         p = plan(request_of(scene, step=0.1))
         inserted += p.diagnostics.inserted_samples
-        dense = _dense(p, 256)
-        W, H = scene["camera"]["width"], scene["camera"]["height"]
-        assert dense[..., 0].min() >= 0 and dense[..., 0].max() <= W, name
-        assert dense[..., 1].min() >= 0 and dense[..., 1].max() <= H, name
-        geo = OcclusionGeometry(_constraints(scene))
-        zeta = np.array([o["min_distance"] for o in scene["occlusions"]])
-        assert np.all(geo.distances(dense) >= zeta), name
+        _assert_constraints_hold(p, scene, factor=256)
         tr = truth_of(scene)
         for ups, feats in zip(p.camera_path, p.features, strict=True):
             assert np.abs(feats - tr.project(*tr.pose_of(ups))[0]).max() < 5e-3
@@ -157,15 +151,21 @@ def _dense(p, factor):
 def test_every_sample_and_the_spline_at_4x_stay_in_the_image_and_clear_of_occlusions(name):
     p = _ok(name)
     scene = load_scene(name)
+    _assert_constraints_hold(p, scene, factor=4)
+    assert p.diagnostics.min_border_px >= 0
+
+
+def _assert_constraints_hold(p, scene, factor):
+    """Every sample, and the spline at ``factor`` points per interval, inside the image and
+    at least ζ from every occlusion polygon (checked with the test's own geometry)."""
     W, H = scene["camera"]["width"], scene["camera"]["height"]
     geo = OcclusionGeometry(_constraints(scene))
-    for frames in (p.features, _dense(p, 4)):
+    zeta = np.array([o["min_distance"] for o in scene["occlusions"]])
+    for frames in (p.features, _dense(p, factor)):
         assert frames[..., 0].min() >= 0 and frames[..., 0].max() <= W
         assert frames[..., 1].min() >= 0 and frames[..., 1].max() <= H
         d = geo.distances(frames)
-        zeta = np.array([o["min_distance"] for o in scene["occlusions"]])
         assert np.all(d >= zeta), (d.min(axis=0), zeta)
-    assert p.diagnostics.min_border_px >= 0
 
 
 def _constraints(scene):
@@ -313,13 +313,7 @@ def test_noisy_images_still_give_feasible_plans(name):
     for key in ("initial", "desired"):
         req[key] = (np.array(scene[key]) + rng.normal(0, 0.5, (len(scene[key]), 2))).tolist()
     p = plan(req)
-    W, H = scene["camera"]["width"], scene["camera"]["height"]
-    geo = OcclusionGeometry(_constraints(scene))
-    zeta = np.array([o["min_distance"] for o in scene["occlusions"]])
-    for frames in (p.features, _dense(p, 4)):
-        assert frames[..., 0].min() >= 0 and frames[..., 0].max() <= W
-        assert frames[..., 1].min() >= 0 and frames[..., 1].max() <= H
-        assert np.all(geo.distances(frames) >= zeta)
+    _assert_constraints_hold(p, scene, factor=4)
     np.testing.assert_allclose(p.features[0], req["initial"], atol=1e-9)
     np.testing.assert_allclose(p.features[-1], req["desired"], atol=1e-9)
     assert 0.05 < p.reconstruction.residual_px < 0.75
@@ -349,11 +343,5 @@ def test_swapped_scenes_plan_and_keep_every_constraint(name):
     """The way back: initial and desired images exchanged (the goal frame changes)."""
     scene = load_scene(name)
     p = plan(request_of(scene, initial=scene["desired"], desired=scene["initial"]))
-    W, H = scene["camera"]["width"], scene["camera"]["height"]
-    geo = OcclusionGeometry(_constraints(scene))
-    zeta = np.array([o["min_distance"] for o in scene["occlusions"]])
-    for frames in (p.features, _dense(p, 4)):
-        assert frames[..., 0].min() >= 0 and frames[..., 0].max() <= W
-        assert frames[..., 1].min() >= 0 and frames[..., 1].max() <= H
-        assert np.all(geo.distances(frames) >= zeta)
+    _assert_constraints_hold(p, scene, factor=4)
     np.testing.assert_allclose(p.features[-1], scene["initial"], atol=1e-9)
