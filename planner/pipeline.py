@@ -247,14 +247,16 @@ class Plan:
         }
 
 
-def plan(request: PlanRequest | dict[str, Any]) -> Plan:
+def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None) -> Plan:
     """Plan image trajectories from ``request.initial`` to ``request.desired``.
 
     Accepts a :class:`PlanRequest` or its JSON form.  Returns a :class:`Plan` whose every
     sample keeps every constraint, and whose splines provably stay in the image (Bernstein
     hull of every cubic piece) and keep every occlusion constraint at
     ``OCCLUSION_CHECK_POINTS`` points per interval -- samples are inserted where needed.
-    Raises a :class:`~vsplan.planner.errors.PlanningError` subclass otherwise.
+    Raises a :class:`~vsplan.planner.errors.PlanningError` subclass otherwise; with
+    ``timeout`` (seconds), :class:`PlanningFailed` with reason ``timeout`` once the potential
+    field has run that long (the computation stops itself).
     """
     t0 = time.perf_counter()
     req = request if isinstance(request, PlanRequest) else PlanRequest.from_dict(request)
@@ -289,7 +291,8 @@ def plan(request: PlanRequest | dict[str, Any]) -> Plan:
                                  visibility=req.visibility.enabled,
                                  margin=req.visibility.margin,
                                  visibility_weight=req.visibility.weight,
-                                 occlusions=req.occlusions, seed=req.seed)
+                                 occlusions=req.occlusions, seed=req.seed,
+                                 deadline=None if timeout is None else t0 + timeout)
         ups0 = upsilon_from_pose(rec.rotation, rec.translation)
         cp = plan_camera_path(cam, rec.points, ups0, settings)
         warnings += cp.warnings

@@ -31,6 +31,7 @@ Guarantees (what this module adds to the paper's rules):
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,7 +60,8 @@ class FieldSettings:
     occlusions: the V2 constraints (each with ζ, l, χ); safety_px: the clearance every sample
     keeps from an image limit or from ζ; stall_window: steps without progress that make a
     local minimum; max_escapes: escapes tried before giving up; seed: of the random
-    component of the repulsive escape; escape: allow escapes at all.
+    component of the repulsive escape; escape: allow escapes at all; deadline: a
+    ``time.perf_counter()`` value after which planning stops with reason ``timeout``.
     """
 
     step: float = 0.01
@@ -73,6 +75,7 @@ class FieldSettings:
     max_escapes: int = 12
     seed: int = 0
     escape: bool = True
+    deadline: float | None = None
 
 
 @dataclass(frozen=True)
@@ -323,6 +326,10 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
     it = 0
     while it < settings.max_iterations:
         it += 1
+        if (settings.deadline is not None and it % 64 == 0
+                and time.perf_counter() > settings.deadline):
+            raise PlanningFailed("planning exceeded its time budget", reason="timeout",
+                                 iterations=it, escapes=escapes)
         ups = st.ups
         dist = math.sqrt(float(ups @ ups))
         if dist <= eps and fld.segment_free(ups, zero, 4):

@@ -332,3 +332,14 @@ def test_four_plane_marks_that_are_not_coplanar(name):
 def test_margin_is_not_validated_when_visibility_is_off(req):
     req["visibility"] = {"enabled": False, "margin": 400.0}
     assert plan(req).diagnostics.margin_px == 0.0
+
+
+def test_timeout_stops_planning_with_its_own_reason():
+    req = request_of(load_scene("paper-like"), step=1e-4, max_iterations=100000)
+    import time
+
+    t0 = time.perf_counter()
+    with pytest.raises(PlanningFailed) as info:
+        plan(req, timeout=0.05)
+    assert info.value.reason == "timeout"
+    assert time.perf_counter() - t0 < 1.0
