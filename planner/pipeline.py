@@ -207,21 +207,29 @@ class Plan:
     method: str = "potential_field"
     warnings: tuple[str, ...] = ()
 
-    def to_dict(self) -> dict[str, Any]:
-        """The JSON response of the contract."""
+    def to_dict(self, arrays: bool = False) -> dict[str, Any]:
+        """The JSON response of the contract.
+
+        arrays: leave the numeric arrays as (C-contiguous float64) numpy arrays instead of
+        lists -- for serialisers that write numpy directly (the service uses orjson).
+        """
         rec = self.reconstruction
         d = self.diagnostics
+
+        def out(a: np.ndarray) -> Any:
+            return np.ascontiguousarray(a, dtype=float) if arrays else a.tolist()
+
         return {
             "status": "ok",
             "method": self.method,
-            "times": self.times.tolist(),
-            "features": self.features.tolist(),
-            "rho": self.rho.tolist(),
-            "camera_path": self.camera_path.tolist(),
+            "times": out(self.times),
+            "features": out(self.features),
+            "rho": out(self.rho),
+            "camera_path": out(self.camera_path),
             "spline": {
-                "breaks": self.timing.features.x.tolist(),
-                "features_coefficients": self.timing.features.c.tolist(),
-                "rho_coefficients": self.timing.rho.c.tolist(),
+                "breaks": out(self.timing.features.x),
+                "features_coefficients": out(self.timing.features.c),
+                "rho_coefficients": out(self.timing.rho.c),
             },
             "reconstruction": {
                 "rotation": rec.rotation.tolist(),

@@ -35,7 +35,10 @@ def request_from_scene(scene: dict[str, Any]) -> dict[str, Any]:
     return planner_view(scene)
 
 
-def _plan_one(request: Any) -> tuple[bool, dict[str, Any]]:
+def _plan_one(request: Any, server: str | None = None) -> tuple[bool, dict[str, Any]]:
+    """(ok, response or error object), planned in-process or through ``server``."""
+    if server is not None:
+        return _plan_remote(request, server)
     from vsplan.planner.errors import PlanningError
     from vsplan.planner.pipeline import plan
 
@@ -43,6 +46,26 @@ def _plan_one(request: Any) -> tuple[bool, dict[str, Any]]:
         return True, plan(request).to_dict()
     except PlanningError as exc:
         return False, {"status": "error", **exc.to_dict()}
+
+
+def _plan_remote(request: Any, server: str) -> tuple[bool, dict[str, Any]]:
+    """POST the request to a running service; the body as the service answered it."""
+    import httpx
+
+    try:
+        r = httpx.post(server.rstrip("/") + "/plan", json=request, timeout=60.0)
+    except httpx.HTTPError as exc:
+        return False, _error("server_unavailable", f"no answer from {server}: {exc}")
+    try:
+        body = r.json()
+    except ValueError:
+        return False, _error("server_unavailable", f"HTTP {r.status_code}: {r.text[:200]}")
+    if r.status_code == 200:
+        return True, body
+    detail = body.get("detail") if isinstance(body, dict) else None
+    if isinstance(detail, dict):
+        return False, {"status": "error", **detail}
+    return False, _error("invalid_input", f"HTTP {r.status_code}", detail=detail)
 
 
 def _error(code: str, message: str, **extra: Any) -> dict[str, Any]:
@@ -96,7 +119,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
                 err = _error("invalid_input", f"{path} is not a scene object")
             name = _output_name(scene, path, taken)
             if err is None:
-                ok, body = _plan_one(request_from_scene(scene))
+                ok, body = _plan_one(request_from_scene(scene), args.server)
             else:
                 ok, body = False, err
             all_ok &= ok
@@ -112,9 +135,35 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         print("vsplan plan: give REQUEST.json or --scene FILE ... --out DIR", file=sys.stderr)
         return 2
     request, err = _read_json(args.request)
-    ok, body = (False, err) if err is not None else _plan_one(request)
+    ok, body = (False, err) if err is not None else _plan_one(request, args.server)
     print(json.dumps(body, indent=args.indent))
     return 0 if ok else 1
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import os
+
+    from .settings import Settings, SettingsError
+
+    try:
+        base = Settings.from_env()
+        overrides = {k: v for k, v in (("host", args.host), ("port", args.port),
+                                       ("workers", args.workers), ("timeout_s", args.timeout))
+                     if v is not None}
+        settings = Settings(**{**base.__dict__, **overrides})
+        settings.check()
+    except SettingsError as exc:
+        print(f"vsplan serve: {exc}", file=sys.stderr)
+        return 2
+    import uvicorn
+
+    from .app import configure_logging
+
+    os.environ.update(settings.to_env())  # the worker processes build the app from these
+    configure_logging(settings.log_level)
+    uvicorn.run("vsplan.server.app:app", host=settings.host, port=settings.port,
+                workers=settings.workers, access_log=False, log_level=settings.log_level)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -131,7 +180,20 @@ def build_parser() -> argparse.ArgumentParser:
                          "desired, plane and occlusions")
     pp.add_argument("--out", metavar="DIR", help="output folder for --scene")
     pp.add_argument("--indent", type=int, default=None, help="indent the printed JSON")
+    pp.add_argument("--server", metavar="URL",
+                    help="plan through a running service (e.g. http://127.0.0.1:8000) "
+                         "instead of in-process")
     pp.set_defaults(func=_cmd_plan)
+    sp = sub.add_parser("serve", help="run the HTTP service (POST /plan, GET /health)",
+                        description="Run the HTTP service with uvicorn.  Options override "
+                                    "the VSPLAN_* environment variables (server/settings.py).")
+    sp.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    sp.add_argument("--port", type=int, default=None, help="port (default 8000)")
+    sp.add_argument("--workers", type=int, default=None,
+                    help="worker processes (default 1; planning is CPU-bound)")
+    sp.add_argument("--timeout", type=float, default=None,
+                    help="time budget of one plan, seconds (default 10)")
+    sp.set_defaults(func=_cmd_serve)
     return p
 
 

@@ -1,0 +1,16 @@
+# vsplan service: docker build -t vsplan . && docker run -p 8000:8000 vsplan
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
+RUN useradd --create-home --uid 1000 vsplan
+WORKDIR /home/vsplan/app
+COPY --chown=vsplan:vsplan . .
+USER vsplan
+# the README's install command (a virtual environment, editable install)
+RUN python3 -m venv .venv && .venv/bin/pip install -e ".[test]"
+ENV PATH="/home/vsplan/app/.venv/bin:${PATH}" VSPLAN_HOST=0.0.0.0 VSPLAN_PORT=8000
+
+EXPOSE 8000
+HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 \
+  CMD python -c "import urllib.request, sys; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/health', timeout=4).status != 200)"
+CMD ["vsplan", "serve", "--host", "0.0.0.0"]

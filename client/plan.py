@@ -1,0 +1,75 @@
+"""The SDK's typed plan: the JSON response of ``POST /plan`` with the splines evaluable.
+
+Frames and units as in ``docs/api.md``: ``features`` (N, n, 2) pixels, ``rho`` (N, n)
+``Z/d*``, ``camera_path`` (N, 6) ``[t/d*, uθ]`` of the planned frame in ``F*``, ``times``
+(N,) seconds.  ``s(t)``, ``s_dot(t)`` and ``rho_at(t)`` evaluate the C2 splines (scipy
+``PPoly``) at any time, clamped to ``[0, duration]`` (the plan holds the desired image
+after its end).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.interpolate import PPoly
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """A plan received from the service."""
+
+    times: np.ndarray
+    features: np.ndarray
+    rho: np.ndarray
+    camera_path: np.ndarray
+    reconstruction: dict[str, Any]
+    diagnostics: dict[str, Any]
+    method: str
+    warnings: tuple[str, ...]
+    _s: PPoly = field(repr=False)
+    _rho: PPoly = field(repr=False)
+
+    @classmethod
+    def from_json(cls, body: dict[str, Any]) -> Plan:
+        """Build from the response document (raises ``KeyError``/``ValueError`` if malformed)."""
+        sp = body["spline"]
+        breaks = np.asarray(sp["breaks"], dtype=float)
+        features = np.asarray(body["features"], dtype=float)
+        s = PPoly(np.asarray(sp["features_coefficients"], dtype=float), breaks)
+        r = PPoly(np.asarray(sp["rho_coefficients"], dtype=float), breaks)
+        return cls(times=np.asarray(body["times"], dtype=float), features=features,
+                   rho=np.asarray(body["rho"], dtype=float),
+                   camera_path=np.asarray(body["camera_path"], dtype=float),
+                   reconstruction=body["reconstruction"], diagnostics=body["diagnostics"],
+                   method=body["method"], warnings=tuple(body.get("warnings", ())),
+                   _s=s, _rho=r)
+
+    @property
+    def n_marks(self) -> int:
+        return self.features.shape[1]
+
+    @property
+    def duration(self) -> float:
+        """Seconds from the initial to the desired image."""
+        return float(self.times[-1])
+
+    def _clamp(self, t: float | np.ndarray) -> np.ndarray:
+        return np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
+
+    def s(self, t: float | np.ndarray) -> np.ndarray:
+        """``s*(t)``: pixels, shape ``t.shape + (n, 2)``."""
+        tt = self._clamp(t)
+        return self._s(tt).reshape(tt.shape + (self.n_marks, 2))
+
+    def s_dot(self, t: float | np.ndarray) -> np.ndarray:
+        """``∂s*/∂t`` (eq. 24): pixels/s, shape ``t.shape + (n, 2)``; zero after the end."""
+        tt = np.asarray(t, dtype=float)
+        v = self._s.derivative()(self._clamp(tt)).reshape(tt.shape + (self.n_marks, 2))
+        after = (tt > self.duration) | (tt < 0.0)
+        return np.where(after[..., None, None], 0.0, v)
+
+    def rho_at(self, t: float | np.ndarray) -> np.ndarray:
+        """``ρ*(t) = Z/d*``: shape ``t.shape + (n,)``."""
+        return self._rho(self._clamp(t))

@@ -1,0 +1,200 @@
+"""The HTTP service: ``POST /plan``, ``GET /health`` (FastAPI).
+
+Handlers are thin: pydantic validates the request at the edge, the planner runs in a worker
+thread (it is CPU-bound and must not block the event loop) with the time budget of the
+settings, and domain errors map to HTTP errors:
+
+| outcome | status | body |
+|---|---|---|
+| a plan | 200 | the plan (``docs/api.md``) |
+| schema violation | 422 | FastAPI's standard ``{"detail": [...]}`` |
+| domain error | 422 | ``{"detail": {"code", "message", "field"?, "reason"?}}`` |
+| body over ``max_body_bytes`` | 413 | ``{"detail": {"code": "payload_too_large", ...}}`` |
+| plan over ``timeout_s`` | 503 | ``{"detail": {"code": "timeout", ...}}`` |
+
+Several worker processes (``vsplan serve --workers N``) serve in parallel.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Awaitable, Callable
+from contextlib import asynccontextmanager
+from typing import Any
+
+import orjson
+from fastapi import FastAPI
+from fastapi.concurrency import run_in_threadpool
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+
+from vsplan.planner.errors import PlanningError, PlanningFailed
+from vsplan.planner.pipeline import plan as run_plan
+
+from .schemas import (
+    BadRequestModel,
+    ErrorModel,
+    HealthModel,
+    PlanRequestModel,
+    PlanResponseModel,
+    UnprocessableModel,
+)
+from .settings import Settings
+
+log = logging.getLogger("vsplan.server")
+access_log = logging.getLogger("vsplan.access")
+
+ASGIApp = Callable[[dict, Callable[[], Awaitable[dict]], Callable[[dict], Awaitable[None]]],
+                   Awaitable[None]]
+
+
+def _version() -> str:
+    from .cli import _version as v
+
+    return v()
+
+
+class BodyLimit:
+    """ASGI middleware: 413 for a request body larger than ``limit`` bytes (declared in
+    Content-Length, or counted while it streams in)."""
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope.get("headers") or []).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.limit:
+            await self._reject(send)
+            return
+        seen = 0
+
+        async def limited_receive() -> dict:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge
+            return message
+
+        try:
+            await self.app(scope, limited_receive, send)
+        except _TooLarge:
+            await self._reject(send)
+
+    async def _reject(self, send) -> None:
+        body = json.dumps({"detail": {
+            "code": "payload_too_large",
+            "message": f"the request body exceeds {self.limit} bytes"}}).encode()
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The FastAPI application for ``settings`` (default: from the environment)."""
+    settings = Settings.from_env() if settings is None else settings
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        log.info("vsplan %s serving with settings %s", _version(),
+                 json.dumps(settings.__dict__, sort_keys=True))
+        yield
+
+    app = FastAPI(
+        title="vsplan",
+        version=_version(),
+        description="Image-space path planning for visual servoing: camera paths that keep "
+                    "every mark in view and avoid self-occlusions, with C2 image "
+                    "trajectories to track (docs/api.md).",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+
+    @app.middleware("http")
+    async def access(request, call_next):
+        t0 = time.perf_counter()
+        response = await call_next(request)
+        access_log.info(json.dumps({
+            "method": request.method, "path": request.url.path,
+            "status": response.status_code,
+            "duration_ms": round((time.perf_counter() - t0) * 1e3, 3),
+            "planning_ms": _float_or_none(response.headers.get("x-planning-ms")),
+        }))
+        return response
+
+    @app.exception_handler(RequestValidationError)
+    async def schema_violation(request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's standard 422 body; non-finite inputs (NaN/Infinity, which Python's JSON
+        # parser accepts) are echoed as strings, since strict JSON cannot carry them
+        return JSONResponse(status_code=422,
+                            content={"detail": _finite(jsonable_encoder(exc.errors()))})
+
+    @app.get("/health", response_model=HealthModel, summary="Liveness and version")
+    async def health() -> dict[str, str]:
+        return {"status": "ok", "version": _version()}
+
+    @app.post("/plan", response_model=PlanResponseModel, summary="Plan image trajectories",
+              responses={400: {"model": BadRequestModel, "description": "body is not JSON"},
+                         422: {"model": UnprocessableModel,
+                               "description": "invalid request or no plan"},
+                         413: {"model": ErrorModel, "description": "request body too large"},
+                         503: {"model": ErrorModel, "description": "time budget exceeded"}})
+    async def post_plan(body: PlanRequestModel) -> Response:
+        request = body.model_dump(exclude_unset=True)
+        try:
+            result = await run_in_threadpool(run_plan, request, timeout=settings.timeout_s)
+        except PlanningFailed as exc:
+            if exc.reason == "timeout":
+                return JSONResponse(status_code=503, content={"detail": {
+                    "code": "timeout", "reason": "timeout",
+                    "message": f"planning exceeded the server's time budget of "
+                               f"{settings.timeout_s:g} s"}})
+            return JSONResponse(status_code=422, content={"detail": exc.to_dict()})
+        except PlanningError as exc:
+            return JSONResponse(status_code=422, content={"detail": exc.to_dict()})
+        # orjson: ~20x faster than json.dumps on the ~10^5 floats of a plan (full precision)
+        body = orjson.dumps(result.to_dict(arrays=True), option=orjson.OPT_SERIALIZE_NUMPY)
+        return Response(body, media_type="application/json",
+                        headers={"x-planning-ms": f"{result.diagnostics.planning_ms:.3f}"})
+
+    return BodyLimit(app, settings.max_body_bytes)  # type: ignore[return-value]
+
+
+def _finite(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by its string form."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _float_or_none(v: Any) -> float | None:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return None
+
+
+def configure_logging(level: str) -> None:
+    """One JSON line per request on stderr (``vsplan.access``), plain service logs."""
+    logging.basicConfig(level=level.upper(), format="%(asctime)s %(name)s %(message)s")
+
+
+#: The application that ``vsplan serve`` (uvicorn) imports, configured from the environment.
+app = create_app()

@@ -1,0 +1,171 @@
+"""The JSON contract of ``POST /plan`` as pydantic models: validation at the edge, and the
+OpenAPI document (``/openapi.json``, ``/docs``) with every field's unit and default.
+
+The models mirror ``docs/api.md``; the planner validates the domain (marks inside the image,
+indices in range, ...) and answers with its own typed errors.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from vsplan.planner.pipeline import (
+    DEFAULTS,
+    FRAME_PERIOD_RANGE,
+    MAX_ITERATIONS,
+    MAX_MARKS,
+    STEP_RANGE,
+)
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Pixel = Annotated[list[Finite], Field(min_length=2, max_length=2,
+                                      description="[u, v] pixels")]
+Index = Annotated[int, Field(ge=0, lt=MAX_MARKS)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class CameraModel(_Strict):
+    """Pinhole intrinsics: ``u = fx x + skew y + cx``, ``v = fy y + cy``."""
+
+    fx: Finite = Field(gt=0, description="focal length along u, pixels")
+    fy: Finite = Field(gt=0, description="focal length along v, pixels")
+    cx: Finite = Field(description="principal point u, pixels")
+    cy: Finite = Field(description="principal point v, pixels")
+    skew: Finite = Field(0.0, description="skew, pixels")
+    width: Finite = Field(gt=0, description="image width, pixels (0 <= u <= width)")
+    height: Finite = Field(gt=0, description="image height, pixels (0 <= v <= height)")
+
+
+class VisibilityModel(_Strict):
+    """The visibility barrier V1 (paper §3.5.1)."""
+
+    enabled: bool = Field(DEFAULTS["visibility"]["enabled"], description="V1 on/off")
+    margin: Finite = Field(DEFAULTS["visibility"]["margin"], gt=0,
+                           description="alpha, pixels: V1 acts closer than this to a limit")
+    weight: Finite = Field(DEFAULTS["visibility"]["weight"], gt=0, description="gamma")
+
+
+class OcclusionModel(_Strict):
+    """A self-occlusion constraint (paper §3.5.2, eq. 21)."""
+
+    point: Index = Field(description="the mark that must stay out of the polygon")
+    polygon: list[Index] = Field(min_length=3, max_length=MAX_MARKS,
+                                 description="marks forming the polygon, in order")
+    min_distance: Finite = Field(ge=0, description="zeta, pixels: signed distance >= this")
+    influence: Finite = Field(DEFAULTS["occlusion"]["influence"], gt=0,
+                              description="l, pixels: V2 acts below zeta + l")
+    weight: Finite = Field(DEFAULTS["occlusion"]["weight"], gt=0, description="chi")
+
+
+class PlanRequestModel(_Strict):
+    """A planning request (``docs/api.md``)."""
+
+    camera: CameraModel
+    initial: list[Pixel] = Field(min_length=1, max_length=MAX_MARKS,
+                                 description="the n marks in the initial image, pixels")
+    desired: list[Pixel] = Field(min_length=1, max_length=MAX_MARKS,
+                                 description="the same marks in the desired image, pixels")
+    plane: list[Index] | None = Field(
+        None, max_length=MAX_MARKS,
+        description=">= 4 marks on the reference plane (homography route), exactly 3 "
+                    "(general target, n >= 8), or null (general target, triple chosen)")
+    visibility: VisibilityModel = Field(default_factory=VisibilityModel)
+    occlusions: list[OcclusionModel] = Field(default_factory=list, max_length=64)
+    step: Finite = Field(DEFAULTS["step"], ge=STEP_RANGE[0], le=STEP_RANGE[1],
+                         description="epsilon, the length of a full step, in Upsilon units")
+    frame_period: Finite = Field(DEFAULTS["frame_period"], ge=FRAME_PERIOD_RANGE[0],
+                                 le=FRAME_PERIOD_RANGE[1],
+                                 description="T, seconds per full step")
+    boundary: Literal["natural", "clamped"] = Field(DEFAULTS["boundary"],
+                                                    description="spline end conditions")
+    max_iterations: int = Field(DEFAULTS["max_iterations"], ge=1, le=MAX_ITERATIONS,
+                                description="bound on potential-field steps")
+    seed: int = Field(DEFAULTS["seed"], ge=0, lt=2**63,
+                      description="seed of the escape's random component")
+    max_residual_px: Finite = Field(DEFAULTS["max_residual_px"], gt=0,
+                                    description="largest accepted RMS reconstruction "
+                                                "residual, pixels")
+
+
+class SplineModel(BaseModel):
+    breaks: list[float] = Field(description="sample times, seconds")
+    features_coefficients: list[list[list[float]]] = Field(
+        description="scipy PPoly c (4, N-1, 2n): c[m, i] multiplies (t - breaks[i])**(3-m); "
+                    "columns u1, v1, u2, v2, ...")
+    rho_coefficients: list[list[list[float]]] = Field(description="PPoly c (4, N-1, n)")
+
+
+class ReconstructionModel(BaseModel):
+    rotation: list[list[float]] = Field(description="*R_i (3x3)")
+    translation: list[float] = Field(description="*t_i / d*")
+    normal: list[float] = Field(description="n* in F*")
+    homography: list[list[float]] = Field(description="G (pixels), p_i ~ G p*")
+    parallax: list[float] = Field(description="d_j / Z*_j (eq. 16)")
+    plane: list[int] = Field(description="marks defining the reference plane")
+    residual_px: float = Field(description="RMS reprojection residual, pixels")
+    method: str = Field(description="'homography' or 'essential'")
+
+
+class DiagnosticsModel(BaseModel):
+    iterations: int
+    planning_ms: float = Field(description="in-process planning time, ms")
+    min_border_px: float = Field(description="smallest mark-to-image-limit distance, pixels")
+    min_occlusion_px: list[float] = Field(description="per occlusion, smallest distance")
+    escapes: int = Field(description="local-minimum escapes made")
+    margin_px: float = Field(description="smallest alpha used, pixels")
+    influence_px: list[float] = Field(description="l used per occlusion, pixels")
+    inserted_samples: int = Field(description="samples inserted to keep the splines feasible")
+
+
+class PlanResponseModel(BaseModel):
+    """A feasible plan (``docs/api.md``)."""
+
+    status: Literal["ok"]
+    method: str
+    times: list[float] = Field(description="(N,) seconds")
+    features: list[list[list[float]]] = Field(description="(N, n, 2) pixels")
+    rho: list[list[float]] = Field(description="(N, n) Z / d*")
+    camera_path: list[list[float]] = Field(description="(N, 6) [t/d*, u theta] in F*")
+    spline: SplineModel
+    reconstruction: ReconstructionModel
+    diagnostics: DiagnosticsModel
+    warnings: list[str]
+
+
+class ErrorDetailModel(BaseModel):
+    """A domain error; ``field`` names the faulty request field, ``reason`` refines
+    ``planning_failed``."""
+
+    model_config = ConfigDict(extra="allow")
+    code: str = Field(description="invalid_input | degenerate_configuration | "
+                                  "reconstruction_failed | planning_failed | timeout | "
+                                  "payload_too_large")
+    message: str
+    field: str | None = None
+    reason: str | None = None
+
+
+class ErrorModel(BaseModel):
+    detail: ErrorDetailModel
+
+
+class BadRequestModel(BaseModel):
+    """400: the body could not be parsed (not UTF-8 / not JSON)."""
+
+    detail: str
+
+
+class UnprocessableModel(BaseModel):
+    """422: a domain error (an object), or FastAPI's schema errors (a list)."""
+
+    detail: ErrorDetailModel | list[dict[str, Any]]
+
+
+class HealthModel(BaseModel):
+    status: Literal["ok"]
+    version: str

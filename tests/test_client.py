@@ -1,0 +1,121 @@
+"""The SDK without a network: the async client on the ASGI app, retries on a mock transport,
+and the import-weight promise."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+
+import httpx
+import numpy as np
+import pytest
+
+from vsplan.client import (
+    AsyncPlannerClient,
+    PlannerClient,
+    PlanRejected,
+    PlanTimeout,
+    ServerUnavailable,
+    build_request,
+)
+from vsplan.planner.pipeline import plan as plan_in_process
+from vsplan.server.app import create_app
+from vsplan.server.settings import Settings
+
+from conftest import load_scene, request_of
+
+
+def test_importing_the_sdk_loads_no_heavy_module():
+    code = ("import sys, vsplan.client; "
+            "print([m for m in ('casadi', 'pinocchio', 'fastapi', 'matplotlib', "
+            "'vsplan.planner', 'vsplan.server') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_async_client_on_the_asgi_app_matches_the_in_process_plan():
+    scene = load_scene("hard-2-001")
+    app = create_app(Settings())
+
+    async def go():
+        transport = httpx.ASGITransport(app=app)
+        async with AsyncPlannerClient("http://vsplan", transport=transport) as c:
+            assert (await c.health())["status"] == "ok"
+            return await c.plan(scene["camera"], scene["initial"], scene["desired"],
+                                plane=scene["plane"], occlusions=scene["occlusions"])
+
+    p = asyncio.run(go())
+    ref = plan_in_process(request_of(scene))
+    np.testing.assert_array_equal(p.features, ref.features)
+    np.testing.assert_array_equal(p.times, ref.times)
+    t = np.linspace(0, p.duration, 50)
+    np.testing.assert_allclose(p.s(t).reshape(50, -1), ref.timing.features(t), atol=1e-9)
+
+
+def test_build_request_accepts_arrays_and_camera_objects():
+    from vsplan.planner.camera import Camera
+
+    scene = load_scene("paper-like")
+    body = build_request(Camera.from_dict(scene["camera"]), np.array(scene["initial"]),
+                         np.array(scene["desired"]), plane=np.array([0, 1, 2, 3]), step=0.02)
+    assert body["plane"] == [0, 1, 2, 3] and body["step"] == 0.02
+    assert body["initial"] == scene["initial"] and body["camera"]["fx"] == 800.0
+
+
+def _counting(handler):
+    calls = []
+
+    def wrapped(request):
+        calls.append(request)
+        return handler(request)
+
+    return httpx.MockTransport(wrapped), calls
+
+
+def test_no_answer_is_retried_then_server_unavailable():
+    def refuse(request):
+        raise httpx.ConnectError("refused", request=request)
+
+    transport, calls = _counting(refuse)
+    with PlannerClient("http://x", transport=transport, retries=2, backoff=0.0) as c:
+        with pytest.raises(ServerUnavailable):
+            c.plan_request({"camera": {}})
+    assert len(calls) == 3
+
+
+def test_a_502_is_retried_and_can_succeed():
+    body = plan_in_process(request_of(load_scene("mixed-1-007"))).to_dict()
+    answers = iter([httpx.Response(502), httpx.Response(200, json=body)])
+    transport, calls = _counting(lambda request: next(answers))
+    with PlannerClient("http://x", transport=transport, backoff=0.0) as c:
+        p = c.plan_request({})
+    assert len(calls) == 2 and len(p.times) == len(body["times"])
+
+
+def test_rejections_and_plan_timeouts_are_not_retried():
+    reject = httpx.Response(422, json={"detail": {"code": "planning_failed",
+                                                   "reason": "local_minimum",
+                                                   "message": "stuck"}})
+    transport, calls = _counting(lambda request: reject)
+    with PlannerClient("http://x", transport=transport, backoff=0.0) as c:
+        with pytest.raises(PlanRejected) as info:
+            c.plan_request({})
+    assert len(calls) == 1 and info.value.reason == "local_minimum"
+
+    timeout = httpx.Response(503, json={"detail": {"code": "timeout", "message": "slow"}})
+    transport, calls = _counting(lambda request: timeout)
+    with PlannerClient("http://x", transport=transport, backoff=0.0) as c:
+        with pytest.raises(PlanTimeout):
+            c.plan_request({})
+    assert len(calls) == 1
+
+
+def test_schema_errors_become_plan_rejected_with_the_location():
+    err = httpx.Response(422, json={"detail": [{"loc": ["body", "camera", "fx"],
+                                                "msg": "Input should be greater than 0"}]})
+    with PlannerClient("http://x", transport=httpx.MockTransport(lambda r: err)) as c:
+        with pytest.raises(PlanRejected) as info:
+            c.plan_request({})
+    assert info.value.code == "schema_violation" and "camera.fx" in info.value.message

@@ -1,0 +1,264 @@
+"""The HTTP service, started for real (``vsplan serve`` on a free loopback port), and the SDK.
+
+Every shared scene is planned through the service and checked against the ground truth; each
+error case of the contract gets its status and body checked; 8 clients x 25 requests against
+2 workers all get the sequential answers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from vsplan.client import PlannerClient, PlanRejected, PlanTimeout
+from vsplan.server.schemas import PlanResponseModel
+
+from conftest import SCENE_NAMES, load_scene, request_of, scene_precision_px, truth_of
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server():
+    """``vsplan serve --workers 2`` with a 2 s planning budget; yields its base URL."""
+    port = _free_port()
+    exe = Path(sys.executable).with_name("vsplan")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.server.cli"]
+    env = os.environ | {"VSPLAN_TIMEOUT_S": "2", "VSPLAN_LOG_LEVEL": "warning"}
+    proc = subprocess.Popen([*cmd, "serve", "--port", str(port), "--workers", "2"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            if httpx.get(url + "/health", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError("vsplan serve did not start: " + proc.stderr.read().decode())
+        time.sleep(0.2)
+    yield url
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def _post(url, body, **kw):
+    return httpx.post(url + "/plan", json=body, timeout=30, **kw)
+
+
+def test_health(server):
+    r = httpx.get(server + "/health")
+    assert r.status_code == 200 and r.json()["status"] == "ok" and r.json()["version"]
+
+
+@pytest.mark.parametrize("name", SCENE_NAMES)
+def test_every_scene_plans_through_the_service(server, name):
+    scene = load_scene(name)
+    r = _post(server, request_of(scene))
+    assert r.status_code == 200
+    body = r.json()
+    PlanResponseModel.model_validate(body)  # the documented response schema
+    tr = truth_of(scene)
+    tol = 3 * scene_precision_px(scene)
+    from scipy.spatial.transform import Rotation
+
+    for ups, feats in zip(body["camera_path"], body["features"], strict=True):
+        R = Rotation.from_rotvec(ups[3:]).as_matrix()
+        px, _ = tr.project(R, np.array(ups[:3]) * tr.d_star)
+        assert np.abs(np.array(feats) - px).max() <= tol
+    f = np.array(body["features"])
+    W, H = scene["camera"]["width"], scene["camera"]["height"]
+    assert f[..., 0].min() >= 0 and f[..., 0].max() <= W
+    assert f[..., 1].min() >= 0 and f[..., 1].max() <= H
+
+
+def test_sdk_against_the_server(server):
+    scene = load_scene("paper-like")
+    with PlannerClient(server, timeout=30) as c:
+        assert c.health()["status"] == "ok"
+        plan = c.plan(scene["camera"], scene["initial"], scene["desired"], plane=scene["plane"],
+                      occlusions=scene["occlusions"])
+    np.testing.assert_allclose(plan.s(plan.times), plan.features, atol=1e-6)
+    np.testing.assert_allclose(plan.rho_at(plan.times), plan.rho, atol=1e-9)
+    # s_dot is the derivative of s: central differences at interior times
+    t = np.linspace(0.1, plan.duration - 0.1, 7)
+    fd = (plan.s(t + 1e-5) - plan.s(t - 1e-5)) / 2e-5
+    np.testing.assert_allclose(plan.s_dot(t), fd, rtol=1e-4, atol=1e-3)
+    # after the end: the desired image, at rest
+    np.testing.assert_allclose(plan.s(plan.duration + 5), scene["desired"], atol=1e-6)
+    assert not np.any(plan.s_dot(plan.duration + 5))
+
+
+def test_sdk_rejection_is_typed(server):
+    scene = load_scene("paper-like")
+    with PlannerClient(server) as c:
+        with pytest.raises(PlanRejected) as info:
+            c.plan(scene["camera"], scene["initial"], scene["desired"][:-1])
+    assert info.value.status == 422 and info.value.code == "invalid_input"
+    assert info.value.field == "desired"
+
+
+# -- error cases: one test each ----------------------------------------------------------
+@pytest.fixture
+def good():
+    return request_of(load_scene("mixed-1-007"))
+
+
+def test_schema_violation_is_fastapis_422(server, good):
+    del good["camera"]
+    r = _post(server, good)
+    assert r.status_code == 422 and isinstance(r.json()["detail"], list)
+    assert r.json()["detail"][0]["loc"] == ["body", "camera"]
+
+
+def test_nan_is_422(server, good):
+    text = json.dumps(good).replace(str(good["initial"][0][0]), "NaN", 1)
+    r = httpx.post(server + "/plan", content=text,
+                   headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    assert ["body", "initial", 0, 0] in [e["loc"] for e in r.json()["detail"]]
+
+
+def test_infinity_is_422(server, good):
+    text = json.dumps(good).replace(str(good["desired"][2][1]), "Infinity", 1)
+    r = httpx.post(server + "/plan", content=text,
+                   headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    assert ["body", "desired", 2, 1] in [e["loc"] for e in r.json()["detail"]]
+
+
+def test_mark_outside_the_image_is_422_naming_the_field(server, good):
+    good["initial"][3] = [-5.0, 100.0]
+    r = _post(server, good)
+    assert r.status_code == 422
+    assert r.json()["detail"]["code"] == "invalid_input"
+    assert r.json()["detail"]["field"] == "initial[3]"
+
+
+def test_mismatched_lengths_is_422(server, good):
+    good["desired"] = good["desired"][:-2]
+    r = _post(server, good)
+    assert r.status_code == 422 and r.json()["detail"]["field"] == "desired"
+
+
+def test_index_out_of_range_is_422(server, good):
+    good["plane"] = [0, 1, 2, 30]
+    r = _post(server, good)
+    assert r.status_code == 422 and r.json()["detail"]["field"] == "plane"
+
+
+def test_too_many_marks_is_422(server, good):
+    good["initial"] = [[1.0 + i % 600, 1.0 + i // 600] for i in range(257)]
+    good["desired"] = good["initial"]
+    r = _post(server, good)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"][:2] == ["body", "initial"]
+
+
+def test_too_many_iterations_is_422(server, good):
+    good["max_iterations"] = 100_001
+    r = _post(server, good)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "max_iterations"]
+
+
+def test_body_over_1_mib_is_413(server, good):
+    good["padding"] = "x" * (1 << 20)
+    r = _post(server, good)
+    assert r.status_code == 413 and r.json()["detail"]["code"] == "payload_too_large"
+
+
+def test_domain_failure_is_422_with_reason(server, good):
+    good["occlusions"][0]["min_distance"] = 400.0
+    r = _post(server, good)
+    assert r.status_code == 422
+    d = r.json()["detail"]
+    assert d["code"] == "planning_failed" and d["reason"] == "infeasible_endpoint"
+
+
+def test_timeout_is_503_and_the_worker_is_free_again(server):
+    slow = request_of(load_scene("paper-like"), step=1e-4, max_iterations=100_000)
+    t0 = time.perf_counter()
+    r = _post(server, slow)
+    assert r.status_code == 503 and r.json()["detail"]["code"] == "timeout"
+    assert time.perf_counter() - t0 < 6.0
+    with PlannerClient(server) as c:
+        with pytest.raises(PlanTimeout):
+            c.plan_request(slow)
+        # both workers answer at once again
+        t0 = time.perf_counter()
+        c.plan_request(request_of(load_scene("mixed-1-007")))
+    assert time.perf_counter() - t0 < 2.0
+
+
+def test_concurrent_clients_get_the_sequential_answers(server):
+    """8 clients x 25 requests against 2 workers: every answer equals the sequential one
+    (up to the planning time it reports)."""
+    names = ["mixed-1-007", "hard-2-000", "mixed-1-000", "occlusion-3-000", "mixed-1-005"]
+
+    def strip(body):
+        body["diagnostics"].pop("planning_ms")
+        return body
+
+    reference = {n: strip(_post(server, request_of(load_scene(n))).json()) for n in names}
+
+    def client(k):
+        out = []
+        with httpx.Client(base_url=server, timeout=60) as c:
+            for i in range(25):
+                n = names[(k + i) % len(names)]
+                r = c.post("/plan", json=request_of(load_scene(n)))
+                out.append((n, r.status_code, strip(r.json())))
+        return out
+
+    with ThreadPoolExecutor(8) as pool:
+        results = [x for chunk in pool.map(client, range(8)) for x in chunk]
+    assert len(results) == 200
+    for n, status, body in results:
+        assert status == 200 and body == reference[n]
+
+
+def test_cli_plan_through_the_server(server, tmp_path, capsys):
+    from vsplan.server.cli import main
+
+    scene_file = tmp_path / "s.json"
+    scene_file.write_text(json.dumps(load_scene("mixed-1-007")))
+    assert main(["plan", "--scene", str(scene_file), "--out", str(tmp_path / "o"),
+                 "--server", server]) == 0
+    body = json.loads((tmp_path / "o" / "mixed-1-007.json").read_text())
+    assert body["status"] == "ok"
+    bad = request_of(load_scene("mixed-1-007"))
+    bad["desired"] = bad["desired"][:3]
+    req = tmp_path / "bad.json"
+    req.write_text(json.dumps(bad))
+    capsys.readouterr()
+    assert main(["plan", str(req), "--server", server]) == 1
+    assert json.loads(capsys.readouterr().out)["code"] == "invalid_input"
+
+
+def test_cli_without_a_server_is_a_clear_error(tmp_path, capsys):
+    from vsplan.server.cli import main
+
+    req = tmp_path / "r.json"
+    req.write_text(json.dumps(request_of(load_scene("mixed-1-007"))))
+    assert main(["plan", str(req), "--server", f"http://127.0.0.1:{_free_port()}"]) == 1
+    assert json.loads(capsys.readouterr().out)["code"] == "server_unavailable"
