@@ -103,8 +103,41 @@ class _TooLarge(Exception):
     pass
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """The FastAPI application for ``settings`` (default: from the environment)."""
+class AccessLog:
+    """ASGI middleware: one JSON line per request on the ``vsplan.access`` logger --
+    method, path, status, duration_ms and the planner's planning_ms (from the response's
+    ``x-planning-ms`` header).  Pure ASGI, so large plan bodies are not re-streamed."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        seen: dict[str, Any] = {"status": 500, "planning_ms": None}
+
+        async def watching_send(message: dict) -> None:
+            if message["type"] == "http.response.start":
+                seen["status"] = message["status"]
+                headers = dict(message.get("headers") or [])
+                seen["planning_ms"] = _float_or_none(headers.get(b"x-planning-ms"))
+            await send(message)
+
+        try:
+            await self.app(scope, receive, watching_send)
+        finally:
+            access_log.info(json.dumps({
+                "method": scope.get("method"), "path": scope.get("path"),
+                "status": seen["status"],
+                "duration_ms": round((time.perf_counter() - t0) * 1e3, 3),
+                "planning_ms": seen["planning_ms"]}))
+
+
+def create_app(settings: Settings | None = None) -> ASGIApp:
+    """The service as an ASGI application for ``settings`` (default: from the environment):
+    the FastAPI app inside the access-log and body-limit middlewares."""
     settings = Settings.from_env() if settings is None else settings
 
     @asynccontextmanager
@@ -122,18 +155,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
-
-    @app.middleware("http")
-    async def access(request, call_next):
-        t0 = time.perf_counter()
-        response = await call_next(request)
-        access_log.info(json.dumps({
-            "method": request.method, "path": request.url.path,
-            "status": response.status_code,
-            "duration_ms": round((time.perf_counter() - t0) * 1e3, 3),
-            "planning_ms": _float_or_none(response.headers.get("x-planning-ms")),
-        }))
-        return response
 
     @app.exception_handler(RequestValidationError)
     async def schema_violation(request, exc: RequestValidationError) -> JSONResponse:
@@ -170,7 +191,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return Response(body, media_type="application/json",
                         headers={"x-planning-ms": f"{result.diagnostics.planning_ms:.3f}"})
 
-    return BodyLimit(app, settings.max_body_bytes)  # type: ignore[return-value]
+    return AccessLog(BodyLimit(app, settings.max_body_bytes))
 
 
 def _finite(value: Any) -> Any:
@@ -186,7 +207,7 @@ def _finite(value: Any) -> Any:
 
 def _float_or_none(v: Any) -> float | None:
     try:
-        return float(v)
+        return float(v.decode() if isinstance(v, bytes) else v)
     except (TypeError, ValueError):
         return None
 

@@ -65,7 +65,7 @@ class OcclusionModel(_Strict):
 class PlanRequestModel(_Strict):
     """A planning request (``docs/api.md``)."""
 
-    camera: CameraModel
+    camera: CameraModel = Field(description="intrinsics and image size, pixels")
     initial: list[Pixel] = Field(min_length=1, max_length=MAX_MARKS,
                                  description="the n marks in the initial image, pixels")
     desired: list[Pixel] = Field(min_length=1, max_length=MAX_MARKS,
@@ -74,8 +74,10 @@ class PlanRequestModel(_Strict):
         None, max_length=MAX_MARKS,
         description=">= 4 marks on the reference plane (homography route), exactly 3 "
                     "(general target, n >= 8), or null (general target, triple chosen)")
-    visibility: VisibilityModel = Field(default_factory=VisibilityModel)
-    occlusions: list[OcclusionModel] = Field(default_factory=list, max_length=64)
+    visibility: VisibilityModel = Field(default_factory=VisibilityModel,
+                                        description="the visibility barrier V1")
+    occlusions: list[OcclusionModel] = Field(default_factory=list, max_length=64,
+                                             description="self-occlusion constraints (V2)")
     step: Finite = Field(DEFAULTS["step"], ge=STEP_RANGE[0], le=STEP_RANGE[1],
                          description="epsilon, the length of a full step, in Upsilon units")
     frame_period: Finite = Field(DEFAULTS["frame_period"], ge=FRAME_PERIOD_RANGE[0],

@@ -119,3 +119,73 @@ def test_schema_errors_become_plan_rejected_with_the_location():
         with pytest.raises(PlanRejected) as info:
             c.plan_request({})
     assert info.value.code == "schema_violation" and "camera.fx" in info.value.message
+
+
+def _openapi():
+    from fastapi.testclient import TestClient
+
+    with TestClient(create_app(Settings())) as c:
+        return c.get("/openapi.json").json()
+
+
+def test_openapi_describes_every_request_field_with_its_default():
+    doc = _openapi()
+    schemas = doc["components"]["schemas"]
+    for model in ("PlanRequestModel", "CameraModel", "VisibilityModel", "OcclusionModel"):
+        for name, prop in schemas[model]["properties"].items():
+            described = "description" in prop or "$ref" in prop or "allOf" in prop
+            assert described, (model, name)
+    req = schemas["PlanRequestModel"]["properties"]
+    assert req["step"]["default"] == 0.01 and req["frame_period"]["default"] == 0.04
+    assert req["max_iterations"]["maximum"] == 100_000
+    assert req["initial"]["maxItems"] == 256
+    assert "pixels" in schemas["VisibilityModel"]["properties"]["margin"]["description"]
+    responses = doc["paths"]["/plan"]["post"]["responses"]
+    assert {"200", "400", "413", "422", "503"} <= set(responses)
+
+
+def test_access_log_lines_carry_the_planning_time(caplog):
+    import json
+    import logging
+
+    from fastapi.testclient import TestClient
+
+    caplog.set_level(logging.INFO, logger="vsplan")
+    with TestClient(create_app(Settings(timeout_s=3.0))) as c:
+        r = c.post("/plan", json=request_of(load_scene("mixed-1-007")))
+    assert r.status_code == 200
+    started = [rec.getMessage() for rec in caplog.records if rec.name == "vsplan.server"]
+    assert any('"timeout_s": 3.0' in m for m in started)  # settings logged at start
+    lines = [json.loads(rec.getMessage()) for rec in caplog.records
+             if rec.name == "vsplan.access"]
+    plan_line = next(x for x in lines if x["path"] == "/plan")
+    assert plan_line["status"] == 200 and plan_line["method"] == "POST"
+    assert plan_line["planning_ms"] == pytest.approx(r.json()["diagnostics"]["planning_ms"],
+                                                     abs=1e-3)
+    assert plan_line["duration_ms"] >= plan_line["planning_ms"]
+
+
+def test_settings_come_from_vsplan_environment_variables():
+    from vsplan.server.settings import SettingsError
+
+    s = Settings.from_env({"VSPLAN_PORT": "9001", "VSPLAN_TIMEOUT_S": "2.5",
+                           "VSPLAN_WORKERS": "3", "OTHER": "x"})
+    assert (s.port, s.timeout_s, s.workers, s.host) == (9001, 2.5, 3, "127.0.0.1")
+    assert Settings.from_env(s.to_env()) == s
+    for bad in ({"VSPLAN_PORT": "eighty"}, {"VSPLAN_WORKERS": "0"},
+                {"VSPLAN_LOG_LEVEL": "loud"}):
+        with pytest.raises(SettingsError):
+            Settings.from_env(bad)
+
+
+def test_dockerfile_installs_like_the_readme_and_serves_on_0_0_0_0():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    docker = (root / "Dockerfile").read_text()
+    readme = (root / "README.md").read_text()
+    install = 'python3 -m venv .venv && .venv/bin/pip install -e ".[test]"'
+    assert install in readme and install in docker
+    assert "FROM python:3.11-slim" in docker and "\nUSER vsplan" in docker
+    assert "EXPOSE 8000" in docker and "HEALTHCHECK" in docker and "/health" in docker
+    assert 'CMD ["vsplan", "serve", "--host", "0.0.0.0"]' in docker

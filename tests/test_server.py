@@ -262,3 +262,18 @@ def test_cli_without_a_server_is_a_clear_error(tmp_path, capsys):
     req.write_text(json.dumps(request_of(load_scene("mixed-1-007"))))
     assert main(["plan", str(req), "--server", f"http://127.0.0.1:{_free_port()}"]) == 1
     assert json.loads(capsys.readouterr().out)["code"] == "server_unavailable"
+
+
+def test_a_long_plan_does_not_block_the_event_loop(server):
+    """While a worker plans (up to its 2 s budget), /health keeps answering at once."""
+    slow = request_of(load_scene("paper-like"), step=1e-4, max_iterations=100_000)
+    with ThreadPoolExecutor(2) as pool:
+        futures = [pool.submit(_post, server, slow) for _ in range(2)]  # both workers busy
+        time.sleep(0.3)
+        worst = 0.0
+        for _ in range(5):
+            t0 = time.perf_counter()
+            assert httpx.get(server + "/health", timeout=5).status_code == 200
+            worst = max(worst, time.perf_counter() - t0)
+        assert all(f.result().status_code == 503 for f in futures)
+    assert worst < 0.5
