@@ -81,6 +81,12 @@ def _outcome(response: httpx.Response) -> Plan | Exception:
     return ServerUnavailable(f"the server answered HTTP {status}")
 
 
+def _health(response: httpx.Response) -> dict[str, Any]:
+    if response.status_code != 200:
+        raise ServerUnavailable(f"health check answered HTTP {response.status_code}")
+    return response.json()
+
+
 def _retryable(outcome: Exception, response: httpx.Response | None) -> bool:
     return isinstance(outcome, ServerUnavailable) and (
         response is None or response.status_code in _RETRY_STATUS)
@@ -111,9 +117,7 @@ class PlannerClient:
             r = self._http.get("/health")
         except httpx.HTTPError as exc:
             raise ServerUnavailable(f"no answer from {self._http.base_url}: {exc}") from exc
-        if r.status_code != 200:
-            raise ServerUnavailable(f"health check answered HTTP {r.status_code}")
-        return r.json()
+        return _health(r)
 
     def plan(self, camera: Any, initial: Any, desired: Any, plane: Sequence[int] | None = None,
              occlusions: Sequence[dict[str, Any]] | None = None, **options: Any) -> Plan:
@@ -162,9 +166,7 @@ class AsyncPlannerClient:
             r = await self._http.get("/health")
         except httpx.HTTPError as exc:
             raise ServerUnavailable(f"no answer from {self._http.base_url}: {exc}") from exc
-        if r.status_code != 200:
-            raise ServerUnavailable(f"health check answered HTTP {r.status_code}")
-        return r.json()
+        return _health(r)
 
     async def plan(self, camera: Any, initial: Any, desired: Any,
                    plane: Sequence[int] | None = None,

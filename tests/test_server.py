@@ -132,20 +132,16 @@ def test_schema_violation_is_fastapis_422(server, good):
     assert r.json()["detail"][0]["loc"] == ["body", "camera"]
 
 
-def test_nan_is_422(server, good):
-    text = json.dumps(good).replace(str(good["initial"][0][0]), "NaN", 1)
+@pytest.mark.parametrize("literal, key, j, k", [("NaN", "initial", 0, 0),
+                                                  ("Infinity", "desired", 2, 1)])
+def test_non_finite_numbers_are_422(server, good, literal, key, j, k):
+    """Python's JSON parser accepts NaN and Infinity; they are schema violations here.
+    Regression: the 422 body echoed the NaN and could not be encoded (a 500)."""
+    text = json.dumps(good).replace(str(good[key][j][k]), literal, 1)
     r = httpx.post(server + "/plan", content=text,
                    headers={"content-type": "application/json"})
     assert r.status_code == 422
-    assert ["body", "initial", 0, 0] in [e["loc"] for e in r.json()["detail"]]
-
-
-def test_infinity_is_422(server, good):
-    text = json.dumps(good).replace(str(good["desired"][2][1]), "Infinity", 1)
-    r = httpx.post(server + "/plan", content=text,
-                   headers={"content-type": "application/json"})
-    assert r.status_code == 422
-    assert ["body", "desired", 2, 1] in [e["loc"] for e in r.json()["detail"]]
+    assert ["body", key, j, k] in [e["loc"] for e in r.json()["detail"]]
 
 
 def test_mark_outside_the_image_is_422_naming_the_field(server, good):
