@@ -329,7 +329,7 @@ def _reconstruction(req: PlanRequest) -> Reconstruction:
     except ReconstructionFailed:
         _check_plane_is_coplanar(req)
         raise
-    if rec.residual_px > req.max_residual_px:
+    if not rec.residual_px <= req.max_residual_px:  # also rejects a NaN residual
         _check_plane_is_coplanar(req)
         raise ReconstructionFailed(
             f"the two images are not consistent with a rigid motion of a static target: the "

@@ -187,8 +187,9 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
         except PlanningError as exc:
             return JSONResponse(status_code=422, content={"detail": exc.to_dict()})
         # orjson: ~20x faster than json.dumps on the ~10^5 floats of a plan (full precision)
-        body = orjson.dumps(result.to_dict(arrays=True), option=orjson.OPT_SERIALIZE_NUMPY)
-        return Response(body, media_type="application/json",
+        payload = orjson.dumps(result.to_dict(arrays=True),
+                               option=orjson.OPT_SERIALIZE_NUMPY)
+        return Response(payload, media_type="application/json",
                         headers={"x-planning-ms": f"{result.diagnostics.planning_ms:.3f}"})
 
     return AccessLog(BodyLimit(app, settings.max_body_bytes))
