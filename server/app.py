@@ -183,9 +183,9 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
                     "code": "timeout", "reason": "timeout",
                     "message": f"planning exceeded the server's time budget of "
                                f"{settings.timeout_s:g} s"}})
-            return JSONResponse(status_code=422, content={"detail": exc.to_dict()})
+            return JSONResponse(status_code=422, content={"detail": _finite(exc.to_dict())})
         except PlanningError as exc:
-            return JSONResponse(status_code=422, content={"detail": exc.to_dict()})
+            return JSONResponse(status_code=422, content={"detail": _finite(exc.to_dict())})
         # orjson: ~20x faster than json.dumps on the ~10^5 floats of a plan (full precision)
         payload = orjson.dumps(result.to_dict(arrays=True),
                                option=orjson.OPT_SERIALIZE_NUMPY)
