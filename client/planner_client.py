@@ -53,18 +53,16 @@ def _pairs(points: Any) -> list[list[float]]:
                                               else points)]
 
 
-def _outcome(response: httpx.Response) -> Plan | Exception:
-    """The plan, or the exception a response stands for (retried ones: ServerUnavailable)."""
+def _outcome(response: httpx.Response) -> dict[str, Any] | Exception:
+    """The plan's JSON document, or the exception a response stands for (the retried ones
+    are ServerUnavailable)."""
     status = response.status_code
     try:
         body = orjson.loads(response.content)  # ~4x faster than json on a plan
     except orjson.JSONDecodeError:
         body = None
     if status == 200 and isinstance(body, dict):
-        try:
-            return Plan.from_json(body)
-        except (KeyError, ValueError, TypeError) as exc:
-            return PlannerError(f"malformed plan from the server: {exc}")
+        return body
     detail = body.get("detail") if isinstance(body, dict) else None
     if status == 503 and isinstance(detail, dict) and detail.get("code") == "timeout":
         return PlanTimeout(detail.get("message", "plan timed out"))
@@ -79,6 +77,13 @@ def _outcome(response: httpx.Response) -> Plan | Exception:
                                 f"{loc}: {first.get('msg', 'invalid request')}", detail)
         return PlanRejected(status, "error", response.text[:200], body)
     return ServerUnavailable(f"the server answered HTTP {status}")
+
+
+def _typed(body: dict[str, Any]) -> Plan:
+    try:
+        return Plan.from_json(body)
+    except (KeyError, ValueError, TypeError) as exc:
+        raise PlannerError(f"malformed plan from the server: {exc}") from exc
 
 
 def _health(response: httpx.Response) -> dict[str, Any]:
@@ -127,6 +132,10 @@ class PlannerClient:
 
     def plan_request(self, request: dict[str, Any]) -> Plan:
         """Send a ready JSON request."""
+        return _typed(self.plan_json(request))
+
+    def plan_json(self, request: dict[str, Any]) -> dict[str, Any]:
+        """Send a ready JSON request; the response document as the service wrote it."""
         for attempt in range(self.retries + 1):
             response = None
             try:
@@ -134,7 +143,7 @@ class PlannerClient:
                 outcome = _outcome(response)
             except httpx.TransportError as exc:
                 outcome = ServerUnavailable(f"no answer from {self._http.base_url}: {exc}")
-            if isinstance(outcome, Plan):
+            if isinstance(outcome, dict):
                 return outcome
             if attempt < self.retries and _retryable(outcome, response):
                 time.sleep(self.backoff * 2**attempt)
@@ -175,6 +184,9 @@ class AsyncPlannerClient:
                                                      occlusions, **options))
 
     async def plan_request(self, request: dict[str, Any]) -> Plan:
+        return _typed(await self.plan_json(request))
+
+    async def plan_json(self, request: dict[str, Any]) -> dict[str, Any]:
         for attempt in range(self.retries + 1):
             response = None
             try:
@@ -182,7 +194,7 @@ class AsyncPlannerClient:
                 outcome = _outcome(response)
             except httpx.TransportError as exc:
                 outcome = ServerUnavailable(f"no answer from {self._http.base_url}: {exc}")
-            if isinstance(outcome, Plan):
+            if isinstance(outcome, dict):
                 return outcome
             if attempt < self.retries and _retryable(outcome, response):
                 await asyncio.sleep(self.backoff * 2**attempt)

@@ -35,6 +35,7 @@ from fastapi.responses import JSONResponse, Response
 from vsplan.planner.errors import PlanningError, PlanningFailed
 from vsplan.planner.pipeline import plan as run_plan
 
+from . import package_version
 from .schemas import (
     BadRequestModel,
     ErrorModel,
@@ -50,12 +51,6 @@ access_log = logging.getLogger("vsplan.access")
 
 ASGIApp = Callable[[dict, Callable[[], Awaitable[dict]], Callable[[dict], Awaitable[None]]],
                    Awaitable[None]]
-
-
-def _version() -> str:
-    from .cli import _version as v
-
-    return v()
 
 
 class BodyLimit:
@@ -142,13 +137,13 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        log.info("vsplan %s serving with settings %s", _version(),
+        log.info("vsplan %s serving with settings %s", package_version(),
                  json.dumps(settings.__dict__, sort_keys=True))
         yield
 
     app = FastAPI(
         title="vsplan",
-        version=_version(),
+        version=package_version(),
         description="Image-space path planning for visual servoing: camera paths that keep "
                     "every mark in view and avoid self-occlusions, with C2 image "
                     "trajectories to track (docs/api.md).",
@@ -165,7 +160,7 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
 
     @app.get("/health", response_model=HealthModel, summary="Liveness and version")
     async def health() -> dict[str, str]:
-        return {"status": "ok", "version": _version()}
+        return {"status": "ok", "version": package_version()}
 
     @app.post("/plan", response_model=PlanResponseModel, summary="Plan image trajectories",
               responses={400: {"model": BadRequestModel, "description": "body is not JSON"},

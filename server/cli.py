@@ -15,16 +15,10 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
-
-def _version() -> str:
-    try:
-        return version("vsplan")
-    except PackageNotFoundError:  # running from a source tree without installing
-        return "0+unknown"
+from . import package_version
 
 
 def request_from_scene(scene: dict[str, Any]) -> dict[str, Any]:
@@ -49,23 +43,20 @@ def _plan_one(request: Any, server: str | None = None) -> tuple[bool, dict[str, 
 
 
 def _plan_remote(request: Any, server: str) -> tuple[bool, dict[str, Any]]:
-    """POST the request to a running service; the body as the service answered it."""
-    import httpx
+    """Plan through a running service with the SDK; the body as the service answered it."""
+    from vsplan.client import PlannerClient, PlanRejected, PlanTimeout, ServerUnavailable
 
     try:
-        r = httpx.post(server.rstrip("/") + "/plan", json=request, timeout=60.0)
-    except httpx.HTTPError as exc:
-        return False, _error("server_unavailable", f"no answer from {server}: {exc}")
-    try:
-        body = r.json()
-    except ValueError:
-        return False, _error("server_unavailable", f"HTTP {r.status_code}: {r.text[:200]}")
-    if r.status_code == 200:
-        return True, body
-    detail = body.get("detail") if isinstance(body, dict) else None
-    if isinstance(detail, dict):
-        return False, {"status": "error", **detail}
-    return False, _error("invalid_input", f"HTTP {r.status_code}", detail=detail)
+        with PlannerClient(server, timeout=60.0) as client:
+            return True, client.plan_json(request)
+    except PlanRejected as exc:
+        if isinstance(exc.details, dict):
+            return False, {"status": "error", **exc.details}
+        return False, _error(exc.code, exc.message, detail=exc.details)
+    except PlanTimeout as exc:
+        return False, _error("timeout", str(exc))
+    except ServerUnavailable as exc:
+        return False, _error("server_unavailable", str(exc))
 
 
 def _error(code: str, message: str, **extra: Any) -> dict[str, Any]:
@@ -169,7 +160,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``vsplan`` (one sub-command per job)."""
     p = argparse.ArgumentParser(prog="vsplan", description=__doc__.split("\n\n")[0])
-    p.add_argument("--version", action="version", version=f"vsplan {_version()}")
+    p.add_argument("--version", action="version", version=f"vsplan {package_version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     pp = sub.add_parser("plan", help="plan image trajectories from a request or scene files",
                         description="Plan from a JSON request (printed response) or from "
