@@ -118,3 +118,12 @@ def exact_scene(scene: dict) -> dict:
     ex["initial"] = ex_tr.project(R, tr.t)[0].tolist()
     ex["desired"] = ex_tr.project(np.eye(3), np.zeros(3))[0].tolist()
     return ex
+
+
+def boundary_distance_brute(point: np.ndarray, polygon: np.ndarray,
+                            samples: int = 20000) -> float:
+    """Unsigned distance of a point to a polygon's boundary by dense sampling of its edges
+    (independent of the planner's geometry)."""
+    s = np.linspace(0, 1, samples)[:, None]
+    edges = [a + s * (b - a) for a, b in zip(polygon, np.roll(polygon, -1, axis=0), strict=True)]
+    return float(np.min(np.linalg.norm(np.vstack(edges) - point, axis=1)))

@@ -13,6 +13,8 @@ from vsplan.planner.barriers import (
     visibility_potential,
 )
 
+from conftest import boundary_distance_brute
+
 W, HGT = 640.0, 480.0
 
 
@@ -65,24 +67,13 @@ def _check_visibility_gradient(px, margin):
             assert g[j, k] == pytest.approx(fd, rel=1e-5, abs=1e-6)
 
 
-def _boundary_distance_brute(p, poly, samples=20000):
-    """Distance to the polygon's boundary by dense sampling (independent of the code)."""
-    pts = []
-    for i in range(len(poly)):
-        a, b = poly[i], poly[(i + 1) % len(poly)]
-        s = np.linspace(0, 1, samples)[:, None]
-        pts.append(a + s * (b - a))
-    pts = np.vstack(pts)
-    return np.min(np.linalg.norm(pts - p, axis=1))
-
-
 @pytest.mark.parametrize("p, inside", [([50.0, 50.0], True), ([150.0, 40.0], False),
                                        ([-30.0, -30.0], False), ([99.0, 10.0], True),
                                        ([60.0, 140.0], False)])
 def test_polygon_distance_value_and_sign(p, inside):
     poly = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [20.0, 120.0]])
     d, _, _ = polygon_distance(np.array(p), poly)
-    ref = _boundary_distance_brute(np.array(p), poly)
+    ref = boundary_distance_brute(np.array(p), poly)
     assert abs(abs(d) - ref) < 1e-2
     assert (d < 0) == inside
 
@@ -143,7 +134,7 @@ def test_batched_distances_equal_the_single_image_ones():
     np.testing.assert_allclose(geo.distances(batch), single, atol=1e-9)
     for b, row in zip(batch[:10], single[:10], strict=True):
         for c, d in zip(cons, row, strict=True):
-            ref = _boundary_distance_brute(b[c.point], b[list(c.polygon)], samples=5000)
+            ref = boundary_distance_brute(b[c.point], b[list(c.polygon)], samples=5000)
             assert abs(abs(d) - ref) < 0.1
 
 

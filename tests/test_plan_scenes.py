@@ -17,6 +17,7 @@ from vsplan.planner.pipeline import plan
 
 from conftest import (
     SCENE_NAMES,
+    boundary_distance_brute,
     exact_scene,
     load_scene,
     request_of,
@@ -65,19 +66,13 @@ def test_regression_goal_inside_an_occlusion_zone_no_longer_stalls():
     scene = load_scene("mixed-1-000")
     p = _ok("mixed-1-000")
     o = scene["occlusions"][0]
-    clearance = min(_brute_distance(np.array(scene[k]), o) for k in ("initial", "desired"))
+    clearance = min(boundary_distance_brute(np.array(scene[k])[o["point"]],
+                                            np.array(scene[k])[o["polygon"]])
+                    for k in ("initial", "desired"))
     assert clearance - o["min_distance"] < 20.0
     assert p.diagnostics.influence_px[0] == pytest.approx(
         0.5 * (clearance - o["min_distance"]), abs=1e-3)
     np.testing.assert_allclose(p.camera_path[-1], 0.0)
-
-
-def _brute_distance(px, occ):
-    """Unsigned point-polygon boundary distance by dense sampling of the edges."""
-    poly = px[occ["polygon"]]
-    s = np.linspace(0, 1, 20001)[:, None]
-    edges = [a + s * (b - a) for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True)]
-    return float(np.min(np.linalg.norm(np.vstack(edges) - px[occ["point"]], axis=1)))
 
 
 def test_large_steps_get_samples_inserted_so_the_splines_stay_feasible():
