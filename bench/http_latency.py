@@ -3,10 +3,15 @@
     python bench/http_latency.py [--repeat 10] [--workers 2] [--clients 8] [--requests 25]
 
 Starts ``vsplan serve --workers W`` on a free loopback port, then prints:
-- per scene, the in-process planning time (p50 of ``plan()``), the HTTP round-trip p50
-  (sequential, one keep-alive client) and their difference (the cost of the HTTP edge:
-  validation, JSON both ways, the thread hop);
-- the round-trip p50 / p90 / p99 over all scenes and runs;
+- per scene, the in-process planning time (p50 of ``plan()``) and the HTTP round-trip p50
+  (sequential, one keep-alive client) of the JSON contract (nested lists, parsed with
+  orjson) and of the SDK (``PlannerClient.plan_request``: base64 arrays, decoded into a
+  typed Plan);
+- for each, the round-trip p50 / p90 / p99 over all scenes and runs, and the cost of the
+  HTTP edge (validation, JSON both ways, the thread hop) two ways: the per-scene medians'
+  difference, and each round trip minus the planning time the server measured for that
+  very request (``diagnostics.planning_ms``) -- free of the run-to-run noise of comparing
+  two separate planning runs;
 - the throughput (plans/s) with C concurrent clients x R requests each, cycling the scenes.
 The machine is shared and noisy: quote medians.
 """
@@ -28,6 +33,7 @@ import httpx
 import numpy as np
 import orjson
 
+from vsplan.client import PlannerClient
 from vsplan.planner.pipeline import plan
 from vsplan.server.cli import request_from_scene
 
@@ -71,30 +77,45 @@ def main() -> None:
             for f in sorted(SCENES.glob("*.json"))}
     proc, url = _start(args.workers)
     try:
-        rows, all_rt = [], []
-        with httpx.Client(base_url=url, timeout=60) as c:
+        rows, rt_json, rt_sdk, edge_json, edge_sdk = [], [], [], [], []
+        with httpx.Client(base_url=url, timeout=60) as c, PlannerClient(url) as sdk:
             for name, req in reqs.items():
                 plan(req)
-                c.post("/plan", json=req)  # warm up both
-                inproc, rt = [], []
+                c.post("/plan", json=req)  # warm up all three
+                sdk.plan_request(req)
+                inproc, rj, rs = [], [], []
                 for _ in range(args.repeat):
                     t0 = time.perf_counter()
                     plan(req)
                     inproc.append((time.perf_counter() - t0) * 1e3)
+                    # the JSON contract: nested lists, parsed as any client would
                     t0 = time.perf_counter()
                     r = c.post("/plan", json=req)
-                    body = orjson.loads(r.content)  # what the SDK does with the answer
-                    rt.append((time.perf_counter() - t0) * 1e3)
+                    body = orjson.loads(r.content)
+                    rj.append((time.perf_counter() - t0) * 1e3)
                     assert r.status_code == 200 and body["status"] == "ok", r.text[:200]
-                all_rt += rt
-                rows.append((name, np.median(inproc), np.median(rt)))
-        print(f"{'scene':18s} {'plan ms':>8s} {'HTTP ms':>8s} {'edge ms':>8s}")
-        for name, a, b in rows:
-            print(f"{name:18s} {a:8.2f} {b:8.2f} {b - a:8.2f}")
-        edge = [b - a for _, a, b in rows]
-        print(f"round trip p50 {np.percentile(all_rt, 50):.2f} ms, p90 "
-              f"{np.percentile(all_rt, 90):.2f} ms, p99 {np.percentile(all_rt, 99):.2f} ms; "
-              f"HTTP edge (round trip - in-process), median over scenes {np.median(edge):.2f} ms")
+                    edge_json.append(rj[-1] - body["diagnostics"]["planning_ms"])
+                    # the SDK: base64 arrays, decoded into a typed Plan with its PPolys
+                    t0 = time.perf_counter()
+                    typed = sdk.plan_request(req)
+                    rs.append((time.perf_counter() - t0) * 1e3)
+                    edge_sdk.append(rs[-1] - typed.diagnostics["planning_ms"])
+                rt_json += rj
+                rt_sdk += rs
+                rows.append((name, np.median(inproc), np.median(rj), np.median(rs)))
+        print(f"{'scene':18s} {'plan ms':>8s} {'JSON ms':>8s} {'SDK ms':>8s}")
+        for name, a, b, d in rows:
+            print(f"{name:18s} {a:8.2f} {b:8.2f} {d:8.2f}")
+        inproc_all = [a for _, a, _, _ in rows]
+        print(f"in-process plan(): median over scenes {np.median(inproc_all):.2f} ms")
+        for label, rt, same, col in (("JSON lists", rt_json, edge_json, 2),
+                                     ("SDK base64", rt_sdk, edge_sdk, 3)):
+            edge = [row[col] - row[1] for row in rows]
+            print(f"{label}: round trip p50 {np.percentile(rt, 50):.2f} ms, p90 "
+                  f"{np.percentile(rt, 90):.2f} ms, p99 {np.percentile(rt, 99):.2f} ms; "
+                  f"edge vs in-process, median over scenes {np.median(edge):.2f} ms; "
+                  f"same-request edge (round trip - server planning_ms) p50 "
+                  f"{np.percentile(same, 50):.2f} ms, p90 {np.percentile(same, 90):.2f} ms")
         names = list(reqs)
 
         def client(k: int) -> int:

@@ -6,8 +6,8 @@
 """
 
 from .errors import PlannerError, PlanRejected, PlanTimeout, ServerUnavailable
-from .plan import Plan
+from .plan import Plan, decode_array
 from .planner_client import AsyncPlannerClient, PlannerClient, build_request
 
 __all__ = ["AsyncPlannerClient", "Plan", "PlanRejected", "PlanTimeout", "PlannerClient",
-           "PlannerError", "ServerUnavailable", "build_request"]
+           "PlannerError", "ServerUnavailable", "build_request", "decode_array"]

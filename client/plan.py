@@ -9,11 +9,29 @@ after its end).
 
 from __future__ import annotations
 
+import base64
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from scipy.interpolate import PPoly
+
+
+def decode_array(value: Any) -> np.ndarray:
+    """A numeric array of the response as float64: nested JSON lists, or the compact
+    EncodedArray ``{"dtype": "<f8", "shape": [...], "data": base64}`` of
+    ``POST /plan?arrays=base64`` (``docs/api.md``).  Raises ``ValueError`` if malformed."""
+    if not isinstance(value, dict):
+        return np.asarray(value, dtype=float)
+    if value.get("dtype") != "<f8":
+        raise ValueError(f"unsupported array dtype {value.get('dtype')!r}")
+    raw = base64.b64decode(value["data"], validate=True)
+    shape = tuple(int(k) for k in value["shape"])
+    if len(raw) != 8 * math.prod(shape):
+        raise ValueError(f"{len(raw)} bytes do not hold a float64 array of shape {shape}")
+    # a writable copy in native byte order (frombuffer's view would be read-only)
+    return np.frombuffer(raw, dtype="<f8").reshape(shape).astype(float)
 
 
 @dataclass(frozen=True, eq=False)
@@ -35,13 +53,11 @@ class Plan:
     def from_json(cls, body: dict[str, Any]) -> Plan:
         """Build from the response document (raises ``KeyError``/``ValueError`` if malformed)."""
         sp = body["spline"]
-        breaks = np.asarray(sp["breaks"], dtype=float)
-        features = np.asarray(body["features"], dtype=float)
-        s = PPoly(np.asarray(sp["features_coefficients"], dtype=float), breaks)
-        r = PPoly(np.asarray(sp["rho_coefficients"], dtype=float), breaks)
-        return cls(times=np.asarray(body["times"], dtype=float), features=features,
-                   rho=np.asarray(body["rho"], dtype=float),
-                   camera_path=np.asarray(body["camera_path"], dtype=float),
+        breaks = decode_array(sp["breaks"])
+        s = PPoly(decode_array(sp["features_coefficients"]), breaks)
+        r = PPoly(decode_array(sp["rho_coefficients"]), breaks)
+        return cls(times=decode_array(body["times"]), features=decode_array(body["features"]),
+                   rho=decode_array(body["rho"]), camera_path=decode_array(body["camera_path"]),
                    reconstruction=body["reconstruction"], diagnostics=body["diagnostics"],
                    method=body["method"], warnings=tuple(body.get("warnings", ())),
                    _s=s, _rho=r)

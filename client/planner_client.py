@@ -131,15 +131,18 @@ class PlannerClient:
                                                **options))
 
     def plan_request(self, request: dict[str, Any]) -> Plan:
-        """Send a ready JSON request."""
-        return _typed(self.plan_json(request))
+        """Send a ready JSON request (the plan's arrays travel base64-encoded)."""
+        return _typed(self.plan_json(request, arrays="base64"))
 
-    def plan_json(self, request: dict[str, Any]) -> dict[str, Any]:
-        """Send a ready JSON request; the response document as the service wrote it."""
+    def plan_json(self, request: dict[str, Any], *, arrays: str = "lists") -> dict[str, Any]:
+        """Send a ready JSON request; the response document as the service wrote it.
+        arrays: ``"lists"`` (the JSON contract) or ``"base64"`` (EncodedArrays,
+        :func:`~vsplan.client.plan.decode_array` reads them)."""
         for attempt in range(self.retries + 1):
             response = None
             try:
-                response = self._http.post("/plan", json=request)
+                response = self._http.post("/plan", json=request,
+                                              params={"arrays": arrays})
                 outcome = _outcome(response)
             except httpx.TransportError as exc:
                 outcome = ServerUnavailable(f"no answer from {self._http.base_url}: {exc}")
@@ -184,13 +187,15 @@ class AsyncPlannerClient:
                                                      occlusions, **options))
 
     async def plan_request(self, request: dict[str, Any]) -> Plan:
-        return _typed(await self.plan_json(request))
+        return _typed(await self.plan_json(request, arrays="base64"))
 
-    async def plan_json(self, request: dict[str, Any]) -> dict[str, Any]:
+    async def plan_json(self, request: dict[str, Any], *,
+                        arrays: str = "lists") -> dict[str, Any]:
         for attempt in range(self.retries + 1):
             response = None
             try:
-                response = await self._http.post("/plan", json=request)
+                response = await self._http.post("/plan", json=request,
+                                                    params={"arrays": arrays})
                 outcome = _outcome(response)
             except httpx.TransportError as exc:
                 outcome = ServerUnavailable(f"no answer from {self._http.base_url}: {exc}")

@@ -17,16 +17,18 @@ Several worker processes (``vsplan serve --workers N``) serve in parallel.
 
 from __future__ import annotations
 
+import base64
 import json
 import logging
 import math
 import time
 from collections.abc import Awaitable, Callable
 from contextlib import asynccontextmanager
-from typing import Any
+from typing import Any, Literal
 
+import numpy as np
 import orjson
-from fastapi import FastAPI
+from fastapi import FastAPI, Query
 from fastapi.concurrency import run_in_threadpool
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
@@ -168,7 +170,11 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
                                "description": "invalid request or no plan"},
                          413: {"model": ErrorModel, "description": "request body too large"},
                          503: {"model": ErrorModel, "description": "time budget exceeded"}})
-    async def post_plan(body: PlanRequestModel) -> Response:
+    async def post_plan(body: PlanRequestModel, arrays: Literal["lists", "base64"] = Query(
+            "lists", description="encoding of the plan's numeric arrays: nested JSON lists "
+                                 "(the contract) or base64 EncodedArrays -- the same "
+                                 "float64 values, ~2.5x smaller and ~10x cheaper to parse "
+                                 "(the SDK's choice)")) -> Response:
         request = body.model_dump(exclude_unset=True)
         try:
             result = await run_in_threadpool(run_plan, request, timeout=settings.timeout_s)
@@ -182,12 +188,26 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
         except PlanningError as exc:
             return JSONResponse(status_code=422, content={"detail": _finite(exc.to_dict())})
         # orjson: ~20x faster than json.dumps on the ~10^5 floats of a plan (full precision)
-        payload = orjson.dumps(result.to_dict(arrays=True),
-                               option=orjson.OPT_SERIALIZE_NUMPY)
+        document = result.to_dict(arrays=True)
+        if arrays == "base64":
+            document = _base64_arrays(document)
+        payload = orjson.dumps(document, option=orjson.OPT_SERIALIZE_NUMPY)
         return Response(payload, media_type="application/json",
                         headers={"x-planning-ms": f"{result.diagnostics.planning_ms:.3f}"})
 
     return AccessLog(BodyLimit(app, settings.max_body_bytes))
+
+
+def _base64_arrays(value: Any) -> Any:
+    """``value`` with every numpy array replaced by its EncodedArray form (``dtype`` "<f8",
+    ``shape``, ``data``: base64 of the C-order little-endian bytes)."""
+    if isinstance(value, np.ndarray):
+        a = np.ascontiguousarray(value, dtype="<f8")
+        return {"dtype": "<f8", "shape": list(a.shape),
+                "data": base64.b64encode(a.data).decode("ascii")}
+    if isinstance(value, dict):
+        return {k: _base64_arrays(v) for k, v in value.items()}
+    return value
 
 
 def _finite(value: Any) -> Any:

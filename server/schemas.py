@@ -94,12 +94,30 @@ class PlanRequestModel(_Strict):
                                                 "residual, pixels")
 
 
+class EncodedArrayModel(BaseModel):
+    """A numeric array in the compact encoding (``POST /plan?arrays=base64``): the raw
+    little-endian float64 bytes, base64-encoded, C order."""
+
+    dtype: Literal["<f8"] = Field(description="always little-endian float64")
+    shape: list[int] = Field(description="the array's shape")
+    data: str = Field(description="base64 (RFC 4648) of the C-order bytes")
+
+
+def _array(description: str) -> Any:
+    return Field(description=description + "; an EncodedArray with ?arrays=base64")
+
+
+Floats1 = list[float] | EncodedArrayModel
+Floats2 = list[list[float]] | EncodedArrayModel
+Floats3 = list[list[list[float]]] | EncodedArrayModel
+
+
 class SplineModel(BaseModel):
-    breaks: list[float] = Field(description="sample times, seconds")
-    features_coefficients: list[list[list[float]]] = Field(
-        description="scipy PPoly c (4, N-1, 2n): c[m, i] multiplies (t - breaks[i])**(3-m); "
-                    "columns u1, v1, u2, v2, ...")
-    rho_coefficients: list[list[list[float]]] = Field(description="PPoly c (4, N-1, n)")
+    breaks: Floats1 = _array("sample times, seconds")
+    features_coefficients: Floats3 = _array(
+        "scipy PPoly c (4, N-1, 2n): c[m, i] multiplies (t - breaks[i])**(3-m); "
+        "columns u1, v1, u2, v2, ...")
+    rho_coefficients: Floats3 = _array("PPoly c (4, N-1, n)")
 
 
 class ReconstructionModel(BaseModel):
@@ -129,10 +147,10 @@ class PlanResponseModel(BaseModel):
 
     status: Literal["ok"]
     method: str
-    times: list[float] = Field(description="(N,) seconds")
-    features: list[list[list[float]]] = Field(description="(N, n, 2) pixels")
-    rho: list[list[float]] = Field(description="(N, n) Z / d*")
-    camera_path: list[list[float]] = Field(description="(N, 6) [t/d*, u theta] in F*")
+    times: Floats1 = _array("(N,) seconds")
+    features: Floats3 = _array("(N, n, 2) pixels")
+    rho: Floats2 = _array("(N, n) Z / d*")
+    camera_path: Floats2 = _array("(N, 6) [t/d*, u theta] in F*")
     spline: SplineModel
     reconstruction: ReconstructionModel
     diagnostics: DiagnosticsModel

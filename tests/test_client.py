@@ -18,6 +18,7 @@ from vsplan.client import (
     PlanTimeout,
     ServerUnavailable,
     build_request,
+    decode_array,
 )
 from vsplan.planner.pipeline import plan as plan_in_process
 from vsplan.server.app import create_app
@@ -52,6 +53,27 @@ def test_async_client_on_the_asgi_app_matches_the_in_process_plan():
     np.testing.assert_array_equal(p.times, ref.times)
     t = np.linspace(0, p.duration, 50)
     np.testing.assert_allclose(p.s(t).reshape(50, -1), ref.timing.features(t), atol=1e-9)
+
+
+@pytest.mark.parametrize("bad", [
+    {"dtype": "<f4", "shape": [2], "data": "AAAAAAAAAAA="},  # not float64
+    {"dtype": "<f8", "shape": [2], "data": "AAAAAAAA8D8="},  # 8 bytes for 2 floats
+    {"dtype": "<f8", "shape": [1], "data": "not base64!"},
+    {"dtype": "<f8", "data": "AAAAAAAA8D8="},  # no shape
+])
+def test_malformed_encoded_arrays_are_errors_not_garbage(bad):
+    with pytest.raises((ValueError, KeyError)):
+        decode_array(bad)
+
+
+def test_decode_array_round_trips_any_float64_array():
+    import base64
+
+    a = np.random.default_rng(3).normal(size=(4, 5, 6)) * 10.0 ** np.arange(6)
+    enc = {"dtype": "<f8", "shape": list(a.shape),
+           "data": base64.b64encode(a.astype("<f8").tobytes()).decode()}
+    np.testing.assert_array_equal(decode_array(enc), a)
+    np.testing.assert_array_equal(decode_array(a.tolist()), a)
 
 
 def test_build_request_accepts_arrays_and_camera_objects():

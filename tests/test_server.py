@@ -20,7 +20,7 @@ import httpx
 import numpy as np
 import pytest
 
-from vsplan.client import PlannerClient, PlanRejected, PlanTimeout
+from vsplan.client import PlannerClient, PlanRejected, PlanTimeout, decode_array
 from vsplan.server.schemas import PlanResponseModel
 
 from conftest import SCENE_NAMES, load_scene, request_of, scene_precision_px, truth_of
@@ -91,6 +91,32 @@ def test_every_scene_plans_through_the_service(server, name):
     W, H = scene["camera"]["width"], scene["camera"]["height"]
     assert f[..., 0].min() >= 0 and f[..., 0].max() <= W
     assert f[..., 1].min() >= 0 and f[..., 1].max() <= H
+
+
+def test_base64_arrays_carry_bit_identical_values(server):
+    scene = load_scene("mixed-1-004")
+    r0 = _post(server, request_of(scene))
+    r = _post(server, request_of(scene), params={"arrays": "base64"})
+    assert r.status_code == 200 and len(r.content) < 0.6 * len(r0.content)
+    lists, packed = r0.json(), r.json()
+    PlanResponseModel.model_validate(packed)
+    for path in (("times",), ("features",), ("rho",), ("camera_path",), ("spline", "breaks"),
+                 ("spline", "features_coefficients"), ("spline", "rho_coefficients")):
+        a, b = lists, packed
+        for key in path:
+            a, b = a[key], b[key]
+        assert isinstance(b, dict) and b["dtype"] == "<f8"
+        decoded = decode_array(b)
+        assert decoded.shape == np.shape(a) and decoded.flags.writeable
+        np.testing.assert_array_equal(decoded, np.array(a))  # exact, not approximate
+    assert packed["reconstruction"] == lists["reconstruction"]
+    assert {k: v for k, v in packed["diagnostics"].items() if k != "planning_ms"} == {
+        k: v for k, v in lists["diagnostics"].items() if k != "planning_ms"}
+
+
+def test_unknown_array_encoding_is_422(server, good):
+    r = _post(server, good, params={"arrays": "npz"})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "arrays"]
 
 
 def test_sdk_against_the_server(server):
