@@ -49,7 +49,7 @@ def _free_port() -> int:
 def _start(workers: int) -> tuple[subprocess.Popen, str]:
     port = _free_port()
     exe = Path(sys.executable).with_name("vsplan")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.server.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.cli"]
     proc = subprocess.Popen([*cmd, "serve", "--port", str(port), "--workers", str(workers)],
                             env=os.environ | {"VSPLAN_LOG_LEVEL": "warning"},
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -1,9 +1,9 @@
-"""The ``vsplan`` command line.
+"""The service's commands of ``vsplan`` (assembled by ``vsplan.cli``).
 
     vsplan plan REQUEST.json               print the response (or the error object)
     vsplan plan --scene A.json [B.json ...] --out DIR
                                            plan each scene, write DIR/<scene name>.json
-    vsplan --version
+    vsplan serve [--host --port --workers --timeout]
 
 Exit status: 0 when every request planned, 1 when one was refused or failed, 2 on usage
 errors.  Heavy modules are imported only by the command that needs them.
@@ -14,11 +14,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
-
-from . import package_version
 
 
 def request_from_scene(scene: dict[str, Any]) -> dict[str, Any]:
@@ -157,11 +154,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``vsplan`` (one sub-command per job)."""
-    p = argparse.ArgumentParser(prog="vsplan", description=__doc__.split("\n\n")[0])
-    p.add_argument("--version", action="version", version=f"vsplan {package_version()}")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``plan`` and ``serve`` to the ``vsplan`` sub-commands (``vsplan.cli``)."""
     pp = sub.add_parser("plan", help="plan image trajectories from a request or scene files",
                         description="Plan from a JSON request (printed response) or from "
                                     "scene files (one response file each in --out).")
@@ -185,18 +179,3 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--timeout", type=float, default=None,
                     help="time budget of one plan, seconds (default 10)")
     sp.set_defaults(func=_cmd_serve)
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``vsplan`` with ``argv`` (default: the command line); returns the exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
-    return int(args.func(args))
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -8,7 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from vsplan.server.cli import main, request_from_scene
+from vsplan.cli import main
+from vsplan.server.cli import request_from_scene
 
 from conftest import SCENE_FILES, load_scene, request_of
 
@@ -59,7 +60,7 @@ def test_a_failing_scene_gives_a_non_zero_exit_and_an_error_file(tmp_path):
 
 def test_console_script_version_and_help():
     exe = Path(sys.executable).with_name("vsplan")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.server.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.cli"]
     out = subprocess.run([*cmd, "--version"], capture_output=True, text=True, check=True,
                          env=os.environ | {"PYTHONWARNINGS": "ignore"})
     assert out.stdout.startswith("vsplan ")

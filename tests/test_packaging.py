@@ -32,13 +32,14 @@ def wheel(tmp_path_factory) -> Path:
 
 def test_wheel_contains_the_namespace_sub_packages(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
-    for must in ("vsplan/planner/pipeline.py", "vsplan/server/cli.py", "vsplan/control/__init__.py",
+    for must in ("vsplan/planner/pipeline.py", "vsplan/server/cli.py", "vsplan/cli/__init__.py",
+                 "vsplan/control/__init__.py", "vsplan/control/robot.py",
                  "vsplan/client/__init__.py", "vsplan/scenes/paper-like.json"):
         assert must in names, must
     assert not any(n.startswith(("planner/", "server/", "control/", "tests/")) for n in names)
     entry = [n for n in names if n.endswith("entry_points.txt")]
     text = zipfile.ZipFile(wheel).read(entry[0]).decode()
-    assert "vsplan = vsplan.server.cli:main" in text
+    assert "vsplan = vsplan.cli:main" in text
 
 
 def test_installed_wheel_plans_a_scene(wheel, tmp_path):

@@ -39,7 +39,7 @@ def server():
     """``vsplan serve --workers 2`` with a 2 s planning budget; yields its base URL."""
     port = _free_port()
     exe = Path(sys.executable).with_name("vsplan")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.server.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.cli"]
     env = os.environ | {"VSPLAN_TIMEOUT_S": "2", "VSPLAN_LOG_LEVEL": "warning"}
     proc = subprocess.Popen([*cmd, "serve", "--port", str(port), "--workers", "2"], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -260,7 +260,7 @@ def test_concurrent_clients_get_the_sequential_answers(server):
 
 
 def test_cli_plan_through_the_server(server, tmp_path, capsys):
-    from vsplan.server.cli import main
+    from vsplan.cli import main
 
     scene_file = tmp_path / "s.json"
     scene_file.write_text(json.dumps(load_scene("mixed-1-007")))
@@ -277,8 +277,26 @@ def test_cli_plan_through_the_server(server, tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["code"] == "invalid_input"
 
 
+def test_simulate_through_the_server_equals_in_process(server, tmp_path, capsys):
+    """``vsplan simulate --server`` fetches the plan through the SDK: bit-identical arrays,
+    so the episode is the in-process one."""
+    from vsplan.cli import main
+    from vsplan.control.servoing import simulate_scene
+
+    scene = load_scene("mixed-1-004")
+    scene_file = tmp_path / "s.json"
+    scene_file.write_text(json.dumps(scene))
+    capsys.readouterr()
+    assert main(["simulate", str(scene_file), "--server", server, "--json"]) == 0
+    remote = json.loads(capsys.readouterr().out)
+    local = simulate_scene(scene).episode.metrics
+    for key, value in remote.items():
+        if key != "wall_s":
+            assert value == local[key], key
+
+
 def test_cli_without_a_server_is_a_clear_error(tmp_path, capsys):
-    from vsplan.server.cli import main
+    from vsplan.cli import main
 
     req = tmp_path / "r.json"
     req.write_text(json.dumps(request_of(load_scene("mixed-1-007"))))

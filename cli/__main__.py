@@ -1,0 +1,7 @@
+"""``python -m vsplan.cli``."""
+
+import sys
+
+from vsplan.cli import main
+
+sys.exit(main())

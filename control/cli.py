@@ -1,0 +1,153 @@
+"""``vsplan simulate`` and ``vsplan demo``: the client side on the simulated UR5.
+
+Pinocchio, matplotlib and the planner are imported by the commands, not by this module.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+#: The keys of ``vsplan simulate --json``, in order.
+JSON_KEYS = ("converged", "final_error_px", "max_tracking_error_px", "min_border_px",
+             "min_occlusion_px", "camera_path_ratio", "joint_limit_margin_rad", "duration_s",
+             "wall_s")
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from vsplan.client import PlannerError
+
+    from .servoing import Perturbation, simulate_scene
+    from .simulation import SimulationSettings
+    from .tracking_law import Gain
+
+    try:
+        scene = json.loads(Path(args.scene).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        print(f"vsplan simulate: cannot read the scene {args.scene}: {exc}", file=sys.stderr)
+        return 2
+    missing = [k for k in ("camera", "points", "initial_pose", "plane", "initial", "desired")
+               if not isinstance(scene, dict) or k not in scene]
+    if missing:
+        print(f"vsplan simulate: {args.scene} is not a scene file with ground truth "
+              f"(missing {', '.join(missing)}; see docs/scene-format.md)", file=sys.stderr)
+        return 2
+    converge = args.converge_px if args.converge_px is not None else 0.5 + 2.0 * args.noise
+    try:
+        perturbation = Perturbation(noise_px=args.noise, calibration_error=args.calibration_error,
+                                    depth_error=args.depth_error, seed=args.seed)
+        settings = SimulationSettings(converge_px=converge, latency_frames=int(args.latency))
+        gain = Gain(args.gain, adaptive=args.adaptive_gain)
+    except ValueError as exc:
+        print(f"vsplan simulate: {exc}", file=sys.stderr)
+        return 2
+    try:
+        run = simulate_scene(scene, controller=args.controller, server=args.server,
+                             perturbation=perturbation, settings=settings, gain=gain,
+                             interaction=args.interaction)
+    except PlannerError as exc:
+        print(f"vsplan simulate: no plan: {exc}", file=sys.stderr)
+        return 1
+    m = run.episode.metrics
+    if args.plot:
+        from vsplan.planner.camera import Camera
+
+        from . import figures
+
+        zetas = [float(o["min_distance"]) for o in scene.get("occlusions", ())]
+        figures.episode_figure(args.plot, Camera.from_dict(scene["camera"]), run.episode,
+                               None if run.plan is None else run.plan.features, zetas,
+                               f"{scene.get('name', args.scene)}: {args.controller}")
+    if args.json:
+        print(json.dumps({k: m[k] for k in JSON_KEYS}))
+    else:
+        _print_human(scene.get("name", args.scene), args.controller, m)
+    return 0 if m["converged"] else 1
+
+
+def _print_human(name: str, controller: str, m: dict[str, Any]) -> None:
+    occ = ", ".join(f"{v:.1f}" for v in m["min_occlusion_px"]) or "-"
+    print(f"{name} ({controller}): {m['outcome']}; final error {m['final_error_px']:.3f} px, "
+          f"max tracking error {m['max_tracking_error_px']:.2f} px")
+    print(f"  min border {m['min_border_px']:.1f} px, min occlusion distance {occ} px, "
+          f"camera path ratio {m['camera_path_ratio']:.2f}")
+    print(f"  joint-limit margin {m['joint_limit_margin_rad']:.2f} rad, "
+          f"{m['duration_s']:.2f} s simulated in {m['wall_s']:.2f} s "
+          f"({m['duration_s'] / max(m['wall_s'], 1e-9):.0f}x real time)")
+    bound = [f"{m[k]} {label}" for k, label in (
+        ("speed_limited_frames", "frames at the Cartesian speed limit"),
+        ("velocity_limit_steps", "steps at a joint velocity limit"),
+        ("position_limit_steps", "steps at a joint position limit")) if m[k]]
+    if bound:
+        print("  limits bound: " + "; ".join(bound))
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from vsplan.client import PlannerError
+
+    from .demo import run_demo, summary_table
+    from .servoing import Perturbation
+
+    try:
+        perturbation = Perturbation(noise_px=args.noise, calibration_error=args.calibration_error,
+                                    seed=args.seed)
+    except ValueError as exc:
+        print(f"vsplan demo: {exc}", file=sys.stderr)
+        return 2
+    try:
+        rows = run_demo(args.out, server=args.server, perturbation=perturbation)
+    except PlannerError as exc:
+        print(f"vsplan demo: no plan: {exc}", file=sys.stderr)
+        return 1
+    print(summary_table(rows))
+    print(f"figures and summary written to {Path(args.out).resolve()}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``simulate`` and ``demo`` to the ``vsplan`` sub-commands."""
+    sp = sub.add_parser("simulate", help="servo a scene on the simulated UR5",
+                        description="Plan a scene (through --server, or in-process), track "
+                                    "the plan on the simulated UR5 and print the metrics. "
+                                    "Exit status 0 when the episode converged.")
+    sp.add_argument("scene", metavar="SCENE.json", help="a scene file with its ground truth")
+    sp.add_argument("--server", metavar="URL", help="plan through a running service")
+    sp.add_argument("--controller", choices=("planned", "classical"), default="planned",
+                    help="the tracking law of the paper (default) or point-to-point IBVS")
+    sp.add_argument("--noise", type=float, default=0.0, metavar="PX",
+                    help="pixel noise σ, planner inputs and every frame (default 0)")
+    sp.add_argument("--calibration-error", type=float, default=0.0, metavar="REL",
+                    help="relative error of the focal length and the principal point "
+                         "(default 0)")
+    sp.add_argument("--depth-error", type=float, default=0.0, metavar="REL",
+                    help="relative error of the estimate of d* (default 0)")
+    sp.add_argument("--latency", action="store_true", help="one frame of vision latency")
+    sp.add_argument("--gain", type=float, default=4.0, metavar="LAMBDA",
+                    help="λ, 1/s (default 4; the adaptive gain's value at zero error)")
+    sp.add_argument("--adaptive-gain", action="store_true", help="adaptive λ (ViSP's law)")
+    sp.add_argument("--interaction", choices=("current", "desired", "mean"),
+                    default="desired", help="classical IBVS: where L is taken (default desired)")
+    sp.add_argument("--converge-px", type=float, default=None, metavar="PX",
+                    help="final-error threshold (default 0.5 + 2 σ)")
+    sp.add_argument("--seed", type=int, default=0, help="seed of the noise and errors")
+    sp.add_argument("--plot", metavar="OUT.png", help="write a figure of the episode")
+    sp.add_argument("--json", action="store_true",
+                    help="print exactly one JSON object with the metrics")
+    sp.set_defaults(func=_cmd_simulate)
+    dp = sub.add_parser("demo", help="reproduce the paper's experiment (Figs. 5-7)",
+                        description="Plan the paper-like scene (a) without repulsive "
+                                    "potential, (b) with the visibility barrier only, (c) "
+                                    "with both, track each on the simulated UR5, write "
+                                    "figures and a summary table into --out.")
+    dp.add_argument("--out", default="vsplan-demo", metavar="DIR",
+                    help="output folder (default ./vsplan-demo)")
+    dp.add_argument("--server", metavar="URL", help="plan through a running service")
+    dp.add_argument("--noise", type=float, default=0.0, metavar="PX",
+                    help="pixel noise σ (default 0)")
+    dp.add_argument("--calibration-error", type=float, default=0.0, metavar="REL",
+                    help="relative error of the intrinsics (default 0)")
+    dp.add_argument("--seed", type=int, default=0, help="seed of the noise and errors")
+    dp.set_defaults(func=_cmd_demo)

@@ -1,0 +1,167 @@
+"""The paper's experiment (§6, Figs. 5-7) on the shipped ``paper-like`` scene.
+
+Three plans, each then tracked on the simulated UR5:
+
+- (a) no repulsive potential (``visibility.enabled = false``, no occlusion constraint):
+  the straight Cartesian path, whose image trajectories leave the image (Fig. 5);
+- (b) the visibility barrier only: the marks stay in view but mark 7 crosses face P1
+  (Fig. 6; the paper's caption of Fig. 6 says which potential is off);
+- (c) both barriers (Fig. 7): in view and not occluded, then followed, with the image
+  errors, the tracking errors and the camera velocities.
+
+The executed motions are checked against the scene's occlusion constraint in every case.
+Writes ``fig5.png``, ``fig6.png``, ``fig7.png``, one ``episode-<case>.png`` per case,
+``summary.md`` and ``summary.json`` into the output folder.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from vsplan.planner.barriers import OcclusionConstraint, occlusion_distances
+from vsplan.planner.camera import Camera
+
+from .robot import load_ur5
+from .servoing import Perturbation, SceneRun, simulate_scene
+from .simulation import SimulationSettings
+
+CASES = (
+    ("a", "no repulsive potential", {"visibility": {"enabled": False}, "occlusions": []}),
+    ("b", "visibility barrier only", {"occlusions": []}),
+    ("c", "visibility and occlusion barriers", {}),
+)
+
+
+def _planned_occlusion(run: SceneRun, constraints: list[OcclusionConstraint]) -> np.ndarray:
+    """(N, K) occlusion distances of the plan's samples, pixels."""
+    return occlusion_distances(run.plan.features, constraints)
+
+
+def run_demo(out: str | Path, *, server: str | None = None, scene_name: str = "paper-like",
+             perturbation: Perturbation | None = None,
+             progress: TextIO = sys.stderr) -> list[dict[str, Any]]:
+    """Run the three cases, write the figures and the summary into ``out``; returns the
+    summary rows.  perturbation: pixel noise and calibration errors (default none)."""
+    import matplotlib.pyplot as plt
+
+    from vsplan.scenes import load
+
+    from . import figures
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    scene = load(scene_name)
+    camera = Camera.from_dict(scene["camera"])
+    constraints = [OcclusionConstraint(int(o["point"]), tuple(int(i) for i in o["polygon"]),
+                                       float(o["min_distance"])) for o in scene["occlusions"]]
+    zetas = [c.min_distance for c in constraints]
+    robot = load_ur5()
+    noise = perturbation.noise_px if perturbation else 0.0
+    settings = SimulationSettings(converge_px=0.5 + 2.0 * noise)
+    runs: dict[str, SceneRun] = {}
+    rows = []
+    for key, label, options in CASES:
+        t0 = time.perf_counter()
+        print(f"[{key}] {label}: planning and tracking ...", file=progress, flush=True)
+        run = simulate_scene(scene, server=server, plan_options=options, robot=robot,
+                             perturbation=perturbation or Perturbation(),
+                             settings=settings)
+        runs[key] = run
+        m = run.episode.metrics
+        planned_occ = _planned_occlusion(run, constraints)
+        f = run.plan.features
+        row = {"case": key, "barriers": label,
+               "planned_min_border_px": float(min(
+                   f[..., 0].min(), (camera.width - f[..., 0]).min(), f[..., 1].min(),
+                   (camera.height - f[..., 1]).min())),
+               "planned_min_occlusion_px": [float(v) for v in planned_occ.min(axis=0)],
+               "outcome": m["outcome"], "converged": m["converged"],
+               "final_error_px": m["final_error_px"],
+               "max_tracking_error_px": m["max_tracking_error_px"],
+               "min_border_px": m["min_border_px"], "min_occlusion_px": m["min_occlusion_px"],
+               "camera_path_ratio": m["camera_path_ratio"], "duration_s": m["duration_s"]}
+        rows.append(row)
+        print(f"[{key}] done in {time.perf_counter() - t0:.1f} s: {m['outcome']}, planned "
+              f"min border {row['planned_min_border_px']:.1f} px, planned min occlusion "
+              f"{row['planned_min_occlusion_px']} px", file=progress, flush=True)
+        figures.episode_figure(out / f"episode-{key}.png", camera, run.episode,
+                               run.plan.features, zetas, f"({key}) {label}")
+
+    print("writing figures ...", file=progress, flush=True)
+    a, b, c = runs["a"], runs["b"], runs["c"]
+    initial, desired = np.asarray(scene["initial"]), np.asarray(scene["desired"])
+    faces = scene.get("faces")
+    # Fig. 5: initial and desired images, planned trajectories without repulsive potential
+    fig, ax = plt.subplots(1, 3, figsize=(16, 5))
+    figures.plot_image(ax[0], camera, initial, "(a) initial image", faces)
+    figures.plot_image(ax[1], camera, desired, "(b) desired image", faces)
+    figures.plot_trajectories(ax[2], camera, a.plan.features,
+                              "(c) planned trajectories, no repulsive potential")
+    fig.tight_layout()
+    fig.savefig(out / "fig5.png", dpi=110)
+    plt.close(fig)
+    # Fig. 6: visibility barrier only: in view, but the occlusion constraint is broken
+    j = constraints[0].point if constraints else 0
+    fig, ax = plt.subplots(1, 3, figsize=(16, 5))
+    figures.plot_trajectories(ax[0], camera, b.plan.features,
+                              "(a) planned trajectories, visibility barrier only")
+    k = int(np.argmin(_planned_occlusion(b, constraints)[:, 0])) if constraints else 0
+    poly = list(constraints[0].polygon) if constraints else []
+    figures.plot_image(ax[1], camera, b.plan.features[k],
+                       f"(b) planned image at t = {b.plan.times[k]:.2f} s: mark {j} "
+                       f"vs polygon {poly}", faces, highlight=[j] if constraints else [])
+    if constraints:
+        figures.plot_occlusion_distance(ax[2], b.plan.times,
+                                        _planned_occlusion(b, constraints)[:, 0], zetas[0],
+                                        f"(c) distance of mark {j} to polygon {poly}")
+    fig.tight_layout()
+    fig.savefig(out / "fig6.png", dpi=110)
+    plt.close(fig)
+    # Fig. 7: both barriers, tracked
+    e = c.episode
+    fig, ax = plt.subplots(2, 3, figsize=(16, 9))
+    figures.plot_trajectories(ax[0, 0], camera, c.plan.features, "(a) planned trajectories")
+    figures.plot_trajectories(ax[0, 1], camera, e.features, "(b) followed trajectories",
+                              desired=e.desired)
+    if constraints:
+        figures.plot_occlusion_distance(ax[0, 2], c.plan.times,
+                                        _planned_occlusion(c, constraints)[:, 0], zetas[0],
+                                        f"(c) distance of mark {j} to polygon {poly}",
+                                        label="planned")
+        ax[0, 2].plot(e.times, e.occlusion_px[:, 0], lw=1.0, ls=":", label="executed")
+        ax[0, 2].legend(fontsize=7)
+    figures.plot_errors(ax[1, 0], e.times, e.features - e.desired,
+                        "(d) errors in image point coordinates")
+    figures.plot_errors(ax[1, 1], e.times, e.features - e.reference, "(e) tracking errors")
+    figures.plot_velocities(ax[1, 2], e.times, e.twists, "(f) camera velocities")
+    fig.tight_layout()
+    fig.savefig(out / "fig7.png", dpi=110)
+    plt.close(fig)
+
+    (out / "summary.json").write_text(json.dumps(rows, indent=2))
+    table = summary_table(rows)
+    (out / "summary.md").write_text(table + "\n")
+    return rows
+
+
+def summary_table(rows: list[dict[str, Any]]) -> str:
+    """The demo's summary as a Markdown table."""
+    head = ("| case | barriers | planned min border px | planned min occlusion px | "
+            "executed | final error px | max tracking px | min border px | "
+            "min occlusion px | path ratio |")
+    lines = [head, "|" + "---|" * 10]
+    for r in rows:
+        lines.append(
+            f"| ({r['case']}) | {r['barriers']} | {r['planned_min_border_px']:.1f} | "
+            f"{', '.join(f'{v:.1f}' for v in r['planned_min_occlusion_px'])} | "
+            f"{r['outcome']} | {r['final_error_px']:.2f} | {r['max_tracking_error_px']:.2f} | "
+            f"{r['min_border_px']:.1f} | "
+            f"{', '.join(f'{v:.1f}' for v in r['min_occlusion_px'])} | "
+            f"{r['camera_path_ratio']:.2f} |")
+    return "\n".join(lines)

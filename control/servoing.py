@@ -1,0 +1,199 @@
+"""A scene, end to end: what the camera sees, the plan from the service, the robot set-up
+and the episode -- the job of ``vsplan simulate``.
+
+The simulator knows the truth (``points``, ``initial_pose`` of the scene file); the planner
+and the controller get only what a real system would have:
+
+- the initial and desired images, measured (true projections + pixel noise σ);
+- the intrinsics they believe: ``fx, fy, cx, cy`` each off by ``calibration_error``
+  (relative, seeded random sign);
+- ``d̂* = d* (1 + depth_error)``, ``d*`` being the true distance of the plan's reference
+  plane.
+
+The plan comes through the SDK from ``server`` (a URL) or from the in-process planner.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any, Literal
+
+import numpy as np
+import pinocchio as pin
+
+from vsplan.client import Plan, PlannerClient, PlanRejected
+from vsplan.planner.barriers import OcclusionConstraint
+from vsplan.planner.camera import Camera
+from vsplan.planner.parameterization import rotation_from_utheta
+
+from .robot import Robot, load_ur5
+from .scene_placement import Placement, place_scene
+from .simulation import Episode, SimulationSettings, run_episode
+from .tracking_law import ClassicalIBVS, Gain, PlannedTracker
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """noise_px: σ of the pixel noise (planner inputs and every frame); calibration_error:
+    relative error of each intrinsic the planner and controller use; depth_error: relative
+    error of ``d̂*``; seed."""
+
+    noise_px: float = 0.0
+    calibration_error: float = 0.0
+    depth_error: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.noise_px) and self.noise_px >= 0):
+            raise ValueError(f"noise_px must be a finite number >= 0, got {self.noise_px!r}")
+        if not (math.isfinite(self.calibration_error) and 0 <= self.calibration_error < 0.5):
+            raise ValueError(f"calibration_error must be in [0, 0.5), "
+                             f"got {self.calibration_error!r}")
+        if not (math.isfinite(self.depth_error) and self.depth_error > -0.9):
+            raise ValueError(f"depth_error must be > -0.9, got {self.depth_error!r}")
+
+
+@dataclass(frozen=True)
+class SceneTruth:
+    """camera: true intrinsics; points: (n, 3) metres in F*; initial: ``*M_i`` (SE3);
+    initial_px, desired_px: (n, 2) exact images; occlusions: the scene's constraints."""
+
+    camera: Camera
+    points: np.ndarray
+    initial: pin.SE3
+    initial_px: np.ndarray
+    desired_px: np.ndarray
+    occlusions: tuple[OcclusionConstraint, ...]
+    plane: tuple[int, ...]
+
+    @classmethod
+    def from_scene(cls, scene: dict[str, Any]) -> SceneTruth:
+        cam = Camera.from_dict(scene["camera"])
+        X = np.asarray(scene["points"], dtype=float)
+        pose = scene["initial_pose"]
+        M = pin.SE3(np.asarray(pose["R"], dtype=float), np.asarray(pose["t"], dtype=float))
+        initial_px, _ = cam.project((X - M.translation) @ M.rotation)
+        desired_px, _ = cam.project(X)
+        occ = tuple(OcclusionConstraint(int(o["point"]), tuple(int(i) for i in o["polygon"]),
+                                        float(o["min_distance"]))
+                    for o in scene.get("occlusions", ()))
+        return cls(cam, X, M, initial_px, desired_px, occ, tuple(scene["plane"]))
+
+    def d_star(self, plane: tuple[int, ...] | list[int]) -> float:
+        """The true distance (metres) of F*'s origin to the plane through ``plane``."""
+        P = self.points[list(plane)]
+        c = P.mean(axis=0)
+        n = np.linalg.svd(P - c)[2][-1]
+        return float(abs(n @ c))
+
+    def rho_desired(self) -> np.ndarray:
+        """(n,) ``Z*_j``, metres (depths at the desired pose)."""
+        return self.points[:, 2].copy()
+
+
+@dataclass(frozen=True, eq=False)
+class SceneRun:
+    """The outcome of :func:`simulate_scene`: the episode, the plan (None for classical),
+    the robot placement and the believed camera."""
+
+    episode: Episode
+    plan: Plan | None
+    placement: Placement
+    believed_camera: Camera
+
+
+def believed_camera(camera: Camera, rel: float, rng: np.random.Generator) -> Camera:
+    """``camera`` as a coarse calibration knows it: the focal length scaled by ``1 ± rel``
+    (``fx`` and ``fy`` together: the aspect ratio of a sensor is known far better than its
+    focal length) and ``cx``, ``cy`` each scaled by ``1 ± rel`` (random signs)."""
+    if rel == 0:
+        return camera
+    signs = rng.choice([-1.0, 1.0], size=3)
+    return replace(camera, fx=camera.fx * (1 + rel * signs[0]),
+                   fy=camera.fy * (1 + rel * signs[0]), cx=camera.cx * (1 + rel * signs[1]),
+                   cy=camera.cy * (1 + rel * signs[2]))
+
+
+def fetch_plan(request: dict[str, Any], server: str | None = None,
+               timeout: float = 60.0) -> Plan:
+    """The plan of ``request`` through the SDK from ``server``, or in-process (same typed
+    :class:`~vsplan.client.Plan`).  Raises :class:`~vsplan.client.PlanRejected` when no
+    plan exists, in both cases."""
+    if server is not None:
+        with PlannerClient(server, timeout=timeout) as client:
+            return client.plan_request(request)
+    from vsplan.planner.errors import PlanningError
+    from vsplan.planner.pipeline import plan
+
+    try:
+        return Plan.from_json(plan(request).to_dict(arrays=True))
+    except PlanningError as exc:
+        d = exc.to_dict()
+        raise PlanRejected(422, d["code"], d["message"], d) from exc
+
+
+def _path_poses(plan: Plan, d_star: float, every: int = 3) -> list[pin.SE3]:
+    """The plan's camera configurations as metric poses ``*M_c`` (with the true d*)."""
+    ups = plan.camera_path
+    idx = sorted(set(range(0, len(ups), every)) | {len(ups) - 1})
+    return [pin.SE3(rotation_from_utheta(ups[k, 3:]), ups[k, :3] * d_star) for k in idx]
+
+
+def _straight_poses(M: pin.SE3, k: int = 40) -> list[pin.SE3]:
+    xi = pin.log6(M)
+    return [pin.exp6(xi * (1.0 - a)) for a in np.linspace(0.0, 1.0, k)]
+
+
+def simulate_scene(scene: dict[str, Any], *,
+                   controller: Literal["planned", "classical"] = "planned",
+                   server: str | None = None, perturbation: Perturbation = Perturbation(),
+                   settings: SimulationSettings | None = None, gain: Gain | None = None,
+                   interaction: Literal["current", "desired", "mean"] = "desired",
+                   feedforward: Literal["frame", "instant"] = "frame",
+                   plan_options: dict[str, Any] | None = None,
+                   robot: Robot | None = None) -> SceneRun:
+    """Plan (for ``controller="planned"``) and servo ``scene`` on the simulated UR5.
+
+    plan_options: extra request fields (e.g. ``{"visibility": {"enabled": False},
+    "occlusions": []}``); settings: the simulation (its ``noise_px``/``seed`` are taken from
+    ``perturbation``; its ``frame_period`` from the request, default 0.04 s).
+    """
+    truth = SceneTruth.from_scene(scene)
+    rng = np.random.default_rng(perturbation.seed)
+    cam_hat = believed_camera(truth.camera, perturbation.calibration_error, rng)
+    noise = perturbation.noise_px
+
+    def measure(px: np.ndarray) -> np.ndarray:
+        return px + rng.normal(0.0, noise, px.shape) if noise > 0 else px.copy()
+
+    request = {"camera": cam_hat.to_dict(), "initial": measure(truth.initial_px).tolist(),
+               "desired": measure(truth.desired_px).tolist(), "plane": list(truth.plane),
+               "occlusions": [dict(o) for o in scene.get("occlusions", ())],
+               **(plan_options or {})}
+    frame_period = float(request.get("frame_period", 0.04))
+    settings = replace(settings or SimulationSettings(), noise_px=noise,
+                       frame_period=frame_period, seed=perturbation.seed + 1)
+    robot = robot or load_ur5()
+    if controller == "planned":
+        plan = fetch_plan(request, server)
+        d_true = truth.d_star(plan.reconstruction["plane"])
+        d_hat = d_true * (1.0 + perturbation.depth_error)
+        poses = [truth.initial, *_path_poses(plan, d_true)]
+        law = PlannedTracker(plan, cam_hat, d_hat, gain or Gain(), frame_period,
+                             feedforward)
+        reference_end = plan.duration
+    elif controller == "classical":
+        plan = None
+        d_true = truth.d_star(truth.plane)
+        d_hat = d_true * (1.0 + perturbation.depth_error)
+        poses = _straight_poses(truth.initial)
+        law = ClassicalIBVS(np.asarray(request["desired"]), truth.rho_desired() / d_true,
+                            cam_hat, d_hat, gain or Gain(), interaction)
+        reference_end = 0.0
+    else:
+        raise ValueError(f"controller must be 'planned' or 'classical', got {controller!r}")
+    placement = place_scene(robot, truth.points, poses)
+    episode = run_episode(robot, placement, law, truth.camera, truth.points, truth.desired_px,
+                          list(truth.occlusions), settings, reference_end=reference_end)
+    return SceneRun(episode, plan, placement, cam_hat)

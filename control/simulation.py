@@ -1,0 +1,260 @@
+"""One visual-servoing episode of the simulated eye-in-hand UR5.
+
+The loop (times in seconds, ``dt = 1/rate_hz``, vision every ``frame_period``):
+
+- at each vision instant ``t_k``: the image is the projection (the planner's
+  :class:`~vsplan.planner.camera.Camera`, true intrinsics) of the scene's true marks from
+  the camera's forward-kinematics pose, plus Gaussian pixel noise σ; with
+  ``latency_frames = 1`` the controller gets the previous image; the controller turns it
+  into a camera twist ``T_c`` (camera frame), held (zero-order hold) until ``t_{k+1}``;
+- at 1 kHz: ``q̇ = J_c⁺ T_c`` (damped least squares, ``J_c`` the camera-frame Jacobian at
+  the current ``q``), scaled down uniformly if a joint would exceed its velocity limit, and
+  ``q += q̇ dt`` clamped to the position limits (a bound limit zeroes that joint's outward
+  velocity); both events are counted.
+
+The camera twist is first limited to the robot controller's Cartesian speeds
+(``max_linear``, ``max_angular``: scaled down as a whole).
+
+The episode ends once the (noise-free) image error to the desired image is below
+``converge_px`` after the reference has reached it (the plan's end, for a plan): outcome
+``converged``; after ``hold_s`` more seconds or ``max_time_s``: ``timeout``; when a mark
+leaves the image or passes behind the camera: ``lost``; when a mark enters the polygon of
+one of its occlusion constraints (it is hidden behind that face): ``occluded`` -- the
+image processing of a real system would lose it, so the servoing stops there.
+
+Everything the metrics need is recorded at 1 kHz: the border clearance and the occlusion
+distances are those of the true marks along the executed motion, not only at the vision
+instants.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+from scipy.linalg import lapack
+
+from vsplan.planner.barriers import (
+    OcclusionConstraint,
+    OcclusionGeometry,
+    border_clearances,
+    occlusion_distances,
+)
+from vsplan.planner.camera import Camera
+
+from .robot import Robot, damped_pinv_solve
+from .scene_placement import Placement
+from .tracking_law import Controller
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    """rate_hz: integration rate; frame_period: vision period, s; latency_frames: 0 or 1;
+    noise_px: σ of the pixel noise; converge_px: final-error threshold; hold_s: time allowed
+    after the reference reaches the desired image; max_time_s: episode cap; damping: of the
+    velocity resolution (DLS); max_linear (m/s), max_angular (rad/s): the robot controller's
+    Cartesian speed limits (a larger twist is scaled down as a whole, and counted); seed:
+    of the noise."""
+
+    rate_hz: float = 1000.0
+    frame_period: float = 0.04
+    latency_frames: int = 0
+    noise_px: float = 0.0
+    converge_px: float = 0.5
+    hold_s: float = 10.0
+    max_time_s: float = 120.0
+    damping: float = 1e-3
+    max_linear: float = 0.5
+    max_angular: float = 1.5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.latency_frames not in (0, 1):
+            raise ValueError("latency_frames must be 0 or 1")
+        for name in ("rate_hz", "frame_period", "converge_px", "hold_s", "max_time_s",
+                     "max_linear", "max_angular"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive, got {v!r}")
+        if not (math.isfinite(self.noise_px) and self.noise_px >= 0):
+            raise ValueError("noise_px must be >= 0")
+        if self.frame_period * self.rate_hz < 1 - 1e-9:
+            raise ValueError("frame_period must be at least one integration step")
+
+
+@dataclass(frozen=True, eq=False)
+class Episode:
+    """An executed episode.
+
+    Per vision frame (F frames): ``times`` (F,) s, ``features`` (F, n, 2) true pixels,
+    ``measured`` (F, n, 2) what the controller got, ``reference`` (F, n, 2) ``s*(t_k)``,
+    ``twists`` (F, 6) ``T_c`` sent, ``occlusion_px`` (F, K).  Along the motion (1 kHz):
+    ``camera_positions`` (S, 3) metres in F*, ``q`` (S, nq) rad.  ``metrics``: the summary
+    (``vsplan simulate --json``); ``outcome``: converged | lost | occluded | timeout.
+    """
+
+    times: np.ndarray
+    features: np.ndarray
+    measured: np.ndarray
+    reference: np.ndarray
+    twists: np.ndarray
+    occlusion_px: np.ndarray
+    camera_positions: np.ndarray
+    q: np.ndarray
+    desired: np.ndarray
+    outcome: str
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+
+def _true_pixels(camera: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (..., n, 2) and depths (..., n) of ``points`` (n, 3) in F* seen from the
+    camera poses ``*R_c`` (..., 3, 3), ``*t_c`` (..., 3)."""
+    Xc = np.einsum("...ji,...nj->...ni", R, points[None, :, :] - t[..., None, :]) \
+        if R.ndim == 3 else (points - t) @ R
+    return camera.project(Xc)
+
+
+def run_episode(robot: Robot, placement: Placement, controller: Controller,
+                camera: Camera, points: np.ndarray, desired: np.ndarray,
+                occlusions: list[OcclusionConstraint], settings: SimulationSettings,
+                reference_end: float = 0.0) -> Episode:
+    """Run one episode from ``placement.q_initial``.
+
+    camera: the true intrinsics; points: (n, 3) true marks in F*, metres; desired: (n, 2)
+    the true desired image (for the errors); occlusions: the constraints to check;
+    reference_end: time (s) at which the controller's reference reaches ``desired`` (the
+    plan's duration; 0 for classical IBVS).
+    """
+    wall0 = time.perf_counter()
+    rng = np.random.default_rng(settings.seed)
+    dt = 1.0 / settings.rate_hz
+    per_frame = max(1, round(settings.frame_period * settings.rate_hz))
+    t_end = min(reference_end + settings.hold_s, settings.max_time_s)
+    max_steps = int(math.ceil(t_end * settings.rate_hz)) + per_frame + 1
+    model, data = robot.model, robot.create_data()
+    starMo = placement.oMstar.inverse()
+    Rso, tso = starMo.rotation, starMo.translation
+    v_max, q_min, q_max = robot.v_max, robot.q_min, robot.q_max
+    W, H = camera.width, camera.height
+
+    q = placement.q_initial.copy()
+    qs = np.empty((max_steps, model.nq))
+    homog = np.empty((max_steps, 4, 4))  # oMc at every step
+    f_t, f_true, f_meas, f_ref, f_tw = [], [], [], [], []
+    vel_bound = pos_bound = twist_bound = 0
+    previous = None
+    outcome, twist, step, settled = "timeout", np.zeros(6), 0, 0
+    settle_frames = max(1, round(0.2 / settings.frame_period))
+    inv_vmax = 1.0 / v_max
+    dposv, damp = lapack.dposv, settings.damping ** 2 * np.eye(model.nv)
+    joint_jacobians, frame_placement = pin.computeJointJacobians, pin.updateFramePlacement
+    frame_jacobian, LOCAL, fid = pin.getFrameJacobian, pin.LOCAL, robot.camera_frame
+    q_mid, q_half = 0.5 * (q_max + q_min), 0.5 * (q_max - q_min)
+    reach = v_max * (per_frame + 1) * dt  # the farthest a joint moves in one frame
+    near_limit = True
+    geometry = OcclusionGeometry(occlusions) if occlusions else None
+    while True:
+        # robot.camera_kinematics, inlined
+        joint_jacobians(model, data, q)
+        homog[step] = M = frame_placement(model, data, fid).homogeneous
+        J = frame_jacobian(model, data, fid, LOCAL)
+        qs[step] = q
+        if step % per_frame == 0:
+            t = step * dt
+            R = Rso @ M[:3, :3]
+            p = Rso @ M[:3, 3] + tso
+            px, depth = _true_pixels(camera, points, R, p)
+            noisy = px + rng.normal(0.0, settings.noise_px, px.shape) \
+                if settings.noise_px > 0 else px
+            seen = previous if (settings.latency_frames and previous is not None) else noisy
+            previous = noisy
+            ref = controller.reference(t)
+            f_t.append(t)
+            f_true.append(px)
+            f_meas.append(seen)
+            f_ref.append(ref)
+            if np.any(depth <= 0) or np.min(border_clearances(px, W, H)) < 0:
+                f_tw.append(np.zeros(6))
+                outcome = "lost"
+                break
+            if geometry is not None and np.min(geometry.distances(px)) < 0:
+                f_tw.append(np.zeros(6))  # a mark inside its polygon is hidden
+                outcome = "occluded"
+                break
+            err = float(np.max(np.linalg.norm(px - desired, axis=1)))
+            if t >= reference_end and err < settings.converge_px:
+                settled += 1
+                if settled >= settle_frames:
+                    f_tw.append(np.zeros(6))
+                    outcome = "converged"
+                    break
+            else:
+                settled = 0
+            if t >= t_end:
+                f_tw.append(np.zeros(6))
+                break
+            near_limit = bool((np.abs(q - q_mid) > q_half - reach).any())
+            twist = controller.twist(t, seen)
+            scale = max(np.linalg.norm(twist[:3]) / settings.max_linear,
+                        np.linalg.norm(twist[3:]) / settings.max_angular)
+            if scale > 1.0:
+                twist = twist / scale
+                twist_bound += 1
+            f_tw.append(twist)
+        # damped_pinv_solve, inlined (the 1 kHz loop's main cost)
+        _, x, info = dposv(J @ J.T + damp, twist)
+        qd = J.T @ x if info == 0 else damped_pinv_solve(J, twist, settings.damping)
+        over = (np.abs(qd) * inv_vmax).max()
+        if over > 1.0:
+            qd /= over
+            vel_bound += 1
+        q = q + qd * dt
+        # |q̇| <= v_max: a joint farther than v_max * frame_period from its limits at the
+        # frame's start cannot reach them before the next frame
+        if near_limit and (np.abs(q - q_mid) > q_half).any():
+            q = np.clip(q, q_min, q_max)
+            pos_bound += 1
+        step += 1
+
+    S = step + 1
+    qs = qs[:S]
+    rot = np.einsum("ij,sjk->sik", Rso, homog[:S, :3, :3])  # starMc = starMo oMc
+    pos = homog[:S, :3, 3] @ Rso.T + tso
+    times = np.array(f_t)
+    features = np.array(f_true)
+    reference = np.array(f_ref)
+    # the constraints along the executed motion, at 1 kHz
+    px_all, _ = _true_pixels(camera, points, rot, pos)
+    border = border_clearances(px_all, W, H).min(axis=(-1, -2))
+    occ_all = occlusion_distances(px_all, occlusions) if occlusions else np.zeros((S, 0))
+    occ_frames = occlusion_distances(features, occlusions) if occlusions \
+        else np.zeros((len(times), 0))
+    # the camera centre's path length over the straight line between its two ends
+    straight = float(np.linalg.norm(pos[-1] - pos[0]))
+    length = float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)))
+    final = float(np.max(np.linalg.norm(features[-1] - desired, axis=1)))
+    tracking = np.linalg.norm(features - reference, axis=-1).max(axis=-1)
+    margins = np.minimum(qs - q_min, q_max - qs).min()
+    metrics = {
+        "converged": bool(outcome == "converged" and final < settings.converge_px),
+        "final_error_px": final,
+        "max_tracking_error_px": float(tracking.max()),
+        "min_border_px": float(border.min()),
+        "min_occlusion_px": [float(v) for v in occ_all.min(axis=0)] if occlusions else [],
+        "camera_path_ratio": length / straight if straight > 0 else 1.0,
+        "joint_limit_margin_rad": float(margins),
+        "duration_s": float(times[-1]),
+        "wall_s": time.perf_counter() - wall0,
+    }
+    extra = {"outcome": outcome, "speed_limited_frames": twist_bound,
+             "velocity_limit_steps": vel_bound,
+             "position_limit_steps": pos_bound, "steps": S}
+    return Episode(times=times, features=features, measured=np.array(f_meas),
+                   reference=reference, twists=np.array(f_tw), occlusion_px=occ_frames,
+                   camera_positions=pos, q=qs, desired=np.asarray(desired, dtype=float),
+                   outcome=outcome, metrics={**metrics, **extra})

@@ -1,0 +1,334 @@
+"""The client side: the UR5 model, IK, the control laws and the simulated episodes.
+
+Kinematics are checked against finite differences and round trips; the control laws
+against the plan's own camera path; the episodes against the scenes' ground truth (the
+true marks projected with scipy's rotations and the scene-format formulas, not the
+planner's projection).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from scipy.spatial.transform import Rotation
+
+from vsplan.control.robot import damped_pinv_solve, inverse_kinematics, load_ur5
+from vsplan.control.scene_placement import place_scene
+from vsplan.control.servoing import Perturbation, SceneTruth, fetch_plan, simulate_scene
+from vsplan.control.simulation import SimulationSettings, run_episode
+from vsplan.control.tracking_law import ClassicalIBVS, Gain, PlannedTracker
+from vsplan.planner.camera import Camera
+from vsplan.planner.interaction_matrix import interaction_matrix
+
+from conftest import SCENE_NAMES, load_scene, request_of, truth_of
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_ur5()
+
+
+def _random_q(rng):
+    return np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0]) + rng.uniform(-0.6, 0.6, 6)
+
+
+def test_camera_kinematics_agree_with_forward_kinematics_and_finite_differences(robot):
+    rng = np.random.default_rng(0)
+    data = robot.create_data()
+    for _ in range(5):
+        q = _random_q(rng)
+        oMc, J = robot.camera_kinematics(data, q)
+        ref = robot.camera_placement(robot.create_data(), q)
+        assert oMc.isApprox(ref, 1e-12)
+        # J_c column i: the camera-frame twist of a unit velocity of joint i
+        h = 1e-6
+        for i in range(6):
+            dq = np.zeros(6)
+            dq[i] = h
+            plus = robot.camera_placement(robot.create_data(), q + dq)
+            minus = robot.camera_placement(robot.create_data(), q - dq)
+            fd = (pin.log6(ref.actInv(plus)).vector - pin.log6(ref.actInv(minus)).vector) / (2 * h)
+            np.testing.assert_allclose(J[:, i], fd, atol=1e-7)
+
+
+def test_hand_eye_placement_puts_the_camera_where_asked():
+    offset = pin.SE3(Rotation.from_euler("z", 30, degrees=True).as_matrix(),
+                     np.array([0.01, -0.02, 0.1]))
+    r0, r1 = load_ur5(), load_ur5(offset)
+    q = np.array([0.2, -1.3, 1.4, -1.6, -1.5, 0.3])
+    c0 = r0.camera_placement(r0.create_data(), q)
+    c1 = r1.camera_placement(r1.create_data(), q)
+    default = pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.05]))
+    assert (c0 * default.inverse() * offset).isApprox(c1, 1e-12)
+
+
+def test_ik_round_trip(robot):
+    rng = np.random.default_rng(1)
+    data = robot.create_data()
+    for _ in range(5):
+        q_true = _random_q(rng)
+        target = robot.camera_placement(data, q_true)
+        q, ok = inverse_kinematics(robot, target, q_true + rng.uniform(-0.2, 0.2, 6), data=data)
+        assert ok
+        assert robot.camera_placement(data, q).isApprox(target, 1e-8)
+
+
+def test_damped_solve_is_the_pseudo_inverse_away_from_singularities():
+    rng = np.random.default_rng(2)
+    J = rng.normal(size=(6, 6))
+    T = rng.normal(size=6)
+    np.testing.assert_allclose(damped_pinv_solve(J, T, 1e-8), np.linalg.pinv(J) @ T,
+                               rtol=1e-6, atol=1e-9)
+    # damping shortens the step, never lengthens it
+    assert np.linalg.norm(damped_pinv_solve(J, T, 0.5)) < np.linalg.norm(np.linalg.pinv(J) @ T)
+
+
+def test_adaptive_gain_limits():
+    g = Gain(4.0, adaptive=True, lam_inf=0.5, slope=30.0)
+    assert g(0.0) == pytest.approx(4.0)
+    assert g(1e6) == pytest.approx(0.5)
+    assert g(0.01) > g(0.1) > g(1.0)
+    assert Gain(3.0)(123.0) == 3.0
+    with pytest.raises(ValueError):
+        Gain(1.0, adaptive=True, lam_inf=2.0)
+    with pytest.raises(ValueError):
+        Gain(float("nan"))
+
+
+def test_classical_ibvs_imposes_exponential_decay():
+    scene = load_scene("mixed-1-007")
+    tr = truth_of(scene)
+    cam = Camera.from_dict(scene["camera"])
+    desired = np.asarray(scene["desired"])
+    rho = tr.X[:, 2] / tr.d_star
+    law = ClassicalIBVS(desired, rho, cam, tr.d_star, Gain(1.5), "desired")
+    L = interaction_matrix(cam, desired, rho, tr.d_star)
+    # an error that a camera motion can produce: L times a twist
+    delta = (L @ np.array([0.01, -0.02, 0.005, 0.01, 0.02, -0.01])).reshape(-1, 2)
+    twist = law.twist(0.0, desired + delta)
+    np.testing.assert_allclose(L @ twist, -1.5 * delta.ravel(), atol=1e-9)
+
+
+def test_feed_forward_is_the_plans_own_camera_velocity():
+    scene = load_scene("mixed-1-004")
+    tr = truth_of(scene)
+    plan = fetch_plan(request_of(scene))
+    cam = Camera.from_dict(scene["camera"])
+    law = PlannedTracker(plan, cam, tr.d_star, Gain(2.0), feedforward="instant")
+    k = len(plan.times) // 2
+    t0, t1 = plan.times[k], plan.times[k + 1]
+    # the camera twist between two consecutive planned configurations (scipy rotations)
+    def pose(i):
+        ups = plan.camera_path[i]
+        return pin.SE3(Rotation.from_rotvec(ups[3:]).as_matrix(), ups[:3] * tr.d_star)
+    fd = pin.log6(pose(k).actInv(pose(k + 1))).vector / (t1 - t0)
+    twist = law.twist(0.5 * (t0 + t1), plan.s(0.5 * (t0 + t1)))  # no error: pure feed-forward
+    np.testing.assert_allclose(twist, fd, rtol=0.02, atol=2e-3 * np.abs(fd).max())
+
+
+def test_a_constant_twist_moves_the_camera_by_its_exponential(robot):
+    """The 1 kHz loop: q̇ = J⁺ T_c integrated for 1 s gives ``exp6(T_c)`` (no vision)."""
+    scene = load_scene("mixed-1-007")
+    truth = SceneTruth.from_scene(scene)
+    placement = place_scene(robot, truth.points, [truth.initial])
+    twist = np.array([0.02, -0.01, 0.03, 0.05, -0.04, 0.1])
+
+    class Constant:
+        def twist(self, t, s):
+            return twist
+
+        def reference(self, t):
+            return truth.desired_px
+
+    settings = SimulationSettings(hold_s=1.0, max_time_s=1.0, frame_period=0.04)
+    ep = run_episode(robot, placement, Constant(), truth.camera, truth.points,
+                     truth.desired_px, [], settings, reference_end=0.0)
+    start = placement.oMstar * truth.initial
+    expected = start * pin.exp6(pin.Motion(twist * ep.metrics["duration_s"]))
+    data = robot.create_data()
+    reached = robot.camera_placement(data, ep.q[-1])
+    err = pin.log6(expected.actInv(reached)).vector
+    assert np.linalg.norm(err[:3]) < 1e-4 and np.linalg.norm(err[3:]) < 1e-4
+
+
+@pytest.fixture(scope="module")
+def noise_free_runs(robot):
+    return {name: simulate_scene(load_scene(name), robot=robot) for name in SCENE_NAMES}
+
+
+@pytest.mark.parametrize("name", SCENE_NAMES)
+def test_every_scene_is_tracked_without_noise(noise_free_runs, name):
+    scene = load_scene(name)
+    run = noise_free_runs[name]
+    m = run.episode.metrics
+    assert m["converged"] and m["final_error_px"] < 0.5
+    assert m["max_tracking_error_px"] < 1.0
+    assert m["min_border_px"] >= 0.0
+    for got, occ in zip(m["min_occlusion_px"], scene["occlusions"], strict=True):
+        assert got >= occ["min_distance"]
+    assert m["camera_path_ratio"] >= 1.0 - 1e-9
+    assert m["position_limit_steps"] == 0
+
+
+@pytest.mark.parametrize("name", SCENE_NAMES[:4])
+def test_episode_images_are_the_true_projections(noise_free_runs, name):
+    """The recorded images are the true marks seen from the forward-kinematics pose
+    (scene-format formulas), and the run ends at the desired image."""
+    scene = load_scene(name)
+    run = noise_free_runs[name]
+    tr = truth_of(scene)
+    robot = load_ur5()
+    data = robot.create_data()
+    ep = run.episode
+    per_frame = round(0.04 * 1000)
+    for f in (0, len(ep.times) // 2, len(ep.times) - 1):
+        oMc = robot.camera_placement(data, ep.q[f * per_frame])
+        starMc = run.placement.oMstar.inverse() * oMc
+        px, _ = tr.project(starMc.rotation, starMc.translation)
+        np.testing.assert_allclose(ep.features[f], px, atol=1e-9)
+    np.testing.assert_allclose(ep.features[-1], scene["desired"], atol=0.5)
+
+
+@pytest.fixture(scope="module")
+def perturbed_runs(robot):
+    """0.5 px noise and 5 % calibration error (focal length and principal point)."""
+    pert = Perturbation(noise_px=0.5, calibration_error=0.05, seed=1)
+    return {name: simulate_scene(load_scene(name), robot=robot, perturbation=pert,
+                                 settings=SimulationSettings(converge_px=1.5))
+            for name in SCENE_NAMES}
+
+
+@pytest.mark.parametrize("name", SCENE_NAMES)
+def test_noise_and_calibration_error_still_converge(perturbed_runs, name):
+    m = perturbed_runs[name].episode.metrics
+    assert m["converged"] and m["final_error_px"] < 1.5
+    assert m["min_border_px"] >= 0.0
+
+
+#: With a 5 % calibration error the planned image trajectories are those of a distorted
+#: reconstruction, which no motion of the true target reproduces exactly: on
+#: occlusion-3-013 the best achievable image is already 4 px away from s*(t) somewhere
+#: (docs/control.md), so the 5 px bound is out of reach there.
+_INCONSISTENT = {"occlusion-3-013"}
+
+
+@pytest.mark.parametrize("name", [
+    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="reference not achievable "
+                                            "within 5 px with the calibration error"))
+    if n in _INCONSISTENT else n for n in SCENE_NAMES])
+def test_noise_and_calibration_error_track_within_5_px(perturbed_runs, name):
+    assert perturbed_runs[name].episode.metrics["max_tracking_error_px"] < 5.0
+
+
+def test_the_exception_stays_within_8_px(perturbed_runs):
+    for name in _INCONSISTENT & set(SCENE_NAMES):
+        assert perturbed_runs[name].episode.metrics["max_tracking_error_px"] < 8.0
+
+
+def test_latency_and_depth_error_still_converge(robot):
+    run = simulate_scene(load_scene("paper-like"), robot=robot,
+                         perturbation=Perturbation(depth_error=0.2),
+                         settings=SimulationSettings(latency_frames=1))
+    assert run.episode.metrics["converged"]
+
+
+def test_joint_limits_bind_and_are_reported(robot):
+    scene = load_scene("mixed-1-004")
+    run = simulate_scene(scene, robot=robot)
+    q = run.episode.q
+    # a robot whose wrist-3 range ends halfway along the executed motion
+    mid = 0.5 * (q[0, 5] + q[-1, 5])
+    lo, hi = robot.q_min.copy(), robot.q_max.copy()
+    if q[-1, 5] > q[0, 5]:
+        hi[5] = mid
+    else:
+        lo[5] = mid
+    narrow = dataclasses.replace(robot, q_min=lo, q_max=hi)
+    truth = SceneTruth.from_scene(scene)
+    law = PlannedTracker(run.plan, truth.camera, truth.d_star(run.plan.reconstruction["plane"]))
+    ep = run_episode(narrow, run.placement, law, truth.camera, truth.points, truth.desired_px,
+                     list(truth.occlusions), SimulationSettings(), run.plan.duration)
+    assert ep.metrics["position_limit_steps"] > 0
+    assert abs(ep.metrics["joint_limit_margin_rad"]) < 1e-9
+    assert np.all(ep.q[:, 5] <= hi[5] + 1e-12) and np.all(ep.q[:, 5] >= lo[5] - 1e-12)
+
+
+def test_classical_ibvs_loses_the_marks_on_the_paper_like_scene(robot):
+    """The paper's motivation: with a 128 deg rotation, point-to-point IBVS takes the marks
+    out of the image."""
+    m = simulate_scene(load_scene("paper-like"), controller="classical",
+                       robot=robot).episode.metrics
+    assert not m["converged"] and m["min_border_px"] < 0
+
+
+def test_bad_settings_are_clear_errors():
+    with pytest.raises(ValueError, match="latency_frames"):
+        SimulationSettings(latency_frames=2)
+    with pytest.raises(ValueError, match="noise_px"):
+        Perturbation(noise_px=-1.0)
+    with pytest.raises(ValueError, match="calibration_error"):
+        Perturbation(calibration_error=0.7)
+    with pytest.raises(ValueError, match="controller"):
+        simulate_scene(load_scene("mixed-1-007"), controller="pbvs")
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "vsplan.cli", *args], capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_cli_simulate_json_prints_exactly_one_object(tmp_path):
+    from conftest import SCENE_DIR
+
+    out = _cli("simulate", str(SCENE_DIR / "mixed-1-007.json"), "--json",
+               "--plot", str(tmp_path / "ep.png"))
+    assert out.returncode == 0, out.stderr
+    body = json.loads(out.stdout)
+    assert list(body) == ["converged", "final_error_px", "max_tracking_error_px",
+                          "min_border_px", "min_occlusion_px", "camera_path_ratio",
+                          "joint_limit_margin_rad", "duration_s", "wall_s"]
+    assert body["converged"] is True and body["final_error_px"] < 0.5
+    assert (tmp_path / "ep.png").stat().st_size > 10_000
+
+
+def test_cli_simulate_errors(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"camera": {}}))
+    out = _cli("simulate", str(bad))
+    assert out.returncode == 2 and "ground truth" in out.stderr
+    out = _cli("simulate", str(tmp_path / "missing.json"))
+    assert out.returncode == 2 and "cannot read" in out.stderr
+
+
+def test_importing_the_cli_loads_no_heavy_module():
+    code = ("import sys, vsplan.cli; print([m for m in ('casadi', 'pinocchio', 'matplotlib', "
+            "'fastapi', 'uvicorn', 'vsplan.planner.pipeline') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_demo_reproduces_the_papers_three_cases(tmp_path):
+    from vsplan.control.demo import run_demo
+
+    rows = {r["case"]: r for r in run_demo(tmp_path, progress=sys.stderr)}
+    zeta = load_scene("paper-like")["occlusions"][0]["min_distance"]
+    # (a) without repulsive potential the planned trajectories leave the image
+    assert rows["a"]["planned_min_border_px"] < 0 and not rows["a"]["converged"]
+    # (b) the visibility barrier keeps the marks in view but mark 7 gets occluded
+    assert rows["b"]["planned_min_border_px"] >= 0
+    assert rows["b"]["planned_min_occlusion_px"][0] < 0
+    assert rows["b"]["outcome"] == "occluded" and not rows["b"]["converged"]
+    # (c) both: in view, not occluded, tracked to convergence
+    assert rows["c"]["planned_min_border_px"] >= 0
+    assert rows["c"]["planned_min_occlusion_px"][0] >= zeta
+    assert rows["c"]["converged"] and rows["c"]["min_occlusion_px"][0] >= zeta
+    for name in ("fig5.png", "fig6.png", "fig7.png", "summary.md", "summary.json",
+                 "episode-a.png", "episode-b.png", "episode-c.png"):
+        assert (tmp_path / name).stat().st_size > 100, name
