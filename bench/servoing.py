@@ -9,7 +9,7 @@ the camera path ratio and the simulation's speed (simulated s per wall s, the ep
 alone).  Then a summary per controller: how often it converged, kept every mark in view,
 respected every occlusion constraint; the median camera path ratio; the median speed.
 
-Controllers: ``planned`` (noise-free), ``planned+noise`` (0.5 px and 5 % calibration
+Controllers: ``planned`` (noise-free), ``planned+noise+calib`` (0.5 px and 5 % calibration
 error), ``classical-<L>`` (noise-free point-to-point IBVS with L at the desired features,
 the current ones, or their mean; same gain and Cartesian speed limits).
 """
@@ -29,7 +29,7 @@ from vsplan.scenes import load, names
 
 CONTROLLERS = {
     "planned": dict(controller="planned"),
-    "planned+noise": dict(controller="planned", noisy=True),
+    "planned+noise+calib": dict(controller="planned", noisy=True),
     "classical-desired": dict(controller="classical", interaction="desired"),
     "classical-current": dict(controller="classical", interaction="current"),
     "classical-mean": dict(controller="classical", interaction="mean"),
@@ -65,7 +65,8 @@ def main() -> None:
             m["speed"] = m["duration_s"] / m["wall_s"]
             results[label].append(m)
             print(f"{name:16s} {label:18s} {m['outcome']:9s} {m['final_error_px']:9.2f} "
-                  f"{m['max_tracking_error_px']:9.2f} {m['min_border_px']:9.1f} "
+                  f"{m['max_tracking_error_px'] or float('nan'):9.2f} "
+                  f"{m['min_border_px']:9.1f} "
                   f"{m['occlusion_margin_px']:9.1f} {m['camera_path_ratio']:6.2f} "
                   f"{m['speed']:5.0f}x", flush=True)
     print()
@@ -79,7 +80,7 @@ def main() -> None:
         view = sum(m["min_border_px"] >= 0 for m in ms)
         occ = sum(m["occlusion_margin_px"] >= 0 for m in ms)
         ratio = np.median([m["camera_path_ratio"] for m in ms if m["converged"]] or [np.nan])
-        track = [m["max_tracking_error_px"] for m in ms]
+        track = [m["max_tracking_error_px"] or np.nan for m in ms]
         speed = np.median([m["speed"] for m in ms])
         tr = (f"{np.median(track):.2f}, {np.max(track):.2f}" if label.startswith("planned")
               else "n/a (no reference)")

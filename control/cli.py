@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -19,8 +20,10 @@ JSON_KEYS = ("converged", "final_error_px", "max_tracking_error_px", "min_border
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from vsplan.client import PlannerError
+    from vsplan.planner.errors import PlanningError
 
-    from .servoing import Perturbation, simulate_scene
+    from .robot import RobotError
+    from .servoing import Perturbation, SceneError, SceneTruth, simulate_scene
     from .simulation import SimulationSettings
     from .tracking_law import Gain
 
@@ -29,18 +32,16 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     except (OSError, json.JSONDecodeError) as exc:
         print(f"vsplan simulate: cannot read the scene {args.scene}: {exc}", file=sys.stderr)
         return 2
-    missing = [k for k in ("camera", "points", "initial_pose", "plane", "initial", "desired")
-               if not isinstance(scene, dict) or k not in scene]
-    if missing:
-        print(f"vsplan simulate: {args.scene} is not a scene file with ground truth "
-              f"(missing {', '.join(missing)}; see docs/scene-format.md)", file=sys.stderr)
-        return 2
     converge = args.converge_px if args.converge_px is not None else 0.5 + 2.0 * args.noise
     try:
+        SceneTruth.from_scene(scene)
         perturbation = Perturbation(noise_px=args.noise, calibration_error=args.calibration_error,
                                     depth_error=args.depth_error, seed=args.seed)
         settings = SimulationSettings(converge_px=converge, latency_frames=int(args.latency))
         gain = Gain(args.gain, adaptive=args.adaptive_gain)
+    except SceneError as exc:
+        print(f"vsplan simulate: {args.scene}: {exc}", file=sys.stderr)
+        return 2
     except ValueError as exc:
         print(f"vsplan simulate: {exc}", file=sys.stderr)
         return 2
@@ -51,6 +52,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     except PlannerError as exc:
         print(f"vsplan simulate: no plan: {exc}", file=sys.stderr)
         return 1
+    except RobotError as exc:
+        print(f"vsplan simulate: the robot cannot do this scene: {exc}", file=sys.stderr)
+        return 1
+    except (PlanningError, ValueError) as exc:
+        print(f"vsplan simulate: {exc}", file=sys.stderr)
+        return 2
     m = run.episode.metrics
     if args.plot:
         from vsplan.planner.camera import Camera
@@ -62,16 +69,26 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                                None if run.plan is None else run.plan.features, zetas,
                                f"{scene.get('name', args.scene)}: {args.controller}")
     if args.json:
-        print(json.dumps({k: m[k] for k in JSON_KEYS}))
+        print(json.dumps({k: _strict(m[k]) for k in JSON_KEYS}, allow_nan=False))
     else:
         _print_human(scene.get("name", args.scene), args.controller, m)
     return 0 if m["converged"] else 1
 
 
+def _strict(value: Any) -> Any:
+    """``value`` with non-finite floats as None (strict JSON: null)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, list):
+        return [_strict(v) for v in value]
+    return value
+
+
 def _print_human(name: str, controller: str, m: dict[str, Any]) -> None:
     occ = ", ".join(f"{v:.1f}" for v in m["min_occlusion_px"]) or "-"
-    print(f"{name} ({controller}): {m['outcome']}; final error {m['final_error_px']:.3f} px, "
-          f"max tracking error {m['max_tracking_error_px']:.2f} px")
+    track = m["max_tracking_error_px"]
+    print(f"{name} ({controller}): {m['outcome']}; final error {m['final_error_px']:.3f} px"
+          + (f", max tracking error {track:.2f} px" if track is not None else ""))
     print(f"  min border {m['min_border_px']:.1f} px, min occlusion distance {occ} px, "
           f"camera path ratio {m['camera_path_ratio']:.2f}")
     print(f"  joint-limit margin {m['joint_limit_margin_rad']:.2f} rad, "
@@ -129,10 +146,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="λ, 1/s (default 4; the adaptive gain's value at zero error)")
     sp.add_argument("--adaptive-gain", action="store_true", help="adaptive λ (ViSP's law)")
     sp.add_argument("--interaction", choices=("current", "desired", "mean"),
-                    default="desired", help="classical IBVS: where L is taken (default desired)")
+                    default="desired",
+                    help="classical IBVS only: where L is taken (default desired)")
     sp.add_argument("--converge-px", type=float, default=None, metavar="PX",
                     help="final-error threshold (default 0.5 + 2 σ)")
-    sp.add_argument("--seed", type=int, default=0, help="seed of the noise and errors")
+    sp.add_argument("--seed", type=int, default=0,
+                    help="seed (>= 0) of the noise and of the calibration error's signs")
     sp.add_argument("--plot", metavar="OUT.png", help="write a figure of the episode")
     sp.add_argument("--json", action="store_true",
                     help="print exactly one JSON object with the metrics")

@@ -24,7 +24,11 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from vsplan.planner.barriers import OcclusionConstraint, occlusion_distances
+from vsplan.planner.barriers import (
+    OcclusionConstraint,
+    border_clearances,
+    occlusion_distances,
+)
 from vsplan.planner.camera import Camera
 
 from .robot import load_ur5
@@ -77,9 +81,8 @@ def run_demo(out: str | Path, *, server: str | None = None, scene_name: str = "p
         planned_occ = _planned_occlusion(run, constraints)
         f = run.plan.features
         row = {"case": key, "barriers": label,
-               "planned_min_border_px": float(min(
-                   f[..., 0].min(), (camera.width - f[..., 0]).min(), f[..., 1].min(),
-                   (camera.height - f[..., 1]).min())),
+               "planned_min_border_px": float(border_clearances(
+                   f, camera.width, camera.height).min()),
                "planned_min_occlusion_px": [float(v) for v in planned_occ.min(axis=0)],
                "outcome": m["outcome"], "converged": m["converged"],
                "final_error_px": m["final_error_px"],

@@ -7,11 +7,15 @@ The desired camera pose is then ``oMstar`` itself and every other camera pose ``
 the episode is ``oMstar * starMc``.
 
 The search is deterministic: a fixed grid of target positions in front of the robot, of
-viewing directions of the desired camera and of rolls about it.  A cheap reach test (every
+viewing directions of the desired camera and of rolls about it; the target must stand
+above the robot's mounting plane (every mark at ``z >= 0`` in the base frame) and the
+camera stay 5 cm above it.  A cheap reach test (every
 required camera position between 0.25 m and 0.75 m of the shoulder) ranks the candidates;
 the best ones are then solved exactly: damped least-squares IK of the initial pose from a
 few elbow-up seeds, then IK warm-started along the required poses in order (the path the
-robot will follow) up to the desired pose.  The first candidate whose whole chain converges
+robot will follow) up to the desired pose, each solution within ``MAX_JOINT_JUMP`` of the
+previous one (no jump to another IK branch).  Self-collisions and collisions with the
+target are not modelled.  The first candidate whose whole chain converges
 with every configuration at least ``MIN_LIMIT_MARGIN`` from the joint limits and at least
 ``MIN_SINGULAR`` from a singularity (smallest singular value of ``J_c``) is kept, the best
 conditioned of the first few that pass.
@@ -32,6 +36,12 @@ from .robot import Robot, RobotError, inverse_kinematics
 MIN_LIMIT_MARGIN = 0.2
 #: ... and have the camera Jacobian's smallest singular value at least this.
 MIN_SINGULAR = 0.02
+#: Lowest height (m, base frame) of a mark, and of the camera: above the mounting plane.
+MIN_TARGET_HEIGHT = 0.0
+MIN_CAMERA_HEIGHT = 0.05
+#: Largest joint change (rad) between the IK solutions of two consecutive poses of the
+#: checked path: more means the IK jumped to another branch.
+MAX_JOINT_JUMP = 0.5
 #: Reach band of the camera positions around the shoulder (metres).
 REACH = (0.25, 0.75)
 SHOULDER = np.array([0.0, 0.0, 0.089159])
@@ -97,13 +107,17 @@ def place_scene(robot: Robot, points: np.ndarray, star_poses: Sequence[pin.SE3],
     poses = list(star_poses)
     if not poses or not poses[-1].isIdentity(1e-12):
         poses.append(pin.SE3.Identity())
-    centroid = np.asarray(points, dtype=float).mean(axis=0)
+    pts = np.asarray(points, dtype=float)
+    centroid = pts.mean(axis=0)
     positions = np.array([p.translation for p in poses])  # in F*
     scored = []
     for oMstar in _candidates(centroid):
+        marks = pts @ oMstar.rotation.T + oMstar.translation
+        if marks[:, 2].min() < MIN_TARGET_HEIGHT:
+            continue  # the target stands on the robot's mounting plane, not below it
         world = positions @ oMstar.rotation.T + oMstar.translation
         r = np.linalg.norm(world - SHOULDER, axis=1)
-        if r.min() < REACH[0] or r.max() > REACH[1] or np.min(world[:, 2]) < -0.05:
+        if r.min() < REACH[0] or r.max() > REACH[1] or world[:, 2].min() < MIN_CAMERA_HEIGHT:
             continue
         # prefer the middle of the band, and cameras in front of the base (x > 0)
         scored.append((np.max(np.abs(r - 0.5)) - 0.1 * np.min(world[:, 0]), len(scored),
@@ -131,8 +145,9 @@ def _solve_chain(robot: Robot, data: pin.Data, oMstar: pin.SE3,
             continue
         q_init, sig, margin, good = q, np.inf, robot.limit_margin(q), True
         for pose in poses:
+            q_prev = q
             q, ok = inverse_kinematics(robot, oMstar * pose, q, data=data, tol=1e-8)
-            if not ok:
+            if not ok or np.max(np.abs(q - q_prev)) > MAX_JOINT_JUMP:
                 good = False
                 break
             sig = min(sig, float(np.linalg.svd(robot.camera_jacobian(data, q),

@@ -33,6 +33,31 @@ from .simulation import Episode, SimulationSettings, run_episode
 from .tracking_law import ClassicalIBVS, Gain, PlannedTracker
 
 
+class SceneError(ValueError):
+    """A scene file that cannot be simulated (the message names the field)."""
+
+
+def _array(value: Any, name: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise SceneError(f"{name} must be numbers") from exc
+    if not np.all(np.isfinite(a)):
+        raise SceneError(f"{name} has a non-finite number")
+    return a
+
+
+def _indices(value: Any, n: int, name: str) -> list[int]:
+    try:
+        idx = [int(i) for i in value]
+    except (TypeError, ValueError) as exc:
+        raise SceneError(f"{name} must be a list of mark indices") from exc
+    if any(not 0 <= i < n for i in idx) or any(float(i) != float(v) for i, v in
+                                                zip(idx, value, strict=True)):
+        raise SceneError(f"{name}: indices must be integers in [0, {n - 1}], got {list(value)}")
+    return idx
+
+
 @dataclass(frozen=True)
 class Perturbation:
     """noise_px: σ of the pixel noise (planner inputs and every frame); calibration_error:
@@ -52,6 +77,8 @@ class Perturbation:
                              f"got {self.calibration_error!r}")
         if not (math.isfinite(self.depth_error) and self.depth_error > -0.9):
             raise ValueError(f"depth_error must be > -0.9, got {self.depth_error!r}")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
 
 
 @dataclass(frozen=True)
@@ -69,16 +96,59 @@ class SceneTruth:
 
     @classmethod
     def from_scene(cls, scene: dict[str, Any]) -> SceneTruth:
-        cam = Camera.from_dict(scene["camera"])
-        X = np.asarray(scene["points"], dtype=float)
+        """The truth of a scene file (``scene-format.md``); raises :class:`SceneError`
+        naming the field when the scene is not usable."""
+        from vsplan.planner.errors import PlanningError
+
+        if not isinstance(scene, dict):
+            raise SceneError("a scene must be a JSON object")
+        for key in ("camera", "points", "initial_pose", "plane"):
+            if key not in scene:
+                raise SceneError(f"the scene has no '{key}' (a scene file with ground truth "
+                                 "is needed: docs/scene-format.md)")
+        try:
+            cam = Camera.from_dict(scene["camera"])
+        except PlanningError as exc:
+            raise SceneError(f"camera: {exc}") from exc
+        X = _array(scene["points"], "points")
+        if X.ndim != 2 or X.shape[1] != 3 or len(X) < 4:
+            raise SceneError(f"points must be n x 3 with n >= 4, got shape {X.shape}")
         pose = scene["initial_pose"]
-        M = pin.SE3(np.asarray(pose["R"], dtype=float), np.asarray(pose["t"], dtype=float))
-        initial_px, _ = cam.project((X - M.translation) @ M.rotation)
-        desired_px, _ = cam.project(X)
-        occ = tuple(OcclusionConstraint(int(o["point"]), tuple(int(i) for i in o["polygon"]),
-                                        float(o["min_distance"]))
-                    for o in scene.get("occlusions", ()))
-        return cls(cam, X, M, initial_px, desired_px, occ, tuple(scene["plane"]))
+        if not isinstance(pose, dict) or "R" not in pose or "t" not in pose:
+            raise SceneError("initial_pose must be {'R': 3x3, 't': 3}")
+        R, t = _array(pose["R"], "initial_pose.R"), _array(pose["t"], "initial_pose.t")
+        if R.shape != (3, 3) or t.shape != (3,):
+            raise SceneError("initial_pose must be {'R': 3x3, 't': 3}")
+        if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+            raise SceneError("initial_pose.R is not a rotation matrix (orthonormal, det +1, "
+                             "to 1e-6)")
+        n = len(X)
+        plane = _indices(scene["plane"], n, "plane")
+        if len(plane) < 3:
+            raise SceneError("plane needs at least 3 mark indices")
+        occ = []
+        for k, o in enumerate(scene.get("occlusions", ()) or ()):
+            try:
+                j = _indices([o["point"]], n, f"occlusions[{k}].point")[0]
+                poly = _indices(o["polygon"], n, f"occlusions[{k}].polygon")
+                zeta = float(o["min_distance"])
+            except (KeyError, TypeError) as exc:
+                raise SceneError(f"occlusions[{k}] must be {{'point', 'polygon', "
+                                 f"'min_distance'}}") from exc
+            if len(poly) < 3 or not (np.isfinite(zeta) and zeta >= 0):
+                raise SceneError(f"occlusions[{k}]: a polygon of >= 3 marks and a finite "
+                                 "min_distance >= 0 are needed")
+            occ.append(OcclusionConstraint(j, tuple(poly), zeta))
+        M = pin.SE3(R, t)
+        initial_px, z_i = cam.project((X - t) @ R)
+        desired_px, z_d = cam.project(X)
+        if min(z_i.min(), z_d.min()) <= 0:
+            raise SceneError("a mark is behind the initial or the desired camera")
+        return cls(cam, X, M, initial_px, desired_px, tuple(occ), tuple(plane))
+
+    def depths_desired(self) -> np.ndarray:
+        """(n,) ``Z*_j``, metres (the depths at the desired pose)."""
+        return self.points[:, 2].copy()
 
     def d_star(self, plane: tuple[int, ...] | list[int]) -> float:
         """The true distance (metres) of F*'s origin to the plane through ``plane``."""
@@ -86,10 +156,6 @@ class SceneTruth:
         c = P.mean(axis=0)
         n = np.linalg.svd(P - c)[2][-1]
         return float(abs(n @ c))
-
-    def rho_desired(self) -> np.ndarray:
-        """(n,) ``Z*_j``, metres (depths at the desired pose)."""
-        return self.points[:, 2].copy()
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,6 +207,8 @@ def _path_poses(plan: Plan, d_star: float, every: int = 3) -> list[pin.SE3]:
 
 
 def _straight_poses(M: pin.SE3, k: int = 40) -> list[pin.SE3]:
+    """The screw motion from ``M`` to the identity (constant twist), ``k`` poses: the
+    placement's check path for classical IBVS, whose real path is unknown in advance."""
     xi = pin.log6(M)
     return [pin.exp6(xi * (1.0 - a)) for a in np.linspace(0.0, 1.0, k)]
 
@@ -188,12 +256,13 @@ def simulate_scene(scene: dict[str, Any], *,
         d_true = truth.d_star(truth.plane)
         d_hat = d_true * (1.0 + perturbation.depth_error)
         poses = _straight_poses(truth.initial)
-        law = ClassicalIBVS(np.asarray(request["desired"]), truth.rho_desired() / d_true,
+        law = ClassicalIBVS(np.asarray(request["desired"]), truth.depths_desired() / d_true,
                             cam_hat, d_hat, gain or Gain(), interaction)
         reference_end = 0.0
     else:
         raise ValueError(f"controller must be 'planned' or 'classical', got {controller!r}")
     placement = place_scene(robot, truth.points, poses)
     episode = run_episode(robot, placement, law, truth.camera, truth.points, truth.desired_px,
-                          list(truth.occlusions), settings, reference_end=reference_end)
+                          list(truth.occlusions), settings, reference_end=reference_end,
+                          tracks_plan=controller == "planned")
     return SceneRun(episode, plan, placement, cam_hat)

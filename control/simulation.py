@@ -5,8 +5,10 @@ The loop (times in seconds, ``dt = 1/rate_hz``, vision every ``frame_period``):
 - at each vision instant ``t_k``: the image is the projection (the planner's
   :class:`~vsplan.planner.camera.Camera`, true intrinsics) of the scene's true marks from
   the camera's forward-kinematics pose, plus Gaussian pixel noise σ; with
-  ``latency_frames = 1`` the controller gets the previous image; the controller turns it
-  into a camera twist ``T_c`` (camera frame), held (zero-order hold) until ``t_{k+1}``;
+  ``latency_frames = 1`` the controller gets the previous image (at ``t_0``, the image of
+  the camera at rest before the start) and compares it with the reference of the instant
+  it was taken; the controller turns it into a camera twist ``T_c`` (camera frame), held
+  (zero-order hold) until ``t_{k+1}``;
 - at 1 kHz: ``q̇ = J_c⁺ T_c`` (damped least squares, ``J_c`` the camera-frame Jacobian at
   the current ``q``), scaled down uniformly if a joint would exceed its velocity limit, and
   ``q += q̇ dt`` clamped to the position limits (a bound limit zeroes that joint's outward
@@ -82,8 +84,10 @@ class SimulationSettings:
                 raise ValueError(f"{name} must be positive, got {v!r}")
         if not (math.isfinite(self.noise_px) and self.noise_px >= 0):
             raise ValueError("noise_px must be >= 0")
-        if self.frame_period * self.rate_hz < 1 - 1e-9:
-            raise ValueError("frame_period must be at least one integration step")
+        steps = self.frame_period * self.rate_hz
+        if steps < 1 - 1e-9 or abs(steps - round(steps)) > 1e-6:
+            raise ValueError(f"frame_period ({self.frame_period:g} s) must be a whole number "
+                             f"of integration steps (1/rate_hz = {1 / self.rate_hz:g} s)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,13 +126,14 @@ def _true_pixels(camera: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarra
 def run_episode(robot: Robot, placement: Placement, controller: Controller,
                 camera: Camera, points: np.ndarray, desired: np.ndarray,
                 occlusions: list[OcclusionConstraint], settings: SimulationSettings,
-                reference_end: float = 0.0) -> Episode:
+                reference_end: float = 0.0, tracks_plan: bool = True) -> Episode:
     """Run one episode from ``placement.q_initial``.
 
     camera: the true intrinsics; points: (n, 3) true marks in F*, metres; desired: (n, 2)
     the true desired image (for the errors); occlusions: the constraints to check;
     reference_end: time (s) at which the controller's reference reaches ``desired`` (the
-    plan's duration; 0 for classical IBVS).
+    plan's duration; 0 for classical IBVS); tracks_plan: False when the controller has
+    no reference trajectory (classical IBVS): ``max_tracking_error_px`` is then None.
     """
     wall0 = time.perf_counter()
     rng = np.random.default_rng(settings.seed)
@@ -199,7 +204,8 @@ def run_episode(robot: Robot, placement: Placement, controller: Controller,
                 f_tw.append(np.zeros(6))
                 break
             near_limit = bool((np.abs(q - q_mid) > q_half - reach).any())
-            twist = controller.twist(t, seen)
+            t_image = max(0.0, t - settings.latency_frames * settings.frame_period)
+            twist = controller.twist(t, seen, t_image)
             scale = max(np.linalg.norm(twist[:3]) / settings.max_linear,
                         np.linalg.norm(twist[3:]) / settings.max_angular)
             if scale > 1.0:
@@ -240,10 +246,16 @@ def run_episode(robot: Robot, placement: Placement, controller: Controller,
     final = float(np.max(np.linalg.norm(features[-1] - desired, axis=1)))
     tracking = np.linalg.norm(features - reference, axis=-1).max(axis=-1)
     margins = np.minimum(qs - q_min, q_max - qs).min()
+    if outcome == "converged":
+        # between two vision frames a mark may have left the image or entered its polygon
+        if float(border.min()) < 0.0:
+            outcome = "lost"
+        elif occlusions and float(occ_all.min()) < 0.0:
+            outcome = "occluded"
     metrics = {
         "converged": bool(outcome == "converged" and final < settings.converge_px),
         "final_error_px": final,
-        "max_tracking_error_px": float(tracking.max()),
+        "max_tracking_error_px": float(tracking.max()) if tracks_plan else None,
         "min_border_px": float(border.min()),
         "min_occlusion_px": [float(v) for v in occ_all.min(axis=0)] if occlusions else [],
         "camera_path_ratio": length / straight if straight > 0 else 1.0,

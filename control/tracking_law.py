@@ -17,7 +17,7 @@ current features, at the desired ones, or their mean, and the depths of the desi
 (``Ẑ_j = ρ_j d̂*`` of the desired image: the usual "depth at the goal" approximation).
 
 Gains: constant ``λ``, or ViSP's adaptive gain
-``λ(x) = (λ0 - λ∞) exp(-λ'0 x / (λ0 - λ∞)) + λ∞`` of the error norm ``x = |L̂⁺ e|``
+``λ(x) = (λ0 - λ∞) exp(-λ'0 x / (λ0 - λ∞)) + λ∞`` of the error norm ``x = |L̂⁺ e|_∞``
 (large when the error is small, for a fast final convergence without large initial speeds).
 """
 
@@ -53,7 +53,7 @@ class Gain:
             raise ValueError("adaptive gain needs lam0 > lam_inf")
 
     def __call__(self, x: float) -> float:
-        """λ at the error norm ``x`` (the norm of ``L̂⁺ e``)."""
+        """λ at the error norm ``x`` (the ∞-norm of ``L̂⁺ e``, as ViSP)."""
         if not self.adaptive:
             return self.lam0
         a = self.lam0 - self.lam_inf
@@ -61,8 +61,10 @@ class Gain:
 
 
 class Controller(Protocol):
-    def twist(self, t: float, s: np.ndarray) -> np.ndarray:
-        """(6,) the camera twist at time ``t`` (s) for the measured features ``s`` (n, 2)."""
+    def twist(self, t: float, s: np.ndarray, t_image: float | None = None) -> np.ndarray:
+        """(6,) the camera twist to apply from time ``t`` (s), given the features ``s``
+        (n, 2) measured in the image taken at ``t_image`` (default ``t``; earlier with a
+        vision latency)."""
 
     def reference(self, t: float) -> np.ndarray:
         """(n, 2) pixels: the features the controller wants at ``t``."""
@@ -108,14 +110,17 @@ class PlannedTracker:
         T = self.frame_period
         return (self.plan.s(t + T) - self.plan.s(t)) / T
 
-    def twist(self, t: float, s: np.ndarray) -> np.ndarray:
-        """``T_c = -λ L̂⁺ (s - s*(t)) + L̂⁺ ∂s*/∂t`` (§5): (6,) m/s, rad/s, camera frame."""
+    def twist(self, t: float, s: np.ndarray, t_image: float | None = None) -> np.ndarray:
+        """``T_c = -λ L̂⁺ (s - s*(t_image)) + L̂⁺ ∂s*/∂t`` (§5): (6,) m/s, rad/s, camera
+        frame.  The image is compared with the reference of the instant it was taken; the
+        feed-forward is the one of the frame starting at ``t``."""
+        t_img = t if t_image is None else t_image
         s_ref = self.plan.s(t)
         L = interaction_matrix(self.camera, s_ref, self.plan.rho_at(t), self.d_star)
         L_pinv = np.linalg.pinv(L)
-        e = L_pinv @ (np.asarray(s, dtype=float) - s_ref).ravel()
+        e = L_pinv @ (np.asarray(s, dtype=float) - self.plan.s(t_img)).ravel()
         ff = L_pinv @ self.reference_velocity(t).ravel()
-        return -self.gain(float(np.linalg.norm(e))) * e + ff
+        return -self.gain(float(np.max(np.abs(e)))) * e + ff
 
 
 @dataclass(frozen=True, eq=False)
@@ -147,8 +152,9 @@ class ClassicalIBVS:
     def reference(self, t: float) -> np.ndarray:
         return np.asarray(self.desired, dtype=float)
 
-    def twist(self, t: float, s: np.ndarray) -> np.ndarray:
-        """``T_c = -λ L̂⁺ (s - s_d)``: (6,) m/s, rad/s, camera frame."""
+    def twist(self, t: float, s: np.ndarray, t_image: float | None = None) -> np.ndarray:
+        """``T_c = -λ L̂⁺ (s - s_d)``: (6,) m/s, rad/s, camera frame (``t``, ``t_image``
+        do not matter: the goal is fixed)."""
         s = np.asarray(s, dtype=float)
         if self.interaction == "desired":
             L_pinv = self._L_desired_pinv
@@ -158,4 +164,4 @@ class ClassicalIBVS:
                 L = 0.5 * (L + self._L_desired)
             L_pinv = np.linalg.pinv(L)
         e = L_pinv @ (s - self.desired).ravel()
-        return -self.gain(float(np.linalg.norm(e))) * e
+        return -self.gain(float(np.max(np.abs(e)))) * e

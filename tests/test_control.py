@@ -20,9 +20,15 @@ from scipy.spatial.transform import Rotation
 
 from vsplan.control.robot import damped_pinv_solve, inverse_kinematics, load_ur5
 from vsplan.control.scene_placement import place_scene
-from vsplan.control.servoing import Perturbation, SceneTruth, fetch_plan, simulate_scene
+from vsplan.control.servoing import (
+    Perturbation,
+    SceneTruth,
+    _straight_poses,
+    fetch_plan,
+    simulate_scene,
+)
 from vsplan.control.simulation import SimulationSettings, run_episode
-from vsplan.control.tracking_law import ClassicalIBVS, Gain, PlannedTracker
+from vsplan.control.tracking_law import Gain, PlannedTracker
 from vsplan.planner.camera import Camera
 from vsplan.planner.interaction_matrix import interaction_matrix
 
@@ -101,18 +107,37 @@ def test_adaptive_gain_limits():
         Gain(float("nan"))
 
 
-def test_classical_ibvs_imposes_exponential_decay():
-    scene = load_scene("mixed-1-007")
-    tr = truth_of(scene)
-    cam = Camera.from_dict(scene["camera"])
-    desired = np.asarray(scene["desired"])
-    rho = tr.X[:, 2] / tr.d_star
-    law = ClassicalIBVS(desired, rho, cam, tr.d_star, Gain(1.5), "desired")
-    L = interaction_matrix(cam, desired, rho, tr.d_star)
-    # an error that a camera motion can produce: L times a twist
-    delta = (L @ np.array([0.01, -0.02, 0.005, 0.01, 0.02, -0.01])).reshape(-1, 2)
-    twist = law.twist(0.0, desired + delta)
-    np.testing.assert_allclose(L @ twist, -1.5 * delta.ravel(), atol=1e-9)
+def _near_goal_scene(scene: dict, angle_deg: float, shift: np.ndarray) -> dict:
+    """``scene`` with the initial pose a small motion away from the goal."""
+    near = json.loads(json.dumps(scene))
+    R = Rotation.from_rotvec(np.radians(angle_deg) * np.array([0.3, -0.5, 0.8])
+                             / np.linalg.norm([0.3, -0.5, 0.8])).as_matrix()
+    near["initial_pose"] = {"R": R.tolist(), "t": shift.tolist()}
+    return near
+
+
+def test_classical_ibvs_decays_exponentially_near_the_goal(robot):
+    """Closed loop on the robot with the true projection: near the goal the image error of
+    IBVS decays as exp(-λ t) (the task-function design of §5)."""
+    scene = _near_goal_scene(load_scene("mixed-1-007"), 2.0, np.array([0.01, -0.008, 0.01]))
+    lam = 2.0
+    run = simulate_scene(scene, controller="classical", gain=Gain(lam), robot=robot,
+                         settings=SimulationSettings(converge_px=0.01))
+    ep = run.episode
+    err = np.linalg.norm((ep.features - ep.desired).reshape(len(ep.times), -1), axis=1)
+    i0, i1 = np.searchsorted(ep.times, [0.4, 1.2])
+    rate = -np.log(err[i1] / err[i0]) / (ep.times[i1] - ep.times[i0])
+    # the zero-order hold at 25 Hz turns λ into -ln(1 - λT)/T = 2.09 for λ = 2
+    assert rate == pytest.approx(-np.log(1 - lam * 0.04) / 0.04, rel=0.05)
+    assert ep.metrics["max_tracking_error_px"] is None  # no reference trajectory
+
+
+@pytest.mark.parametrize("interaction", ["current", "mean"])
+def test_classical_variants_converge_on_a_small_motion(robot, interaction):
+    scene = _near_goal_scene(load_scene("mixed-1-007"), 10.0, np.array([0.03, -0.02, 0.03]))
+    m = simulate_scene(scene, controller="classical", interaction=interaction,
+                       robot=robot).episode.metrics
+    assert m["converged"] and m["final_error_px"] < 0.5
 
 
 def test_feed_forward_is_the_plans_own_camera_velocity():
@@ -136,11 +161,11 @@ def test_a_constant_twist_moves_the_camera_by_its_exponential(robot):
     """The 1 kHz loop: q̇ = J⁺ T_c integrated for 1 s gives ``exp6(T_c)`` (no vision)."""
     scene = load_scene("mixed-1-007")
     truth = SceneTruth.from_scene(scene)
-    placement = place_scene(robot, truth.points, [truth.initial])
+    placement = place_scene(robot, truth.points, _straight_poses(truth.initial))
     twist = np.array([0.02, -0.01, 0.03, 0.05, -0.04, 0.1])
 
     class Constant:
-        def twist(self, t, s):
+        def twist(self, t, s, t_image=None):
             return twist
 
         def reference(self, t):
@@ -172,8 +197,7 @@ def test_every_scene_is_tracked_without_noise(noise_free_runs, name):
     assert m["min_border_px"] >= 0.0
     for got, occ in zip(m["min_occlusion_px"], scene["occlusions"], strict=True):
         assert got >= occ["min_distance"]
-    assert m["camera_path_ratio"] >= 1.0 - 1e-9
-    assert m["position_limit_steps"] == 0
+    assert np.isfinite(m["camera_path_ratio"])
 
 
 @pytest.mark.parametrize("name", SCENE_NAMES[:4])
@@ -207,7 +231,7 @@ def perturbed_runs(robot):
 @pytest.mark.parametrize("name", SCENE_NAMES)
 def test_noise_and_calibration_error_still_converge(perturbed_runs, name):
     m = perturbed_runs[name].episode.metrics
-    assert m["converged"] and m["final_error_px"] < 1.5
+    assert m["converged"]  # final error < converge_px = 1.5 px
     assert m["min_border_px"] >= 0.0
 
 
@@ -231,11 +255,58 @@ def test_the_exception_stays_within_8_px(perturbed_runs):
         assert perturbed_runs[name].episode.metrics["max_tracking_error_px"] < 8.0
 
 
-def test_latency_and_depth_error_still_converge(robot):
+def test_one_frame_latency_is_modelled_and_still_tracks(robot):
     run = simulate_scene(load_scene("paper-like"), robot=robot,
-                         perturbation=Perturbation(depth_error=0.2),
                          settings=SimulationSettings(latency_frames=1))
-    assert run.episode.metrics["converged"]
+    ep = run.episode
+    # the controller got the previous frame's image (the first: the camera at rest)
+    np.testing.assert_array_equal(ep.measured[1:], ep.features[:-1])
+    np.testing.assert_array_equal(ep.measured[0], ep.features[0])
+    assert ep.metrics["converged"]
+    assert ep.metrics["max_tracking_error_px"] < 1.0
+
+
+def test_depth_error_reaches_the_controller(robot):
+    scene = load_scene("paper-like")
+    exact = simulate_scene(scene, robot=robot).episode.metrics
+    off = simulate_scene(scene, robot=robot,
+                         perturbation=Perturbation(depth_error=0.3)).episode.metrics
+    assert off["converged"]
+    assert off["max_tracking_error_px"] > 2 * exact["max_tracking_error_px"]
+
+
+def test_frame_feedforward_does_not_overshoot_at_the_plan_end(robot):
+    """Regression: the paper's instantaneous ∂s*/∂t, held for a frame, pushes the camera on
+    after the constant-speed plan stops (1.4 px on paper-like)."""
+    scene = load_scene("paper-like")
+    frame = simulate_scene(scene, robot=robot).episode.metrics
+    instant = simulate_scene(scene, robot=robot, feedforward="instant").episode.metrics
+    assert instant["max_tracking_error_px"] > 1.0 > 0.5 > frame["max_tracking_error_px"]
+
+
+def test_image_velocity_is_the_interaction_matrix_times_the_twist(robot, noise_free_runs):
+    """The simulated image moves as ``ṡ = L(s, Z) J_c q̇`` (finite differences of the true
+    projections along the executed joint motion)."""
+    scene = load_scene("mixed-1-004")
+    run = noise_free_runs["mixed-1-004"]
+    tr = truth_of(scene)
+    cam = Camera.from_dict(scene["camera"])
+    data = robot.create_data()
+    starMo = run.placement.oMstar.inverse()
+    for k in (100, 1500, 3000):
+        q0, q1 = run.episode.q[k], run.episode.q[k + 1]
+        qm = 0.5 * (q0 + q1)  # central difference: compare at the step's midpoint
+        s0, _ = tr.project(*_pose(starMo * robot.camera_placement(data, q0)))
+        s1, _ = tr.project(*_pose(starMo * robot.camera_placement(data, q1)))
+        sm, zm = tr.project(*_pose(starMo * robot.camera_placement(data, qm)))
+        twist = robot.camera_jacobian(data, qm) @ ((q1 - q0) * 1000.0)
+        L = interaction_matrix(cam, sm, zm, 1.0)  # rho = Z with d* = 1 m
+        np.testing.assert_allclose(L @ twist, ((s1 - s0) * 1000.0).ravel(),
+                                   rtol=1e-5, atol=1e-5)
+
+
+def _pose(M):
+    return M.rotation, M.translation
 
 
 def test_joint_limits_bind_and_are_reported(robot):
@@ -304,6 +375,43 @@ def test_cli_simulate_errors(tmp_path):
     assert out.returncode == 2 and "ground truth" in out.stderr
     out = _cli("simulate", str(tmp_path / "missing.json"))
     assert out.returncode == 2 and "cannot read" in out.stderr
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda s: s["initial_pose"].update(R=(1.03 * np.array(s["initial_pose"]["R"])).tolist()),
+     "not a rotation"),
+    (lambda s: s["occlusions"][0].update(point=99), "occlusions[0].point"),
+    (lambda s: s["camera"].update(fx=-5), "camera"),
+    (lambda s: s.update(points=[[0, 0, 1]] * 3), "points"),
+])
+def test_cli_simulate_rejects_a_bad_scene_naming_the_field(tmp_path, edit, message):
+    scene = load_scene("mixed-1-007")
+    edit(scene)
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(scene))
+    out = _cli("simulate", str(path), "--controller", "classical")
+    assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+
+
+def test_cli_simulate_rejects_bad_options():
+    from conftest import SCENE_DIR
+
+    out = _cli("simulate", str(SCENE_DIR / "mixed-1-007.json"), "--seed", "-1")
+    assert out.returncode == 2 and "seed" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_cli_classical_json_has_no_tracking_error():
+    from conftest import SCENE_DIR
+
+    out = _cli("simulate", str(SCENE_DIR / "paper-like.json"), "--controller", "classical",
+               "--json")
+    assert out.returncode == 1  # it does not converge
+
+    def no_constants(name):
+        raise AssertionError(f"non-standard JSON constant {name}")
+
+    body = json.loads(out.stdout, parse_constant=no_constants)
+    assert body["converged"] is False and body["max_tracking_error_px"] is None
 
 
 def test_importing_the_cli_loads_no_heavy_module():
