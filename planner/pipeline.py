@@ -26,7 +26,14 @@ from .errors import (
 )
 from .image_trajectories import image_trajectories
 from .parameterization import upsilon_from_pose
-from .potential_field import FieldSettings, feasible_configurations, plan_camera_path
+from .path_refinement import optimise_camera_path
+from .potential_field import (
+    CameraPath,
+    FieldSettings,
+    _field_of,
+    feasible_configurations,
+    plan_camera_path,
+)
 from .scaled_reconstruction import Reconstruction, reconstruct
 from .timing_law import BOUNDARIES, TimingLaw, bernstein_bounds, sample_times, timing_law
 
@@ -40,6 +47,8 @@ DEFAULTS: dict[str, Any] = {
     "max_iterations": 20000,
     "seed": 0,
     "max_residual_px": 1.0,
+    "refine": False,
+    "rescue": True,
 }
 MAX_MARKS = 256
 MAX_ITERATIONS = 100_000
@@ -94,6 +103,8 @@ class PlanRequest:
     max_iterations: int = DEFAULTS["max_iterations"]
     seed: int = DEFAULTS["seed"]
     max_residual_px: float = DEFAULTS["max_residual_px"]
+    refine: bool = DEFAULTS["refine"]
+    rescue: bool = DEFAULTS["rescue"]
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -104,7 +115,8 @@ class PlanRequest:
         if not isinstance(data, dict):
             raise InvalidInput("the request must be a JSON object", field="")
         known = {"camera", "initial", "desired", "plane", "visibility", "occlusions", "step",
-                 "frame_period", "boundary", "max_iterations", "seed", "max_residual_px"}
+                 "frame_period", "boundary", "max_iterations", "seed", "max_residual_px",
+                 "refine", "rescue"}
         unknown = sorted(set(data) - known)
         if unknown:
             raise InvalidInput(f"unknown request fields {unknown}", field=unknown[0])
@@ -157,6 +169,11 @@ class PlanRequest:
             if isinstance(val, bool) or not isinstance(val, int):
                 raise InvalidInput(f"{key} must be an integer, got {val!r}", field=key)
         boundary = data.get("boundary", DEFAULTS["boundary"])
+        flags = {}
+        for key in ("refine", "rescue"):
+            flags[key] = data.get(key, DEFAULTS[key])
+            if not isinstance(flags[key], bool):
+                raise InvalidInput(f"{key} must be true or false, got {flags[key]!r}", field=key)
         return cls(camera=camera, initial=initial, desired=desired, plane=plane,
                    visibility=visibility, occlusions=tuple(occlusions),
                    step=_number(data.get("step", DEFAULTS["step"]), "step"),
@@ -165,7 +182,7 @@ class PlanRequest:
                    boundary=boundary, max_iterations=max_it, seed=seed,
                    max_residual_px=_number(data.get("max_residual_px",
                                                     DEFAULTS["max_residual_px"]),
-                                           "max_residual_px"))
+                                           "max_residual_px"), **flags)
 
 
 @dataclass(frozen=True)
@@ -184,6 +201,7 @@ class Diagnostics:
     margin_px: float
     influence_px: tuple[float, ...]
     inserted_samples: int = 0
+    refinement: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -250,6 +268,7 @@ class Plan:
                 "margin_px": d.margin_px,
                 "influence_px": list(d.influence_px),
                 "inserted_samples": d.inserted_samples,
+                "refinement": None if d.refinement is None else dict(d.refinement),
             },
             "warnings": list(self.warnings),
         }
@@ -279,6 +298,7 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None)
                 reason="infeasible_endpoint")
     rec = _reconstruction(req)
     warnings = list(rec.warnings)
+    method, refinement = "potential_field", None
     if np.max(np.abs(req.initial - req.desired)) <= COINCIDE_PX:
         # the camera is already at the goal: a zero-length plan of two equal samples
         for c, d in zip(req.occlusions, occlusion_distances(req.desired, req.occlusions),
@@ -302,23 +322,63 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None)
                                  occlusions=req.occlusions, seed=req.seed,
                                  deadline=None if timeout is None else t0 + timeout)
         ups0 = upsilon_from_pose(rec.rotation, rec.translation)
-        cp = plan_camera_path(cam, rec.points, ups0, settings)
+        try:
+            cp = plan_camera_path(cam, rec.points, ups0, settings)
+        except PlanningFailed as exc:
+            if not (req.rescue and exc.reason in ("local_minimum", "max_iterations")):
+                raise
+            cp, refinement = _rescue(req, rec.points, ups0, settings, exc)
+            method = "rescued"
         warnings += cp.warnings
         path, feats, rho = cp.path, cp.features.copy(), cp.rho
+        iterations, escapes = cp.iterations, cp.escapes
+        margin, influences = cp.margin, cp.influences
+        if req.refine and method == "potential_field":
+            got = optimise_camera_path(cam, rec.points, path, settings)
+            refinement = got.diagnostics("refine")
+            if got.path is not None:
+                path = got.path
+                feats, rho = image_trajectories(cam, rec.points, path)
+                method = "refined"
+            else:
+                warnings.append(f"refinement not used: {got.reason}")
         # the plan starts and ends at the measured images; they differ from the projections
         # of the reconstruction by at most the residual (0 on exact data)
         feats[0], feats[-1] = req.initial, req.desired
-        iterations, escapes = cp.iterations, cp.escapes
-        margin, influences = cp.margin, cp.influences
     path, feats, rho, law, check = _feasible_splines(req, rec.points, path, feats, rho,
                                                      settings)
     diag = Diagnostics(iterations=iterations,
                        planning_ms=(time.perf_counter() - t0) * 1e3,
                        min_border_px=check.min_border, min_occlusion_px=check.min_occlusion,
                        escapes=escapes, margin_px=margin, influence_px=tuple(influences),
-                       inserted_samples=check.inserted)
+                       inserted_samples=check.inserted, refinement=refinement)
     return Plan(times=law.times, features=feats, rho=rho, camera_path=path, timing=law,
-                reconstruction=rec, diagnostics=diag, warnings=tuple(warnings))
+                reconstruction=rec, diagnostics=diag, method=method,
+                warnings=tuple(warnings))
+
+
+def _rescue(req: PlanRequest, points: np.ndarray, ups0: np.ndarray, settings: FieldSettings,
+            failure: PlanningFailed) -> tuple[CameraPath, dict[str, Any]]:
+    """The camera path from the NLP started on the straight line, where the potential field
+    failed (``failure``); re-raises ``failure`` (with the rescue's outcome) if it fails."""
+    straight = np.stack([ups0, np.zeros(6)])
+    got = optimise_camera_path(req.camera, points, straight, settings,
+                               require_lower_cost=False)
+    info = got.diagnostics("rescue")
+    if got.path is None:
+        raise PlanningFailed(f"{failure.message} -- and the rescue NLP failed too: {got.reason}",
+                             reason=failure.reason, rescue=info,
+                             **{k: v for k, v in failure.details.items() if k != "reason"})
+    feats, rho = image_trajectories(req.camera, points, got.path)
+    fld = _field_of(req.camera, points, ups0, settings)
+    cp = CameraPath(path=got.path, features=feats, rho=rho,
+                    iterations=int(failure.details.get("iterations", 0)),
+                    escapes=int(failure.details.get("escapes", 0)),
+                    margin=float(fld.margins.min()) if settings.visibility else 0.0,
+                    influences=tuple(fld.influences),
+                    warnings=(*fld.warnings, f"the potential field failed ({failure.reason}); "
+                              "the path is the rescue NLP's"))
+    return cp, info
 
 
 # -- helpers --------------------------------------------------------------------------------

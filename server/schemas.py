@@ -92,6 +92,14 @@ class PlanRequestModel(_Strict):
     max_residual_px: Finite = Field(DEFAULTS["max_residual_px"], gt=0,
                                     description="largest accepted RMS reconstruction "
                                                 "residual, pixels")
+    refine: bool = Field(DEFAULTS["refine"],
+                         description="smooth the potential-field path with the CasADi NLP "
+                                     "(barriers as hard constraints); method 'refined' if "
+                                     "that lowers the smoothness cost")
+    rescue: bool = Field(DEFAULTS["rescue"],
+                         description="when the potential field ends in a local minimum or "
+                                     "runs out of iterations, solve the NLP from the "
+                                     "straight line instead (method 'rescued')")
 
 
 class EncodedArrayModel(BaseModel):
@@ -131,6 +139,21 @@ class ReconstructionModel(BaseModel):
     method: str = Field(description="'homography' or 'essential'")
 
 
+class RefinementModel(BaseModel):
+    """The CasADi NLP (docs/api.md): IPOPT's status and the smoothness cost J."""
+
+    kind: Literal["refine", "rescue"]
+    accepted: bool = Field(description="its path is the plan's")
+    reason: str = Field(description="why it was not accepted ('' if it was)")
+    status: str = Field(description="IPOPT return status")
+    success: bool = Field(description="IPOPT converged")
+    iterations: int
+    cost_before: float = Field(description="J of the starting path (resampled to the knots)")
+    cost_after: float = Field(description="J of the solution")
+    solve_ms: float
+    build_ms: float = Field(description="building the solver, 0 when it was cached")
+
+
 class DiagnosticsModel(BaseModel):
     iterations: int
     planning_ms: float = Field(description="in-process planning time, ms")
@@ -140,13 +163,15 @@ class DiagnosticsModel(BaseModel):
     margin_px: float = Field(description="smallest alpha used, pixels")
     influence_px: list[float] = Field(description="l used per occlusion, pixels")
     inserted_samples: int = Field(description="samples inserted to keep the splines feasible")
+    refinement: RefinementModel | None = Field(
+        None, description="the NLP solve (refine or rescue), null when none ran")
 
 
 class PlanResponseModel(BaseModel):
     """A feasible plan (``docs/api.md``)."""
 
     status: Literal["ok"]
-    method: str
+    method: Literal["potential_field", "refined", "rescued"]
     times: Floats1 = _array("(N,) seconds")
     features: Floats3 = _array("(N, n, 2) pixels")
     rho: Floats2 = _array("(N, n) Z / d*")

@@ -167,11 +167,25 @@ def test_bad_margin(req):
     _raises(req, InvalidInput, "visibility.margin")
 
 
-def test_max_iterations_reached_is_a_planning_failure(req):
+def test_max_iterations_reached_is_a_planning_failure_without_rescue(req):
     req["max_iterations"] = 10
+    req["rescue"] = False
     err = _raises(req, PlanningFailed)
     assert err.reason == "max_iterations"
     assert err.to_dict()["reason"] == "max_iterations"
+
+
+def test_max_iterations_reached_is_rescued_by_default(req):
+    req["max_iterations"] = 10
+    p = plan(req)
+    assert p.method == "rescued" and p.diagnostics.refinement["accepted"]
+    assert p.diagnostics.iterations == 10
+
+
+@pytest.mark.parametrize("key", ["refine", "rescue"])
+def test_refine_and_rescue_must_be_booleans(req, key):
+    req[key] = 1
+    _raises(req, InvalidInput, key)
 
 
 def test_local_minimum_without_escape_is_reported_not_returned():

@@ -1,0 +1,365 @@
+"""Smoothing the camera path with the barriers as hard constraints, and rescuing it where
+the potential field is stuck: one CasADi NLP (IPOPT, exact derivatives).
+
+Variables: ``M`` interior knots ``Υ_1 .. Υ_M`` of the path, the ends ``Υ_0 = Υ_i`` and
+``Υ_{M+1} = Υ* = 0`` fixed.  Cost (dimensionless, Υ units):
+
+    J = Σ_k |Υ_{k+1} - 2 Υ_k + Υ_{k-1}|² (M+1)²  +  w Σ_k |Υ_{k+1} - Υ_k|² (M+1)
+
+(squared second differences: the camera's acceleration for a constant-rate timing law; plus a
+small energy of the steps, whose minimum for a given curve is an even spacing -- w =
+``length_weight``).  Constraints at every knot, on the scaled marks of the reconstruction
+(``camera_frame_points``, the same projection as the planner, written in CasADi):
+
+- every depth ``Z_j/d* >= min_depth``;
+- every mark at least ``m_j,l`` pixels inside each image limit ``l``, written without the
+  division (``fx X + skew Y + (cx - m) Z >= 0`` etc., valid since ``Z > 0``);
+- every occlusion constraint: a smooth lower bound of the point-polygon distance
+  (below) ``>= ζ``;
+- each step ``|Υ_{k+1} - Υ_k| <= h_max`` (regular spacing).
+
+**The smooth occlusion distance.**  The exact signed distance to a polygon's boundary
+(``scene-format.md``) is not differentiable (nearest edge or vertex switches).  For a
+convex polygon, the largest signed distance of the point to the edges' supporting lines
+``s_e = cross(b - a, p - a) / |b - a|`` (positive outside, the orientation taken from the
+polygon in the starting path at that knot) is a lower bound of the exact distance, equal to
+it in front of an edge.  A soft maximum that is itself a lower bound of the maximum,
+``LSE_β(s) - log(E)/β`` (β = ``OCC_SHARPNESS`` per pixel), makes it smooth.  So the NLP's
+occlusion constraint is conservative by at most ``log(E)/β`` px plus the corner regions;
+every returned sample is then checked with the exact distance anyway (by the caller:
+``feasible_configurations`` and the spline checks of ``pipeline``).
+
+**Caching.**  The symbolic problem and the IPOPT solver are built once per shape
+``(n, M, occlusion structure)`` and cached; everything else (marks, intrinsics, image size,
+margins, ζ, the ends, the weights, h_max) is a parameter, so repeated requests reuse the
+solver (``build_ms = 0``).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from .barriers import OcclusionConstraint
+from .camera import Camera
+
+#: Interior knots of the NLP (a fixed shape, so one cached solver serves every request).
+KNOTS = 48
+#: β of the soft maximum of the edge distances (1/pixel).
+OCC_SHARPNESS = 1.0
+#: Smallest depth ratio Z/d* allowed at a knot.
+MIN_DEPTH = 0.05
+
+
+@dataclass(frozen=True)
+class RefinementSettings:
+    """knots: M; length_weight: w; margin_px: border clearance asked at the knots (capped
+    per mark and limit at half the clearance at the ends); occlusion_margin_px: extra over ζ
+    at the knots (capped likewise); step_ratio: h_max = step_ratio x (length of the starting
+    path) / (M + 1); max_iter: IPOPT iterations; tol: IPOPT tolerance."""
+
+    knots: int = KNOTS
+    length_weight: float = 0.1
+    margin_px: float = 5.0
+    occlusion_margin_px: float = 1.0
+    step_ratio: float = 2.0
+    max_iter: int = 300
+    tol: float = 1e-6
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """The outcome of one NLP solve.
+
+    path: (M+2, 6) knots ``Υ_k`` (the starting ones if ``success`` is False); status:
+    IPOPT's return status; iterations; cost_before, cost_after: ``J`` of the starting and the
+    returned knots; solve_ms, build_ms: wall times (build 0 when the solver was cached).
+    """
+
+    path: np.ndarray
+    success: bool
+    status: str
+    iterations: int
+    cost_before: float
+    cost_after: float
+    solve_ms: float
+    build_ms: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"status": self.status, "success": self.success, "iterations": self.iterations,
+                "cost_before": self.cost_before, "cost_after": self.cost_after,
+                "solve_ms": self.solve_ms, "build_ms": self.build_ms}
+
+
+def resample(path: np.ndarray, count: int) -> np.ndarray:
+    """``count`` configurations evenly spaced by arc length (Euclidean in Υ) along the
+    polyline ``path`` (N, 6); the ends are kept."""
+    path = np.asarray(path, dtype=float)
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] == 0.0:
+        return np.repeat(path[:1], count, axis=0)
+    target = np.linspace(0.0, s[-1], count)
+    return np.stack([np.interp(target, s, path[:, i]) for i in range(6)], axis=1)
+
+
+def smoothness_cost(knots: np.ndarray, length_weight: float) -> float:
+    """``J`` of the module docstring for knots (M+2, 6)."""
+    k = np.asarray(knots, dtype=float)
+    m1 = len(k) - 1
+    acc = np.sum(np.diff(k, n=2, axis=0) ** 2) * m1 ** 2
+    energy = np.sum(np.diff(k, axis=0) ** 2) * m1
+    return float(acc + length_weight * energy)
+
+
+def densify(knots: np.ndarray, step: float) -> np.ndarray:
+    """Samples of the C2 curve through ``knots`` (M+2, 6) (a cubic spline in the arc
+    length of the knot polyline), spaced about ``step`` (Υ units); the knots are kept."""
+    knots = np.asarray(knots, dtype=float)
+    seg = np.linalg.norm(np.diff(knots, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    keep = np.concatenate([[True], seg > 1e-12])
+    curve = CubicSpline(s[keep], knots[keep], axis=0)
+    out = [knots[:1]]
+    for a, b in zip(s[keep][:-1], s[keep][1:], strict=True):
+        m = max(1, math.ceil((b - a) / step))
+        out.append(curve(np.linspace(a, b, m + 1)[1:]))
+    dense = np.concatenate(out)
+    dense[-1] = knots[-1]
+    return dense
+
+
+# -- the symbolic problem (cached per shape) ---------------------------------------------------
+class _Solver:
+    """IPOPT on the NLP of one shape: ``n`` marks, ``M`` knots and the occlusion structure
+    ``((point, *polygon), ...)`` (compile-time indices).  Parameters: see :meth:`pack`."""
+
+    def __init__(self, n: int, M: int, structure: tuple[tuple[int, ...], ...],
+                 max_iter: int, tol: float) -> None:
+        import casadi as ca
+
+        t0 = time.perf_counter()
+        self.n, self.M, self.structure = n, M, structure
+        K = len(structure)
+        x = ca.SX.sym("x", 6 * M)
+        P = ca.SX.sym("P", n, 3)                # scaled marks X*/d*
+        cam = ca.SX.sym("cam", 7)               # fx, fy, cx, cy, skew, W, H
+        margins = ca.SX.sym("margins", n, 4)    # u >= m0, W-u >= m1, v >= m2, H-v >= m3
+        ends = ca.SX.sym("ends", 6, 2)          # Υ_0, Υ_{M+1}
+        zeta = ca.SX.sym("zeta", K)             # thresholds of the smooth distances
+        orient = ca.SX.sym("orient", K, M)      # polygon orientation (+1/-1) per knot
+        weights = ca.SX.sym("w", 2)             # length weight, h_max
+        self._parts = (P, cam, margins, ends, zeta, orient, weights)
+        p = ca.vertcat(*[ca.vec(a) for a in self._parts])
+        fx, fy, cx, cy, sk, W, H = (cam[i] for i in range(7))
+        ks = [ends[:, 0]] + [x[6 * k:6 * k + 6] for k in range(M)] + [ends[:, 1]]
+        g = []
+        for k in range(1, M + 1):
+            t, w = ks[k][:3], ks[k][3:]
+            th = ca.sqrt(ca.dot(w, w) + 1e-18)
+            a = ca.sin(th) / th
+            half = ca.sin(th / 2) / th
+            b = 2 * half * half                           # (1 - cos θ)/θ², no cancellation
+            Wx = ca.skew(w)
+            R = ca.SX.eye(3) + a * Wx + b * (Wx @ Wx)
+            Xc = (P - ca.repmat(t.T, n, 1)) @ R           # rows: R^T (P_j - t)
+            X, Y, Z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
+            fu, fv = fx * X + sk * Y, fy * Y
+            g += [fu + (cx - margins[:, 0]) * Z, -fu + (W - cx - margins[:, 1]) * Z,
+                  fv + (cy - margins[:, 2]) * Z, -fv + (H - cy - margins[:, 3]) * Z,
+                  Z - MIN_DEPTH]
+            if K:
+                u, v = fu / Z + cx, fv / Z + cy
+                for q, (j, *poly) in enumerate(structure):
+                    m = len(poly)
+                    s_e = []
+                    for e in range(m):
+                        ia, ib = poly[e], poly[(e + 1) % m]
+                        ex, ey = u[ib] - u[ia], v[ib] - v[ia]
+                        cross = ex * (v[j] - v[ia]) - ey * (u[j] - u[ia])
+                        s_e.append(orient[q, k - 1] * cross / ca.sqrt(ex * ex + ey * ey + 1e-12))
+                    soft = (ca.logsumexp(OCC_SHARPNESS * ca.vertcat(*s_e)) - math.log(m)) \
+                        / OCC_SHARPNESS
+                    g.append(soft - zeta[q])
+        steps = [ca.sumsqr(ks[k + 1] - ks[k]) - weights[1] ** 2 for k in range(M + 1)]
+        acc = sum(ca.sumsqr(ks[k + 1] - 2 * ks[k] + ks[k - 1]) for k in range(1, M + 1))
+        energy = sum(ca.sumsqr(ks[k + 1] - ks[k]) for k in range(M + 1))
+        f = acc * (M + 1) ** 2 + weights[0] * energy * (M + 1)
+        g_all = ca.vertcat(*g, *steps)
+        n_g = g_all.shape[0]
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                "ipopt.max_iter": max_iter, "ipopt.tol": tol, "ipopt.acceptable_tol": 1e-4,
+                "ipopt.mu_strategy": "adaptive"}
+        self.solver = ca.nlpsol("vsplan_refine", "ipopt", {"x": x, "p": p, "f": f, "g": g_all},
+                                opts)
+        self.lbg = np.concatenate([np.zeros(n_g - (M + 1)), np.full(M + 1, -np.inf)])
+        self.ubg = np.concatenate([np.full(n_g - (M + 1), np.inf), np.zeros(M + 1)])
+        self.lock = threading.Lock()  # a casadi Function is not re-entrant across threads
+        self.build_ms = (time.perf_counter() - t0) * 1e3
+
+    def pack(self, camera: Camera, points: np.ndarray, margins: np.ndarray, ends: np.ndarray,
+             zeta: np.ndarray, orient: np.ndarray, length_weight: float,
+             h_max: float) -> np.ndarray:
+        """The parameter vector (casadi's column-major ``vec`` of each part)."""
+        cam = [camera.fx, camera.fy, camera.cx, camera.cy, camera.skew, camera.width,
+               camera.height]
+        parts = [np.asarray(points, float), np.asarray(cam, float), np.asarray(margins, float),
+                 np.asarray(ends, float).T, np.asarray(zeta, float),
+                 np.asarray(orient, float), np.array([length_weight, h_max], float)]
+        return np.concatenate([a.ravel(order="F") for a in parts])
+
+    def solve(self, x0: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, str, int]:
+        with self.lock:
+            sol = self.solver(x0=x0, p=p, lbg=self.lbg, ubg=self.ubg)
+            stats = self.solver.stats()
+        return (np.asarray(sol["x"]).ravel(), str(stats.get("return_status", "unknown")),
+                int(stats.get("iter_count", -1)))
+
+
+@lru_cache(maxsize=16)
+def _solver(n: int, M: int, structure: tuple[tuple[int, ...], ...], max_iter: int,
+            tol: float) -> _Solver:
+    return _Solver(n, M, structure, max_iter, tol)
+
+
+_SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+def _orientations(camera: Camera, points: np.ndarray, knots: np.ndarray,
+                  constraints: Sequence[OcclusionConstraint]) -> np.ndarray:
+    """(K, M) sign of each polygon's signed area at the interior knots (+1 if
+    counter-clockwise in pixel axes), so that ``s_e`` is positive outside; a degenerate
+    polygon takes the orientation it has at the goal."""
+    from .image_trajectories import image_features
+
+    out = np.ones((len(constraints), len(knots) - 2))
+    goal, _ = image_features(camera, points, knots[-1])
+
+    def area(px: np.ndarray, poly: Sequence[int]) -> float:
+        q = px[list(poly)]
+        return 0.5 * float(np.sum(q[:, 0] * np.roll(q[:, 1], -1) - np.roll(q[:, 0], -1)
+                                  * q[:, 1]))
+
+    for k, ups in enumerate(knots[1:-1]):
+        px, _ = image_features(camera, points, ups)
+        for q, c in enumerate(constraints):
+            a = area(px, c.polygon)
+            if abs(a) < 1e-9:
+                a = area(goal, c.polygon)
+            # cross(b-a, p-a) > 0 means p on the left; outside is the right of a CCW polygon
+            out[q, k] = -1.0 if a > 0 else 1.0
+    return out
+
+
+def solve_path(camera: Camera, points: np.ndarray, start: np.ndarray, margins: np.ndarray,
+               constraints: Sequence[OcclusionConstraint], zeta: np.ndarray, *,
+               settings: RefinementSettings = RefinementSettings(),
+               reference_length: float | None = None) -> Refinement:
+    """Solve the NLP from the starting path ``start`` (N, 6) (its ends are the fixed ends).
+
+    camera, points: (n, 3) scaled marks; margins: (n, 4) pixels asked inside each image
+    limit (u=0, u=W, v=0, v=H; use 0 and a negative value to drop visibility); constraints:
+    the occlusion constraints; zeta: (K,) the thresholds of their smooth distances, pixels;
+    reference_length: the path length h_max is scaled from (default: the start's).
+    Returns a :class:`Refinement`; ``success`` means IPOPT converged -- the exact
+    constraints between and at the knots are the caller's to check.
+    """
+    M = settings.knots
+    x0_knots = resample(start, M + 2)
+    structure = tuple((c.point, *c.polygon) for c in constraints)
+    t_build = time.perf_counter()
+    misses = _solver.cache_info().misses
+    solver = _solver(len(points), M, structure, settings.max_iter, settings.tol)
+    built = _solver.cache_info().misses > misses
+    build_ms = (time.perf_counter() - t_build) * 1e3 if built else 0.0
+    length = float(np.sum(np.linalg.norm(np.diff(x0_knots, axis=0), axis=1)))
+    if reference_length is not None:
+        length = max(length, reference_length)
+    h_max = settings.step_ratio * max(length, 1e-6) / (M + 1)
+    orient = _orientations(camera, points, x0_knots, constraints)
+    p = solver.pack(camera, points, margins, x0_knots[[0, -1]], zeta, orient,
+                    settings.length_weight, h_max)
+    t0 = time.perf_counter()
+    x, status, iters = solver.solve(x0_knots[1:-1].ravel(), p)
+    solve_ms = (time.perf_counter() - t0) * 1e3
+    before = smoothness_cost(x0_knots, settings.length_weight)
+    ok = status in _SOLVED and bool(np.all(np.isfinite(x)))
+    knots = np.vstack([x0_knots[:1], x.reshape(M, 6), x0_knots[-1:]]) if ok else x0_knots
+    return Refinement(path=knots, success=ok, status=status, iterations=iters,
+                      cost_before=before,
+                      cost_after=smoothness_cost(knots, settings.length_weight),
+                      solve_ms=solve_ms, build_ms=build_ms)
+
+
+@dataclass(frozen=True)
+class PathOutcome:
+    """A refined or rescued path: ``path`` (N, 6) dense samples (None if rejected),
+    ``refinement`` the solve, ``reason`` why the path was rejected ('' if accepted)."""
+
+    path: np.ndarray | None
+    refinement: Refinement
+    reason: str = ""
+
+    def diagnostics(self, kind: str) -> dict[str, Any]:
+        """The ``diagnostics.refinement`` object of the response."""
+        return {"kind": kind, "accepted": self.path is not None, "reason": self.reason,
+                **self.refinement.to_dict()}
+
+
+def optimise_camera_path(camera: Camera, points: np.ndarray, start: np.ndarray,
+                         field_settings: Any, *,
+                         settings: RefinementSettings = RefinementSettings(),
+                         require_lower_cost: bool = True) -> PathOutcome:
+    """Refine ``start`` (N, 6) -- the potential-field path, or the straight line to rescue
+    a stuck field -- and check the result.
+
+    field_settings: the request's :class:`~vsplan.planner.potential_field.FieldSettings`
+    (visibility on/off, occlusions, step ε, safety clearances).  The NLP asks every knot for
+    ``min(margin_px, α_j,l)`` pixels inside each image limit (``α`` narrowed at the ends as
+    the field narrows it) and for ``ζ + min(occlusion_margin_px, half the clearance at the
+    ends)`` of soft occlusion distance.  The solution is densified to about ``ε`` per sample
+    (:func:`densify`) and accepted only if every sample passes the field's own feasibility
+    test (``feasible_configurations``: exact distances) and, with ``require_lower_cost``,
+    if it lowers ``J``.
+    """
+    from .barriers import OcclusionGeometry
+    from .image_trajectories import image_features
+    from .potential_field import _field_of, feasible_configurations
+
+    start = np.asarray(start, dtype=float)
+    fld = _field_of(camera, points, start[0], field_settings)
+    n = len(points)
+    occ = tuple(field_settings.occlusions)
+    if field_settings.visibility:
+        margins = np.minimum(settings.margin_px, fld.margins)
+    else:
+        margins = np.full((n, 4), -1e4)  # a mark may go anywhere in front of the camera
+    zeta = np.zeros(len(occ))
+    if occ:
+        ends = np.stack([image_features(camera, points, start[0])[0],
+                         image_features(camera, points, start[-1])[0]])
+        d_end = OcclusionGeometry(occ).distances(ends).min(axis=0)
+        base = np.array([c.min_distance for c in occ])
+        zeta = base + np.minimum(settings.occlusion_margin_px, 0.5 * (d_end - base))
+    ref = solve_path(camera, points, start, margins, occ, zeta, settings=settings)
+    if not ref.success:
+        return PathOutcome(None, ref, f"the solver did not converge ({ref.status})")
+    if require_lower_cost and not ref.cost_after < ref.cost_before * (1.0 - 1e-9):
+        return PathOutcome(None, ref, "the starting path is already as smooth (no barrier "
+                                      "bends it)" if ref.cost_after <= ref.cost_before * (
+                                          1.0 + 1e-6) else "no lower smoothness cost than "
+                                      "the starting path")
+    dense = densify(ref.path, field_settings.step)
+    ok = feasible_configurations(camera, points, start[0], field_settings, dense)
+    if not ok.all():
+        return PathOutcome(None, ref, f"{int((~ok).sum())} of {len(dense)} samples between "
+                                      "the knots break a constraint")
+    return PathOutcome(dense, ref)
