@@ -122,7 +122,8 @@ def smoothness_cost(knots: np.ndarray, length_weight: float) -> float:
 
 def densify(knots: np.ndarray, step: float) -> np.ndarray:
     """Samples of the C2 curve through ``knots`` (M+2, 6) (a cubic spline in the arc
-    length of the knot polyline), spaced about ``step`` (Υ units); the knots are kept."""
+    length of the knot polyline), evenly spaced along the curve within each knot interval,
+    at most about ``step`` apart (Υ units); the knots are kept."""
     knots = np.asarray(knots, dtype=float)
     seg = np.linalg.norm(np.diff(knots, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
@@ -130,14 +131,58 @@ def densify(knots: np.ndarray, step: float) -> np.ndarray:
     curve = CubicSpline(s[keep], knots[keep], axis=0)
     out = [knots[:1]]
     for a, b in zip(s[keep][:-1], s[keep][1:], strict=True):
-        m = max(1, math.ceil((b - a) / step))
-        out.append(curve(np.linspace(a, b, m + 1)[1:]))
+        # samples evenly spaced along the curve itself (it may bulge beyond the chord,
+        # and its speed in the spline parameter varies)
+        u = np.linspace(a, b, 33)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve(u), axis=0),
+                                                              axis=1))])
+        m = max(1, math.ceil(arc[-1] / step))
+        out.append(curve(np.interp(np.linspace(0.0, arc[-1], m + 1)[1:], arc, u)))
     dense = np.concatenate(out)
     dense[-1] = knots[-1]
     return dense
 
 
 # -- the symbolic problem (cached per shape) ---------------------------------------------------
+def _soft_distance(ca: Any, pu: Any, pv: Any, us: Sequence[Any], vs: Sequence[Any],
+                   orient: Any) -> Any:
+    """The smooth lower bound of the point-polygon distance (module docstring): point
+    ``(pu, pv)``, vertices ``(us[i], vs[i])``, orientation ``orient`` (+1/-1)."""
+    m = len(us)
+    s_e = []
+    for e in range(m):
+        ia, ib = e, (e + 1) % m
+        ex, ey = us[ib] - us[ia], vs[ib] - vs[ia]
+        cross = ex * (pv - vs[ia]) - ey * (pu - us[ia])
+        s_e.append(orient * cross / ca.sqrt(ex * ex + ey * ey + 1e-12))
+    return (ca.logsumexp(OCC_SHARPNESS * ca.vertcat(*s_e)) - math.log(m)) / OCC_SHARPNESS
+
+
+@lru_cache(maxsize=8)
+def _soft_distance_fn(m: int) -> Any:
+    import casadi as ca
+
+    p = ca.SX.sym("p", 2)
+    poly = ca.SX.sym("poly", m, 2)
+    o = ca.SX.sym("o")
+    d = _soft_distance(ca, p[0], p[1], [poly[i, 0] for i in range(m)],
+                       [poly[i, 1] for i in range(m)], o)
+    return ca.Function("soft_distance", [p, poly, o], [d, ca.gradient(d, p)])
+
+
+def soft_polygon_distance(point: np.ndarray, polygon: np.ndarray,
+                          orientation: float | None = None) -> tuple[float, np.ndarray]:
+    """The NLP's smooth occlusion distance (pixels) of ``point`` (2,) to ``polygon`` (m, 2)
+    and its gradient (2,) in the point (CasADi's exact derivative).  orientation: +1 for a
+    polygon clockwise in pixel axes (v down), -1 counter-clockwise; default from its area.
+    A lower bound of the exact distance outside a convex polygon."""
+    poly = np.asarray(polygon, dtype=float)
+    if orientation is None:
+        area = 0.5 * float(np.sum(poly[:, 0] * np.roll(poly[:, 1], -1)
+                                  - np.roll(poly[:, 0], -1) * poly[:, 1]))
+        orientation = -1.0 if area > 0 else 1.0
+    d, grad = _soft_distance_fn(len(poly))(np.asarray(point, dtype=float), poly, orientation)
+    return float(d), np.asarray(grad).ravel()
 class _Solver:
     """IPOPT on the NLP of one shape: ``n`` marks, ``M`` knots and the occlusion structure
     ``((point, *polygon), ...)`` (compile-time indices).  Parameters: see :meth:`pack`."""
@@ -179,15 +224,8 @@ class _Solver:
             if K:
                 u, v = fu / Z + cx, fv / Z + cy
                 for q, (j, *poly) in enumerate(structure):
-                    m = len(poly)
-                    s_e = []
-                    for e in range(m):
-                        ia, ib = poly[e], poly[(e + 1) % m]
-                        ex, ey = u[ib] - u[ia], v[ib] - v[ia]
-                        cross = ex * (v[j] - v[ia]) - ey * (u[j] - u[ia])
-                        s_e.append(orient[q, k - 1] * cross / ca.sqrt(ex * ex + ey * ey + 1e-12))
-                    soft = (ca.logsumexp(OCC_SHARPNESS * ca.vertcat(*s_e)) - math.log(m)) \
-                        / OCC_SHARPNESS
+                    soft = _soft_distance(ca, u[j], v[j], [u[i] for i in poly],
+                                          [v[i] for i in poly], orient[q, k - 1])
                     g.append(soft - zeta[q])
         steps = [ca.sumsqr(ks[k + 1] - ks[k]) - weights[1] ** 2 for k in range(M + 1)]
         acc = sum(ca.sumsqr(ks[k + 1] - 2 * ks[k] + ks[k - 1]) for k in range(1, M + 1))
@@ -195,6 +233,10 @@ class _Solver:
         f = acc * (M + 1) ** 2 + weights[0] * energy * (M + 1)
         g_all = ca.vertcat(*g, *steps)
         n_g = g_all.shape[0]
+        # the problem's functions, for the tests (finite differences, the projection)
+        self.f_fn = ca.Function("f", [x, p], [f])
+        self.g_fn = ca.Function("g", [x, p], [g_all])
+        self.rows_per_knot = 5 * n + K
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.max_iter": max_iter, "ipopt.tol": tol, "ipopt.acceptable_tol": 1e-4,
                 "ipopt.mu_strategy": "adaptive"}

@@ -127,3 +127,30 @@ def boundary_distance_brute(point: np.ndarray, polygon: np.ndarray,
     s = np.linspace(0, 1, samples)[:, None]
     edges = [a + s * (b - a) for a, b in zip(polygon, np.roll(polygon, -1, axis=0), strict=True)]
     return float(np.min(np.linalg.norm(np.vstack(edges) - point, axis=1)))
+
+
+def spline_at(p, factor: int) -> np.ndarray:
+    """The plan's spline ``s*(t)`` at ``factor`` points per sample interval (and the last
+    sample): (factor (N-1) + 1, n, 2) pixels."""
+    t = p.times
+    sub = np.linspace(0, 1, factor + 1)[:-1]
+    tt = np.concatenate([(t[:-1, None] + sub * np.diff(t)[:, None]).ravel(), t[-1:]])
+    return p.timing.features(tt).reshape(len(tt), -1, 2)
+
+
+def assert_constraints_hold(p, scene: dict, factor: int) -> None:
+    """Every sample, and the spline at ``factor`` points per interval, inside the image and
+    at least ζ from every occlusion polygon of the scene (the planner's polygon distance,
+    itself checked against ``boundary_distance_brute`` in test_barriers)."""
+    from vsplan.planner.barriers import OcclusionConstraint, OcclusionGeometry
+
+    W, H = scene["camera"]["width"], scene["camera"]["height"]
+    geo = OcclusionGeometry([OcclusionConstraint(o["point"], tuple(o["polygon"]),
+                                                 o["min_distance"])
+                             for o in scene["occlusions"]])
+    zeta = np.array([o["min_distance"] for o in scene["occlusions"]])
+    for frames in (p.features, spline_at(p, factor)):
+        assert frames[..., 0].min() >= 0 and frames[..., 0].max() <= W
+        assert frames[..., 1].min() >= 0 and frames[..., 1].max() <= H
+        d = geo.distances(frames)
+        assert np.all(d >= zeta), (d.min(axis=0), zeta)

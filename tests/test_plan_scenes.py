@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from scipy.interpolate import PPoly
 
-from vsplan.planner.barriers import OcclusionGeometry
 from vsplan.planner.camera import Camera
 from vsplan.planner.errors import PlanningFailed
 from vsplan.planner.image_trajectories import image_features
@@ -17,6 +16,7 @@ from vsplan.planner.pipeline import plan
 
 from conftest import (
     SCENE_NAMES,
+    assert_constraints_hold,
     boundary_distance_brute,
     exact_scene,
     load_scene,
@@ -84,7 +84,7 @@ def test_large_steps_get_samples_inserted_so_the_splines_stay_feasible():
         scene = load_scene(name)
         p = plan(request_of(scene, step=0.1))
         inserted += p.diagnostics.inserted_samples
-        _assert_constraints_hold(p, scene, factor=256)
+        assert_constraints_hold(p, scene, factor=256)
         tr = truth_of(scene)
         for ups, feats in zip(p.camera_path, p.features, strict=True):
             assert np.abs(feats - tr.project(*tr.pose_of(ups))[0]).max() < 5e-3
@@ -135,39 +135,12 @@ def test_ends_are_the_initial_and_desired_images(name):
         np.testing.assert_allclose(px, scene[key], atol=1e-5)
 
 
-def _dense(p, factor):
-    t = p.times
-    sub = np.linspace(0, 1, factor + 1)[:-1]
-    tt = np.concatenate([(t[:-1, None] + sub * np.diff(t)[:, None]).ravel(), t[-1:]])
-    return p.timing.features(tt).reshape(len(tt), -1, 2)
-
-
 @pytest.mark.parametrize("name", SCENE_NAMES)
 def test_every_sample_and_the_spline_at_4x_stay_in_the_image_and_clear_of_occlusions(name):
     p = _ok(name)
     scene = load_scene(name)
-    _assert_constraints_hold(p, scene, factor=4)
+    assert_constraints_hold(p, scene, factor=4)
     assert p.diagnostics.min_border_px >= 0
-
-
-def _assert_constraints_hold(p, scene, factor):
-    """Every sample, and the spline at ``factor`` points per interval, inside the image and
-    at least ζ from every occlusion polygon (checked with the test's own geometry)."""
-    W, H = scene["camera"]["width"], scene["camera"]["height"]
-    geo = OcclusionGeometry(_constraints(scene))
-    zeta = np.array([o["min_distance"] for o in scene["occlusions"]])
-    for frames in (p.features, _dense(p, factor)):
-        assert frames[..., 0].min() >= 0 and frames[..., 0].max() <= W
-        assert frames[..., 1].min() >= 0 and frames[..., 1].max() <= H
-        d = geo.distances(frames)
-        assert np.all(d >= zeta), (d.min(axis=0), zeta)
-
-
-def _constraints(scene):
-    from vsplan.planner.barriers import OcclusionConstraint
-
-    return [OcclusionConstraint(o["point"], tuple(o["polygon"]), o["min_distance"])
-            for o in scene["occlusions"]]
 
 
 @pytest.mark.parametrize("name", SCENE_NAMES)
@@ -308,7 +281,7 @@ def test_noisy_images_still_give_feasible_plans(name):
     for key in ("initial", "desired"):
         req[key] = (np.array(scene[key]) + rng.normal(0, 0.5, (len(scene[key]), 2))).tolist()
     p = plan(req)
-    _assert_constraints_hold(p, scene, factor=4)
+    assert_constraints_hold(p, scene, factor=4)
     np.testing.assert_allclose(p.features[0], req["initial"], atol=1e-9)
     np.testing.assert_allclose(p.features[-1], req["desired"], atol=1e-9)
     assert 0.05 < p.reconstruction.residual_px < 0.75
@@ -338,5 +311,5 @@ def test_swapped_scenes_plan_and_keep_every_constraint(name):
     """The way back: initial and desired images exchanged (the goal frame changes)."""
     scene = load_scene(name)
     p = plan(request_of(scene, initial=scene["desired"], desired=scene["initial"]))
-    _assert_constraints_hold(p, scene, factor=4)
+    assert_constraints_hold(p, scene, factor=4)
     np.testing.assert_allclose(p.features[-1], scene["initial"], atol=1e-9)

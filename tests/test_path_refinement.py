@@ -1,0 +1,230 @@
+"""The CasADi NLP: its symbolic model against the planner's numpy geometry, its derivatives
+against finite differences, the smooth occlusion distance against the exact one, and the
+refined and rescued plans of every scene against the ground truth."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from vsplan.planner.barriers import polygon_distance
+from vsplan.planner.camera import Camera
+from vsplan.planner.image_trajectories import image_features
+from vsplan.planner.path_refinement import (
+    KNOTS,
+    MIN_DEPTH,
+    OCC_SHARPNESS,
+    _orientations,
+    _solver,
+    densify,
+    resample,
+    smoothness_cost,
+    soft_polygon_distance,
+    solve_path,
+)
+from vsplan.planner.pipeline import PlanRequest, plan
+
+from conftest import SCENE_NAMES, assert_constraints_hold, load_scene, request_of, truth_of
+
+
+def test_straight_evenly_spaced_line_costs_w_times_length_squared():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=6)
+    knots = np.linspace(a, np.zeros(6), KNOTS + 2)
+    length = np.linalg.norm(a)
+    assert smoothness_cost(knots, 0.1) == pytest.approx(0.1 * length ** 2, rel=1e-12)
+    bent = knots.copy()
+    bent[KNOTS // 2] += 0.05
+    assert smoothness_cost(bent, 0.1) > smoothness_cost(knots, 0.1)
+
+
+def test_resample_is_even_by_arc_length_and_keeps_the_ends():
+    path = np.array([[0, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0], [1, 2, 0, 0, 0, 0]], float)
+    r = resample(path, 7)
+    np.testing.assert_allclose(r[[0, -1]], path[[0, -1]])
+    steps = np.linalg.norm(np.diff(r, axis=0), axis=1)
+    assert np.sum(steps) == pytest.approx(3.0, abs=0.3)  # corner cut at most one step
+    np.testing.assert_allclose(r[2], [1.0, 0, 0, 0, 0, 0], atol=1e-12)  # s = 1 exactly
+
+
+def test_densify_passes_through_the_knots_with_small_steps():
+    rng = np.random.default_rng(1)
+    knots = np.cumsum(rng.normal(scale=0.05, size=(10, 6)), axis=0)
+    dense = densify(knots, 0.01)
+    for k in knots:
+        assert np.min(np.linalg.norm(dense - k, axis=1)) < 1e-12
+    assert np.linalg.norm(np.diff(dense, axis=0), axis=1).max() < 0.02
+
+
+def _convex_polygon(rng, m):
+    ang = np.sort(rng.uniform(0, 2 * np.pi, m))
+    r = rng.uniform(40, 80)
+    return np.column_stack([300 + r * np.cos(ang), 200 + r * np.sin(ang)])
+
+
+@pytest.mark.parametrize("m", [3, 4, 6])
+def test_soft_distance_is_a_lower_bound_close_in_front_of_an_edge(m):
+    rng = np.random.default_rng(m)
+    checked = 0
+    for _ in range(200):
+        poly = _convex_polygon(rng, m)
+        p = rng.uniform([150, 50], [450, 350])
+        exact, _, _ = polygon_distance(p, poly)
+        soft, _ = soft_polygon_distance(p, poly)
+        if exact <= 0:
+            continue
+        assert soft <= exact + 1e-9
+        # in front of an edge (the nearest boundary point is inside an edge) the gap is at
+        # most the soft maximum's log(m)/β
+        for e in range(m):
+            a, b = poly[e], poly[(e + 1) % m]
+            t = np.dot(p - a, b - a) / np.dot(b - a, b - a)
+            foot = a + t * (b - a)
+            if 0.05 < t < 0.95 and abs(np.linalg.norm(p - foot) - exact) < 1e-9:
+                assert soft >= exact - np.log(m) / OCC_SHARPNESS - 1e-9
+                checked += 1
+    assert checked > 10
+
+
+def test_soft_distance_gradient_matches_finite_differences():
+    rng = np.random.default_rng(7)
+    poly = _convex_polygon(rng, 5)
+    for p in rng.uniform([150, 50], [450, 350], size=(10, 2)):
+        _, g = soft_polygon_distance(p, poly)
+        h = 1e-5
+        fd = [(soft_polygon_distance(p + h * e, poly)[0]
+               - soft_polygon_distance(p - h * e, poly)[0]) / (2 * h) for e in np.eye(2)]
+        np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-8)
+
+
+@functools.cache
+def _problem(name: str):
+    """The NLP of a scene at its potential-field path: solver, parameters, start knots."""
+    scene = load_scene(name)
+    req = PlanRequest.from_dict(request_of(scene))
+    p = plan(req)
+    P = p.reconstruction.points
+    occ = req.occlusions
+    structure = tuple((c.point, *c.polygon) for c in occ)
+    solver = _solver(len(P), KNOTS, structure, 300, 1e-6)
+    knots = resample(p.camera_path, KNOTS + 2)
+    rng = np.random.default_rng(3)
+    margins = rng.uniform(1, 10, size=(len(P), 4))
+    zeta = np.array([c.min_distance for c in occ])
+    orient = _orientations(req.camera, P, knots, occ)
+    params = solver.pack(req.camera, P, margins, knots[[0, -1]], zeta, orient, 0.1, 0.05)
+    return req, P, solver, knots, margins, zeta, orient, params
+
+
+@pytest.mark.parametrize("name", ["paper-like", "mixed-1-004"])
+def test_nlp_constraints_are_the_planners_geometry(name):
+    """Border, depth and occlusion rows at each knot, recomputed with the planner's numpy
+    projection (an independent implementation of the same formulas)."""
+    req, P, solver, knots, margins, zeta, orient, params = _problem(name)
+    g = np.asarray(solver.g_fn(knots[1:-1].ravel(), params)).ravel()
+    cam, n, K = req.camera, len(P), len(req.occlusions)
+    rows = solver.rows_per_knot
+    for k in (0, KNOTS // 3, KNOTS - 1):
+        px, rho = image_features(cam, P, knots[k + 1])
+        gk = g[k * rows:(k + 1) * rows]
+        clear = np.column_stack([px[:, 0], cam.width - px[:, 0], px[:, 1],
+                                 cam.height - px[:, 1]])
+        want = (clear - margins).T * rho       # rows are (clearance - m) Z, limit by limit
+        np.testing.assert_allclose(gk[:4 * n], want.ravel(), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(gk[4 * n:5 * n], rho - MIN_DEPTH, atol=1e-12)
+        for q, c in enumerate(req.occlusions):
+            soft, _ = soft_polygon_distance(px[c.point], px[list(c.polygon)], orient[q, k])
+            assert gk[5 * n + q] == pytest.approx(soft - zeta[q], abs=1e-9)
+        assert K == rows - 5 * n
+    steps = g[KNOTS * rows:]
+    d = np.sum(np.diff(knots, axis=0) ** 2, axis=1) - 0.05 ** 2
+    np.testing.assert_allclose(steps, d, atol=1e-12)
+
+
+def test_nlp_jacobians_match_finite_differences():
+    import casadi as ca
+
+    req, P, solver, knots, *_, params = _problem("paper-like")
+    x = ca.SX.sym("x", 6 * KNOTS)
+    p = ca.SX.sym("p", params.shape[0])
+    jg = ca.Function("jg", [x, p], [ca.jacobian(solver.g_fn(x, p), x)])
+    gf = ca.Function("gf", [x, p], [ca.gradient(solver.f_fn(x, p), x)])
+    x0 = knots[1:-1].ravel() + np.random.default_rng(4).normal(scale=1e-3, size=6 * KNOTS)
+    J = np.asarray(jg(x0, params).full())
+    G = np.asarray(gf(x0, params).full()).ravel()
+    h = 1e-6
+    for i in np.random.default_rng(5).choice(6 * KNOTS, 12, replace=False):
+        e = np.zeros(6 * KNOTS)
+        e[i] = h
+        fd_g = (np.asarray(solver.g_fn(x0 + e, params)).ravel()
+                - np.asarray(solver.g_fn(x0 - e, params)).ravel()) / (2 * h)
+        np.testing.assert_allclose(J[:, i], fd_g, rtol=1e-5, atol=1e-5)
+        fd_f = (float(solver.f_fn(x0 + e, params)) - float(solver.f_fn(x0 - e, params))) / (2 * h)
+        assert G[i] == pytest.approx(fd_f, rel=1e-5, abs=1e-6)
+
+
+def test_the_solver_is_built_once_per_shape():
+    scene = load_scene("mixed-1-004")
+    req = PlanRequest.from_dict(request_of(scene))
+    P = plan(req).reconstruction.points
+    line = np.stack([plan(req).camera_path[0], np.zeros(6)])
+    margins = np.full((len(P), 4), 5.0)
+    zeta = np.array([c.min_distance + 1 for c in req.occlusions])
+    solve_path(req.camera, P, line, margins, req.occlusions, zeta)
+    again = solve_path(req.camera, P, line, margins, req.occlusions, zeta)
+    assert again.build_ms == 0.0 and again.success
+
+
+@functools.cache
+def _planned(name: str, **options):
+    return plan(request_of(load_scene(name), **options))
+
+
+@pytest.mark.parametrize("name", SCENE_NAMES)
+def test_refine_lowers_the_cost_where_a_barrier_bends_the_path(name):
+    scene = load_scene(name)
+    base = _planned(name)
+    p = _planned(name, refine=True)
+    r = p.diagnostics.refinement
+    assert r["kind"] == "refine" and r["success"]
+    straight = smoothness_cost(np.linspace(base.camera_path[0], np.zeros(6), KNOTS + 2), 0.1)
+    bent = r["cost_before"] > straight * (1 + 1e-6)
+    if bent:
+        assert p.method == "refined" and r["accepted"]
+        assert r["cost_after"] < r["cost_before"]
+    else:  # already the straight, evenly spaced line: nothing to lower
+        assert p.method == "potential_field" and not r["accepted"]
+    assert_constraints_hold(p, scene, factor=4)
+    _assert_true_projections(p, scene)
+
+
+@pytest.mark.parametrize("name", SCENE_NAMES)
+def test_rescue_plans_every_scene_when_the_field_runs_out(name):
+    scene = load_scene(name)
+    p = _planned(name, max_iterations=5)
+    assert p.method == "rescued" and p.diagnostics.refinement["accepted"]
+    assert any("rescue" in w for w in p.warnings)
+    assert_constraints_hold(p, scene, factor=4)
+    _assert_true_projections(p, scene)
+    np.testing.assert_allclose(p.features[[0, -1]], np.array([scene["initial"],
+                                                              scene["desired"]]), atol=1e-9)
+
+
+def _assert_true_projections(p, scene):
+    """Every sample is the image of the true marks from its configuration (to the scene
+    file's precision), so the NLP's path is a real camera path."""
+    tr = truth_of(scene)
+    cam = Camera.from_dict(scene["camera"])
+    del cam
+    worst = max(float(np.abs(f - tr.project(*tr.pose_of(u))[0]).max())
+                for u, f in zip(p.camera_path[1:-1], p.features[1:-1], strict=True))
+    assert worst < 5e-3
+
+
+def test_rescue_off_keeps_the_failure_and_the_json_says_how_it_was_planned():
+    scene = load_scene("mixed-1-007")
+    d = _planned("mixed-1-007", max_iterations=5).to_dict()
+    assert d["method"] == "rescued" and d["diagnostics"]["refinement"]["kind"] == "rescue"
+    assert plan(request_of(scene)).to_dict()["diagnostics"]["refinement"] is None
