@@ -4,6 +4,8 @@
     vsplan serve ...      run the HTTP service (vsplan.server.cli)
     vsplan simulate ...   servo a scene on the simulated UR5 (vsplan.control.cli)
     vsplan demo ...       the paper's experiment, Figs. 5-7 (vsplan.control.cli)
+    vsplan evaluate ...   success rates of the planner and the baselines (vsplan.control.cli)
+    vsplan scenes generate ...  random scenes (vsplan.scenes.cli)
     vsplan --version
 
 Each command imports its heavy modules (the planner, uvicorn, pinocchio, matplotlib) only
@@ -16,6 +18,7 @@ import argparse
 from collections.abc import Sequence
 
 from vsplan.control import cli as control_cli
+from vsplan.scenes import cli as scenes_cli
 from vsplan.server import cli as server_cli
 from vsplan.server import package_version
 
@@ -29,6 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     server_cli.register(sub)
     control_cli.register(sub)
+    scenes_cli.register(sub)
     return p
 
 

@@ -9,6 +9,7 @@ import argparse
 import json
 import math
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -124,6 +125,43 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluation import METHODS, evaluate, progress_bar, report_markdown, summarise
+
+    folder = Path(args.dir)
+    paths = sorted(folder.glob("*.json")) if folder.is_dir() else []
+    if not paths:
+        print(f"vsplan evaluate: no scene files (*.json) in {args.dir}", file=sys.stderr)
+        return 2
+    methods = args.methods or list(METHODS)
+    bad = [m for m in methods if m not in METHODS]
+    if bad or args.jobs < 1 or args.noise < 0 or not 0 <= args.calibration_error < 0.5:
+        print(f"vsplan evaluate: bad options (methods: {', '.join(METHODS)}; --jobs >= 1; "
+              "--noise >= 0; 0 <= --calibration-error < 0.5)", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    rows = evaluate(paths, methods, jobs=args.jobs, noise_px=args.noise,
+                    calibration_error=args.calibration_error, seed=args.seed,
+                    progress=None if args.quiet else progress_bar())
+    wall = time.perf_counter() - t0
+    summary = summarise(rows)
+    header = (f"# vsplan evaluate: {len(paths)} scenes of {folder}, noise {args.noise:g} px, "
+              f"calibration error {args.calibration_error:g}, seed {args.seed}, "
+              f"{args.jobs} jobs, {wall:.0f} s\n")
+    table = report_markdown(summary, header)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(table + "\n")
+    out.with_suffix(".json").write_text(json.dumps(
+        {"settings": {"dir": str(folder), "noise_px": args.noise,
+                      "calibration_error": args.calibration_error, "seed": args.seed,
+                      "methods": methods, "jobs": args.jobs, "wall_s": wall},
+         "summary": summary, "runs": rows}, indent=1, default=_strict))
+    print(table)
+    print(f"written {out} and {out.with_suffix('.json')}")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``simulate`` and ``demo`` to the ``vsplan`` sub-commands."""
     sp = sub.add_parser("simulate", help="servo a scene on the simulated UR5",
@@ -170,3 +208,20 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="relative error of the intrinsics (default 0)")
     dp.add_argument("--seed", type=int, default=0, help="seed of the noise and errors")
     dp.set_defaults(func=_cmd_demo)
+    ep = sub.add_parser("evaluate", help="success rates of the planner and the baselines",
+                        description="Servo every scene of DIR with each method (straight "
+                                    "line, classical IBVS, the planner with and without "
+                                    "rescue and refine) and write a Markdown table and JSON.")
+    ep.add_argument("dir", metavar="DIR", help="a folder of scene files")
+    ep.add_argument("--out", default="evaluation.md", metavar="REPORT.md",
+                    help="the report (and REPORT.json beside it)")
+    ep.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    ep.add_argument("--noise", type=float, default=0.0, metavar="PX", help="pixel noise σ")
+    ep.add_argument("--calibration-error", type=float, default=0.0, metavar="REL",
+                    help="relative error of the intrinsics")
+    ep.add_argument("--seed", type=int, default=0, help="seed of the noise and errors")
+    ep.add_argument("--methods", nargs="+", metavar="METHOD",
+                    help="a subset of: straight_line ibvs_current ibvs_desired planner_pf "
+                         "planner_rescue planner_refine (default all)")
+    ep.add_argument("--quiet", action="store_true", help="no progress bar")
+    ep.set_defaults(func=_cmd_evaluate)

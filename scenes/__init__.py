@@ -14,6 +14,8 @@ from typing import Any
 
 #: The fields of a scene that a planner may read (everything else is ground truth).
 PLANNER_FIELDS = ("camera", "initial", "desired", "plane", "occlusions")
+#: The kinds of ``vsplan scenes generate`` (``vsplan.scenes.generator``).
+GENERATOR_KINDS = ("mixed", "hard", "occlusion")
 
 
 def names() -> list[str]:

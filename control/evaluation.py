@@ -1,0 +1,224 @@
+"""Evaluation of the planner + tracker against the baselines users would otherwise pick, on
+many scenes (``vsplan evaluate``).
+
+Methods (the same robot, gain and Cartesian speed limits for all; ``docs/control.md``):
+
+| method | what |
+|---|---|
+| ``straight_line`` | the straight camera path (as PBVS): the planner without barriers, tracked |
+| ``ibvs_current`` | classical IBVS, ``L`` at the current features, depths of the goal |
+| ``ibvs_desired`` | classical IBVS, ``L`` at the desired features |
+| ``planner_pf`` | the planner, potential field only (``rescue: false``), tracked |
+| ``planner_rescue`` | the planner with the NLP rescue (the default), tracked |
+| ``planner_refine`` | the planner with ``refine: true`` (and rescue), tracked |
+
+A run *succeeds* when it converged (final error below ``converge_px``), kept every mark in
+the image and every occlusion distance at least ζ along the whole executed motion (checked
+every millisecond).  A plan that fails counts as a failure of its method.
+
+:func:`evaluate_scene` is a pure function of its arguments (a scene dict, a method, the
+perturbation): :func:`evaluate` maps it over ``concurrent.futures`` processes, and the same
+function maps unchanged onto a distributed engine, e.g. with Dask
+``client.map(evaluate_scene, scenes, methods)`` or Ray
+``ray.get([ray.remote(evaluate_scene).remote(s, m) for s, m in tasks])``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+METHODS = ("straight_line", "ibvs_current", "ibvs_desired", "planner_pf", "planner_rescue",
+           "planner_refine")
+_SPEC: dict[str, dict[str, Any]] = {
+    "straight_line": {"controller": "planned",
+                      "plan_options": {"visibility": {"enabled": False}, "occlusions": []}},
+    "ibvs_current": {"controller": "classical", "interaction": "current"},
+    "ibvs_desired": {"controller": "classical", "interaction": "desired"},
+    "planner_pf": {"controller": "planned", "plan_options": {"rescue": False}},
+    "planner_rescue": {"controller": "planned", "plan_options": {}},
+    "planner_refine": {"controller": "planned", "plan_options": {"refine": True}},
+}
+
+
+@lru_cache(maxsize=1)
+def _robot():
+    from .robot import load_ur5
+
+    return load_ur5()  # built once per process (Pinocchio's Model), a fresh Data per episode
+
+
+def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
+                   calibration_error: float = 0.0, seed: int = 0) -> dict[str, Any]:
+    """One scene with one method: a JSON-ready row (``success``, the episode's metrics,
+    ``plan_ms``, ``plan_method``, ``error``)."""
+    from vsplan.client import PlannerError
+
+    from .robot import RobotError
+    from .servoing import Perturbation, simulate_scene
+    from .simulation import SimulationSettings
+
+    if method not in _SPEC:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    spec = _SPEC[method]
+    zetas = [float(o["min_distance"]) for o in scene.get("occlusions", ())]
+    row: dict[str, Any] = {"scene": scene.get("name", "?"), "method": method,
+                           "kind": _kind(scene), "success": False, "error": None,
+                           "plan_ms": None, "plan_method": None}
+    t0 = time.perf_counter()
+    try:
+        run = simulate_scene(scene, controller=spec["controller"], robot=_robot(),
+                             interaction=spec.get("interaction", "desired"),
+                             plan_options=spec.get("plan_options"),
+                             perturbation=Perturbation(noise_px=noise_px,
+                                                       calibration_error=calibration_error,
+                                                       seed=seed),
+                             settings=SimulationSettings(converge_px=0.5 + 2.0 * noise_px))
+    except PlannerError as exc:
+        row["error"] = f"no plan: {getattr(exc, 'code', 'error')}: {exc}"[:300]
+        row["wall_s"] = time.perf_counter() - t0
+        return row
+    except RobotError as exc:
+        row["error"] = f"robot: {exc}"[:300]
+        row["wall_s"] = time.perf_counter() - t0
+        return row
+    m = {k: v for k, v in run.episode.metrics.items() if k != "wall_s"}
+    row.update(m)
+    row["wall_s"] = time.perf_counter() - t0
+    if run.plan is not None:
+        row["plan_ms"] = float(run.plan.diagnostics["planning_ms"])
+        row["plan_method"] = run.plan.method
+    in_view = m["min_border_px"] >= 0.0
+    occ_free = all(d >= z for d, z in zip(m["min_occlusion_px"], zetas, strict=True))
+    row["in_view"], row["occlusion_free"] = bool(in_view), bool(occ_free)
+    row["success"] = bool(m["converged"] and in_view and occ_free)
+    return row
+
+
+def _kind(scene: dict[str, Any]) -> str:
+    gen = (scene.get("truth") or {}).get("generator") or {}
+    if "kind" in gen:
+        return str(gen["kind"])
+    return str(scene.get("name", "?")).split("-")[0]
+
+
+def _task(args: tuple[str, str, float, float, int]) -> dict[str, Any]:
+    path, method, noise, cal, seed = args
+    scene = json.loads(Path(path).read_text())
+    return evaluate_scene(scene, method, noise, cal, seed)
+
+
+def evaluate(paths: Sequence[str | Path], methods: Sequence[str] = METHODS, *,
+             jobs: int = 2, noise_px: float = 0.0, calibration_error: float = 0.0,
+             seed: int = 0, progress: Callable[[int, int, dict[str, Any]], None] | None = None
+             ) -> list[dict[str, Any]]:
+    """Every scene file x every method, on ``jobs`` processes (1: in this process).
+    Rows come back in the order of ``paths`` x ``methods`` whatever the completion order,
+    so a report is reproducible."""
+    for m in methods:
+        if m not in _SPEC:
+            raise ValueError(f"unknown method {m!r} (methods: {', '.join(METHODS)})")
+    tasks = [(str(p), m, noise_px, calibration_error, seed) for p in paths for m in methods]
+    rows: list[dict[str, Any] | None] = [None] * len(tasks)
+    if jobs <= 1:
+        for i, t in enumerate(tasks):
+            rows[i] = _task(t)
+            if progress:
+                progress(i + 1, len(tasks), rows[i])
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = {pool.submit(_task, t): i for i, t in enumerate(tasks)}
+            for done, fut in enumerate(as_completed(futures), start=1):
+                rows[futures[fut]] = fut.result()
+                if progress:
+                    progress(done, len(tasks), rows[futures[fut]])
+    return [r for r in rows if r is not None]
+
+
+def progress_bar(stream: Any = sys.stderr) -> Callable[[int, int, dict[str, Any]], None]:
+    """A one-line text progress bar for :func:`evaluate`."""
+    t0 = time.perf_counter()
+
+    def show(done: int, total: int, row: dict[str, Any]) -> None:
+        width = 30
+        filled = int(width * done / total)
+        eta = (time.perf_counter() - t0) / done * (total - done)
+        stream.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} "
+                     f"eta {eta:4.0f} s  {row['scene'][:22]:22s} {row['method']:15s}")
+        if done == total:
+            stream.write("\n")
+        stream.flush()
+
+    return show
+
+
+def _pct(values: Iterable[float], q: float) -> float:
+    v = [x for x in values if x is not None and math.isfinite(x)]
+    return float(np.percentile(v, q)) if v else float("nan")
+
+
+def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One summary per (kind, method), then per method over all kinds."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["kind"], r["method"]), []).append(r)
+        groups.setdefault(("all", r["method"]), []).append(r)
+    out = []
+    order = {m: i for i, m in enumerate(METHODS)}
+    for (kind, method), rs in sorted(groups.items(), key=lambda kv: (
+            kv[0][0] == "all", kv[0][0], order.get(kv[0][1], 99))):
+        ran = [r for r in rs if r["error"] is None]
+        ok = [r for r in rs if r["success"]]
+        ratio = [r["camera_path_ratio"] for r in ok]
+        track = [r["max_tracking_error_px"] for r in ran if r.get("max_tracking_error_px")
+                 is not None]
+        plan_ms = [r["plan_ms"] for r in rs if r["plan_ms"] is not None]
+        out.append({
+            "kind": kind, "method": method, "scenes": len(rs), "success": len(ok),
+            "success_rate": len(ok) / len(rs),
+            "converged": sum(bool(r.get("converged")) for r in ran),
+            "in_view": sum(bool(r.get("in_view")) for r in ran),
+            "occlusion_free": sum(bool(r.get("occlusion_free")) for r in ran),
+            "no_plan": len(rs) - len(ran),
+            "path_ratio_median": _pct(ratio, 50), "path_ratio_p90": _pct(ratio, 90),
+            "path_ratio_max": max(ratio) if ratio else float("nan"),
+            "tracking_median_px": _pct(track, 50), "tracking_max_px": _pct(track, 100),
+            "plan_ms_p50": _pct(plan_ms, 50), "plan_ms_p90": _pct(plan_ms, 90),
+        })
+    return out
+
+
+def report_markdown(summary: Sequence[dict[str, Any]], header: str = "") -> str:
+    """The evaluation's Markdown table (one row per kind x method)."""
+
+    def f(x: float, fmt: str = ".2f") -> str:
+        return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
+
+    lines = [header] if header else []
+    lines += ["| scenes | method | success | converged | in view | occlusion-free | no plan | "
+              "path ratio median / p90 / max | max tracking px median / max | "
+              "planning ms p50 / p90 |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for s in summary:
+        n = s["scenes"]
+        lines.append(
+            f"| {s['kind']} ({n}) | {s['method']} | {s['success']}/{n} "
+            f"({100 * s['success_rate']:.1f} %) | {s['converged']} | {s['in_view']} | "
+            f"{s['occlusion_free']} | {s['no_plan']} | {f(s['path_ratio_median'])} / "
+            f"{f(s['path_ratio_p90'])} / {f(s['path_ratio_max'])} | "
+            f"{f(s['tracking_median_px'])} / {f(s['tracking_max_px'])} | "
+            f"{f(s['plan_ms_p50'], '.1f')} / {f(s['plan_ms_p90'], '.1f')} |")
+    lines.append("")
+    lines.append("success: converged, every mark in the image and every occlusion distance "
+                 ">= ζ along the executed motion; path ratio over the successful runs; "
+                 "tracking error for the planned methods.")
+    return "\n".join(lines)

@@ -1,0 +1,107 @@
+"""The scene generator (checked against the scene format and the truth it claims) and the
+evaluation (per-scene function, the parallel map, the report)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from vsplan.control.evaluation import METHODS, evaluate, evaluate_scene, summarise
+from vsplan.planner.pipeline import plan
+from vsplan.scenes import GENERATOR_KINDS, planner_view
+from vsplan.scenes.generator import generate, write
+
+from conftest import boundary_distance_brute, truth_of
+
+
+@pytest.mark.parametrize("kind", GENERATOR_KINDS)
+def test_generated_scenes_follow_the_scene_format_and_their_truth(kind):
+    scenes = generate(5, 11, kind)
+    for s in scenes:
+        tr = truth_of(s)  # the test suite's own projection (scipy, K matrix)
+        px_i, z_i = tr.project(tr.R, tr.t)
+        px_d, z_d = tr.project(np.eye(3), np.zeros(3))
+        np.testing.assert_allclose(s["initial"], px_i, atol=1e-9)
+        np.testing.assert_allclose(s["desired"], px_d, atol=1e-9)
+        assert z_i.min() > 0 and z_d.min() > 0
+        W, H = s["camera"]["width"], s["camera"]["height"]
+        for px in (px_i, px_d):
+            assert px[:, 0].min() >= 15 and px[:, 0].max() <= W - 15
+            assert px[:, 1].min() >= 15 and px[:, 1].max() <= H - 15
+        # the reference plane's marks are coplanar
+        P = tr.X[s["plane"]]
+        assert np.abs((P - P.mean(0)) @ tr.normal).max() < 1e-12
+        assert np.allclose(tr.R.T @ tr.R, np.eye(3), atol=1e-12)
+        # the occlusion constraint holds at both ends (independent brute-force distance)
+        (o,) = s["occlusions"]
+        for px in (px_i, px_d):
+            d = boundary_distance_brute(px[o["point"]], px[o["polygon"]])
+            assert d >= o["min_distance"] - 1e-3
+        angle = np.degrees(Rotation.from_matrix(tr.R).magnitude())
+        assert angle == pytest.approx(s["truth"]["rotation_deg"], abs=1e-9)
+        if kind == "hard":
+            assert angle >= 100
+        if kind == "occlusion":
+            assert s["truth"]["straight_line_breaks_occlusion"]
+
+
+def test_generation_is_reproducible_and_seeds_differ(tmp_path):
+    a, b, c = generate(3, 5), generate(3, 5), generate(3, 6)
+    assert a == b and a != c
+    paths = write(a, tmp_path)
+    assert [json.loads(p.read_text()) for p in paths] == a
+
+
+def test_generated_scenes_plan():
+    for s in generate(4, 21, "mixed") + generate(2, 21, "hard"):
+        assert plan(planner_view(s)).method in ("potential_field", "rescued")
+
+
+def test_evaluate_scene_rows_and_success_definition():
+    (scene,) = generate(1, 4, "occlusion")
+    rows = {m: evaluate_scene(scene, m) for m in ("straight_line", "planner_rescue")}
+    good = rows["planner_rescue"]
+    assert good["success"] and good["converged"] and good["in_view"] and good["occlusion_free"]
+    assert good["min_occlusion_px"][0] >= scene["occlusions"][0]["min_distance"]
+    bad = rows["straight_line"]
+    # the straight line breaks the constraint or loses a mark: never a success
+    assert not bad["success"] and not (bad["in_view"] and bad["occlusion_free"])
+    with pytest.raises(ValueError, match="method"):
+        evaluate_scene(scene, "pbvs")
+
+
+def test_parallel_evaluation_equals_the_sequential_one(tmp_path):
+    paths = write(generate(2, 8, "mixed"), tmp_path)
+    methods = ("ibvs_desired", "planner_rescue")
+    seq = evaluate(paths, methods, jobs=1)
+    par = evaluate(paths, methods, jobs=2)
+    strip = [{k: v for k, v in r.items() if k not in ("wall_s", "plan_ms")} for r in seq]
+    assert strip == [{k: v for k, v in r.items() if k not in ("wall_s", "plan_ms")}
+                     for r in par]
+    summary = summarise(seq)
+    total = [s for s in summary if s["kind"] == "all" and s["method"] == "planner_rescue"][0]
+    assert total["scenes"] == 2 and total["success"] == sum(
+        r["success"] for r in seq if r["method"] == "planner_rescue")
+
+
+def test_cli_generate_and_evaluate(tmp_path):
+    gen = subprocess.run([sys.executable, "-m", "vsplan.cli", "scenes", "generate", "--count",
+                          "2", "--seed", "1", "--out", str(tmp_path / "s")],
+                         capture_output=True, text=True, timeout=120)
+    assert gen.returncode == 0, gen.stderr
+    out = tmp_path / "r.md"
+    ev = subprocess.run([sys.executable, "-m", "vsplan.cli", "evaluate", str(tmp_path / "s"),
+                         "--jobs", "1", "--quiet", "--methods", "planner_rescue",
+                         "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert ev.returncode == 0, ev.stderr
+    body = json.loads(out.with_suffix(".json").read_text())
+    assert len(body["runs"]) == 2 and "| all (2) | planner_rescue |" in out.read_text()
+    bad = subprocess.run([sys.executable, "-m", "vsplan.cli", "evaluate", str(tmp_path / "x")],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "no scene files" in bad.stderr
+    assert set(METHODS) >= {"straight_line", "planner_refine"}
