@@ -21,16 +21,8 @@ import numpy as np
 
 from vsplan.planner.parameterization import upsilon_from_pose
 from vsplan.planner.path_refinement import optimise_camera_path
-from vsplan.planner.pipeline import PlanRequest, plan
-from vsplan.planner.potential_field import FieldSettings
+from vsplan.planner.pipeline import PlanRequest, field_settings, plan
 from vsplan.scenes import load, names, planner_view
-
-
-def _settings(req: PlanRequest) -> FieldSettings:
-    return FieldSettings(step=req.step, max_iterations=req.max_iterations,
-                         visibility=req.visibility.enabled, margin=req.visibility.margin,
-                         visibility_weight=req.visibility.weight, occlusions=req.occlusions,
-                         seed=req.seed)
 
 
 def main() -> None:
@@ -46,7 +38,7 @@ def main() -> None:
         req = PlanRequest.from_dict(planner_view(load(name)))
         p = plan(req)
         P = p.reconstruction.points
-        fs = _settings(req)
+        fs = field_settings(req)
         ups0 = upsilon_from_pose(p.reconstruction.rotation, p.reconstruction.translation)
         line = np.stack([ups0, np.zeros(6)])
         build = optimise_camera_path(req.camera, P, p.camera_path, fs).refinement.build_ms

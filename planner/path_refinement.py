@@ -57,6 +57,9 @@ KNOTS = 48
 OCC_SHARPNESS = 1.0
 #: Smallest depth ratio Z/d* allowed at a knot.
 MIN_DEPTH = 0.05
+#: IPOPT's wall-time cap of one solve (seconds); the request's own budget is checked
+#: before building, before solving and after solving.
+MAX_WALL_S = 3.0
 
 
 @dataclass(frozen=True)
@@ -239,7 +242,7 @@ class _Solver:
         self.rows_per_knot = 5 * n + K
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.max_iter": max_iter, "ipopt.tol": tol, "ipopt.acceptable_tol": 1e-4,
-                "ipopt.mu_strategy": "adaptive"}
+                "ipopt.mu_strategy": "adaptive", "ipopt.max_wall_time": MAX_WALL_S}
         self.solver = ca.nlpsol("vsplan_refine", "ipopt", {"x": x, "p": p, "f": f, "g": g_all},
                                 opts)
         self.lbg = np.concatenate([np.zeros(n_g - (M + 1)), np.full(M + 1, -np.inf)])
@@ -258,80 +261,119 @@ class _Solver:
                  np.asarray(orient, float), np.array([length_weight, h_max], float)]
         return np.concatenate([a.ravel(order="F") for a in parts])
 
-    def solve(self, x0: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, str, int]:
+    def solve(self, x0: np.ndarray, p: np.ndarray, visibility: bool = True
+              ) -> tuple[np.ndarray, str, int, float]:
+        """IPOPT from ``x0``: (x, return status, iterations, solve ms).  Without
+        ``visibility`` the border rows are released (lower bound -inf)."""
+        lbg = self.lbg
+        if not visibility:
+            lbg = lbg.copy()
+            for k in range(self.M):
+                lbg[k * self.rows_per_knot:k * self.rows_per_knot + 4 * self.n] = -np.inf
         with self.lock:
-            sol = self.solver(x0=x0, p=p, lbg=self.lbg, ubg=self.ubg)
+            t0 = time.perf_counter()
+            sol = self.solver(x0=x0, p=p, lbg=lbg, ubg=self.ubg)
             stats = self.solver.stats()
+            ms = (time.perf_counter() - t0) * 1e3
         return (np.asarray(sol["x"]).ravel(), str(stats.get("return_status", "unknown")),
-                int(stats.get("iter_count", -1)))
+                int(stats.get("iter_count", -1)), ms)
 
 
-@lru_cache(maxsize=16)
+#: Solvers by shape, least recently used last (at most ``_CACHE_SIZE``).
+_CACHE: dict[tuple[Any, ...], _Solver] = {}
+_CACHE_SIZE = 16
+_CACHE_LOCK = threading.Lock()
+_BUILD_LOCKS: dict[tuple[Any, ...], threading.Lock] = {}
+
+
 def _solver(n: int, M: int, structure: tuple[tuple[int, ...], ...], max_iter: int,
-            tol: float) -> _Solver:
-    return _Solver(n, M, structure, max_iter, tol)
+            tol: float) -> tuple[_Solver, float]:
+    """The cached solver of this shape and the time spent building it now (ms, 0 if it
+    was cached).  Two threads asking for a new shape build it once."""
+    key = (n, M, structure, max_iter, tol)
+    with _CACHE_LOCK:
+        if key in _CACHE:
+            _CACHE[key] = _CACHE.pop(key)  # most recently used
+            return _CACHE[key], 0.0
+        lock = _BUILD_LOCKS.setdefault(key, threading.Lock())
+    with lock:
+        with _CACHE_LOCK:
+            if key in _CACHE:
+                return _CACHE[key], 0.0
+        solver = _Solver(n, M, structure, max_iter, tol)
+        with _CACHE_LOCK:
+            _CACHE[key] = solver
+            while len(_CACHE) > _CACHE_SIZE:
+                _CACHE.pop(next(iter(_CACHE)))
+            _BUILD_LOCKS.pop(key, None)
+    return solver, solver.build_ms
 
 
 _SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
-def _orientations(camera: Camera, points: np.ndarray, knots: np.ndarray,
-                  constraints: Sequence[OcclusionConstraint]) -> np.ndarray:
-    """(K, M) sign of each polygon's signed area at the interior knots (+1 if
-    counter-clockwise in pixel axes), so that ``s_e`` is positive outside; a degenerate
-    polygon takes the orientation it has at the goal."""
+def _orientations(camera: Camera, points: np.ndarray, ends: np.ndarray,
+                  constraints: Sequence[OcclusionConstraint], knots: int) -> np.ndarray:
+    """(K, M) the sign that makes each ``s_e`` positive outside its polygon: -1 for a
+    polygon of positive shoelace area in (u, v) (the interior is then on the left of each
+    edge, ``cross > 0``), +1 otherwise.  Taken from the desired image (the initial one if
+    the polygon is degenerate there) and kept along the path: a face seen from the front
+    keeps its orientation, while a knot of the starting path may see it edge-on."""
     from .image_trajectories import image_features
 
-    out = np.ones((len(constraints), len(knots) - 2))
-    goal, _ = image_features(camera, points, knots[-1])
-
-    def area(px: np.ndarray, poly: Sequence[int]) -> float:
-        q = px[list(poly)]
-        return 0.5 * float(np.sum(q[:, 0] * np.roll(q[:, 1], -1) - np.roll(q[:, 0], -1)
-                                  * q[:, 1]))
-
-    for k, ups in enumerate(knots[1:-1]):
-        px, _ = image_features(camera, points, ups)
-        for q, c in enumerate(constraints):
-            a = area(px, c.polygon)
-            if abs(a) < 1e-9:
-                a = area(goal, c.polygon)
-            # cross(b-a, p-a) > 0 means p on the left; outside is the right of a CCW polygon
-            out[q, k] = -1.0 if a > 0 else 1.0
+    out = np.ones((len(constraints), knots))
+    images = [image_features(camera, points, ends[-1])[0],
+              image_features(camera, points, ends[0])[0]]
+    for q, c in enumerate(constraints):
+        for px in images:
+            poly = px[list(c.polygon)]
+            a = 0.5 * float(np.sum(poly[:, 0] * np.roll(poly[:, 1], -1)
+                                   - np.roll(poly[:, 0], -1) * poly[:, 1]))
+            if abs(a) > 1e-9:
+                out[q] = -1.0 if a > 0 else 1.0
+                break
     return out
 
 
 def solve_path(camera: Camera, points: np.ndarray, start: np.ndarray, margins: np.ndarray,
                constraints: Sequence[OcclusionConstraint], zeta: np.ndarray, *,
                settings: RefinementSettings = RefinementSettings(),
-               reference_length: float | None = None) -> Refinement:
+               reference_length: float | None = None, visibility: bool = True,
+               deadline: float | None = None) -> Refinement:
     """Solve the NLP from the starting path ``start`` (N, 6) (its ends are the fixed ends).
 
     camera, points: (n, 3) scaled marks; margins: (n, 4) pixels asked inside each image
     limit (u=0, u=W, v=0, v=H; use 0 and a negative value to drop visibility); constraints:
     the occlusion constraints; zeta: (K,) the thresholds of their smooth distances, pixels;
-    reference_length: the path length h_max is scaled from (default: the start's).
+    reference_length: the path length h_max is scaled from (default: the start's);
+    visibility: False drops the border rows; deadline: a ``time.perf_counter()`` value --
+    :class:`~vsplan.planner.errors.PlanningFailed` (reason ``timeout``) if it has passed
+    before the build, before the solve or after it.
     Returns a :class:`Refinement`; ``success`` means IPOPT converged -- the exact
     constraints between and at the knots are the caller's to check.
     """
+    from .errors import PlanningFailed
+
+    def check_budget(stage: str) -> None:
+        if deadline is not None and time.perf_counter() > deadline:
+            raise PlanningFailed(f"planning exceeded its time budget ({stage} the NLP)",
+                                 reason="timeout")
+
     M = settings.knots
     x0_knots = resample(start, M + 2)
     structure = tuple((c.point, *c.polygon) for c in constraints)
-    t_build = time.perf_counter()
-    misses = _solver.cache_info().misses
-    solver = _solver(len(points), M, structure, settings.max_iter, settings.tol)
-    built = _solver.cache_info().misses > misses
-    build_ms = (time.perf_counter() - t_build) * 1e3 if built else 0.0
+    check_budget("before building")
+    solver, build_ms = _solver(len(points), M, structure, settings.max_iter, settings.tol)
+    check_budget("before solving")
     length = float(np.sum(np.linalg.norm(np.diff(x0_knots, axis=0), axis=1)))
     if reference_length is not None:
         length = max(length, reference_length)
     h_max = settings.step_ratio * max(length, 1e-6) / (M + 1)
-    orient = _orientations(camera, points, x0_knots, constraints)
+    orient = _orientations(camera, points, x0_knots[[0, -1]], constraints, M)
     p = solver.pack(camera, points, margins, x0_knots[[0, -1]], zeta, orient,
                     settings.length_weight, h_max)
-    t0 = time.perf_counter()
-    x, status, iters = solver.solve(x0_knots[1:-1].ravel(), p)
-    solve_ms = (time.perf_counter() - t0) * 1e3
+    x, status, iters, solve_ms = solver.solve(x0_knots[1:-1].ravel(), p, visibility)
+    check_budget("after")
     before = smoothness_cost(x0_knots, settings.length_weight)
     ok = status in _SOLVED and bool(np.all(np.isfinite(x)))
     knots = np.vstack([x0_knots[:1], x.reshape(M, 6), x0_knots[-1:]]) if ok else x0_knots
@@ -383,7 +425,7 @@ def optimise_camera_path(camera: Camera, points: np.ndarray, start: np.ndarray,
     if field_settings.visibility:
         margins = np.minimum(settings.margin_px, fld.margins)
     else:
-        margins = np.full((n, 4), -1e4)  # a mark may go anywhere in front of the camera
+        margins = np.zeros((n, 4))  # the border rows are released (solve_path)
     zeta = np.zeros(len(occ))
     if occ:
         ends = np.stack([image_features(camera, points, start[0])[0],
@@ -391,7 +433,8 @@ def optimise_camera_path(camera: Camera, points: np.ndarray, start: np.ndarray,
         d_end = OcclusionGeometry(occ).distances(ends).min(axis=0)
         base = np.array([c.min_distance for c in occ])
         zeta = base + np.minimum(settings.occlusion_margin_px, 0.5 * (d_end - base))
-    ref = solve_path(camera, points, start, margins, occ, zeta, settings=settings)
+    ref = solve_path(camera, points, start, margins, occ, zeta, settings=settings,
+                     visibility=field_settings.visibility, deadline=field_settings.deadline)
     if not ref.success:
         return PathOutcome(None, ref, f"the solver did not converge ({ref.status})")
     if require_lower_cost and not ref.cost_after < ref.cost_before * (1.0 - 1e-9):

@@ -315,12 +315,7 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None)
         influences = tuple(c.influence for c in req.occlusions)
         settings = None
     else:
-        settings = FieldSettings(step=req.step, max_iterations=req.max_iterations,
-                                 visibility=req.visibility.enabled,
-                                 margin=req.visibility.margin,
-                                 visibility_weight=req.visibility.weight,
-                                 occlusions=req.occlusions, seed=req.seed,
-                                 deadline=None if timeout is None else t0 + timeout)
+        settings = field_settings(req, deadline=None if timeout is None else t0 + timeout)
         ups0 = upsilon_from_pose(rec.rotation, rec.translation)
         try:
             cp = plan_camera_path(cam, rec.points, ups0, settings)
@@ -333,20 +328,29 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None)
         path, feats, rho = cp.path, cp.features.copy(), cp.rho
         iterations, escapes = cp.iterations, cp.escapes
         margin, influences = cp.margin, cp.influences
+        # the plan starts and ends at the measured images; they differ from the projections
+        # of the reconstruction by at most the residual (0 on exact data)
+        feats[0], feats[-1] = req.initial, req.desired
         if req.refine and method == "potential_field":
             got = optimise_camera_path(cam, rec.points, path, settings)
             refinement = got.diagnostics("refine")
             if got.path is not None:
-                path = got.path
-                feats, rho = image_trajectories(cam, rec.points, path)
-                method = "refined"
-            else:
-                warnings.append(f"refinement not used: {got.reason}")
-        # the plan starts and ends at the measured images; they differ from the projections
-        # of the reconstruction by at most the residual (0 on exact data)
-        feats[0], feats[-1] = req.initial, req.desired
-    path, feats, rho, law, check = _feasible_splines(req, rec.points, path, feats, rho,
-                                                     settings)
+                r_feats, r_rho = image_trajectories(cam, rec.points, got.path)
+                r_feats[0], r_feats[-1] = req.initial, req.desired
+                try:
+                    splines = _feasible_splines(req, rec.points, got.path, r_feats, r_rho,
+                                                settings)
+                    method = "refined"
+                except PlanningFailed as exc:
+                    if exc.reason != "spline_violation":
+                        raise
+                    refinement = {**refinement, "accepted": False,
+                                  "reason": "its splines break a constraint between samples"}
+            if method != "refined":
+                warnings.append(f"refinement not used: {refinement['reason']}")
+    if method != "refined":
+        splines = _feasible_splines(req, rec.points, path, feats, rho, settings)
+    path, feats, rho, law, check = splines
     diag = Diagnostics(iterations=iterations,
                        planning_ms=(time.perf_counter() - t0) * 1e3,
                        min_border_px=check.min_border, min_occlusion_px=check.min_occlusion,
@@ -355,6 +359,15 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None)
     return Plan(times=law.times, features=feats, rho=rho, camera_path=path, timing=law,
                 reconstruction=rec, diagnostics=diag, method=method,
                 warnings=tuple(warnings))
+
+
+def field_settings(req: PlanRequest, deadline: float | None = None) -> FieldSettings:
+    """The potential field's settings of a request (``deadline``: a
+    ``time.perf_counter()`` value, for the time budget)."""
+    return FieldSettings(step=req.step, max_iterations=req.max_iterations,
+                         visibility=req.visibility.enabled, margin=req.visibility.margin,
+                         visibility_weight=req.visibility.weight, occlusions=req.occlusions,
+                         seed=req.seed, deadline=deadline)
 
 
 def _rescue(req: PlanRequest, points: np.ndarray, ups0: np.ndarray, settings: FieldSettings,
@@ -577,6 +590,9 @@ def _validate(req: PlanRequest) -> None:
         for attr in ("influence", "weight"):
             if not getattr(c, attr) > 0:
                 raise InvalidInput(f"{name}.{attr} must be positive", field=f"{name}.{attr}")
+    for name in ("refine", "rescue"):
+        if not isinstance(getattr(req, name), bool):
+            raise InvalidInput(f"{name} must be true or false", field=name)
     for name, (lo, hi) in (("step", STEP_RANGE), ("frame_period", FRAME_PERIOD_RANGE)):
         value = getattr(req, name)
         if not lo <= value <= hi:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictBool
 
 from vsplan.planner.pipeline import (
     DEFAULTS,
@@ -92,11 +92,11 @@ class PlanRequestModel(_Strict):
     max_residual_px: Finite = Field(DEFAULTS["max_residual_px"], gt=0,
                                     description="largest accepted RMS reconstruction "
                                                 "residual, pixels")
-    refine: bool = Field(DEFAULTS["refine"],
+    refine: StrictBool = Field(DEFAULTS["refine"],
                          description="smooth the potential-field path with the CasADi NLP "
                                      "(barriers as hard constraints); method 'refined' if "
                                      "that lowers the smoothness cost")
-    rescue: bool = Field(DEFAULTS["rescue"],
+    rescue: StrictBool = Field(DEFAULTS["rescue"],
                          description="when the potential field ends in a local minimum or "
                                      "runs out of iterations, solve the NLP from the "
                                      "straight line instead (method 'rescued')")

@@ -4,13 +4,14 @@ refined and rescued plans of every scene against the ground truth."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
 import pytest
 
 from vsplan.planner.barriers import polygon_distance
-from vsplan.planner.camera import Camera
+from vsplan.planner.errors import PlanningFailed
 from vsplan.planner.image_trajectories import image_features
 from vsplan.planner.path_refinement import (
     KNOTS,
@@ -65,11 +66,14 @@ def _convex_polygon(rng, m):
 
 
 @pytest.mark.parametrize("m", [3, 4, 6])
-def test_soft_distance_is_a_lower_bound_close_in_front_of_an_edge(m):
+@pytest.mark.parametrize("reverse", [False, True])
+def test_soft_distance_is_a_lower_bound_close_in_front_of_an_edge(m, reverse):
     rng = np.random.default_rng(m)
     checked = 0
     for _ in range(200):
         poly = _convex_polygon(rng, m)
+        if reverse:
+            poly = poly[::-1]
         p = rng.uniform([150, 50], [450, 350])
         exact, _, _ = polygon_distance(p, poly)
         soft, _ = soft_polygon_distance(p, poly)
@@ -100,7 +104,7 @@ def test_soft_distance_gradient_matches_finite_differences():
 
 
 @functools.cache
-def _problem(name: str):
+def _problem(name: str, skew: bool = False):
     """The NLP of a scene at its potential-field path: solver, parameters, start knots."""
     scene = load_scene(name)
     req = PlanRequest.from_dict(request_of(scene))
@@ -108,23 +112,25 @@ def _problem(name: str):
     P = p.reconstruction.points
     occ = req.occlusions
     structure = tuple((c.point, *c.polygon) for c in occ)
-    solver = _solver(len(P), KNOTS, structure, 300, 1e-6)
+    solver, _ = _solver(len(P), KNOTS, structure, 300, 1e-6)
     knots = resample(p.camera_path, KNOTS + 2)
     rng = np.random.default_rng(3)
     margins = rng.uniform(1, 10, size=(len(P), 4))
     zeta = np.array([c.min_distance for c in occ])
-    orient = _orientations(req.camera, P, knots, occ)
-    params = solver.pack(req.camera, P, margins, knots[[0, -1]], zeta, orient, 0.1, 0.05)
-    return req, P, solver, knots, margins, zeta, orient, params
+    orient = _orientations(req.camera, P, knots[[0, -1]], occ, KNOTS)
+    cam = dataclasses.replace(req.camera, skew=7.5) if skew else req.camera
+    params = solver.pack(cam, P, margins, knots[[0, -1]], zeta, orient, 0.1, 0.05)
+    return req, cam, P, solver, knots, margins, zeta, orient, params
 
 
-@pytest.mark.parametrize("name", ["paper-like", "mixed-1-004"])
-def test_nlp_constraints_are_the_planners_geometry(name):
+@pytest.mark.parametrize("name, skew", [("paper-like", False), ("mixed-1-004", False),
+                                        ("paper-like", True)])
+def test_nlp_constraints_are_the_planners_geometry(name, skew):
     """Border, depth and occlusion rows at each knot, recomputed with the planner's numpy
-    projection (an independent implementation of the same formulas)."""
-    req, P, solver, knots, margins, zeta, orient, params = _problem(name)
+    projection (an independent implementation of the same formulas), also with skew."""
+    req, cam, P, solver, knots, margins, zeta, orient, params = _problem(name, skew)
     g = np.asarray(solver.g_fn(knots[1:-1].ravel(), params)).ravel()
-    cam, n, K = req.camera, len(P), len(req.occlusions)
+    n, K = len(P), len(req.occlusions)
     rows = solver.rows_per_knot
     for k in (0, KNOTS // 3, KNOTS - 1):
         px, rho = image_features(cam, P, knots[k + 1])
@@ -135,7 +141,8 @@ def test_nlp_constraints_are_the_planners_geometry(name):
         np.testing.assert_allclose(gk[:4 * n], want.ravel(), rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(gk[4 * n:5 * n], rho - MIN_DEPTH, atol=1e-12)
         for q, c in enumerate(req.occlusions):
-            soft, _ = soft_polygon_distance(px[c.point], px[list(c.polygon)], orient[q, k])
+            # the orientation is the soft distance's own default (from the polygon's area)
+            soft, _ = soft_polygon_distance(px[c.point], px[list(c.polygon)])
             assert gk[5 * n + q] == pytest.approx(soft - zeta[q], abs=1e-9)
         assert K == rows - 5 * n
     steps = g[KNOTS * rows:]
@@ -146,7 +153,7 @@ def test_nlp_constraints_are_the_planners_geometry(name):
 def test_nlp_jacobians_match_finite_differences():
     import casadi as ca
 
-    req, P, solver, knots, *_, params = _problem("paper-like")
+    req, cam, P, solver, knots, *_, params = _problem("paper-like")
     x = ca.SX.sym("x", 6 * KNOTS)
     p = ca.SX.sym("p", params.shape[0])
     jg = ca.Function("jg", [x, p], [ca.jacobian(solver.g_fn(x, p), x)])
@@ -171,10 +178,13 @@ def test_the_solver_is_built_once_per_shape():
     P = plan(req).reconstruction.points
     line = np.stack([plan(req).camera_path[0], np.zeros(6)])
     margins = np.full((len(P), 4), 5.0)
-    zeta = np.array([c.min_distance + 1 for c in req.occlusions])
-    solve_path(req.camera, P, line, margins, req.occlusions, zeta)
-    again = solve_path(req.camera, P, line, margins, req.occlusions, zeta)
-    assert again.build_ms == 0.0 and again.success
+    # a polygon order no other test uses: a shape of its own
+    (c,) = req.occlusions
+    occ = (dataclasses.replace(c, polygon=c.polygon[1:] + c.polygon[:1]),)
+    zeta = np.array([c.min_distance + 1])
+    first = solve_path(req.camera, P, line, margins, occ, zeta)
+    again = solve_path(req.camera, P, line, margins, occ, zeta)
+    assert first.build_ms > 0.0 and again.build_ms == 0.0 and again.success
 
 
 @functools.cache
@@ -216,15 +226,65 @@ def _assert_true_projections(p, scene):
     """Every sample is the image of the true marks from its configuration (to the scene
     file's precision), so the NLP's path is a real camera path."""
     tr = truth_of(scene)
-    cam = Camera.from_dict(scene["camera"])
-    del cam
     worst = max(float(np.abs(f - tr.project(*tr.pose_of(u))[0]).max())
                 for u, f in zip(p.camera_path[1:-1], p.features[1:-1], strict=True))
     assert worst < 5e-3
 
 
-def test_rescue_off_keeps_the_failure_and_the_json_says_how_it_was_planned():
-    scene = load_scene("mixed-1-007")
+def test_the_json_says_how_the_path_was_planned():
     d = _planned("mixed-1-007", max_iterations=5).to_dict()
     assert d["method"] == "rescued" and d["diagnostics"]["refinement"]["kind"] == "rescue"
-    assert plan(request_of(scene)).to_dict()["diagnostics"]["refinement"] is None
+    d = plan(request_of(load_scene("mixed-1-007"))).to_dict()
+    assert d["method"] == "potential_field" and d["diagnostics"]["refinement"] is None
+
+
+def test_rescue_off_keeps_the_failure():
+    with pytest.raises(PlanningFailed) as info:
+        plan(request_of(load_scene("mixed-1-007"), max_iterations=5, rescue=False))
+    assert info.value.reason == "max_iterations" and "rescue" not in info.value.details
+
+
+def test_a_failed_rescue_reports_both_failures(monkeypatch):
+    from vsplan.planner import pipeline
+    from vsplan.planner.path_refinement import PathOutcome, Refinement
+
+    def failing(camera, points, start, settings, **kw):
+        ref = Refinement(resample(start, KNOTS + 2), False, "Infeasible_Problem_Detected", 7,
+                         1.0, 1.0, 5.0, 0.0)
+        return PathOutcome(None, ref, "the solver did not converge (Infeasible)")
+
+    monkeypatch.setattr(pipeline, "optimise_camera_path", failing)
+    with pytest.raises(PlanningFailed) as info:
+        plan(request_of(load_scene("mixed-1-007"), max_iterations=5))
+    err = info.value
+    assert err.reason == "max_iterations" and "rescue NLP failed" in err.message
+    assert err.details["rescue"]["status"] == "Infeasible_Problem_Detected"
+    assert err.details["iterations"] == 5
+
+
+def test_a_local_minimum_is_rescued(monkeypatch):
+    from vsplan.planner import pipeline
+
+    def stuck(*args, **kw):
+        raise PlanningFailed("stuck", reason="local_minimum", iterations=123, escapes=12)
+
+    monkeypatch.setattr(pipeline, "plan_camera_path", stuck)
+    scene = load_scene("paper-like")
+    p = plan(request_of(scene))
+    assert p.method == "rescued" and p.diagnostics.iterations == 123
+    assert p.diagnostics.escapes == 12
+    assert_constraints_hold(p, scene, factor=4)
+
+
+def test_the_time_budget_covers_the_nlp(monkeypatch):
+    """The field gives up at once; the rescue (about 0.35 s, more if its solver is built)
+    then exceeds a 0.1 s budget: a timeout, not a late plan."""
+    from vsplan.planner import pipeline
+
+    def gives_up(*args, **kw):
+        raise PlanningFailed("no", reason="max_iterations", iterations=1, escapes=0)
+
+    monkeypatch.setattr(pipeline, "plan_camera_path", gives_up)
+    with pytest.raises(PlanningFailed) as info:
+        plan(request_of(load_scene("paper-like")), timeout=0.1)
+    assert info.value.reason == "timeout" and "NLP" in info.value.message

@@ -114,6 +114,21 @@ def test_base64_arrays_carry_bit_identical_values(server):
         k: v for k, v in lists["diagnostics"].items() if k != "planning_ms"}
 
 
+def test_refine_and_rescue_over_http(server, good):
+    scene = load_scene("paper-like")
+    r = _post(server, request_of(scene, refine=True))
+    assert r.status_code == 200
+    body = r.json()
+    PlanResponseModel.model_validate(body)
+    assert body["method"] == "refined"
+    ref = body["diagnostics"]["refinement"]
+    assert ref["kind"] == "refine" and ref["accepted"] and ref["cost_after"] < ref["cost_before"]
+    r = _post(server, {**good, "max_iterations": 3})
+    assert r.status_code == 200 and r.json()["method"] == "rescued"
+    r = _post(server, {**good, "refine": "yes"})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "refine"]
+
+
 def test_unknown_array_encoding_is_422(server, good):
     r = _post(server, good, params={"arrays": "npz"})
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "arrays"]
