@@ -43,7 +43,7 @@ MIN_CAMERA_HEIGHT = 0.05
 #: checked path: more means the IK jumped to another branch.
 MAX_JOINT_JUMP = 0.5
 #: Reach band of the camera positions around the shoulder (metres).
-REACH = (0.25, 0.75)
+REACH = (0.2, 0.8)
 SHOULDER = np.array([0.0, 0.0, 0.089159])
 #: Elbow-up seeds of the IK of the initial pose (rad).
 SEEDS = (np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0]),
@@ -88,8 +88,8 @@ def _candidates(centroid: np.ndarray) -> list[pin.SE3]:
             directions.append(np.array([np.cos(elev) * np.cos(az),
                                         np.cos(elev) * np.sin(az), -np.sin(elev)]))
     rolls = np.arange(8) * np.pi / 4
-    targets = [np.array(p) for p in itertools.product((0.55, 0.7, 0.4), (0.0, 0.25, -0.25),
-                                                      (0.0, 0.2, -0.15))]
+    targets = [np.array(p) for p in itertools.product(
+        (0.55, 0.4, 0.7, 0.25), (0.0, 0.25, -0.25), (0.15, 0.3, 0.0, 0.45))]
     for p, z, roll in itertools.product(targets, directions, rolls):
         R = _rotation_with_axis(z, roll)
         out.append(pin.SE3(R, p - R @ centroid))

@@ -1,0 +1,193 @@
+"""All the benchmarks in one table.
+
+    python bench/run_all.py [--scenes 30] [--repeat 3]
+
+Prints the machine, then one row per figure:
+- in-process planning p50 / p90 per kind of scene (generated ``mixed``, ``hard``,
+  ``occlusion``: ``--scenes`` each, seed 1; and the 16 shipped ones), potential field with
+  both barriers (rescue on, never needed on these);
+- HTTP round trip p50 / p99 (shipped scenes, the SDK's base64 arrays and the JSON lists)
+  and throughput with 8 concurrent clients against ``vsplan serve --workers 2``;
+- peak resident memory (VmHWM) of the server's processes under that load;
+- the NLP's refine and rescue time (shipped scenes, solver cached);
+- the simulation's real-time factor (planned tracker, shipped scenes).
+The machine is shared and noisy: quote medians, and several runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import platform
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import numpy as np
+import orjson
+
+from vsplan.client import PlannerClient
+from vsplan.planner.pipeline import PlanRequest, field_settings, plan
+from vsplan.scenes import load, names, planner_view
+from vsplan.scenes.generator import generate
+
+HERE = Path(__file__).resolve().parent
+
+
+def _module(name: str):
+    spec = importlib.util.spec_from_file_location(name, HERE / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _vm_hwm_kb(pid: int) -> int:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                stat = (p / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(p.name))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenes", type=int, default=30)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--json", metavar="FILE", help="also write the table as JSON")
+    args = ap.parse_args()
+    rows: list[tuple[str, str]] = []
+    print(f"machine: {platform.machine()} {platform.processor() or ''} cores={os.cpu_count()} "
+          f"python={platform.python_version()} ({platform.platform()})", flush=True)
+
+    # -- planning in-process, per kind
+    sets = {kind: [planner_view(s) for s in generate(args.scenes, 1, kind)]
+            for kind in ("mixed", "hard", "occlusion")}
+    sets["shipped"] = [planner_view(load(n)) for n in names()]
+    for kind, reqs in sets.items():
+        times, methods = [], {}
+        for req in reqs:
+            plan(req)  # warm
+            for _ in range(args.repeat):
+                t0 = time.perf_counter()
+                p = plan(req)
+                times.append((time.perf_counter() - t0) * 1e3)
+            methods[p.method] = methods.get(p.method, 0) + 1
+        rows.append((f"planning in-process, {kind} ({len(reqs)} scenes x {args.repeat})",
+                     f"p50 {np.percentile(times, 50):.1f} ms, p90 "
+                     f"{np.percentile(times, 90):.1f} ms ({methods})"))
+        print(rows[-1], flush=True)
+
+    # -- HTTP: round trips, throughput, server memory
+    http = _module("http_latency")
+    proc, url = http._start(2)
+    try:
+        reqs = sets["shipped"]
+        rt_sdk, rt_json = [], []
+        with PlannerClient(url) as sdk, httpx.Client(base_url=url, timeout=60) as c:
+            for req in reqs:
+                sdk.plan_request(req)
+                for _ in range(args.repeat):
+                    t0 = time.perf_counter()
+                    sdk.plan_request(req)
+                    rt_sdk.append((time.perf_counter() - t0) * 1e3)
+                    t0 = time.perf_counter()
+                    orjson.loads(c.post("/plan", json=req).content)
+                    rt_json.append((time.perf_counter() - t0) * 1e3)
+        rows.append(("HTTP round trip, SDK (base64 arrays)",
+                     f"p50 {np.percentile(rt_sdk, 50):.1f} ms, p99 "
+                     f"{np.percentile(rt_sdk, 99):.1f} ms"))
+        rows.append(("HTTP round trip, JSON lists",
+                     f"p50 {np.percentile(rt_json, 50):.1f} ms, p99 "
+                     f"{np.percentile(rt_json, 99):.1f} ms"))
+
+        def client(k: int) -> int:
+            with PlannerClient(url, timeout=120) as c:
+                for i in range(25):
+                    c.plan_request(reqs[(k + i) % len(reqs)])
+            return 25
+
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(8) as pool:
+            done = sum(pool.map(client, range(8)))
+        dt = time.perf_counter() - t0
+        rows.append(("throughput, 8 clients x 25 plans, --workers 2",
+                     f"{done / dt:.1f} plans/s"))
+        pids = [proc.pid, *_children(proc.pid)]
+        hwm = {pid: _vm_hwm_kb(pid) for pid in pids}
+        workers = [hwm[p] for p in pids[1:]] or [0]
+        rows.append(("server peak memory (VmHWM) under that load",
+                     f"{max(workers) / 1024:.0f} MiB per worker, "
+                     f"{sum(hwm.values()) / 1024:.0f} MiB all {len(pids)} processes"))
+        for r in rows[-4:]:
+            print(r, flush=True)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+    # -- the NLP
+    from vsplan.planner.parameterization import upsilon_from_pose
+    from vsplan.planner.path_refinement import optimise_camera_path
+
+    refine_ms, rescue_ms = [], []
+    for req_d in sets["shipped"]:
+        req = PlanRequest.from_dict(req_d)
+        p = plan(req)
+        fs = field_settings(req)
+        P = p.reconstruction.points
+        ups0 = upsilon_from_pose(p.reconstruction.rotation, p.reconstruction.translation)
+        line = np.stack([ups0, np.zeros(6)])
+        optimise_camera_path(req.camera, P, p.camera_path, fs)  # build / warm
+        for start, lower, acc in ((p.camera_path, True, refine_ms), (line, False, rescue_ms)):
+            t0 = time.perf_counter()
+            optimise_camera_path(req.camera, P, start, fs, require_lower_cost=lower)
+            acc.append((time.perf_counter() - t0) * 1e3)
+    rows.append(("NLP refine (shipped scenes, solver cached)",
+                 f"p50 {np.percentile(refine_ms, 50):.0f} ms, p90 "
+                 f"{np.percentile(refine_ms, 90):.0f} ms"))
+    rows.append(("NLP rescue from the straight line",
+                 f"p50 {np.percentile(rescue_ms, 50):.0f} ms, p90 "
+                 f"{np.percentile(rescue_ms, 90):.0f} ms"))
+    print(rows[-2], rows[-1], flush=True)
+
+    # -- the simulation
+    from vsplan.control.robot import load_ur5
+    from vsplan.control.servoing import simulate_scene
+
+    robot = load_ur5()
+    factors = []
+    for n in names():
+        m = simulate_scene(load(n), robot=robot).episode.metrics
+        factors.append(m["duration_s"] / m["wall_s"])
+    rows.append(("simulation real-time factor (1 kHz joints, planned tracker)",
+                 f"median {np.median(factors):.0f}x, min {np.min(factors):.0f}x"))
+
+    width = max(len(a) for a, _ in rows)
+    print()
+    print(f"| {'benchmark':{width}s} | figure |")
+    print(f"|{'-' * (width + 2)}|---|")
+    for a, b in rows:
+        print(f"| {a:{width}s} | {b} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(dict(rows), indent=1))
+
+
+if __name__ == "__main__":
+    main()
