@@ -4,9 +4,10 @@
 
 Prints the machine, then one row per figure:
 - in-process planning p50 / p90 per kind of scene (generated ``mixed``, ``hard``,
-  ``occlusion``: ``--scenes`` each, seed 1; and the 16 shipped ones), potential field with
-  both barriers (rescue on, never needed on these);
-- HTTP round trip p50 / p99 (shipped scenes, the SDK's base64 arrays and the JSON lists)
+  ``occlusion``: ``--scenes`` each, seed 1; and the 16 shipped ones), both barriers, rescue
+  on (the table says how many plans needed it);
+- HTTP round trip p50 / p99 (shipped scenes x ``--repeat``: with few samples the p99 is
+  about the maximum; the SDK's base64 arrays and the JSON lists)
   and throughput with 8 concurrent clients against ``vsplan serve --workers 2``;
 - peak resident memory (VmHWM) of the server's processes under that load;
 - the NLP's refine and rescue time (shipped scenes, solver cached);

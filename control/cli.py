@@ -77,11 +77,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _strict(value: Any) -> Any:
-    """``value`` with non-finite floats as None (strict JSON: null)."""
+    """``value`` with non-finite floats as None (strict JSON: null), recursively."""
     if isinstance(value, float) and not math.isfinite(value):
         return None
-    if isinstance(value, list):
+    if isinstance(value, list | tuple):
         return [_strict(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
     return value
 
 
@@ -126,12 +128,27 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluation import METHODS, evaluate, progress_bar, report_markdown, summarise
+    from .evaluation import (
+        METHODS,
+        evaluate,
+        is_scene_file,
+        progress_bar,
+        report_markdown,
+        summarise,
+    )
 
     folder = Path(args.dir)
-    paths = sorted(folder.glob("*.json")) if folder.is_dir() else []
+    candidates = sorted(folder.glob("*.json")) if folder.is_dir() else []
+    paths = [p for p in candidates if is_scene_file(p)]
+    if len(paths) < len(candidates):
+        print(f"vsplan evaluate: skipping {len(candidates) - len(paths)} JSON files without "
+              "scene ground truth", file=sys.stderr)
     if not paths:
         print(f"vsplan evaluate: no scene files (*.json) in {args.dir}", file=sys.stderr)
+        return 2
+    if Path(args.out).suffix.lower() == ".json":
+        print("vsplan evaluate: --out is the Markdown report (its JSON goes beside it)",
+              file=sys.stderr)
         return 2
     methods = args.methods or list(METHODS)
     bad = [m for m in methods if m not in METHODS]
@@ -152,11 +169,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     table = report_markdown(summary, header)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(table + "\n")
-    out.with_suffix(".json").write_text(json.dumps(
+    out.with_suffix(".json").write_text(json.dumps(_strict(
         {"settings": {"dir": str(folder), "noise_px": args.noise,
                       "calibration_error": args.calibration_error, "seed": args.seed,
                       "methods": methods, "jobs": args.jobs, "wall_s": wall},
-         "summary": summary, "runs": rows}, indent=1, default=_strict))
+         "summary": summary, "runs": rows}), indent=1, allow_nan=False))
     print(table)
     print(f"written {out} and {out.with_suffix('.json')}")
     return 0

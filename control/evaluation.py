@@ -12,9 +12,11 @@ Methods (the same robot, gain and Cartesian speed limits for all; ``docs/control
 | ``planner_rescue`` | the planner with the NLP rescue (the default), tracked |
 | ``planner_refine`` | the planner with ``refine: true`` (and rescue), tracked |
 
-A run *succeeds* when it converged (final error below ``converge_px``), kept every mark in
-the image and every occlusion distance at least ζ along the whole executed motion (checked
-every millisecond).  A plan that fails counts as a failure of its method.
+A run *succeeds* when it converged (final error below ``converge_px`` = 0.5 + 2σ px), kept
+every mark in the image and every occlusion distance at least ζ along the whole executed
+motion (checked every millisecond).  A plan, or a robot set-up, that fails counts as a
+failure of its method.  The "in view" and "occlusion-free" counts are of the executed
+motions, which stop at the first lost or hidden mark.
 
 :func:`evaluate_scene` is a pure function of its arguments (a scene dict, a method, the
 perturbation): :func:`evaluate` maps it over ``concurrent.futures`` processes, and the same
@@ -29,6 +31,7 @@ import json
 import math
 import sys
 import time
+import zlib
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from functools import lru_cache
@@ -57,14 +60,23 @@ def _robot():
     return load_ur5()  # built once per process (Pinocchio's Model), a fresh Data per episode
 
 
+def scene_seed(seed: int, name: str) -> int:
+    """The perturbation seed of one scene: the same for every method on that scene (a
+    paired comparison), different from scene to scene (noise and calibration-error signs
+    are not one fixed bias over the whole evaluation)."""
+    return int(np.random.SeedSequence([seed, zlib.crc32(name.encode())]).generate_state(1)[0])
+
+
 def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
                    calibration_error: float = 0.0, seed: int = 0) -> dict[str, Any]:
     """One scene with one method: a JSON-ready row (``success``, the episode's metrics,
-    ``plan_ms``, ``plan_method``, ``error``)."""
+    ``plan_ms``, ``plan_method``, ``error``).  The perturbation is seeded by
+    :func:`scene_seed`.  A scene that cannot be simulated is a row with ``error``."""
     from vsplan.client import PlannerError
+    from vsplan.planner.errors import PlanningError
 
     from .robot import RobotError
-    from .servoing import Perturbation, simulate_scene
+    from .servoing import Perturbation, SceneError, simulate_scene
     from .simulation import SimulationSettings
 
     if method not in _SPEC:
@@ -79,9 +91,9 @@ def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
         run = simulate_scene(scene, controller=spec["controller"], robot=_robot(),
                              interaction=spec.get("interaction", "desired"),
                              plan_options=spec.get("plan_options"),
-                             perturbation=Perturbation(noise_px=noise_px,
-                                                       calibration_error=calibration_error,
-                                                       seed=seed),
+                             perturbation=Perturbation(
+                                 noise_px=noise_px, calibration_error=calibration_error,
+                                 seed=scene_seed(seed, str(row["scene"]))),
                              settings=SimulationSettings(converge_px=0.5 + 2.0 * noise_px))
     except PlannerError as exc:
         row["error"] = f"no plan: {getattr(exc, 'code', 'error')}: {exc}"[:300]
@@ -89,6 +101,10 @@ def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
         return row
     except RobotError as exc:
         row["error"] = f"robot: {exc}"[:300]
+        row["wall_s"] = time.perf_counter() - t0
+        return row
+    except (SceneError, PlanningError, ValueError, KeyError, TypeError) as exc:
+        row["error"] = f"scene: {type(exc).__name__}: {exc}"[:300]
         row["wall_s"] = time.perf_counter() - t0
         return row
     m = {k: v for k, v in run.episode.metrics.items() if k != "wall_s"}
@@ -113,8 +129,22 @@ def _kind(scene: dict[str, Any]) -> str:
 
 def _task(args: tuple[str, str, float, float, int]) -> dict[str, Any]:
     path, method, noise, cal, seed = args
-    scene = json.loads(Path(path).read_text())
+    try:
+        scene = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        return {"scene": Path(path).stem, "method": method, "kind": "?", "success": False,
+                "error": f"unreadable: {exc}"[:300], "plan_ms": None, "plan_method": None}
     return evaluate_scene(scene, method, noise, cal, seed)
+
+
+def is_scene_file(path: str | Path) -> bool:
+    """A JSON file with the ground truth of a scene (``points``, ``initial_pose``) -- what
+    :func:`evaluate` runs; other JSON files in a folder (reports...) are skipped."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return True  # reported as unreadable, not silently skipped
+    return isinstance(doc, dict) and "points" in doc and "initial_pose" in doc
 
 
 def evaluate(paths: Sequence[str | Path], methods: Sequence[str] = METHODS, *,

@@ -18,11 +18,12 @@ Kinds:
 - ``hard``: rotations of 100-170 degrees with a roll of 90-180 degrees about the optical
   axis, viewing directions up to 60 degrees apart;
 - ``occlusion``: rotations of 15-120 degrees, directions up to 75 degrees apart, and an
-  occlusion constraint (a mark of ``P2`` or ``P3`` against ``P1``) that the straight-line
-  camera path breaks.
+  occlusion constraint that the straight-line camera path breaks.
 
-Every scene carries an occlusion constraint that holds at both ends (``min_distance`` ζ is
-60 % of the smaller end distance, at least 5 px).  Generation is rejection sampling from
+Every scene carries an occlusion constraint that holds at both ends: a mark of ``P1`` or
+``P3`` lying behind the plane of ``P2`` as seen from both cameras must stay ``ζ`` outside
+``P2``'s image polygon, which would hide it (``min_distance`` ζ is 60 % of the smaller end
+distance, at least 5 px).  Generation is rejection sampling from
 ``numpy.random.default_rng(seed)``: the same seed gives the same scenes.
 """
 
@@ -109,6 +110,19 @@ def _look_at(centre: np.ndarray, position: np.ndarray, roll: float) -> np.ndarra
     return R @ Rotation.from_rotvec([0.0, 0.0, roll]).as_matrix()
 
 
+def _behind(points: np.ndarray, face: tuple[int, ...], candidates: tuple[int, ...],
+            cameras: tuple[np.ndarray, ...]) -> list[int]:
+    """The candidate marks on the far side of the plane of ``face`` from every camera
+    centre (those the face can hide)."""
+    P = points[list(face)]
+    c = P.mean(axis=0)
+    n = np.linalg.svd(P - c)[2][-1]
+    sides = [np.sign(n @ (cam - c)) for cam in cameras]
+    if len(set(sides)) != 1 or sides[0] == 0:
+        return []  # the cameras see the face from different sides
+    return [j for j in candidates if np.sign(n @ (points[j] - c)) == -sides[0]]
+
+
 def _project(cam: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
     return cam.project((points - t) @ R)  # X_c = R^T (X* - t), row-wise
@@ -163,9 +177,14 @@ def generate_scene(rng: np.random.Generator, kind: str, name: str,
         if zi.min() <= 0.1 or border_clearances(initial, cam.width, cam.height).min() \
                 < MIN_CLEARANCE_PX:
             continue
-        # the occlusion constraint: a mark of P2 or P3 against the polygon of P1
-        j = int(rng.choice([4, 5, 6, 7, 8, 9, 10]))
-        polygon = (3, 2, 1, 0)
+        # the occlusion constraint: the face P2 (in front) may hide a mark of P1 or P3 that
+        # lies behind its plane as seen from both cameras
+        behind = _behind(points, (4, 5, 6, 7), (0, 1, 2, 3, 8, 9, 10),
+                         (np.zeros(3), position))
+        if not behind:
+            continue
+        j = int(rng.choice(behind))
+        polygon = (4, 5, 6, 7)
         probe = [OcclusionConstraint(j, polygon, 0.0)]
         d_ends = min(float(occlusion_distances(desired, probe)[0]),
                      float(occlusion_distances(initial, probe)[0]))
@@ -189,8 +208,10 @@ def generate_scene(rng: np.random.Generator, kind: str, name: str,
             "desired": desired.tolist(),
             "truth": {"rotation_deg": float(angle),
                       "translation_m": float(np.linalg.norm(position)),
-                      "straight_line_min_border_px": border,
-                      "straight_line_min_occlusion_px": d_line[0],
+                      # None (null) when a mark passes behind the camera on the line
+                      "straight_line_min_border_px": border if np.isfinite(border) else None,
+                      "straight_line_min_occlusion_px": d_line[0] if np.isfinite(d_line[0])
+                      else None,
                       "straight_line_leaves_image": bool(border < 0),
                       "straight_line_breaks_occlusion": bool(breaks),
                       "generator": {"kind": kind}},
@@ -213,6 +234,6 @@ def write(scenes: list[dict[str, Any]], out: str | Path) -> list[Path]:
     paths = []
     for s in scenes:
         path = out / f"{s['name']}.json"
-        path.write_text(json.dumps(s, indent=1))
+        path.write_text(json.dumps(s, indent=1, allow_nan=False))
         paths.append(path)
     return paths

@@ -9,7 +9,6 @@ import sys
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from vsplan.control.evaluation import METHODS, evaluate, evaluate_scene, summarise
 from vsplan.planner.pipeline import plan
@@ -42,12 +41,30 @@ def test_generated_scenes_follow_the_scene_format_and_their_truth(kind):
         for px in (px_i, px_d):
             d = boundary_distance_brute(px[o["point"]], px[o["polygon"]])
             assert d >= o["min_distance"] - 1e-3
-        angle = np.degrees(Rotation.from_matrix(tr.R).magnitude())
-        assert angle == pytest.approx(s["truth"]["rotation_deg"], abs=1e-9)
+        angle = np.degrees(np.arccos(np.clip((np.trace(tr.R) - 1) / 2, -1, 1)))
+        assert angle == pytest.approx(s["truth"]["rotation_deg"], abs=1e-6)
         if kind == "hard":
             assert angle >= 100
+        # the constrained mark lies behind the plane of its polygon's face from both cameras
+        Q = tr.X[o["polygon"]]
+        n = np.linalg.svd(Q - Q.mean(0))[2][-1]
+        side_mark = np.sign(n @ (tr.X[o["point"]] - Q.mean(0)))
+        for centre in (np.zeros(3), tr.t):
+            assert np.sign(n @ (centre - Q.mean(0))) == -side_mark
         if kind == "occlusion":
-            assert s["truth"]["straight_line_breaks_occlusion"]
+            # independently of the generator's own check: the planner without barriers (the
+            # straight line) takes the mark within ζ of the polygon
+            p = plan({**planner_view(s), "visibility": {"enabled": False}, "occlusions": []})
+            d = [boundary_distance_brute(f[o["point"]], f[o["polygon"]], samples=2000)
+                 if not _inside(f[o["point"]], f[o["polygon"]]) else -1.0
+                 for f in p.features[::3]]
+            assert min(d) < o["min_distance"]
+
+
+def _inside(p, poly):
+    from matplotlib.path import Path as MplPath
+
+    return bool(MplPath(poly).contains_point(p))
 
 
 def test_generation_is_reproducible_and_seeds_differ(tmp_path):
@@ -87,6 +104,41 @@ def test_parallel_evaluation_equals_the_sequential_one(tmp_path):
     total = [s for s in summary if s["kind"] == "all" and s["method"] == "planner_rescue"][0]
     assert total["scenes"] == 2 and total["success"] == sum(
         r["success"] for r in seq if r["method"] == "planner_rescue")
+
+
+def test_scene_seeds_pair_the_methods_and_differ_between_scenes():
+    from vsplan.control.evaluation import scene_seed
+
+    assert scene_seed(0, "mixed-1-000") == scene_seed(0, "mixed-1-000")
+    assert len({scene_seed(0, f"mixed-1-{k:03d}") for k in range(50)}) == 50
+    assert scene_seed(0, "a") != scene_seed(1, "a")
+
+
+def test_evaluation_survives_bad_files_and_writes_strict_json(tmp_path):
+    scenes = tmp_path / "s"
+    write(generate(1, 4, "occlusion"), scenes)
+    (scenes / "notes.json").write_text(json.dumps({"hello": 1}))   # not a scene: skipped
+    (scenes / "broken.json").write_text("{not json")               # unreadable: a failed row
+    out = tmp_path / "r.md"
+    ev = subprocess.run([sys.executable, "-m", "vsplan.cli", "evaluate", str(scenes),
+                         "--jobs", "2", "--quiet", "--methods", "straight_line",
+                         "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert ev.returncode == 0, ev.stderr
+    assert "skipping 1 JSON files" in ev.stderr
+
+    def no_constants(name):
+        raise AssertionError(f"non-standard JSON constant {name}")
+
+    body = json.loads(out.with_suffix(".json").read_text(), parse_constant=no_constants)
+    runs = {r["scene"]: r for r in body["runs"]}
+    assert set(runs) == {"broken", "occlusion-4-000"}
+    assert runs["broken"]["error"].startswith("unreadable") and not runs["broken"]["success"]
+    # the straight line never succeeds on an occlusion scene: NaN statistics become null
+    assert not runs["occlusion-4-000"]["success"]
+    bad = subprocess.run([sys.executable, "-m", "vsplan.cli", "evaluate", str(scenes),
+                          "--out", str(tmp_path / "r.json")], capture_output=True, text=True,
+                         timeout=60)
+    assert bad.returncode == 2 and "--out" in bad.stderr
 
 
 def test_cli_generate_and_evaluate(tmp_path):
