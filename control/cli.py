@@ -152,26 +152,31 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         return 2
     methods = args.methods or list(METHODS)
     bad = [m for m in methods if m not in METHODS]
-    if bad or args.jobs < 1 or args.noise < 0 or not 0 <= args.calibration_error < 0.5:
+    if (bad or args.jobs < 1 or args.noise < 0 or not 0 <= args.calibration_error < 0.5
+            or not 0 <= args.occlusion_margin < 1e3):
         print(f"vsplan evaluate: bad options (methods: {', '.join(METHODS)}; --jobs >= 1; "
-              "--noise >= 0; 0 <= --calibration-error < 0.5)", file=sys.stderr)
+              "--noise >= 0; 0 <= --calibration-error < 0.5; --occlusion-margin >= 0)",
+              file=sys.stderr)
         return 2
     out = Path(args.out)
     t0 = time.perf_counter()
     rows = evaluate(paths, methods, jobs=args.jobs, noise_px=args.noise,
                     calibration_error=args.calibration_error, seed=args.seed,
+                    occlusion_margin_px=args.occlusion_margin,
                     progress=None if args.quiet else progress_bar())
     wall = time.perf_counter() - t0
     summary = summarise(rows)
     header = (f"# vsplan evaluate: {len(paths)} scenes of {folder}, noise {args.noise:g} px, "
-              f"calibration error {args.calibration_error:g}, seed {args.seed}, "
-              f"{args.jobs} jobs, {wall:.0f} s\n")
+              f"calibration error {args.calibration_error:g}, occlusion margin "
+              f"{args.occlusion_margin:g} px, seed {args.seed}, {args.jobs} jobs, "
+              f"{wall:.0f} s\n")
     table = report_markdown(summary, header)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(table + "\n")
     out.with_suffix(".json").write_text(json.dumps(_strict(
         {"settings": {"dir": str(folder), "noise_px": args.noise,
                       "calibration_error": args.calibration_error, "seed": args.seed,
+                      "occlusion_margin_px": args.occlusion_margin,
                       "methods": methods, "jobs": args.jobs, "wall_s": wall},
          "summary": summary, "runs": rows}), indent=1, allow_nan=False))
     print(table)
@@ -237,6 +242,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     ep.add_argument("--calibration-error", type=float, default=0.0, metavar="REL",
                     help="relative error of the intrinsics")
     ep.add_argument("--seed", type=int, default=0, help="seed of the noise and errors")
+    ep.add_argument("--occlusion-margin", type=float, default=0.0, metavar="PX",
+                    help="the planner methods plan with every min_distance raised by PX "
+                         "(room for the tracking error); success is judged on the scene's")
     ep.add_argument("--methods", nargs="+", metavar="METHOD",
                     help="a subset of: straight_line ibvs_current ibvs_desired planner_pf "
                          "planner_rescue planner_refine (default all)")

@@ -68,10 +68,13 @@ def scene_seed(seed: int, name: str) -> int:
 
 
 def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
-                   calibration_error: float = 0.0, seed: int = 0) -> dict[str, Any]:
+                   calibration_error: float = 0.0, seed: int = 0,
+                   occlusion_margin_px: float = 0.0) -> dict[str, Any]:
     """One scene with one method: a JSON-ready row (``success``, the episode's metrics,
     ``plan_ms``, ``plan_method``, ``error``).  The perturbation is seeded by
-    :func:`scene_seed`.  A scene that cannot be simulated is a row with ``error``."""
+    :func:`scene_seed`.  occlusion_margin_px: the planner methods plan with every ζ raised
+    by this much (room for the tracking error); success is still judged on the scene's ζ.
+    A scene that cannot be simulated is a row with ``error``."""
     from vsplan.client import PlannerError
     from vsplan.planner.errors import PlanningError
 
@@ -83,6 +86,11 @@ def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     spec = _SPEC[method]
     zetas = [float(o["min_distance"]) for o in scene.get("occlusions", ())]
+    options = dict(spec.get("plan_options") or {})
+    if occlusion_margin_px and spec["controller"] == "planned" and "occlusions" not in options:
+        options["occlusions"] = [dict(o, min_distance=float(o["min_distance"])
+                                      + occlusion_margin_px)
+                                 for o in scene.get("occlusions", ())]
     row: dict[str, Any] = {"scene": scene.get("name", "?"), "method": method,
                            "kind": _kind(scene), "success": False, "error": None,
                            "plan_ms": None, "plan_method": None}
@@ -90,7 +98,7 @@ def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
     try:
         run = simulate_scene(scene, controller=spec["controller"], robot=_robot(),
                              interaction=spec.get("interaction", "desired"),
-                             plan_options=spec.get("plan_options"),
+                             plan_options=options,
                              perturbation=Perturbation(
                                  noise_px=noise_px, calibration_error=calibration_error,
                                  seed=scene_seed(seed, str(row["scene"]))),
@@ -127,14 +135,14 @@ def _kind(scene: dict[str, Any]) -> str:
     return str(scene.get("name", "?")).split("-")[0]
 
 
-def _task(args: tuple[str, str, float, float, int]) -> dict[str, Any]:
-    path, method, noise, cal, seed = args
+def _task(args: tuple[str, str, float, float, int, float]) -> dict[str, Any]:
+    path, method, noise, cal, seed, margin = args
     try:
         scene = json.loads(Path(path).read_text())
     except (OSError, ValueError) as exc:
         return {"scene": Path(path).stem, "method": method, "kind": "?", "success": False,
                 "error": f"unreadable: {exc}"[:300], "plan_ms": None, "plan_method": None}
-    return evaluate_scene(scene, method, noise, cal, seed)
+    return evaluate_scene(scene, method, noise, cal, seed, margin)
 
 
 def is_scene_file(path: str | Path) -> bool:
@@ -149,7 +157,8 @@ def is_scene_file(path: str | Path) -> bool:
 
 def evaluate(paths: Sequence[str | Path], methods: Sequence[str] = METHODS, *,
              jobs: int = 2, noise_px: float = 0.0, calibration_error: float = 0.0,
-             seed: int = 0, progress: Callable[[int, int, dict[str, Any]], None] | None = None
+             seed: int = 0, occlusion_margin_px: float = 0.0,
+             progress: Callable[[int, int, dict[str, Any]], None] | None = None
              ) -> list[dict[str, Any]]:
     """Every scene file x every method, on ``jobs`` processes (1: in this process).
     Rows come back in the order of ``paths`` x ``methods`` whatever the completion order,
@@ -157,7 +166,8 @@ def evaluate(paths: Sequence[str | Path], methods: Sequence[str] = METHODS, *,
     for m in methods:
         if m not in _SPEC:
             raise ValueError(f"unknown method {m!r} (methods: {', '.join(METHODS)})")
-    tasks = [(str(p), m, noise_px, calibration_error, seed) for p in paths for m in methods]
+    tasks = [(str(p), m, noise_px, calibration_error, seed, occlusion_margin_px)
+             for p in paths for m in methods]
     rows: list[dict[str, Any] | None] = [None] * len(tasks)
     if jobs <= 1:
         for i, t in enumerate(tasks):

@@ -92,6 +92,17 @@ def test_evaluate_scene_rows_and_success_definition():
         evaluate_scene(scene, "pbvs")
 
 
+def test_occlusion_margin_is_planned_but_success_judged_on_the_scenes_zeta():
+    (scene,) = generate(1, 4, "occlusion")
+    zeta = scene["occlusions"][0]["min_distance"]
+    plain = evaluate_scene(scene, "planner_rescue")
+    wide = evaluate_scene(scene, "planner_rescue", occlusion_margin_px=4.0)
+    assert plain["success"] and wide["success"]
+    # the executed motion keeps (about) the extra margin: tracking errors are ~0.2 px here
+    assert wide["min_occlusion_px"][0] >= zeta + 3.0
+    assert wide["min_occlusion_px"][0] > plain["min_occlusion_px"][0] + 2.0
+
+
 def test_parallel_evaluation_equals_the_sequential_one(tmp_path):
     paths = write(generate(2, 8, "mixed"), tmp_path)
     methods = ("ibvs_desired", "planner_rescue")
