@@ -161,6 +161,13 @@ def _soft_distance(ca: Any, pu: Any, pv: Any, us: Sequence[Any], vs: Sequence[An
     return (ca.logsumexp(OCC_SHARPNESS * ca.vertcat(*s_e)) - math.log(m)) / OCC_SHARPNESS
 
 
+def _signed_area(poly: np.ndarray) -> float:
+    """Shoelace area of a polygon (m, 2) in (u, v): positive when its vertices turn
+    counter-clockwise in those axes."""
+    return 0.5 * float(np.sum(poly[:, 0] * np.roll(poly[:, 1], -1)
+                              - np.roll(poly[:, 0], -1) * poly[:, 1]))
+
+
 @lru_cache(maxsize=8)
 def _soft_distance_fn(m: int) -> Any:
     import casadi as ca
@@ -181,9 +188,7 @@ def soft_polygon_distance(point: np.ndarray, polygon: np.ndarray,
     A lower bound of the exact distance outside a convex polygon."""
     poly = np.asarray(polygon, dtype=float)
     if orientation is None:
-        area = 0.5 * float(np.sum(poly[:, 0] * np.roll(poly[:, 1], -1)
-                                  - np.roll(poly[:, 0], -1) * poly[:, 1]))
-        orientation = -1.0 if area > 0 else 1.0
+        orientation = -1.0 if _signed_area(poly) > 0 else 1.0
     d, grad = _soft_distance_fn(len(poly))(np.asarray(point, dtype=float), poly, orientation)
     return float(d), np.asarray(grad).ravel()
 class _Solver:
@@ -327,8 +332,7 @@ def _orientations(camera: Camera, points: np.ndarray, ends: np.ndarray,
     for q, c in enumerate(constraints):
         for px in images:
             poly = px[list(c.polygon)]
-            a = 0.5 * float(np.sum(poly[:, 0] * np.roll(poly[:, 1], -1)
-                                   - np.roll(poly[:, 0], -1) * poly[:, 1]))
+            a = _signed_area(poly)
             if abs(a) > 1e-9:
                 out[q] = -1.0 if a > 0 else 1.0
                 break
