@@ -103,12 +103,13 @@ class PlannedTracker:
     def reference(self, t: float) -> np.ndarray:
         return self.plan.s(t)
 
-    def reference_velocity(self, t: float) -> np.ndarray:
-        """(n, 2) pixels/s: the feed-forward velocity used at ``t`` (see ``feedforward``)."""
+    def reference_velocity(self, t: float, s_ref: np.ndarray | None = None) -> np.ndarray:
+        """(n, 2) pixels/s: the feed-forward velocity used at ``t`` (see ``feedforward``);
+        s_ref: ``s*(t)`` if already evaluated."""
         if self.feedforward == "instant":
             return self.plan.s_dot(t)
         T = self.frame_period
-        return (self.plan.s(t + T) - self.plan.s(t)) / T
+        return (self.plan.s(t + T) - (self.plan.s(t) if s_ref is None else s_ref)) / T
 
     def twist(self, t: float, s: np.ndarray, t_image: float | None = None) -> np.ndarray:
         """``T_c = -λ L̂⁺ (s - s*(t_image)) + L̂⁺ ∂s*/∂t`` (§5): (6,) m/s, rad/s, camera
@@ -118,8 +119,9 @@ class PlannedTracker:
         s_ref = self.plan.s(t)
         L = interaction_matrix(self.camera, s_ref, self.plan.rho_at(t), self.d_star)
         L_pinv = np.linalg.pinv(L)
-        e = L_pinv @ (np.asarray(s, dtype=float) - self.plan.s(t_img)).ravel()
-        ff = L_pinv @ self.reference_velocity(t).ravel()
+        seen_ref = s_ref if t_img == t else self.plan.s(t_img)
+        e = L_pinv @ (np.asarray(s, dtype=float) - seen_ref).ravel()
+        ff = L_pinv @ self.reference_velocity(t, s_ref).ravel()
         return -self.gain(float(np.max(np.abs(e)))) * e + ff
 
 

@@ -342,14 +342,13 @@ def _orientations(camera: Camera, points: np.ndarray, ends: np.ndarray,
 def solve_path(camera: Camera, points: np.ndarray, start: np.ndarray, margins: np.ndarray,
                constraints: Sequence[OcclusionConstraint], zeta: np.ndarray, *,
                settings: RefinementSettings = RefinementSettings(),
-               reference_length: float | None = None, visibility: bool = True,
+               visibility: bool = True,
                deadline: float | None = None) -> Refinement:
     """Solve the NLP from the starting path ``start`` (N, 6) (its ends are the fixed ends).
 
     camera, points: (n, 3) scaled marks; margins: (n, 4) pixels asked inside each image
     limit (u=0, u=W, v=0, v=H; use 0 and a negative value to drop visibility); constraints:
     the occlusion constraints; zeta: (K,) the thresholds of their smooth distances, pixels;
-    reference_length: the path length h_max is scaled from (default: the start's);
     visibility: False drops the border rows; deadline: a ``time.perf_counter()`` value --
     :class:`~vsplan.planner.errors.PlanningFailed` (reason ``timeout``) if it has passed
     before the build, before the solve or after it.
@@ -370,8 +369,6 @@ def solve_path(camera: Camera, points: np.ndarray, start: np.ndarray, margins: n
     solver, build_ms = _solver(len(points), M, structure, settings.max_iter, settings.tol)
     check_budget("before solving")
     length = float(np.sum(np.linalg.norm(np.diff(x0_knots, axis=0), axis=1)))
-    if reference_length is not None:
-        length = max(length, reference_length)
     h_max = settings.step_ratio * max(length, 1e-6) / (M + 1)
     orient = _orientations(camera, points, x0_knots[[0, -1]], constraints, M)
     p = solver.pack(camera, points, margins, x0_knots[[0, -1]], zeta, orient,
