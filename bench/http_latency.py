@@ -5,8 +5,8 @@
 Starts ``vsplan serve --workers W`` on a free loopback port, then prints:
 - per scene, the in-process planning time (p50 of ``plan()``) and the HTTP round-trip p50
   (sequential, one keep-alive client) of the JSON contract (nested lists, parsed with
-  orjson) and of the SDK (``PlannerClient.plan_request``: base64 arrays, decoded into a
-  typed Plan);
+  orjson) and of the SDK (``PlannerClient.plan_request``: MessagePack with raw float64
+  arrays, decoded into a typed Plan);
 - for each, the round-trip p50 / p90 / p99 over all scenes and runs, and the cost of the
   HTTP edge (validation, JSON both ways, the thread hop) two ways: the per-scene medians'
   difference, and each round trip minus the planning time the server measured for that
@@ -95,7 +95,7 @@ def main() -> None:
                     rj.append((time.perf_counter() - t0) * 1e3)
                     assert r.status_code == 200 and body["status"] == "ok", r.text[:200]
                     edge_json.append(rj[-1] - body["diagnostics"]["planning_ms"])
-                    # the SDK: base64 arrays, decoded into a typed Plan with its PPolys
+                    # the SDK: MessagePack, raw float64 arrays, a typed Plan with PPolys
                     t0 = time.perf_counter()
                     typed = sdk.plan_request(req)
                     rs.append((time.perf_counter() - t0) * 1e3)
@@ -109,7 +109,7 @@ def main() -> None:
         inproc_all = [a for _, a, _, _ in rows]
         print(f"in-process plan(): median over scenes {np.median(inproc_all):.2f} ms")
         for label, rt, same, col in (("JSON lists", rt_json, edge_json, 2),
-                                     ("SDK base64", rt_sdk, edge_sdk, 3)):
+                                     ("SDK msgpack", rt_sdk, edge_sdk, 3)):
             edge = [row[col] - row[1] for row in rows]
             print(f"{label}: round trip p50 {np.percentile(rt, 50):.2f} ms, p90 "
                   f"{np.percentile(rt, 90):.2f} ms, p99 {np.percentile(rt, 99):.2f} ms; "

@@ -7,7 +7,7 @@ Prints the machine, then one row per figure:
   ``occlusion``: ``--scenes`` each, seed 1; and the 16 shipped ones), both barriers, rescue
   on (the table says how many plans needed it);
 - HTTP round trip p50 / p99 (shipped scenes x ``--repeat``: with few samples the p99 is
-  about the maximum; the SDK's base64 arrays and the JSON lists)
+  about the maximum; the SDK's MessagePack and the JSON lists)
   and throughput with 8 concurrent clients against ``vsplan serve --workers 2``;
 - peak resident memory (VmHWM) of the server's processes under that load;
 - the NLP's refine and rescue time (shipped scenes, solver cached);
@@ -112,7 +112,7 @@ def main() -> None:
                     t0 = time.perf_counter()
                     orjson.loads(c.post("/plan", json=req).content)
                     rt_json.append((time.perf_counter() - t0) * 1e3)
-        rows.append(("HTTP round trip, SDK (base64 arrays)",
+        rows.append(("HTTP round trip, SDK (MessagePack)",
                      f"p50 {np.percentile(rt_sdk, 50):.1f} ms, p99 "
                      f"{np.percentile(rt_sdk, 99):.1f} ms"))
         rows.append(("HTTP round trip, JSON lists",

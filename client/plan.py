@@ -20,13 +20,20 @@ from scipy.interpolate import PPoly
 
 def decode_array(value: Any) -> np.ndarray:
     """A numeric array of the response as float64: nested JSON lists, or the compact
-    EncodedArray ``{"dtype": "<f8", "shape": [...], "data": base64}`` of
-    ``POST /plan?arrays=base64`` (``docs/api.md``).  Raises ``ValueError`` if malformed."""
+    EncodedArray ``{"dtype": "<f8", "shape": [...], "data": ...}`` whose ``data`` is base64
+    text (``POST /plan?arrays=base64``) or raw bytes (a MessagePack response)
+    (``docs/api.md``).  Raises ``ValueError`` if malformed."""
     if not isinstance(value, dict):
         return np.asarray(value, dtype=float)
     if value.get("dtype") != "<f8":
         raise ValueError(f"unsupported array dtype {value.get('dtype')!r}")
-    raw = base64.b64decode(value["data"], validate=True)
+    data = value["data"]
+    if isinstance(data, bytes):
+        raw = data
+    elif isinstance(data, str):
+        raw = base64.b64decode(data, validate=True)
+    else:
+        raise ValueError(f"array data must be base64 text or bytes, not {type(data).__name__}")
     shape = tuple(int(k) for k in value["shape"])
     if len(raw) != 8 * math.prod(shape):
         raise ValueError(f"{len(raw)} bytes do not hold a float64 array of shape {shape}")

@@ -20,12 +20,14 @@ from collections.abc import Sequence
 from typing import Any
 
 import httpx
+import msgpack
 import orjson
 
 from .errors import PlannerError, PlanRejected, PlanTimeout, ServerUnavailable
 from .plan import Plan
 
 _RETRY_STATUS = (502, 503, 504)
+MSGPACK = "application/msgpack"
 
 
 def build_request(camera: Any, initial: Any, desired: Any, plane: Sequence[int] | None = None,
@@ -53,13 +55,25 @@ def _pairs(points: Any) -> list[list[float]]:
                                               else points)]
 
 
+def _negotiation(arrays: str) -> tuple[dict[str, str], dict[str, str]]:
+    """Query parameters and headers that ask for the ``arrays`` encoding."""
+    if arrays == "binary":
+        return {}, {"accept": MSGPACK}
+    if arrays in ("lists", "base64"):
+        return {"arrays": arrays}, {"accept": "application/json"}
+    raise ValueError(f"arrays must be 'lists', 'base64' or 'binary', not {arrays!r}")
+
+
 def _outcome(response: httpx.Response) -> dict[str, Any] | Exception:
     """The plan's JSON document, or the exception a response stands for (the retried ones
     are ServerUnavailable)."""
     status = response.status_code
     try:
-        body = orjson.loads(response.content)  # ~4x faster than json on a plan
-    except orjson.JSONDecodeError:
+        if response.headers.get("content-type", "").startswith(MSGPACK):
+            body = msgpack.unpackb(response.content)
+        else:
+            body = orjson.loads(response.content)  # ~4x faster than json on a plan
+    except (orjson.JSONDecodeError, ValueError, msgpack.UnpackException):
         body = None
     if status == 200 and isinstance(body, dict):
         return body
@@ -131,18 +145,21 @@ class PlannerClient:
                                                **options))
 
     def plan_request(self, request: dict[str, Any]) -> Plan:
-        """Send a ready JSON request (the plan's arrays travel base64-encoded)."""
-        return _typed(self.plan_json(request, arrays="base64"))
+        """Send a ready JSON request (the plan comes back as MessagePack, its arrays as raw
+        float64 bytes)."""
+        return _typed(self.plan_json(request, arrays="binary"))
 
     def plan_json(self, request: dict[str, Any], *, arrays: str = "lists") -> dict[str, Any]:
         """Send a ready JSON request; the response document as the service wrote it.
-        arrays: ``"lists"`` (the JSON contract) or ``"base64"`` (EncodedArrays,
-        :func:`~vsplan.client.plan.decode_array` reads them)."""
+        arrays: ``"lists"`` (the JSON contract), ``"base64"`` (JSON with EncodedArrays) or
+        ``"binary"`` (MessagePack with EncodedArrays of raw bytes);
+        :func:`~vsplan.client.plan.decode_array` reads all three."""
+        params, headers = _negotiation(arrays)
         for attempt in range(self.retries + 1):
             response = None
             try:
-                response = self._http.post("/plan", json=request,
-                                              params={"arrays": arrays})
+                response = self._http.post("/plan", json=request, params=params,
+                                              headers=headers)
                 outcome = _outcome(response)
             except httpx.TransportError as exc:
                 outcome = ServerUnavailable(f"no answer from {self._http.base_url}: {exc}")
@@ -187,15 +204,16 @@ class AsyncPlannerClient:
                                                      occlusions, **options))
 
     async def plan_request(self, request: dict[str, Any]) -> Plan:
-        return _typed(await self.plan_json(request, arrays="base64"))
+        return _typed(await self.plan_json(request, arrays="binary"))
 
     async def plan_json(self, request: dict[str, Any], *,
                         arrays: str = "lists") -> dict[str, Any]:
+        params, headers = _negotiation(arrays)
         for attempt in range(self.retries + 1):
             response = None
             try:
-                response = await self._http.post("/plan", json=request,
-                                                    params={"arrays": arrays})
+                response = await self._http.post("/plan", json=request, params=params,
+                                                    headers=headers)
                 outcome = _outcome(response)
             except httpx.TransportError as exc:
                 outcome = ServerUnavailable(f"no answer from {self._http.base_url}: {exc}")

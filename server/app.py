@@ -12,6 +12,10 @@ settings, and domain errors map to HTTP errors:
 | body over ``max_body_bytes`` | 413 | ``{"detail": {"code": "payload_too_large", ...}}`` |
 | plan over ``timeout_s`` | 503 | ``{"detail": {"code": "timeout", ...}}`` |
 
+A plan is JSON by default; a request with ``Accept: application/msgpack`` gets the same
+document as MessagePack, its arrays as raw float64 bytes (``docs/api.md``).  Errors are
+always JSON.
+
 Several worker processes (``vsplan serve --workers N``) serve in parallel.
 """
 
@@ -26,9 +30,10 @@ from collections.abc import Awaitable, Callable
 from contextlib import asynccontextmanager
 from typing import Any, Literal
 
+import msgpack
 import numpy as np
 import orjson
-from fastapi import FastAPI, Query
+from fastapi import FastAPI, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
@@ -47,6 +52,8 @@ from .schemas import (
     UnprocessableModel,
 )
 from .settings import Settings
+
+MSGPACK = "application/msgpack"
 
 log = logging.getLogger("vsplan.server")
 access_log = logging.getLogger("vsplan.access")
@@ -169,12 +176,19 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
                          422: {"model": UnprocessableModel,
                                "description": "invalid request or no plan"},
                          413: {"model": ErrorModel, "description": "request body too large"},
-                         503: {"model": ErrorModel, "description": "time budget exceeded"}})
-    async def post_plan(body: PlanRequestModel, arrays: Literal["lists", "base64"] = Query(
-            "lists", description="encoding of the plan's numeric arrays: nested JSON lists "
-                                 "(the contract) or base64 EncodedArrays -- the same "
-                                 "float64 values, ~2.5x smaller and ~10x cheaper to parse "
-                                 "(the SDK's choice)")) -> Response:
+                         503: {"model": ErrorModel, "description": "time budget exceeded"},
+                         200: {"content": {MSGPACK: {"schema": {
+                             "type": "string", "format": "binary",
+                             "description": "with Accept: application/msgpack -- the same "
+                                            "document as MessagePack, each numeric array "
+                                            "{dtype: '<f8', shape, data: raw C-order "
+                                            "bytes (bin)} (docs/api.md)"}}}}})
+    async def post_plan(body: PlanRequestModel, http: Request,
+                        arrays: Literal["lists", "base64"] = Query(
+            "lists", description="encoding of the plan's numeric arrays in a JSON response: "
+                                 "nested lists (the contract) or base64 EncodedArrays -- "
+                                 "the same float64 values, ~2.5x smaller and ~10x cheaper "
+                                 "to parse")) -> Response:
         request = body.model_dump(exclude_unset=True)
         try:
             result = await run_in_threadpool(run_plan, request, timeout=settings.timeout_s)
@@ -187,13 +201,17 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
             return JSONResponse(status_code=422, content={"detail": _finite(exc.to_dict())})
         except PlanningError as exc:
             return JSONResponse(status_code=422, content={"detail": _finite(exc.to_dict())})
-        # orjson: ~20x faster than json.dumps on the ~10^5 floats of a plan (full precision)
+        headers = {"x-planning-ms": f"{result.diagnostics.planning_ms:.3f}"}
         document = result.to_dict(arrays=True)
+        if MSGPACK in http.headers.get("accept", ""):
+            # raw float64 bytes: ~10x cheaper to write and to read than base64 in JSON
+            return Response(msgpack.packb(_binary_arrays(document)), media_type=MSGPACK,
+                            headers=headers)
+        # orjson: ~20x faster than json.dumps on the ~10^5 floats of a plan (full precision)
         if arrays == "base64":
             document = _base64_arrays(document)
         payload = orjson.dumps(document, option=orjson.OPT_SERIALIZE_NUMPY)
-        return Response(payload, media_type="application/json",
-                        headers={"x-planning-ms": f"{result.diagnostics.planning_ms:.3f}"})
+        return Response(payload, media_type="application/json", headers=headers)
 
     return AccessLog(BodyLimit(app, settings.max_body_bytes))
 
@@ -207,6 +225,21 @@ def _base64_arrays(value: Any) -> Any:
                 "data": base64.b64encode(a.data).decode("ascii")}
     if isinstance(value, dict):
         return {k: _base64_arrays(v) for k, v in value.items()}
+    return value
+
+
+def _binary_arrays(value: Any) -> Any:
+    """``value`` ready for MessagePack: every numpy array as ``{"dtype": "<f8", "shape",
+    "data": raw C-order little-endian bytes}``, numpy scalars as Python numbers."""
+    if isinstance(value, np.ndarray):
+        a = np.ascontiguousarray(value, dtype="<f8")
+        return {"dtype": "<f8", "shape": list(a.shape), "data": a.tobytes()}
+    if isinstance(value, dict):
+        return {k: _binary_arrays(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_binary_arrays(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
     return value
 
 

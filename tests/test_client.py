@@ -60,6 +60,8 @@ def test_async_client_on_the_asgi_app_matches_the_in_process_plan():
     {"dtype": "<f8", "shape": [2], "data": "AAAAAAAA8D8="},  # 8 bytes for 2 floats
     {"dtype": "<f8", "shape": [1], "data": "not base64!"},
     {"dtype": "<f8", "data": "AAAAAAAA8D8="},  # no shape
+    {"dtype": "<f8", "shape": [2], "data": bytes(8)},  # raw bytes, too few
+    {"dtype": "<f8", "shape": [1], "data": [0.0]},  # neither text nor bytes
 ])
 def test_malformed_encoded_arrays_are_errors_not_garbage(bad):
     with pytest.raises((ValueError, KeyError)):
@@ -74,6 +76,15 @@ def test_decode_array_round_trips_any_float64_array():
            "data": base64.b64encode(a.astype("<f8").tobytes()).decode()}
     np.testing.assert_array_equal(decode_array(enc), a)
     np.testing.assert_array_equal(decode_array(a.tolist()), a)
+    raw = decode_array(enc | {"data": a.astype("<f8").tobytes()})  # MessagePack's bin
+    np.testing.assert_array_equal(raw, a)
+    assert raw.flags.writeable
+
+
+def test_plan_json_refuses_an_unknown_encoding():
+    with PlannerClient("http://vsplan", transport=httpx.MockTransport(
+            lambda r: httpx.Response(500))) as c, pytest.raises(ValueError, match="arrays"):
+        c.plan_json({}, arrays="hex")
 
 
 def test_build_request_accepts_arrays_and_camera_objects():

@@ -17,6 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
+import msgpack
 import numpy as np
 import pytest
 
@@ -93,25 +94,43 @@ def test_every_scene_plans_through_the_service(server, name):
     assert f[..., 1].min() >= 0 and f[..., 1].max() <= H
 
 
-def test_base64_arrays_carry_bit_identical_values(server):
+@pytest.mark.parametrize("encoding", ["base64", "msgpack"])
+def test_compact_encodings_carry_bit_identical_values(server, encoding):
     scene = load_scene("mixed-1-004")
     r0 = _post(server, request_of(scene))
-    r = _post(server, request_of(scene), params={"arrays": "base64"})
+    if encoding == "base64":
+        r = _post(server, request_of(scene), params={"arrays": "base64"})
+        assert r.headers["content-type"] == "application/json"
+        packed = r.json()
+        PlanResponseModel.model_validate(packed)
+    else:
+        r = _post(server, request_of(scene), headers={"accept": "application/msgpack"})
+        assert r.headers["content-type"] == "application/msgpack"
+        packed = msgpack.unpackb(r.content)
     assert r.status_code == 200 and len(r.content) < 0.6 * len(r0.content)
-    lists, packed = r0.json(), r.json()
-    PlanResponseModel.model_validate(packed)
+    lists = r0.json()
     for path in (("times",), ("features",), ("rho",), ("camera_path",), ("spline", "breaks"),
                  ("spline", "features_coefficients"), ("spline", "rho_coefficients")):
         a, b = lists, packed
         for key in path:
             a, b = a[key], b[key]
         assert isinstance(b, dict) and b["dtype"] == "<f8"
+        assert isinstance(b["data"], str if encoding == "base64" else bytes)
         decoded = decode_array(b)
         assert decoded.shape == np.shape(a) and decoded.flags.writeable
         np.testing.assert_array_equal(decoded, np.array(a))  # exact, not approximate
     assert packed["reconstruction"] == lists["reconstruction"]
+    assert packed["method"] == lists["method"] and packed["warnings"] == lists["warnings"]
     assert {k: v for k, v in packed["diagnostics"].items() if k != "planning_ms"} == {
         k: v for k, v in lists["diagnostics"].items() if k != "planning_ms"}
+
+
+def test_errors_stay_json_when_msgpack_is_asked_for(server):
+    scene = load_scene("paper-like")
+    bad = request_of(scene) | {"initial": scene["initial"][:-1]}
+    r = _post(server, bad, headers={"accept": "application/msgpack"})
+    assert r.status_code == 422 and r.headers["content-type"] == "application/json"
+    assert r.json()["detail"]["code"] == "invalid_input"
 
 
 def test_refine_and_rescue_over_http(server, good):
