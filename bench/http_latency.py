@@ -83,7 +83,7 @@ def main() -> None:
                 plan(req)
                 c.post("/plan", json=req)  # warm up all three
                 sdk.plan_request(req)
-                inproc, rj, rs = [], [], []
+                inproc, rj, rs, es = [], [], [], []
                 for _ in range(args.repeat):
                     t0 = time.perf_counter()
                     plan(req)
@@ -99,14 +99,18 @@ def main() -> None:
                     t0 = time.perf_counter()
                     typed = sdk.plan_request(req)
                     rs.append((time.perf_counter() - t0) * 1e3)
-                    edge_sdk.append(rs[-1] - typed.diagnostics["planning_ms"])
+                    es.append(rs[-1] - typed.diagnostics["planning_ms"])
+                    samples = typed.features.shape[0]
                 rt_json += rj
                 rt_sdk += rs
-                rows.append((name, np.median(inproc), np.median(rj), np.median(rs)))
-        print(f"{'scene':18s} {'plan ms':>8s} {'JSON ms':>8s} {'SDK ms':>8s}")
-        for name, a, b, d in rows:
-            print(f"{name:18s} {a:8.2f} {b:8.2f} {d:8.2f}")
-        inproc_all = [a for _, a, _, _ in rows]
+                edge_sdk += es
+                rows.append((name, np.median(inproc), np.median(rj), np.median(rs),
+                             np.median(es), samples))
+        print(f"{'scene':18s} {'plan ms':>8s} {'JSON ms':>8s} {'SDK ms':>8s} "
+              f"{'SDK edge':>9s} {'samples':>8s}")
+        for name, a, b, d, e, n in rows:
+            print(f"{name:18s} {a:8.2f} {b:8.2f} {d:8.2f} {e:9.2f} {n:8d}")
+        inproc_all = [row[1] for row in rows]
         print(f"in-process plan(): median over scenes {np.median(inproc_all):.2f} ms")
         for label, rt, same, col in (("JSON lists", rt_json, edge_json, 2),
                                      ("SDK msgpack", rt_sdk, edge_sdk, 3)):

@@ -132,11 +132,12 @@ class AccessLog:
         try:
             await self.app(scope, receive, watching_send)
         finally:
-            access_log.info(json.dumps({
-                "method": scope.get("method"), "path": scope.get("path"),
-                "status": seen["status"],
-                "duration_ms": round((time.perf_counter() - t0) * 1e3, 3),
-                "planning_ms": seen["planning_ms"]}))
+            if access_log.isEnabledFor(logging.INFO):
+                access_log.info(json.dumps({
+                    "method": scope.get("method"), "path": scope.get("path"),
+                    "status": seen["status"],
+                    "duration_ms": round((time.perf_counter() - t0) * 1e3, 3),
+                    "planning_ms": seen["planning_ms"]}))
 
 
 def create_app(settings: Settings | None = None) -> ASGIApp:
@@ -233,7 +234,7 @@ def _binary_arrays(value: Any) -> Any:
     "data": raw C-order little-endian bytes}``, numpy scalars as Python numbers."""
     if isinstance(value, np.ndarray):
         a = np.ascontiguousarray(value, dtype="<f8")
-        return {"dtype": "<f8", "shape": list(a.shape), "data": a.tobytes()}
+        return {"dtype": "<f8", "shape": list(a.shape), "data": a.data}  # packed as bin
     if isinstance(value, dict):
         return {k: _binary_arrays(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
