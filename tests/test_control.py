@@ -18,6 +18,7 @@ import pinocchio as pin
 import pytest
 from scipy.spatial.transform import Rotation
 
+from vsplan.control.reference_consistency import reference_consistency
 from vsplan.control.robot import damped_pinv_solve, inverse_kinematics, load_ur5
 from vsplan.control.scene_placement import place_scene
 from vsplan.control.servoing import (
@@ -32,7 +33,7 @@ from vsplan.control.tracking_law import Gain, PlannedTracker
 from vsplan.planner.camera import Camera
 from vsplan.planner.interaction_matrix import interaction_matrix
 
-from conftest import SCENE_NAMES, load_scene, request_of, truth_of
+from conftest import SCENE_NAMES, load_scene, request_of, scene_precision_px, truth_of
 
 
 @pytest.fixture(scope="module")
@@ -237,8 +238,9 @@ def test_noise_and_calibration_error_still_converge(perturbed_runs, name):
 
 #: With a 5 % calibration error the planned image trajectories are those of a distorted
 #: reconstruction, which no motion of the true target reproduces exactly: on
-#: occlusion-3-013 the best achievable image is already 4 px away from s*(t) somewhere
-#: (docs/control.md), so the 5 px bound is out of reach there.
+#: occlusion-3-013 (seed 1) the best least-squares image of the true target is already
+#: 5.18 px away from s*(t) somewhere (docs/control.md; checked below), so no
+#: least-squares image-based law can stay within 5 px there.
 _INCONSISTENT = {"occlusion-3-013"}
 
 
@@ -248,6 +250,67 @@ _INCONSISTENT = {"occlusion-3-013"}
     if n in _INCONSISTENT else n for n in SCENE_NAMES])
 def test_noise_and_calibration_error_track_within_5_px(perturbed_runs, name):
     assert perturbed_runs[name].episode.metrics["max_tracking_error_px"] < 5.0
+
+
+def test_the_exception_is_out_of_reach_of_any_least_squares_law(perturbed_runs):
+    """The xfail above is a property of the plan, not of the tracker's tuning: the
+    least-squares fit of the true target to some planned sample leaves a mark >= 5 px
+    away (the minimax pose, which no pseudo-inverse law aims at, is checked next)."""
+    for name in _INCONSISTENT & set(SCENE_NAMES):
+        truth = SceneTruth.from_scene(load_scene(name))
+        bound = reference_consistency(truth.camera, truth.points,
+                                      perturbed_runs[name].plan.features,
+                                      truth.initial.rotation, truth.initial.translation,
+                                      minimax_from_px=np.inf)
+        assert bound.lsq_px >= 5.0
+        assert perturbed_runs[name].episode.metrics["max_tracking_error_px"] >= bound.lsq_px
+
+
+def test_the_minimax_pose_is_a_local_minimax_and_beats_least_squares():
+    """An image of the true target with one mark pushed 12 px: least squares spreads the
+    push over every mark; the minimax search from there lowers the worst mark, and no
+    small random move of its pose lowers it further (a local min of the max)."""
+    from scipy.spatial.transform import Rotation
+
+    from vsplan.control.reference_consistency import _minimax
+
+    truth = SceneTruth.from_scene(load_scene("occlusion-3-013"))
+    t0 = np.array([0.02, -0.01, -0.05])
+    px, _ = truth.camera.project(truth.points - t0)
+    px[3] += [12.0, 0.0]
+
+    def marks(x, k):
+        R = Rotation.from_rotvec(x[:3]).as_matrix()
+        return truth.camera.project((truth.points - x[3:]) @ R)[0] - px
+
+    bound = reference_consistency(truth.camera, truth.points, px[None], np.eye(3), t0)
+    assert bound.lsq_px > 4.0 and bound.minimax_px < bound.lsq_px - 0.5
+    value, pose = _minimax(marks, 0, np.concatenate([np.zeros(3), t0]))
+    assert value == pytest.approx(bound.minimax_px, abs=1e-4)
+    rng = np.random.default_rng(5)
+    moves = rng.normal(size=(2000, 6)) * np.array([1e-4] * 3 + [1e-5] * 3)
+    worst = [np.linalg.norm(marks(pose + d, 0), axis=1).max() for d in moves]
+    assert min(worst) > value - 1e-3
+
+
+def test_an_exact_plan_is_reproducible_by_the_true_target(noise_free_runs):
+    """Without perturbation every planned sample is an image of the true target: the
+    consistency bound is ~0, to the rounding of the scene file's pixels and marks."""
+    name = "paper-like"
+    scene = load_scene(name)
+    truth = SceneTruth.from_scene(scene)
+    bound = reference_consistency(truth.camera, truth.points,
+                                  noise_free_runs[name].plan.features,
+                                  truth.initial.rotation, truth.initial.translation, every=7)
+    assert bound.lsq_px < 3 * scene_precision_px(scene)
+    assert bound.minimax_px == bound.lsq_px
+
+
+def test_reference_consistency_refuses_mismatched_shapes():
+    truth = SceneTruth.from_scene(load_scene("paper-like"))
+    with pytest.raises(ValueError, match="features"):
+        reference_consistency(truth.camera, truth.points, np.zeros((3, 2, 2)),
+                              truth.initial.rotation, truth.initial.translation)
 
 
 def test_the_exception_stays_within_8_px(perturbed_runs):
