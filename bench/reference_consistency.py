@@ -2,6 +2,7 @@
 
     python bench/reference_consistency.py [--calibration-error 0.05] [--noise 0.5]
                                           [--seeds 1] [--scenes NAME ...] [--every 1]
+                                          [--gain 4] [--refine]
 
 With a calibration error (and pixel noise on the two images the planner gets) the planner
 reconstructs a distorted target, and its image trajectories ``s*(t)`` are not exactly
@@ -10,10 +11,11 @@ fits the pose of the true target (true intrinsics, warm-started along the path) 
 ``s*(t_k)`` in two senses and reports the largest value over the samples:
 
 - ``lsq``: the largest per-mark residual of the least-squares pose -- what a
-  least-squares image-based law (the tracker, classical IBVS) at best settles to, were it
-  to know the true intrinsics and depths;
-- ``minimax``: ``min over poses of max over marks`` (on the samples where ``lsq`` exceeds
-  4 px, else the ``lsq`` value): a lower bound of the max tracking error of any controller
+  pseudo-inverse image-based law (the tracker, classical IBVS) approaches at rest,
+  exactly so only with the true intrinsics and depths in its ``L``;
+- ``minimax``: ``min over poses of max over marks`` (searched locally where ``lsq``
+  exceeds 4 px, else the ``lsq`` value; the value a pose reaches): an upper estimate of
+  the lower bound of the max tracking error of any controller
 
 (``vsplan.control.reference_consistency``), next to the tracker's measured maximum in the
 simulation with the same perturbation.
@@ -27,6 +29,7 @@ from vsplan.control.reference_consistency import reference_consistency
 from vsplan.control.robot import load_ur5
 from vsplan.control.servoing import Perturbation, SceneTruth, simulate_scene
 from vsplan.control.simulation import SimulationSettings
+from vsplan.control.tracking_law import Gain
 from vsplan.scenes import load, names
 
 
@@ -37,20 +40,24 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1])
     ap.add_argument("--scenes", nargs="+", default=None, help="default: the shipped ones")
     ap.add_argument("--every", type=int, default=1)
+    ap.add_argument("--gain", type=float, default=4.0, help="the tracker's λ (1/s)")
+    ap.add_argument("--refine", action="store_true", help="plan with the NLP refinement")
     args = ap.parse_args()
     robot = load_ur5()
     print(f"calibration error {args.calibration_error:g}, noise {args.noise:g} px, "
-          f"seeds {args.seeds}")
+          f"seeds {args.seeds}, λ {args.gain:g}{', refined plans' if args.refine else ''}")
     print(f"{'scene':16s} {'seed':>4s} {'lsq px':>7s} {'minimax px':>10s} {'tracker px':>10s}")
     over = []
     for name in args.scenes or names():
         scene = load(name)
+        truth = SceneTruth.from_scene(scene)
         for seed in args.seeds:
             pert = Perturbation(noise_px=args.noise, calibration_error=args.calibration_error,
                                 seed=seed)
             run = simulate_scene(scene, robot=robot, perturbation=pert,
-                                 settings=SimulationSettings(converge_px=1.5))
-            truth = SceneTruth.from_scene(scene)
+                                 settings=SimulationSettings(converge_px=1.5),
+                                 gain=Gain(lam0=args.gain),
+                                 plan_options={"refine": True} if args.refine else None)
             bound = reference_consistency(truth.camera, truth.points, run.plan.features,
                                           truth.initial.rotation, truth.initial.translation,
                                           every=args.every)

@@ -1,4 +1,5 @@
-"""vsplan.client -- the Python SDK of the vsplan service (needs httpx, numpy, scipy only).
+"""vsplan.client -- the Python SDK of the vsplan service (needs httpx, orjson, msgpack,
+numpy and scipy; not FastAPI, not the planner).
 
     from vsplan.client import PlannerClient
     with PlannerClient("http://127.0.0.1:8000") as c:

@@ -28,6 +28,7 @@ from .plan import Plan
 
 _RETRY_STATUS = (502, 503, 504)
 MSGPACK = "application/msgpack"
+_MSGPACK_TYPES = (MSGPACK, "application/x-msgpack", "application/vnd.msgpack")
 
 
 def build_request(camera: Any, initial: Any, desired: Any, plane: Sequence[int] | None = None,
@@ -69,11 +70,12 @@ def _outcome(response: httpx.Response) -> dict[str, Any] | Exception:
     are ServerUnavailable)."""
     status = response.status_code
     try:
-        if response.headers.get("content-type", "").startswith(MSGPACK):
+        media = response.headers.get("content-type", "").split(";")[0].strip().lower()
+        if media in _MSGPACK_TYPES:
             body = msgpack.unpackb(response.content)
         else:
             body = orjson.loads(response.content)  # ~4x faster than json on a plan
-    except (orjson.JSONDecodeError, ValueError, msgpack.UnpackException):
+    except (ValueError, msgpack.UnpackException):  # orjson's JSONDecodeError is a ValueError
         body = None
     if status == 200 and isinstance(body, dict):
         return body

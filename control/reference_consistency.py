@@ -7,14 +7,13 @@ sample ``s*(t_k)`` (pixels) the pose of the true target is fitted two ways:
 
 - least squares (scipy ``least_squares``): the pose minimising the sum of squared mark
   errors, which an image-based law built on a pseudo-inverse (the tracker of §5,
-  classical IBVS) approaches -- exactly only with the true intrinsics and depths in its
-  ``L`` (the tracker, with ``L̂``, settled 0.5-1.3 px above it in every run measured,
-  ``docs/control.md``);
-- minimax, ``min over poses of max over marks |π(pose) - s*(t_k)|``: a lower bound of the
-  max tracking error of any controller.  It is searched locally from the least-squares
-  pose (p-norm continuation, then the epigraph form with SLSQP), and the value is the one
-  *reached*: exact when that local optimum is the global one (likely for a pose fit this
-  close to its least-squares solution), otherwise an over-estimate.
+  classical IBVS) approaches at rest -- exactly so only with the true intrinsics and
+  depths in its ``L``, hence not a strict bound for the tracker (``docs/control.md``);
+- minimax, ``min over poses of max over marks |π(pose) - s*(t_k)|``, the lower bound of
+  the max tracking error of any controller.  It is searched locally from the
+  least-squares pose, and only where the least-squares value exceeds ``minimax_from_px``
+  (elsewhere that value stands in); the value is the one a pose *reaches*, so it is an
+  upper estimate of the true minimax, exact where the search finds the global optimum.
 
 Poses are ``*M_c`` = (``*R_c``, ``*t_c``): a mark ``X*`` (metres, ``F*``) is seen at
 ``X_c = *R_c^T (X* - *t_c)``.
@@ -37,10 +36,10 @@ MINIMAX_FROM_PX = 4.0
 
 def _minimax(marks, k: int, x0: np.ndarray) -> tuple[float, np.ndarray]:
     """The smallest max-mark residual (pixels) reached from the pose ``x0`` (rotation
-    vector, translation), and that pose: least
-    squares on ``|r_j|^(p/2)`` (minimising the p-norm of the mark residuals) for p = 4 ...
-    64, each from the previous optimum, then SLSQP on the epigraph form ``min ρ s.t.
-    |r_j| <= ρ`` from the best pose; every candidate counts by the max it actually has."""
+    vector, translation), and that pose: the p-norm of the mark residuals minimised by
+    least squares for p = 4 ... 64, each from the previous optimum, then SLSQP on the
+    epigraph form ``min ρ s.t. |r_j| <= ρ`` from the best pose; every candidate counts by
+    the max it actually has."""
     def worst(x: np.ndarray) -> float:
         v = float(np.linalg.norm(marks(x, k), axis=1).max())
         return v if np.isfinite(v) else np.inf
@@ -49,9 +48,13 @@ def _minimax(marks, k: int, x0: np.ndarray) -> tuple[float, np.ndarray]:
     x = x0
     for p in (4, 8, 16, 32, 64):
         def residual(x, p=p):
+            # r_j with sum_j r_j^2 = |d|_p^2 exactly, computed scaled by m = max d (no
+            # overflow): r_j = m u_j^(p/2) S^(1/p - 1/2), u = d/m, S = sum u^p
             d = np.linalg.norm(marks(x, k), axis=1)
-            scale = max(float(d.max()), 1e-12)  # unit-scaled: no overflow at large p
-            return (d / scale) ** (p / 2) * scale
+            m = max(float(d.max()), 1e-300)
+            u = d / m
+            return m * u ** (p / 2) * float(np.sum(u ** p)) ** (1 / p - 0.5)
+
         x = least_squares(residual, x, xtol=1e-12, ftol=1e-12, gtol=1e-12).x
         if worst(x) < best:
             best_x, best = x, worst(x)
@@ -88,9 +91,10 @@ def reference_consistency(camera: Camera, points: np.ndarray, features: np.ndarr
     """
     P = np.asarray(points, dtype=float)
     F = np.asarray(features, dtype=float)
-    if P.ndim != 2 or P.shape[1] != 3 or F.ndim != 3 or F.shape[1:] != (len(P), 2):
-        raise ValueError(f"points (n, 3) and features (N, n, 2) expected, got {P.shape} "
-                         f"and {F.shape}")
+    if (P.ndim != 2 or P.shape[1] != 3 or F.ndim != 3 or F.shape[1:] != (len(P), 2)
+            or len(F) == 0):
+        raise ValueError(f"points (n, 3) and features (N >= 1, n, 2) expected, got "
+                         f"{P.shape} and {F.shape}")
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
 

@@ -54,6 +54,7 @@ from .schemas import (
 from .settings import Settings
 
 MSGPACK = "application/msgpack"
+MSGPACK_TYPES = (MSGPACK, "application/x-msgpack", "application/vnd.msgpack")
 
 log = logging.getLogger("vsplan.server")
 access_log = logging.getLogger("vsplan.access")
@@ -147,6 +148,7 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        configure_logging(settings.log_level)  # in each worker process
         log.info("vsplan %s serving with settings %s", package_version(),
                  json.dumps(settings.__dict__, sort_keys=True))
         yield
@@ -189,7 +191,8 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
             "lists", description="encoding of the plan's numeric arrays in a JSON response: "
                                  "nested lists (the contract) or base64 EncodedArrays -- "
                                  "the same float64 values, ~2.5x smaller and ~10x cheaper "
-                                 "to parse")) -> Response:
+                                 "to parse; ignored when the Accept header asks for "
+                                 "MessagePack (raw bytes)")) -> Response:
         request = body.model_dump(exclude_unset=True)
         try:
             result = await run_in_threadpool(run_plan, request, timeout=settings.timeout_s)
@@ -202,9 +205,10 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
             return JSONResponse(status_code=422, content={"detail": _finite(exc.to_dict())})
         except PlanningError as exc:
             return JSONResponse(status_code=422, content={"detail": _finite(exc.to_dict())})
-        headers = {"x-planning-ms": f"{result.diagnostics.planning_ms:.3f}"}
+        headers = {"x-planning-ms": f"{result.diagnostics.planning_ms:.3f}",
+                   "vary": "accept"}
         document = result.to_dict(arrays=True)
-        if MSGPACK in http.headers.get("accept", ""):
+        if wants_msgpack(http.headers.get("accept", "")):
             # raw float64 bytes: ~10x cheaper to write and to read than base64 in JSON
             return Response(msgpack.packb(_binary_arrays(document)), media_type=MSGPACK,
                             headers=headers)
@@ -221,7 +225,7 @@ def _base64_arrays(value: Any) -> Any:
     """``value`` with every numpy array replaced by its EncodedArray form (``dtype`` "<f8",
     ``shape``, ``data``: base64 of the C-order little-endian bytes)."""
     if isinstance(value, np.ndarray):
-        a = np.ascontiguousarray(value, dtype="<f8")
+        a = np.require(value, dtype="<f8", requirements="C")
         return {"dtype": "<f8", "shape": list(a.shape),
                 "data": base64.b64encode(a.data).decode("ascii")}
     if isinstance(value, dict):
@@ -229,11 +233,35 @@ def _base64_arrays(value: Any) -> Any:
     return value
 
 
+def wants_msgpack(accept: str) -> bool:
+    """Whether an ``Accept`` header prefers MessagePack (``application/msgpack``, or its
+    aliases ``application/x-msgpack``, ``application/vnd.msgpack``) to JSON: its quality
+    is > 0 and not below that of ``application/json`` (when given).  Media types are
+    case-insensitive; ``*/*`` or no header means JSON, the contract."""
+    q_msgpack, q_json = 0.0, 0.0
+    for item in accept.split(","):
+        media, *params = (part.strip() for part in item.split(";"))
+        q = 1.0
+        for param in params:
+            key, _, value = param.partition("=")
+            if key.strip().lower() == "q":
+                try:
+                    q = float(value)
+                except ValueError:
+                    q = 0.0
+        media = media.lower()
+        if media in MSGPACK_TYPES:
+            q_msgpack = max(q_msgpack, q)
+        elif media == "application/json":
+            q_json = max(q_json, q)
+    return q_msgpack > 0.0 and q_msgpack >= q_json
+
+
 def _binary_arrays(value: Any) -> Any:
     """``value`` ready for MessagePack: every numpy array as ``{"dtype": "<f8", "shape",
     "data": raw C-order little-endian bytes}``, numpy scalars as Python numbers."""
     if isinstance(value, np.ndarray):
-        a = np.ascontiguousarray(value, dtype="<f8")
+        a = np.require(value, dtype="<f8", requirements="C")  # any numeric array as <f8
         return {"dtype": "<f8", "shape": list(a.shape), "data": a.data}  # packed as bin
     if isinstance(value, dict):
         return {k: _binary_arrays(v) for k, v in value.items()}
@@ -263,9 +291,16 @@ def _float_or_none(v: Any) -> float | None:
 
 
 def configure_logging(level: str) -> None:
-    """One JSON line per request on stderr (``vsplan.access``), plain service logs."""
-    logging.basicConfig(level=level.upper(), format="%(asctime)s %(name)s %(message)s")
+    """One JSON line per request on stderr (``vsplan.access``), plain service logs: the
+    ``vsplan`` loggers at ``level`` (a no-op for the root logger if it has handlers)."""
+    logging.basicConfig(format="%(asctime)s %(name)s %(message)s")
+    logging.getLogger("vsplan").setLevel(level.upper())
 
 
-#: The application that ``vsplan serve`` (uvicorn) imports, configured from the environment.
-app = create_app()
+def __getattr__(name: str) -> Any:
+    """``app``: the application configured from the environment, built on first use (so
+    that importing this module builds nothing; ``uvicorn vsplan.server.app:app`` works)."""
+    if name == "app":
+        globals()["app"] = built = create_app()
+        return built
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

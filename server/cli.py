@@ -145,12 +145,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         return 2
     import uvicorn
 
-    from .app import configure_logging
-
-    os.environ.update(settings.to_env())  # the worker processes build the app from these
-    configure_logging(settings.log_level)
-    uvicorn.run("vsplan.server.app:app", host=settings.host, port=settings.port,
-                workers=settings.workers, access_log=False, log_level=settings.log_level)
+    # every process (the one worker, or each of N) builds its app from these, through the
+    # factory: nothing may build it before they are set
+    os.environ.update(settings.to_env())
+    uvicorn.run("vsplan.server.app:create_app", factory=True, host=settings.host,
+                port=settings.port, workers=settings.workers, access_log=False,
+                log_level=settings.log_level)
     return 0
 
 

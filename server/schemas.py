@@ -103,12 +103,14 @@ class PlanRequestModel(_Strict):
 
 
 class EncodedArrayModel(BaseModel):
-    """A numeric array in the compact encoding (``POST /plan?arrays=base64``): the raw
-    little-endian float64 bytes, base64-encoded, C order."""
+    """A numeric array in a compact encoding: the raw little-endian float64 bytes, C
+    order -- base64 text in JSON (``POST /plan?arrays=base64``), a ``bin`` in a
+    MessagePack response (``Accept: application/msgpack``, docs/api.md)."""
 
     dtype: Literal["<f8"] = Field(description="always little-endian float64")
     shape: list[int] = Field(description="the array's shape")
-    data: str = Field(description="base64 (RFC 4648) of the C-order bytes")
+    data: str = Field(description="base64 (RFC 4648) of the C-order bytes (in MessagePack: "
+                                  "the bytes themselves, a bin)")
 
 
 def _array(description: str) -> Any:

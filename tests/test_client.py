@@ -127,6 +127,33 @@ def test_a_502_is_retried_and_can_succeed():
     assert len(calls) == 2 and len(p.times) == len(body["times"])
 
 
+def test_the_sdk_asks_for_msgpack_and_decodes_it_after_a_retry():
+    import msgpack
+
+    from vsplan.server.app import _binary_arrays
+
+    ref = plan_in_process(request_of(load_scene("mixed-1-007")))
+    packed = msgpack.packb(_binary_arrays(ref.to_dict(arrays=True)))
+    answers = iter([httpx.Response(502),
+                    httpx.Response(200, content=packed,
+                                   headers={"content-type": "Application/MsgPack"})])
+    transport, calls = _counting(lambda request: next(answers))
+    with PlannerClient("http://x", transport=transport, backoff=0.0) as c:
+        p = c.plan_request(request_of(load_scene("mixed-1-007")))
+    assert [r.headers["accept"] for r in calls] == ["application/msgpack"] * 2
+    assert "arrays" not in calls[0].url.params
+    np.testing.assert_array_equal(p.features, ref.features)
+    np.testing.assert_array_equal(p.times, ref.times)
+
+
+def test_a_garbled_msgpack_plan_is_an_error_not_garbage():
+    transport, calls = _counting(lambda request: httpx.Response(
+        200, content=b"\xc1\x00", headers={"content-type": "application/msgpack"}))
+    with PlannerClient("http://x", transport=transport, retries=0) as c:
+        with pytest.raises(ServerUnavailable):
+            c.plan_request({})
+
+
 def test_rejections_and_plan_timeouts_are_not_retried():
     reject = httpx.Response(422, json={"detail": {"code": "planning_failed",
                                                    "reason": "local_minimum",
@@ -175,6 +202,37 @@ def test_openapi_describes_every_request_field_with_its_default():
     assert "pixels" in schemas["VisibilityModel"]["properties"]["margin"]["description"]
     responses = doc["paths"]["/plan"]["post"]["responses"]
     assert {"200", "400", "413", "422", "503"} <= set(responses)
+
+
+@pytest.mark.parametrize("accept, msgpack_wanted", [
+    ("application/msgpack", True),
+    ("Application/MsgPack", True),  # media types are case-insensitive
+    ("application/x-msgpack", True),
+    ("application/json, application/msgpack;q=0.5", False),
+    ("application/msgpack, application/json;q=0.9", True),
+    ("application/msgpack;q=0", False),
+    ("application/msgpack; q=bad", False),
+    ("application/msgpack2", False),
+    ("*/*", False),
+    ("", False),
+])
+def test_accept_header_negotiation(accept, msgpack_wanted):
+    from vsplan.server.app import wants_msgpack
+
+    assert wants_msgpack(accept) is msgpack_wanted
+
+
+def test_arrays_of_any_shape_and_dtype_pack_faithfully():
+    import msgpack
+
+    from vsplan.server.app import _binary_arrays
+
+    for a in (np.float64(2.5) * np.ones(()), np.arange(6).reshape(2, 3),
+              np.asfortranarray(np.random.default_rng(1).normal(size=(3, 4))),
+              np.arange(12.0)[::3], np.array([1.0, 2.0], dtype=">f8"), np.zeros((0, 2))):
+        back = decode_array(msgpack.unpackb(msgpack.packb(_binary_arrays(a))))
+        assert back.shape == a.shape
+        np.testing.assert_array_equal(back, a)
 
 
 def test_access_log_lines_carry_the_planning_time(caplog):

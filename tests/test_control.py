@@ -252,11 +252,13 @@ def test_noise_and_calibration_error_track_within_5_px(perturbed_runs, name):
     assert perturbed_runs[name].episode.metrics["max_tracking_error_px"] < 5.0
 
 
-def test_the_exception_is_out_of_reach_of_any_least_squares_law(perturbed_runs):
-    """The xfail above is a property of the plan, not of the tracker's tuning: the
+def test_the_exception_is_a_reference_no_rigid_motion_reproduces_within_5_px(
+        perturbed_runs):
+    """The xfail above comes from the plan, not from the tracker's tuning: the
     least-squares fit of the true target to some planned sample leaves a mark >= 5 px
-    away (the minimax pose, which no pseudo-inverse law aims at, is checked next)."""
-    for name in _INCONSISTENT & set(SCENE_NAMES):
+    away (the pose a pseudo-inverse law approaches; docs/control.md)."""
+    assert _INCONSISTENT <= set(SCENE_NAMES)
+    for name in _INCONSISTENT:
         truth = SceneTruth.from_scene(load_scene(name))
         bound = reference_consistency(truth.camera, truth.points,
                                       perturbed_runs[name].plan.features,
@@ -270,8 +272,6 @@ def test_the_minimax_pose_is_a_local_minimax_and_beats_least_squares():
     """An image of the true target with one mark pushed 12 px: least squares spreads the
     push over every mark; the minimax search from there lowers the worst mark, and no
     small random move of its pose lowers it further (a local min of the max)."""
-    from scipy.spatial.transform import Rotation
-
     from vsplan.control.reference_consistency import _minimax
 
     truth = SceneTruth.from_scene(load_scene("occlusion-3-013"))
@@ -301,20 +301,23 @@ def test_an_exact_plan_is_reproducible_by_the_true_target(noise_free_runs):
     truth = SceneTruth.from_scene(scene)
     bound = reference_consistency(truth.camera, truth.points,
                                   noise_free_runs[name].plan.features,
-                                  truth.initial.rotation, truth.initial.translation, every=7)
+                                  truth.initial.rotation, truth.initial.translation, every=7,
+                                  minimax_from_px=0.0)  # the minimax search everywhere
     assert bound.lsq_px < 3 * scene_precision_px(scene)
-    assert bound.minimax_px == bound.lsq_px
+    assert bound.minimax_px <= bound.lsq_px + 1e-12
 
 
 def test_reference_consistency_refuses_mismatched_shapes():
     truth = SceneTruth.from_scene(load_scene("paper-like"))
-    with pytest.raises(ValueError, match="features"):
-        reference_consistency(truth.camera, truth.points, np.zeros((3, 2, 2)),
-                              truth.initial.rotation, truth.initial.translation)
+    for bad in (np.zeros((3, 2, 2)), np.zeros((0, len(truth.points), 2))):
+        with pytest.raises(ValueError, match="features"):
+            reference_consistency(truth.camera, truth.points, bad,
+                                  truth.initial.rotation, truth.initial.translation)
 
 
 def test_the_exception_stays_within_8_px(perturbed_runs):
-    for name in _INCONSISTENT & set(SCENE_NAMES):
+    assert _INCONSISTENT <= set(SCENE_NAMES)
+    for name in _INCONSISTENT:
         assert perturbed_runs[name].episode.metrics["max_tracking_error_px"] < 8.0
 
 

@@ -64,6 +64,51 @@ def server():
         proc.kill()
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_serve_applies_its_options_and_logs_in_every_worker(tmp_path, workers):
+    """Regression: with one worker the app was built from the environment before the
+    command line's options were exported (``--timeout`` ignored), and with several the
+    worker processes had no log handler (no access lines)."""
+    port = _free_port()
+    exe = Path(sys.executable).with_name("vsplan")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.cli"]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("VSPLAN_")}
+    log = tmp_path / "serve.log"
+    with log.open("w") as err:
+        proc = subprocess.Popen([*cmd, "serve", "--port", str(port), "--workers",
+                                 str(workers), "--timeout", "3"], env=env,
+                                stdout=subprocess.DEVNULL, stderr=err)
+        try:
+            url = f"http://127.0.0.1:{port}"
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    if httpx.get(url + "/health", timeout=1).status_code == 200:
+                        break
+                except httpx.HTTPError:
+                    pass
+                assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+                time.sleep(0.2)
+            r = _post(url, request_of(load_scene("mixed-1-007")))
+            assert r.status_code == 200
+            planning_ms = r.json()["diagnostics"]["planning_ms"]
+            time.sleep(0.5)
+        finally:
+            proc.terminate()
+            proc.wait(timeout=10)
+    text = log.read_text()
+    started = [line for line in text.splitlines() if "vsplan.server" in line
+               and "serving with settings" in line]
+    assert len(started) == workers, text
+    assert all('"timeout_s": 3.0' in line and f'"workers": {workers}' in line
+               for line in started)
+    access = [json.loads(line[line.index("{"):]) for line in text.splitlines()
+              if "vsplan.access" in line]
+    plan_lines = [a for a in access if a["path"] == "/plan"]
+    assert len(plan_lines) == 1 and plan_lines[0]["status"] == 200
+    assert plan_lines[0]["planning_ms"] == pytest.approx(planning_ms, abs=1e-3)
+
+
 def _post(url, body, **kw):
     return httpx.post(url + "/plan", json=body, timeout=30, **kw)
 
