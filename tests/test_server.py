@@ -151,6 +151,10 @@ def test_compact_encodings_carry_bit_identical_values(server, encoding):
     else:
         r = _post(server, request_of(scene), headers={"accept": "application/msgpack"})
         assert r.headers["content-type"] == "application/msgpack"
+        assert r.headers["vary"].lower() == "accept"
+        prefers_json = _post(server, request_of(scene), headers={
+            "accept": "application/json, application/msgpack;q=0.5"})
+        assert prefers_json.headers["content-type"] == "application/json"
         packed = msgpack.unpackb(r.content)
     assert r.status_code == 200 and len(r.content) < 0.6 * len(r0.content)
     lists = r0.json()
