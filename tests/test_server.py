@@ -35,28 +35,29 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def server():
-    """``vsplan serve --workers 2`` with a 2 s planning budget; yields its base URL."""
+def _start_serve(args: list[str], env: dict[str, str], stderr) -> tuple[subprocess.Popen, str]:
+    """``vsplan serve --port P *args`` on a free loopback port, once ``/health`` answers."""
     port = _free_port()
     exe = Path(sys.executable).with_name("vsplan")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.cli"]
-    env = os.environ | {"VSPLAN_TIMEOUT_S": "2", "VSPLAN_LOG_LEVEL": "warning"}
-    proc = subprocess.Popen([*cmd, "serve", "--port", str(port), "--workers", "2"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen([*cmd, "serve", "--port", str(port), *args], env=env,
+                            stdout=subprocess.DEVNULL, stderr=stderr)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60
     while True:
         try:
             if httpx.get(url + "/health", timeout=1).status_code == 200:
-                break
+                return proc, url
         except httpx.HTTPError:
             pass
         if proc.poll() is not None or time.monotonic() > deadline:
             proc.kill()
-            raise RuntimeError("vsplan serve did not start: " + proc.stderr.read().decode())
+            err = proc.stderr.read().decode() if proc.stderr else ""
+            raise RuntimeError("vsplan serve did not start: " + err)
         time.sleep(0.2)
-    yield url
+
+
+def _stop(proc: subprocess.Popen) -> None:
     proc.terminate()
     try:
         proc.wait(timeout=10)
@@ -64,38 +65,31 @@ def server():
         proc.kill()
 
 
+@pytest.fixture(scope="module")
+def server():
+    """``vsplan serve --workers 2`` with a 2 s planning budget; yields its base URL."""
+    env = os.environ | {"VSPLAN_TIMEOUT_S": "2", "VSPLAN_LOG_LEVEL": "warning"}
+    proc, url = _start_serve(["--workers", "2"], env, subprocess.PIPE)
+    yield url
+    _stop(proc)
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_serve_applies_its_options_and_logs_in_every_worker(tmp_path, workers):
     """Regression: with one worker the app was built from the environment before the
     command line's options were exported (``--timeout`` ignored), and with several the
     worker processes had no log handler (no access lines)."""
-    port = _free_port()
-    exe = Path(sys.executable).with_name("vsplan")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.cli"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("VSPLAN_")}
     log = tmp_path / "serve.log"
     with log.open("w") as err:
-        proc = subprocess.Popen([*cmd, "serve", "--port", str(port), "--workers",
-                                 str(workers), "--timeout", "3"], env=env,
-                                stdout=subprocess.DEVNULL, stderr=err)
+        proc, url = _start_serve(["--workers", str(workers), "--timeout", "3"], env, err)
         try:
-            url = f"http://127.0.0.1:{port}"
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    if httpx.get(url + "/health", timeout=1).status_code == 200:
-                        break
-                except httpx.HTTPError:
-                    pass
-                assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
-                time.sleep(0.2)
             r = _post(url, request_of(load_scene("mixed-1-007")))
             assert r.status_code == 200
             planning_ms = r.json()["diagnostics"]["planning_ms"]
             time.sleep(0.5)
         finally:
-            proc.terminate()
-            proc.wait(timeout=10)
+            _stop(proc)
     text = log.read_text()
     started = [line for line in text.splitlines() if "vsplan.server" in line
                and "serving with settings" in line]
