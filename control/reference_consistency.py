@@ -2,7 +2,8 @@
 
 With a calibration error (and noisy images) the planner reconstructs a distorted target:
 its ``s*(t)`` is then not exactly reproducible by any motion of the true camera, and that
-distance bounds the tracking error from below (``docs/control.md``).  For each planned
+distance (in its minimax form) bounds the tracking error of any controller from below
+(``docs/control.md``).  For each planned
 sample ``s*(t_k)`` (pixels) the pose of the true target is fitted two ways:
 
 - least squares (scipy ``least_squares``): the pose minimising the sum of squared mark
