@@ -13,8 +13,8 @@ settings, and domain errors map to HTTP errors:
 | plan over ``timeout_s`` | 503 | ``{"detail": {"code": "timeout", ...}}`` |
 
 A plan is JSON by default; a request with ``Accept: application/msgpack`` gets the same
-document as MessagePack, its arrays as raw float64 bytes (``docs/api.md``).  Errors are
-always JSON.
+document as MessagePack, its arrays as raw float64 bytes (``docs/api.md``).  The errors
+of the table are JSON whatever the ``Accept`` header says.
 
 Several worker processes (``vsplan serve --workers N``) serve in parallel.
 """
@@ -221,16 +221,30 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
     return AccessLog(BodyLimit(app, settings.max_body_bytes))
 
 
-def _base64_arrays(value: Any) -> Any:
-    """``value`` with every numpy array replaced by its EncodedArray form (``dtype`` "<f8",
-    ``shape``, ``data``: base64 of the C-order little-endian bytes)."""
+def _encoded_arrays(value: Any, data: Callable[[np.ndarray], Any]) -> Any:
+    """``value`` with every numpy array replaced by an EncodedArray ``{"dtype": "<f8",
+    "shape", "data": data(a)}`` of its C-order little-endian float64 form ``a`` (any
+    numeric array is cast), and numpy scalars by Python numbers."""
     if isinstance(value, np.ndarray):
         a = np.require(value, dtype="<f8", requirements="C")
-        return {"dtype": "<f8", "shape": list(a.shape),
-                "data": base64.b64encode(a.data).decode("ascii")}
+        return {"dtype": "<f8", "shape": list(a.shape), "data": data(a)}
     if isinstance(value, dict):
-        return {k: _base64_arrays(v) for k, v in value.items()}
+        return {k: _encoded_arrays(v, data) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_encoded_arrays(v, data) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
     return value
+
+
+def _base64_arrays(value: Any) -> Any:
+    """EncodedArrays for JSON (``?arrays=base64``): ``data`` is base64 text."""
+    return _encoded_arrays(value, lambda a: base64.b64encode(a.data).decode("ascii"))
+
+
+def _binary_arrays(value: Any) -> Any:
+    """EncodedArrays for MessagePack: ``data`` is the array's memory, packed as a bin."""
+    return _encoded_arrays(value, lambda a: a.data)
 
 
 def wants_msgpack(accept: str) -> bool:
@@ -255,21 +269,6 @@ def wants_msgpack(accept: str) -> bool:
         elif media == "application/json":
             q_json = max(q_json, q)
     return q_msgpack > 0.0 and q_msgpack >= q_json
-
-
-def _binary_arrays(value: Any) -> Any:
-    """``value`` ready for MessagePack: every numpy array as ``{"dtype": "<f8", "shape",
-    "data": raw C-order little-endian bytes}``, numpy scalars as Python numbers."""
-    if isinstance(value, np.ndarray):
-        a = np.require(value, dtype="<f8", requirements="C")  # any numeric array as <f8
-        return {"dtype": "<f8", "shape": list(a.shape), "data": a.data}  # packed as bin
-    if isinstance(value, dict):
-        return {k: _binary_arrays(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_binary_arrays(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def _finite(value: Any) -> Any:
