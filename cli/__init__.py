@@ -9,12 +9,17 @@
     vsplan --version
 
 Each command imports its heavy modules (the planner, uvicorn, pinocchio, matplotlib) only
-when it runs.  Exit status: 0 on success, 1 when the job failed, 2 on usage errors.
+when it runs.  Exit status: 0 on success, 1 when the job failed, 2 on usage errors (for
+``simulate`` and ``demo``, a missing, unreadable or malformed input file too; ``plan``
+prints the error object instead and exits 1).  An error is one line on stderr or that
+object, never a traceback; a batch goes on past a bad item.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 from collections.abc import Sequence
 
 from vsplan.control import cli as control_cli
@@ -43,4 +48,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    return int(args.func(args))
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print(f"vsplan {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # the reader of stdout went away (`vsplan ... | head`)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    except Exception as exc:  # a bug a command did not catch: one line, not a traceback
+        text = " ".join(str(exc).split())[:300]
+        print(f"vsplan {args.command}: internal error: {type(exc).__name__}: {text}",
+              file=sys.stderr)
+        return 1

@@ -28,10 +28,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from .simulation import SimulationSettings
     from .tracking_law import Gain
 
-    try:
-        scene = json.loads(Path(args.scene).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        print(f"vsplan simulate: cannot read the scene {args.scene}: {exc}", file=sys.stderr)
+    scene, problem = read_scene(args.scene)
+    if problem is not None:
+        print(f"vsplan simulate: {problem}", file=sys.stderr)
+        return 2
+    if args.plot and (problem := _unwritable_figure(args.plot)) is not None:
+        print(f"vsplan simulate: --plot: {problem}", file=sys.stderr)
         return 2
     converge = args.converge_px if args.converge_px is not None else 0.5 + 2.0 * args.noise
     try:
@@ -41,10 +43,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         settings = SimulationSettings(converge_px=converge, latency_frames=int(args.latency))
         gain = Gain(args.gain, adaptive=args.adaptive_gain)
     except SceneError as exc:
-        print(f"vsplan simulate: {args.scene}: {exc}", file=sys.stderr)
+        print(f"vsplan simulate: {_one_line(args.scene)}: {_one_line(exc)}", file=sys.stderr)
         return 2
-    except ValueError as exc:
-        print(f"vsplan simulate: {exc}", file=sys.stderr)
+    except (ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
+        print(f"vsplan simulate: {_one_line(exc)}", file=sys.stderr)
         return 2
     try:
         run = simulate_scene(scene, controller=args.controller, server=args.server,
@@ -57,23 +59,88 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         print(f"vsplan simulate: the robot cannot do this scene: {exc}", file=sys.stderr)
         return 1
     except (PlanningError, ValueError) as exc:
-        print(f"vsplan simulate: {exc}", file=sys.stderr)
+        print(f"vsplan simulate: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except Exception as exc:  # a bug: one line that names it, not a traceback
+        print(f"vsplan simulate: internal error: {type(exc).__name__}: {_one_line(exc)}",
+              file=sys.stderr)
+        return 1
     m = run.episode.metrics
+    name = _one_line(scene.get("name", args.scene))
+    status = 0 if m["converged"] else 1
     if args.plot:
         from vsplan.planner.camera import Camera
 
         from . import figures
 
-        zetas = [float(o["min_distance"]) for o in scene.get("occlusions", ())]
-        figures.episode_figure(args.plot, Camera.from_dict(scene["camera"]), run.episode,
-                               None if run.plan is None else run.plan.features, zetas,
-                               f"{scene.get('name', args.scene)}: {args.controller}")
+        zetas = [float(o["min_distance"]) for o in scene.get("occlusions") or ()]
+        try:
+            figures.episode_figure(args.plot, Camera.from_dict(scene["camera"]), run.episode,
+                                   None if run.plan is None else run.plan.features, zetas,
+                                   f"{name}: {args.controller}")
+        except (OSError, ValueError) as exc:
+            print(f"vsplan simulate: cannot write the figure {_one_line(args.plot)}: "
+                  f"{_one_line(exc)}", file=sys.stderr)
+            status = 1
     if args.json:
         print(json.dumps({k: _strict(m[k]) for k in JSON_KEYS}, allow_nan=False))
     else:
-        _print_human(scene.get("name", args.scene), args.controller, m)
-    return 0 if m["converged"] else 1
+        _print_human(name, args.controller, m)
+    return status
+
+
+def read_scene(path: str) -> tuple[dict[str, Any] | None, str | None]:
+    """(scene, None), or (None, a one-line reason) when ``path`` cannot be read, is not
+    strict JSON in UTF-8 (``vsplan.planner.request.parse_json``, the parser of every
+    entry point) or is not a JSON object."""
+    from vsplan.planner.errors import InvalidJSON
+    from vsplan.planner.request import parse_json
+
+    shown = _one_line(path)
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        return None, f"cannot read the scene {shown}: {exc.strerror or exc}"
+    try:
+        scene = parse_json(data)
+    except InvalidJSON as exc:
+        return None, f"cannot read the scene {shown}: {_one_line(exc.message)}"
+    if not isinstance(scene, dict):
+        return None, f"{shown} is not a scene (a JSON object: docs/scene-format.md)"
+    return scene, None
+
+
+def _unwritable_figure(path: str) -> str | None:
+    """Why a figure cannot be written to ``path`` (None when it can be tried): a folder,
+    a missing parent folder, or a format matplotlib does not write."""
+    target = Path(path)
+    if target.is_dir():
+        return f"{_one_line(path)} is a folder"
+    if not target.parent.is_dir():
+        return f"no folder {_one_line(str(target.parent))}"
+    suffix = target.suffix[1:].lower()
+    if suffix:
+        from matplotlib.backend_bases import FigureCanvasBase
+
+        formats = FigureCanvasBase.get_supported_filetypes()
+        if suffix not in formats:
+            return f"unknown figure format .{suffix} (one of: {', '.join(sorted(formats))})"
+    return None
+
+
+def _cannot_create(folder: Path) -> str | None:
+    """Why ``folder`` cannot be made (None when it exists or was made)."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return f"cannot create the folder {_one_line(str(folder))}: {exc.strerror or exc}"
+    return None
+
+
+def _one_line(text: Any, limit: int = 300) -> str:
+    """``str(text)`` on one printable line of at most ``limit`` characters."""
+    line = "".join(c if c.isprintable() else "?" for c in " ".join(str(text).split()))
+    return line if len(line) <= limit else line[:limit - 3] + "..."
 
 
 def _strict(value: Any) -> Any:
@@ -118,9 +185,23 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         print(f"vsplan demo: {exc}", file=sys.stderr)
         return 2
     try:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"vsplan demo: cannot create the output folder {_one_line(args.out)}: "
+              f"{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    try:
         rows = run_demo(args.out, server=args.server, perturbation=perturbation)
     except PlannerError as exc:
-        print(f"vsplan demo: no plan: {exc}", file=sys.stderr)
+        print(f"vsplan demo: no plan: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"vsplan demo: cannot write into {_one_line(args.out)}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return 1
+    except Exception as exc:  # a bug: one line that names it, not a traceback
+        print(f"vsplan demo: internal error: {type(exc).__name__}: {_one_line(exc)}",
+              file=sys.stderr)
         return 1
     print(summary_table(rows))
     print(f"figures and summary written to {Path(args.out).resolve()}")
@@ -152,18 +233,32 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         return 2
     methods = args.methods or list(METHODS)
     bad = [m for m in methods if m not in METHODS]
-    if (bad or args.jobs < 1 or args.noise < 0 or not 0 <= args.calibration_error < 0.5
+    if (bad or args.jobs < 1 or not 0 <= args.noise < math.inf
+            or not 0 <= args.calibration_error < 0.5
             or not 0 <= args.occlusion_margin < 1e3):
         print(f"vsplan evaluate: bad options (methods: {', '.join(METHODS)}; --jobs >= 1; "
               "--noise >= 0; 0 <= --calibration-error < 0.5; --occlusion-margin >= 0)",
               file=sys.stderr)
         return 2
     out = Path(args.out)
+    problem = (f"{_one_line(args.out)} is a folder" if out.is_dir()
+               else _cannot_create(out.parent))
+    if problem is not None:
+        print(f"vsplan evaluate: --out: {problem}", file=sys.stderr)
+        return 2
+    for path in paths:  # each is still run, as a failed row of the report
+        if (problem := read_scene(str(path))[1]) is not None:
+            print(f"vsplan evaluate: {problem} (a failed run)", file=sys.stderr)
     t0 = time.perf_counter()
-    rows = evaluate(paths, methods, jobs=args.jobs, noise_px=args.noise,
-                    calibration_error=args.calibration_error, seed=args.seed,
-                    occlusion_margin_px=args.occlusion_margin,
-                    progress=None if args.quiet else progress_bar())
+    try:
+        rows = evaluate(paths, methods, jobs=args.jobs, noise_px=args.noise,
+                        calibration_error=args.calibration_error, seed=args.seed,
+                        occlusion_margin_px=args.occlusion_margin,
+                        progress=None if args.quiet else progress_bar())
+    except Exception as exc:  # a bug or a dead worker: one line that names it
+        print(f"\nvsplan evaluate: internal error: {type(exc).__name__}: {_one_line(exc)}",
+              file=sys.stderr)
+        return 1
     wall = time.perf_counter() - t0
     summary = summarise(rows)
     header = (f"# vsplan evaluate: {len(paths)} scenes of {folder}, noise {args.noise:g} px, "
@@ -171,15 +266,19 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
               f"{args.occlusion_margin:g} px, seed {args.seed}, {args.jobs} jobs, "
               f"{wall:.0f} s\n")
     table = report_markdown(summary, header)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(table + "\n")
-    out.with_suffix(".json").write_text(json.dumps(_strict(
-        {"settings": {"dir": str(folder), "noise_px": args.noise,
-                      "calibration_error": args.calibration_error, "seed": args.seed,
-                      "occlusion_margin_px": args.occlusion_margin,
-                      "methods": methods, "jobs": args.jobs, "wall_s": wall},
-         "summary": summary, "runs": rows}), indent=1, allow_nan=False))
     print(table)
+    try:
+        out.write_text(table + "\n")
+        out.with_suffix(".json").write_text(json.dumps(_strict(
+            {"settings": {"dir": str(folder), "noise_px": args.noise,
+                          "calibration_error": args.calibration_error, "seed": args.seed,
+                          "occlusion_margin_px": args.occlusion_margin,
+                          "methods": methods, "jobs": args.jobs, "wall_s": wall},
+             "summary": summary, "runs": rows}), indent=1, allow_nan=False))
+    except OSError as exc:
+        print(f"vsplan evaluate: cannot write the report {_one_line(args.out)}: "
+              f"{exc.strerror or exc}", file=sys.stderr)
+        return 1
     print(f"written {out} and {out.with_suffix('.json')}")
     return 0
 

@@ -12,7 +12,9 @@ One entry point, :func:`plan`, from a :class:`PlanRequest` (or its JSON form) to
 ``barriers``              V1 visibility, V2 self-occlusion (§3.5, eqs. 18-22)
 ``potential_field``       the modified potential field and its escape (§2, §3.4)
 ``timing_law``            sample times and C2 splines (§4, eq. 23)
-``pipeline``              request / response value objects and the JSON contract
+``request``               the request: strict JSON, fields, defaults, the one validator
+``cost_model``            the work limits of a request and its time budget
+``pipeline``              ``plan()``: the stages in order, the response and its JSON
 ========================  ==========================================================
 """
 
@@ -20,9 +22,11 @@ from .camera import Camera
 from .errors import (
     DegenerateConfiguration,
     InvalidInput,
+    InvalidJSON,
     PlanningError,
     PlanningFailed,
     ReconstructionFailed,
+    TooExpensive,
 )
 from .pipeline import Plan, PlanRequest, plan
 
@@ -30,10 +34,12 @@ __all__ = [
     "Camera",
     "DegenerateConfiguration",
     "InvalidInput",
+    "InvalidJSON",
     "Plan",
     "PlanRequest",
     "PlanningError",
     "PlanningFailed",
     "ReconstructionFailed",
+    "TooExpensive",
     "plan",
 ]

@@ -13,10 +13,14 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InvalidInput, finite_number
+from .errors import InvalidInput, finite_number, show_names
 
 #: Bound on every intrinsic and image dimension (pixels); beyond it floats lose the geometry.
 MAX_PIXELS = 1e6
+#: Smallest focal length and image side (pixels): below, the intrinsics are degenerate (a
+#: field of view near 180°, or normalized coordinates given for pixels) and ``A^-1``
+#: overflows for tiny values.
+MIN_PIXELS = 1.0
 
 
 @dataclass(frozen=True)
@@ -38,6 +42,11 @@ class Camera:
             if getattr(self, name) <= 0:
                 raise InvalidInput(f"camera.{name} must be positive, got {getattr(self, name)}",
                                    field=f"camera.{name}")
+            if getattr(self, name) < MIN_PIXELS:
+                raise InvalidInput(
+                    f"camera.{name} = {getattr(self, name):g} is below {MIN_PIXELS:g} px: "
+                    "the intrinsics and the image size are in pixels (normalized "
+                    "coordinates or metres are not accepted)", field=f"camera.{name}")
         for name in ("fx", "fy", "cx", "cy", "width", "height", "skew"):
             if abs(getattr(self, name)) > MAX_PIXELS:
                 raise InvalidInput(f"camera.{name} = {getattr(self, name):g} is beyond "
@@ -117,9 +126,10 @@ class Camera:
         missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in data]
         if missing:
             raise InvalidInput(f"camera is missing {', '.join(missing)}", field="camera")
-        unknown = sorted(set(data) - {"fx", "fy", "cx", "cy", "width", "height", "skew"})
+        unknown = sorted(set(data) - {"fx", "fy", "cx", "cy", "width", "height", "skew"}, key=str)
         if unknown:
-            raise InvalidInput(f"camera has unknown fields {unknown}", field="camera")
+            raise InvalidInput(f"camera has unknown fields {show_names(unknown)}",
+                               field="camera")
         return cls(fx=data["fx"], fy=data["fy"], cx=data["cx"], cy=data["cy"],
                    width=data["width"], height=data["height"], skew=data.get("skew", 0.0))
 

@@ -42,7 +42,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache, lru_cache
 from typing import Any
 
 import numpy as np
@@ -50,6 +50,8 @@ from scipy.interpolate import CubicSpline
 
 from .barriers import OcclusionConstraint
 from .camera import Camera
+from .cost_model import MAX_NLP_SIZE, UNLIMITED, Budget, nlp_size
+from .errors import TooExpensive
 
 #: Interior knots of the NLP (a fixed shape, so one cached solver serves every request).
 KNOTS = 48
@@ -123,23 +125,33 @@ def smoothness_cost(knots: np.ndarray, length_weight: float) -> float:
     return float(acc + length_weight * energy)
 
 
-def densify(knots: np.ndarray, step: float) -> np.ndarray:
+def densify(knots: np.ndarray, step: float, max_samples: int | None = None) -> np.ndarray:
     """Samples of the C2 curve through ``knots`` (M+2, 6) (a cubic spline in the arc
     length of the knot polyline), evenly spaced along the curve within each knot interval,
-    at most about ``step`` apart (Υ units); the knots are kept."""
+    at most about ``step`` apart (Υ units); the knots are kept.  With ``max_samples``,
+    :class:`~vsplan.planner.errors.TooExpensive` before allocating more samples than that."""
     knots = np.asarray(knots, dtype=float)
     seg = np.linalg.norm(np.diff(knots, axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     keep = np.concatenate([[True], seg > 1e-12])
     curve = CubicSpline(s[keep], knots[keep], axis=0)
-    out = [knots[:1]]
+    pieces = []
     for a, b in zip(s[keep][:-1], s[keep][1:], strict=True):
         # samples evenly spaced along the curve itself (it may bulge beyond the chord,
         # and its speed in the spline parameter varies)
         u = np.linspace(a, b, 33)
         arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve(u), axis=0),
                                                               axis=1))])
-        m = max(1, math.ceil(arc[-1] / step))
+        pieces.append((u, arc, max(1, math.ceil(arc[-1] / step))))
+    if max_samples is not None:
+        count = 1 + sum(m for *_, m in pieces)
+        if count > max_samples:
+            raise TooExpensive(
+                f"the NLP's path, densified to the step, needs {count} samples; the plan may "
+                f"have at most {max_samples} (the response-size cap): use a larger step",
+                limit="samples", value=count, maximum=max_samples)
+    out = [knots[:1]]
+    for u, arc, m in pieces:
         out.append(curve(np.interp(np.linspace(0.0, arc[-1], m + 1)[1:], arc, u)))
     dense = np.concatenate(out)
     dense[-1] = knots[-1]
@@ -191,6 +203,52 @@ def soft_polygon_distance(point: np.ndarray, polygon: np.ndarray,
         orientation = -1.0 if _signed_area(poly) > 0 else 1.0
     d, grad = _soft_distance_fn(len(poly))(np.asarray(point, dtype=float), poly, orientation)
     return float(d), np.asarray(grad).ravel()
+@cache
+def _budget_stop_class() -> type:
+    """The class of :class:`_Solver`'s IPOPT iteration callback (built on first use, so that
+    importing this module does not import casadi)."""
+    import casadi as ca
+
+    class BudgetStop(ca.Callback):
+        """Called by IPOPT at every iteration: 1 (stop) once ``budget`` has run out."""
+
+        def __init__(self, nx: int, ng: int, npar: int) -> None:
+            ca.Callback.__init__(self)
+            self.sizes = {"x": nx, "lam_x": nx, "g": ng, "lam_g": ng, "lam_p": npar}
+            self.budget: Budget = UNLIMITED
+            self.construct("vsplan_budget_stop", {})
+
+        def get_n_in(self) -> int:
+            return ca.nlpsol_n_out()
+
+        def get_n_out(self) -> int:
+            return 1
+
+        def get_name_in(self, i: int) -> str:
+            return ca.nlpsol_out(i)
+
+        def get_name_out(self, i: int) -> str:
+            return "stop"
+
+        def get_sparsity_in(self, i: int) -> Any:
+            name = ca.nlpsol_out(i)
+            if name == "f":
+                return ca.Sparsity.scalar()
+            return ca.Sparsity.dense(self.sizes[name]) if name in self.sizes else \
+                ca.Sparsity(0, 0)
+
+        def eval(self, arg: Any) -> list[int]:
+            return [1 if self.budget.expired() else 0]
+
+    return BudgetStop
+
+
+def _budget_stop(nx: int, ng: int, npar: int) -> Any:
+    """A new iteration callback for a problem of ``nx`` variables, ``ng`` constraints and
+    ``npar`` parameters (its ``budget`` attribute is set before each solve)."""
+    return _budget_stop_class()(nx, ng, npar)
+
+
 class _Solver:
     """IPOPT on the NLP of one shape: ``n`` marks, ``M`` knots and the occlusion structure
     ``((point, *polygon), ...)`` (compile-time indices).  Parameters: see :meth:`pack`."""
@@ -248,6 +306,8 @@ class _Solver:
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.max_iter": max_iter, "ipopt.tol": tol, "ipopt.acceptable_tol": 1e-4,
                 "ipopt.mu_strategy": "adaptive", "ipopt.max_wall_time": MAX_WALL_S}
+        self._stop = _budget_stop(6 * M, n_g, p.shape[0])
+        opts["iteration_callback"] = self._stop
         self.solver = ca.nlpsol("vsplan_refine", "ipopt", {"x": x, "p": p, "f": f, "g": g_all},
                                 opts)
         self.lbg = np.concatenate([np.zeros(n_g - (M + 1)), np.full(M + 1, -np.inf)])
@@ -266,16 +326,18 @@ class _Solver:
                  np.asarray(orient, float), np.array([length_weight, h_max], float)]
         return np.concatenate([a.ravel(order="F") for a in parts])
 
-    def solve(self, x0: np.ndarray, p: np.ndarray, visibility: bool = True
-              ) -> tuple[np.ndarray, str, int, float]:
+    def solve(self, x0: np.ndarray, p: np.ndarray, visibility: bool = True,
+              budget: Budget = UNLIMITED) -> tuple[np.ndarray, str, int, float]:
         """IPOPT from ``x0``: (x, return status, iterations, solve ms).  Without
-        ``visibility`` the border rows are released (lower bound -inf)."""
+        ``visibility`` the border rows are released (lower bound -inf).  IPOPT stops at the
+        first iteration after ``budget`` runs out (status ``User_Requested_Stop``)."""
         lbg = self.lbg
         if not visibility:
             lbg = lbg.copy()
             for k in range(self.M):
                 lbg[k * self.rows_per_knot:k * self.rows_per_knot + 4 * self.n] = -np.inf
         with self.lock:
+            self._stop.budget = budget
             t0 = time.perf_counter()
             sol = self.solver(x0=x0, p=p, lbg=lbg, ubg=self.ubg)
             stats = self.solver.stats()
@@ -287,6 +349,9 @@ class _Solver:
 #: Solvers by shape, least recently used last (at most ``_CACHE_SIZE``).
 _CACHE: dict[tuple[Any, ...], _Solver] = {}
 _CACHE_SIZE = 16
+#: Bound on the summed NLP sizes (``n + 2 E``, cost_model) of the cached solvers: their
+#: memory grows with it (about 1.5 MB a unit).
+_CACHE_NLP_SIZE = 2 * MAX_NLP_SIZE
 _CACHE_LOCK = threading.Lock()
 _BUILD_LOCKS: dict[tuple[Any, ...], threading.Lock] = {}
 
@@ -308,10 +373,16 @@ def _solver(n: int, M: int, structure: tuple[tuple[int, ...], ...], max_iter: in
         solver = _Solver(n, M, structure, max_iter, tol)
         with _CACHE_LOCK:
             _CACHE[key] = solver
-            while len(_CACHE) > _CACHE_SIZE:
+            while len(_CACHE) > 1 and (len(_CACHE) > _CACHE_SIZE
+                                       or _cached_size() > _CACHE_NLP_SIZE):
                 _CACHE.pop(next(iter(_CACHE)))
             _BUILD_LOCKS.pop(key, None)
     return solver, solver.build_ms
+
+
+def _cached_size() -> int:
+    """Summed NLP size of the cached solvers (call with ``_CACHE_LOCK`` held)."""
+    return sum(nlp_size(s.n, sum(len(q) - 1 for q in s.structure)) for s in _CACHE.values())
 
 
 _SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -343,24 +414,20 @@ def solve_path(camera: Camera, points: np.ndarray, start: np.ndarray, margins: n
                constraints: Sequence[OcclusionConstraint], zeta: np.ndarray, *,
                settings: RefinementSettings = RefinementSettings(),
                visibility: bool = True,
-               deadline: float | None = None) -> Refinement:
+               budget: Budget = UNLIMITED) -> Refinement:
     """Solve the NLP from the starting path ``start`` (N, 6) (its ends are the fixed ends).
 
     camera, points: (n, 3) scaled marks; margins: (n, 4) pixels asked inside each image
     limit (u=0, u=W, v=0, v=H; use 0 and a negative value to drop visibility); constraints:
     the occlusion constraints; zeta: (K,) the thresholds of their smooth distances, pixels;
-    visibility: False drops the border rows; deadline: a ``time.perf_counter()`` value --
-    :class:`~vsplan.planner.errors.PlanningFailed` (reason ``timeout``) if it has passed
+    visibility: False drops the border rows; budget: the time budget --
+    :class:`~vsplan.planner.errors.PlanningFailed` (reason ``timeout``) if it has run out
     before the build, before the solve or after it.
     Returns a :class:`Refinement`; ``success`` means IPOPT converged -- the exact
     constraints between and at the knots are the caller's to check.
     """
-    from .errors import PlanningFailed
-
     def check_budget(stage: str) -> None:
-        if deadline is not None and time.perf_counter() > deadline:
-            raise PlanningFailed(f"planning exceeded its time budget ({stage} the NLP)",
-                                 reason="timeout")
+        budget.check(f"{stage} the NLP")
 
     M = settings.knots
     x0_knots = resample(start, M + 2)
@@ -373,7 +440,7 @@ def solve_path(camera: Camera, points: np.ndarray, start: np.ndarray, margins: n
     orient = _orientations(camera, points, x0_knots[[0, -1]], constraints, M)
     p = solver.pack(camera, points, margins, x0_knots[[0, -1]], zeta, orient,
                     settings.length_weight, h_max)
-    x, status, iters, solve_ms = solver.solve(x0_knots[1:-1].ravel(), p, visibility)
+    x, status, iters, solve_ms = solver.solve(x0_knots[1:-1].ravel(), p, visibility, budget)
     check_budget("after")
     before = smoothness_cost(x0_knots, settings.length_weight)
     ok = status in _SOLVED and bool(np.all(np.isfinite(x)))
@@ -435,7 +502,7 @@ def optimise_camera_path(camera: Camera, points: np.ndarray, start: np.ndarray,
         base = np.array([c.min_distance for c in occ])
         zeta = base + np.minimum(settings.occlusion_margin_px, 0.5 * (d_end - base))
     ref = solve_path(camera, points, start, margins, occ, zeta, settings=settings,
-                     visibility=field_settings.visibility, deadline=field_settings.deadline)
+                     visibility=field_settings.visibility, budget=field_settings.budget)
     if not ref.success:
         return PathOutcome(None, ref, f"the solver did not converge ({ref.status})")
     if require_lower_cost and not ref.cost_after < ref.cost_before * (1.0 - 1e-9):
@@ -443,7 +510,10 @@ def optimise_camera_path(camera: Camera, points: np.ndarray, start: np.ndarray,
                                       "bends it)" if ref.cost_after <= ref.cost_before * (
                                           1.0 + 1e-6) else "no lower smoothness cost than "
                                       "the starting path")
-    dense = densify(ref.path, field_settings.step)
+    try:
+        dense = densify(ref.path, field_settings.step, field_settings.max_samples)
+    except TooExpensive as exc:
+        return PathOutcome(None, ref, exc.message)
     ok = feasible_configurations(camera, points, start[0], field_settings, dense)
     if not ok.all():
         return PathOutcome(None, ref, f"{int((~ok).sum())} of {len(dense)} samples between "

@@ -1,28 +1,36 @@
-"""The planner's entry point: ``plan(request) -> Plan`` and the JSON contract (§3 of issue 2).
+"""The planner's entry point: ``plan(request) -> Plan`` and the response contract.
 
 Pipeline (one way): scaled Euclidean reconstruction (§3.1) -> camera path from the modified
 potential field (§2, §3.4-3.5) -> image trajectories and depth ratios (§3.3) -> C2 timing
-law (§4).  Request and response are frozen value objects; ``PlanRequest.from_dict`` and
-``Plan.to_dict`` are the JSON form that the HTTP service serves unchanged.
+law (§4).  Request and response are frozen value objects; the request, its parsing and its
+validation are :mod:`.request`, the work limits and the time budget :mod:`.cost_model`;
+``Plan.to_dict`` is the JSON form that the HTTP service serves unchanged.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from .barriers import OcclusionConstraint, border_clearances, occlusion_distances
-from .camera import Camera
+from .barriers import OcclusionGeometry, border_clearances, occlusion_distances
+from .cost_model import (
+    MAX_NLP_SIZE,
+    UNLIMITED,
+    Budget,
+    check_request_cost,
+    check_samples,
+    chunk_rows,
+    max_samples,
+    min_samples,
+    nlp_size,
+)
 from .errors import (
     DegenerateConfiguration,
-    InvalidInput,
     PlanningFailed,
     ReconstructionFailed,
-    finite_number,
 )
 from .image_trajectories import image_trajectories
 from .parameterization import upsilon_from_pose
@@ -34,24 +42,18 @@ from .potential_field import (
     feasible_configurations,
     plan_camera_path,
 )
+from .request import (  # noqa: F401  (the request contract, re-exported)
+    DEFAULTS,
+    FRAME_PERIOD_RANGE,
+    MAX_ITERATIONS,
+    MAX_MARKS,
+    STEP_RANGE,
+    PlanRequest,
+    Visibility,
+)
 from .scaled_reconstruction import Reconstruction, reconstruct
-from .timing_law import BOUNDARIES, TimingLaw, bernstein_bounds, sample_times, timing_law
+from .timing_law import TimingLaw, bernstein_bounds, sample_times, timing_law
 
-#: Defaults of the request (documented in docs/api.md).
-DEFAULTS: dict[str, Any] = {
-    "visibility": {"enabled": True, "margin": 40.0, "weight": 1.0},
-    "occlusion": {"influence": 20.0, "weight": 1.0},
-    "step": 0.01,
-    "frame_period": 0.04,
-    "boundary": "natural",
-    "max_iterations": 20000,
-    "seed": 0,
-    "max_residual_px": 1.0,
-    "refine": False,
-    "rescue": True,
-}
-MAX_MARKS = 256
-MAX_ITERATIONS = 100_000
 #: Points per spline interval at which the occlusion constraints are verified.
 OCCLUSION_CHECK_POINTS = 16
 #: Rounds of sample insertion allowed to repair a spline that may break a constraint.
@@ -62,127 +64,6 @@ ON_LIMIT_PX = 1e-6
 COINCIDE_PX = 1e-9
 #: Distance (relative to d*) beyond which a 'plane' mark is off the plane of the others.
 COPLANAR_TOL = 0.01
-#: Accepted ranges of the numeric request fields (beyond them floats lose the plan).
-STEP_RANGE = (1e-4, 0.25)
-FRAME_PERIOD_RANGE = (1e-4, 10.0)
-
-
-@dataclass(frozen=True)
-class Visibility:
-    """V1 settings: ``enabled``; ``margin`` α (pixels); ``weight`` γ (dimensionless)."""
-
-    enabled: bool = DEFAULTS["visibility"]["enabled"]
-    margin: float = DEFAULTS["visibility"]["margin"]
-    weight: float = DEFAULTS["visibility"]["weight"]
-
-
-@dataclass(frozen=True, eq=False)
-class PlanRequest:
-    """A planning request.
-
-    camera: intrinsics; initial, desired: (n, 2) pixels of the same n marks;
-    plane: indices of the marks on the reference plane Π (>= 4: homography; 3: general
-    target with that plane; None: general target, triple chosen by the planner);
-    visibility: V1 settings; occlusions: V2 constraints; step: ε (Υ units);
-    frame_period: T (seconds per full step); boundary: "natural" | "clamped";
-    max_iterations: bound on potential-field steps; seed: of the escape's random component;
-    max_residual_px: largest RMS reprojection residual (pixels) of the reconstruction that is
-    accepted as a rigid motion (above: ``reconstruction_failed``).
-    Validated on construction; the pixel arrays are stored as read-only copies.
-    """
-
-    camera: Camera
-    initial: np.ndarray
-    desired: np.ndarray
-    plane: tuple[int, ...] | None = None
-    visibility: Visibility = field(default_factory=Visibility)
-    occlusions: tuple[OcclusionConstraint, ...] = ()
-    step: float = DEFAULTS["step"]
-    frame_period: float = DEFAULTS["frame_period"]
-    boundary: str = DEFAULTS["boundary"]
-    max_iterations: int = DEFAULTS["max_iterations"]
-    seed: int = DEFAULTS["seed"]
-    max_residual_px: float = DEFAULTS["max_residual_px"]
-    refine: bool = DEFAULTS["refine"]
-    rescue: bool = DEFAULTS["rescue"]
-
-    def __post_init__(self) -> None:
-        _validate(self)
-
-    @classmethod
-    def from_dict(cls, data: Any) -> PlanRequest:
-        """Parse and validate the JSON request; raises :class:`InvalidInput` naming the field."""
-        if not isinstance(data, dict):
-            raise InvalidInput("the request must be a JSON object", field="")
-        known = {"camera", "initial", "desired", "plane", "visibility", "occlusions", "step",
-                 "frame_period", "boundary", "max_iterations", "seed", "max_residual_px",
-                 "refine", "rescue"}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InvalidInput(f"unknown request fields {unknown}", field=unknown[0])
-        for key in ("camera", "initial", "desired"):
-            if key not in data:
-                raise InvalidInput(f"the request needs '{key}'", field=key)
-        camera = Camera.from_dict(data["camera"])
-        initial = _pixels(data["initial"], "initial")
-        desired = _pixels(data["desired"], "desired")
-        plane = data.get("plane")
-        if plane is not None:
-            plane = tuple(_index(i, f"plane[{k}]") for k, i in enumerate(_list(plane, "plane")))
-        vis = data.get("visibility", {})
-        if not isinstance(vis, dict):
-            raise InvalidInput("visibility must be an object", field="visibility")
-        bad = sorted(set(vis) - {"enabled", "margin", "weight"})
-        if bad:
-            raise InvalidInput(f"unknown visibility fields {bad}", field="visibility")
-        d_vis = DEFAULTS["visibility"]
-        enabled = vis.get("enabled", d_vis["enabled"])
-        if not isinstance(enabled, bool):
-            raise InvalidInput("visibility.enabled must be true or false",
-                               field="visibility.enabled")
-        visibility = Visibility(
-            enabled=enabled,
-            margin=_number(vis.get("margin", d_vis["margin"]), "visibility.margin"),
-            weight=_number(vis.get("weight", d_vis["weight"]), "visibility.weight"))
-        occlusions = []
-        for k, o in enumerate(_list(data.get("occlusions", []), "occlusions")):
-            name = f"occlusions[{k}]"
-            if not isinstance(o, dict):
-                raise InvalidInput(f"{name} must be an object", field=name)
-            bad = sorted(set(o) - {"point", "polygon", "min_distance", "influence", "weight"})
-            if bad:
-                raise InvalidInput(f"unknown {name} fields {bad}", field=name)
-            for req in ("point", "polygon", "min_distance"):
-                if req not in o:
-                    raise InvalidInput(f"{name} needs '{req}'", field=f"{name}.{req}")
-            d_occ = DEFAULTS["occlusion"]
-            occlusions.append(OcclusionConstraint(
-                point=_index(o["point"], f"{name}.point"),
-                polygon=tuple(_index(i, f"{name}.polygon[{j}]")
-                              for j, i in enumerate(_list(o["polygon"], f"{name}.polygon"))),
-                min_distance=_number(o["min_distance"], f"{name}.min_distance"),
-                influence=_number(o.get("influence", d_occ["influence"]), f"{name}.influence"),
-                weight=_number(o.get("weight", d_occ["weight"]), f"{name}.weight")))
-        max_it = data.get("max_iterations", DEFAULTS["max_iterations"])
-        seed = data.get("seed", DEFAULTS["seed"])
-        for key, val in (("max_iterations", max_it), ("seed", seed)):
-            if isinstance(val, bool) or not isinstance(val, int):
-                raise InvalidInput(f"{key} must be an integer, got {val!r}", field=key)
-        boundary = data.get("boundary", DEFAULTS["boundary"])
-        flags = {}
-        for key in ("refine", "rescue"):
-            flags[key] = data.get(key, DEFAULTS[key])
-            if not isinstance(flags[key], bool):
-                raise InvalidInput(f"{key} must be true or false, got {flags[key]!r}", field=key)
-        return cls(camera=camera, initial=initial, desired=desired, plane=plane,
-                   visibility=visibility, occlusions=tuple(occlusions),
-                   step=_number(data.get("step", DEFAULTS["step"]), "step"),
-                   frame_period=_number(data.get("frame_period", DEFAULTS["frame_period"]),
-                                        "frame_period"),
-                   boundary=boundary, max_iterations=max_it, seed=seed,
-                   max_residual_px=_number(data.get("max_residual_px",
-                                                    DEFAULTS["max_residual_px"]),
-                                           "max_residual_px"), **flags)
 
 
 @dataclass(frozen=True)
@@ -274,19 +155,27 @@ class Plan:
         }
 
 
-def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None) -> Plan:
+def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None,
+         budget: Budget | None = None) -> Plan:
     """Plan image trajectories from ``request.initial`` to ``request.desired``.
 
     Accepts a :class:`PlanRequest` or its JSON form.  Returns a :class:`Plan` whose every
     sample keeps every constraint, and whose splines provably stay in the image (Bernstein
     hull of every cubic piece) and keep every occlusion constraint at
     ``OCCLUSION_CHECK_POINTS`` points per interval -- samples are inserted where needed.
-    Raises a :class:`~vsplan.planner.errors.PlanningError` subclass otherwise; with
-    ``timeout`` (seconds), :class:`PlanningFailed` with reason ``timeout`` once the potential
-    field has run that long (the computation stops itself).
+    Raises a :class:`~vsplan.planner.errors.PlanningError` subclass otherwise:
+    :class:`~vsplan.planner.errors.TooExpensive` for work beyond a limit of the cost model
+    (:mod:`.cost_model`), decided before that work is allocated; with ``timeout``
+    (seconds) or a :class:`~vsplan.planner.cost_model.Budget` (which can also be
+    cancelled), :class:`PlanningFailed` with reason ``timeout`` (``cancelled``) in whatever
+    phase the budget runs out (the computation stops itself; an NLP solve or build that
+    has started finishes first, IPOPT's solve within ``MAX_WALL_S``).
     """
     t0 = time.perf_counter()
+    if budget is None:
+        budget = Budget(timeout)
     req = request if isinstance(request, PlanRequest) else PlanRequest.from_dict(request)
+    check_request_cost(req)
     cam = req.camera
     if req.visibility.enabled:
         clear = border_clearances(np.stack([req.initial, req.desired]), cam.width, cam.height)
@@ -296,7 +185,9 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None)
                 f"mark {j} lies on the image limit (within {ON_LIMIT_PX:g} px) in the "
                 f"{('initial', 'desired')[e]} image, where the visibility barrier is infinite",
                 reason="infeasible_endpoint")
+    budget.check("before the reconstruction")
     rec = _reconstruction(req)
+    budget.check("after the reconstruction")
     warnings = list(rec.warnings)
     method, refinement = "potential_field", None
     if np.max(np.abs(req.initial - req.desired)) <= COINCIDE_PX:
@@ -315,8 +206,11 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None)
         influences = tuple(c.influence for c in req.occlusions)
         settings = None
     else:
-        settings = field_settings(req, deadline=None if timeout is None else t0 + timeout)
+        settings = field_settings(req, budget=budget)
         ups0 = upsilon_from_pose(rec.rotation, rec.translation)
+        check_samples(min_samples(float(np.linalg.norm(ups0)), req.step), len(req.initial),
+                      f"the shortest path from the initial configuration (|Υ_i| = "
+                      f"{float(np.linalg.norm(ups0)):.3g}) at step {req.step:g}")
         try:
             cp = plan_camera_path(cam, rec.points, ups0, settings)
         except PlanningFailed as exc:
@@ -361,19 +255,26 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None)
                 warnings=tuple(warnings))
 
 
-def field_settings(req: PlanRequest, deadline: float | None = None) -> FieldSettings:
-    """The potential field's settings of a request (``deadline``: a
-    ``time.perf_counter()`` value, for the time budget)."""
+def field_settings(req: PlanRequest, budget: Budget = UNLIMITED) -> FieldSettings:
+    """The potential field's settings of a request, with the time ``budget`` and the
+    response-size cap on the samples (:mod:`.cost_model`)."""
     return FieldSettings(step=req.step, max_iterations=req.max_iterations,
                          visibility=req.visibility.enabled, margin=req.visibility.margin,
                          visibility_weight=req.visibility.weight, occlusions=req.occlusions,
-                         seed=req.seed, deadline=deadline)
+                         seed=req.seed, budget=budget,
+                         max_samples=max_samples(len(req.initial)))
 
 
 def _rescue(req: PlanRequest, points: np.ndarray, ups0: np.ndarray, settings: FieldSettings,
             failure: PlanningFailed) -> tuple[CameraPath, dict[str, Any]]:
     """The camera path from the NLP started on the straight line, where the potential field
     failed (``failure``); re-raises ``failure`` (with the rescue's outcome) if it fails."""
+    edges = sum(len(c.polygon) for c in req.occlusions)
+    size = nlp_size(len(points), edges)
+    if size > MAX_NLP_SIZE:
+        raise PlanningFailed(f"{failure.message} -- the rescue NLP was not tried: its size "
+                             f"n + 2E = {size} is above the limit {MAX_NLP_SIZE}",
+                             **failure.details)
     straight = np.stack([ups0, np.zeros(6)])
     got = optimise_camera_path(req.camera, points, straight, settings,
                                require_lower_cost=False)
@@ -396,48 +297,55 @@ def _rescue(req: PlanRequest, points: np.ndarray, ups0: np.ndarray, settings: Fi
 
 # -- helpers --------------------------------------------------------------------------------
 def _reconstruction(req: PlanRequest) -> Reconstruction:
-    """The scaled reconstruction (§3.1), rejected when it does not explain the images."""
+    """The scaled reconstruction (§3.1), rejected when it does not explain the images or when
+    the ``plane`` marks are measured off one plane; the warnings of the plane and face
+    checks (:mod:`.plane_check`) are added to its own."""
+    from dataclasses import replace
+
     try:
         rec = reconstruct(req.camera, req.initial, req.desired, req.plane)
     except ReconstructionFailed:
-        _check_plane_is_coplanar(req)
+        _check_plane_is_coplanar(req, None)
+        raise
+    except DegenerateConfiguration as exc:
+        if exc.details.get("field") == "plane":  # >= 5 plane marks fit no homography
+            _check_plane_is_coplanar(req, None)
         raise
     if not rec.residual_px <= req.max_residual_px:  # also rejects a NaN residual
-        _check_plane_is_coplanar(req)
+        _check_plane_is_coplanar(req, rec)
         raise ReconstructionFailed(
             f"the two images are not consistent with a rigid motion of a static target: the "
             f"best scaled reconstruction leaves an RMS reprojection residual of "
             f"{rec.residual_px:.3g} px (max_residual_px = {req.max_residual_px:g}); check the "
             "mark correspondences", residual_px=float(rec.residual_px))
+    notes = _check_plane_is_coplanar(req, rec) + _check_face_orientations(req)
+    if notes:
+        rec = replace(rec, warnings=(*rec.warnings, *notes))
     return rec
 
 
-def _check_plane_is_coplanar(req: PlanRequest) -> None:
-    """Explain a failed homography route by non-coplanar ``plane`` marks, if that is the cause.
+def _check_plane_is_coplanar(req: PlanRequest, rec: Reconstruction | None) -> list[str]:
+    """Check, on every request, that the ``plane`` marks (>= 4) are coplanar.
 
     Four marks always fit a homography, so the homography route cannot see that they are not
-    coplanar.  With n >= 8 marks the general route (plane through the first three) measures
-    the distance of the other plane marks to that plane; beyond ``COPLANAR_TOL`` x d* this
-    raises :class:`DegenerateConfiguration` naming the mark.
+    coplanar.  The distance of a plane mark to the plane of the others is measured with that
+    mark off the plane (:func:`~.plane_check.plane_claim`): in units of d*, beyond
+    ``COPLANAR_TOL`` it raises :class:`DegenerateConfiguration` (``field="plane"``) naming the
+    mark, beyond ``PLANE_WARN_TOL`` it returns a warning -- when the images resolve it.
+    ``rec``: the reconstruction with every plane mark on the plane, ``None`` when it failed.
     """
-    plane = req.plane
-    if plane is None or len(plane) < 4 or len(req.initial) < 8:
-        return
-    try:
-        rec3 = reconstruct(req.camera, req.initial, req.desired, plane[:3])
-    except (DegenerateConfiguration, ReconstructionFailed):
-        return
-    if rec3.residual_px > req.max_residual_px:
-        return
-    others = list(plane[3:])
-    off = rec3.parallax[others] * rec3.points[others, 2]       # d_j / d*  (κ_j Z*_j / d*)
-    k = int(np.argmax(np.abs(off)))
-    if abs(off[k]) > COPLANAR_TOL:
-        raise DegenerateConfiguration(
-            f"the marks given as the plane {list(plane)} are not coplanar: mark {others[k]} "
-            f"lies {100 * abs(off[k]):.1f} % of the plane's distance d* away from the plane "
-            f"through marks {list(plane[:3])} (tolerance {100 * COPLANAR_TOL:g} %)",
-            field="plane")
+    from .plane_check import plane_claim
+
+    return plane_claim(req.camera, req.initial, req.desired, req.plane, rec,
+                       req.max_residual_px, COPLANAR_TOL)
+
+
+def _check_face_orientations(req: PlanRequest) -> list[str]:
+    """Warnings for the occlusion polygons (opaque faces) whose image orientation differs
+    between the initial and desired images (:func:`~.plane_check.face_orientation_warnings`)."""
+    from .plane_check import face_orientation_warnings
+
+    return face_orientation_warnings(req.initial, req.desired, req.occlusions)
 
 
 @dataclass(frozen=True)
@@ -448,12 +356,14 @@ class _SplineCheck:
     inserted: int = 0
 
 
-def _check_splines(req: PlanRequest, law: TimingLaw, feats: np.ndarray) -> _SplineCheck:
+def _check_splines(req: PlanRequest, law: TimingLaw, feats: np.ndarray,
+                   budget: Budget = UNLIMITED) -> _SplineCheck:
     """Which spline intervals may leave the image or break an occlusion constraint.
 
     Image limits: the Bernstein hull of each cubic piece must lie in the image (a proof);
     occlusions: the distance at ``OCCLUSION_CHECK_POINTS`` points per interval must be >= ζ.
-    Also returns the smallest clearances over the samples and those points.
+    Also returns the smallest clearances over the samples and those points.  The intervals
+    are checked in chunks (bounded memory, see :mod:`.cost_model`), the budget between them.
     """
     cam = req.camera
     t = law.times
@@ -462,23 +372,32 @@ def _check_splines(req: PlanRequest, law: TimingLaw, feats: np.ndarray) -> _Spli
         raise PlanningFailed("the splines have non-finite coefficients (step or frame_period "
                              "out of a usable range)", reason="numerical_error")
     sub = np.linspace(0.0, 1.0, OCCLUSION_CHECK_POINTS + 1)[1:-1]
-    tt = t[:-1, None] + sub[None, :] * np.diff(t)[:, None]          # (N-1, m)
-    dense = law.features(tt.ravel()).reshape(tt.shape + feats.shape[1:])
     bad = np.zeros(len(t) - 1, dtype=bool)
     if req.visibility.enabled:
         lo, hi = bernstein_bounds(law.features)
         bad |= (lo[:, 0::2] < 0.0).any(axis=1) | (hi[:, 0::2] > cam.width).any(axis=1)
         bad |= (lo[:, 1::2] < 0.0).any(axis=1) | (hi[:, 1::2] > cam.height).any(axis=1)
-    min_border = min(float(border_clearances(feats, cam.width, cam.height).min()),
-                     float(border_clearances(dense, cam.width, cam.height).min()))
-    min_occ: tuple[float, ...] = ()
-    if req.occlusions:
-        zeta = np.array([c.min_distance for c in req.occlusions])
-        d = occlusion_distances(dense, req.occlusions)               # (N-1, m, K)
-        bad |= (d < zeta).any(axis=(1, 2))
-        ds = occlusion_distances(feats, req.occlusions)              # (N, K)
-        min_occ = tuple(float(v) for v in np.minimum(d.min(axis=(0, 1)), ds.min(axis=0)))
-    return _SplineCheck(bad, min_border, min_occ)
+    min_border = float(border_clearances(feats, cam.width, cam.height).min())
+    geo = OcclusionGeometry(req.occlusions) if req.occlusions else None
+    zeta = np.array([c.min_distance for c in req.occlusions])
+    min_occ = geo.distances(feats).min(axis=0) if geo is not None else np.zeros(0)
+    n = feats.shape[1]
+    # temporaries per interval: the m check points' pixels and clearances, and the
+    # polygon-edge arrays of the distances (about 12 float64 of 2 per edge and point)
+    per_interval = len(sub) * 8 * (10 * n + 24 * (len(geo.pt) if geo is not None else 0))
+    rows = chunk_rows(per_interval)
+    for a in range(0, len(t) - 1, rows):
+        budget.check("checking the splines")
+        b = min(a + rows, len(t) - 1)
+        tt = t[a:b, None] + sub[None, :] * np.diff(t[a:b + 1])[:, None]     # (k, m)
+        dense = law.features(tt.ravel()).reshape(tt.shape + feats.shape[1:])
+        min_border = min(min_border,
+                         float(border_clearances(dense, cam.width, cam.height).min()))
+        if geo is not None:
+            d = geo.distances(dense)                                        # (k, m, K)
+            bad[a:b] |= (d < zeta).any(axis=(1, 2))
+            min_occ = np.minimum(min_occ, d.min(axis=(0, 1)))
+    return _SplineCheck(bad, min_border, tuple(float(v) for v in min_occ))
 
 
 def _feasible_splines(req: PlanRequest, points: np.ndarray, path: np.ndarray,
@@ -489,19 +408,23 @@ def _feasible_splines(req: PlanRequest, points: np.ndarray, path: np.ndarray,
     ``MAX_SPLINE_REFINEMENTS`` times.  Inserted samples pass the same test as the samples of
     the potential field (:func:`feasible_configurations`)."""
     inserted = 0
+    budget = UNLIMITED if settings is None else settings.budget
     for refinement in range(MAX_SPLINE_REFINEMENTS + 1):
+        budget.check("fitting the splines")
         if settings is None:  # the zero-length plan
             times = np.array([0.0, req.frame_period])
         else:
             times = sample_times(path, req.step, req.frame_period)
         law = timing_law(times, feats, rho, req.boundary)
-        check = _check_splines(req, law, feats)
+        check = _check_splines(req, law, feats, budget)
         if not check.bad.any():
             return path, feats, rho, law, _SplineCheck(check.bad, check.min_border,
                                                        check.min_occlusion, inserted)
         if settings is None or refinement == MAX_SPLINE_REFINEMENTS:
             break
         idx = np.flatnonzero(check.bad)
+        check_samples(len(path) + len(idx), len(req.initial),
+                      "the path with the samples inserted to keep the splines feasible")
         mids = 0.5 * (path[idx] + path[idx + 1])
         if not feasible_configurations(req.camera, points, path[0], settings, mids).all():
             break
@@ -514,104 +437,3 @@ def _feasible_splines(req: PlanRequest, points: np.ndarray, path: np.ndarray,
         "the interpolating spline leaves the image or breaks an occlusion constraint between "
         "samples and inserting samples did not repair it; try a smaller step",
         reason="spline_violation")
-
-
-def _list(value: Any, name: str) -> list[Any]:
-    if not isinstance(value, list | tuple):
-        raise InvalidInput(f"{name} must be a list", field=name)
-    return list(value)
-
-
-def _number(value: Any, name: str) -> float:
-    return finite_number(value, name)
-
-
-def _index(value: Any, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise InvalidInput(f"{name} must be an integer index, got {value!r}", field=name)
-    return value
-
-
-def _pixels(value: Any, name: str) -> np.ndarray:
-    rows = _list(value, name)
-    out = np.empty((len(rows), 2))
-    for j, r in enumerate(rows):
-        if not isinstance(r, list | tuple) or len(r) != 2:
-            raise InvalidInput(f"{name}[{j}] must be a pair [u, v] of pixels", field=f"{name}[{j}]")
-        out[j] = [_number(r[0], f"{name}[{j}][0]"), _number(r[1], f"{name}[{j}][1]")]
-    return out
-
-
-def _validate(req: PlanRequest) -> None:
-    """Domain checks of a request (types are assumed, values are not)."""
-    cam = req.camera
-    for name in ("initial", "desired"):
-        p = np.asarray(getattr(req, name), dtype=float)
-        if p.ndim != 2 or p.shape[1] != 2:
-            raise InvalidInput(f"{name} must be an (n, 2) array of pixels", field=name)
-        if not np.all(np.isfinite(p)):
-            raise InvalidInput(f"{name} has non-finite pixels", field=name)
-        outside = np.flatnonzero(border_clearances(p, cam.width, cam.height).min(axis=1) < 0)
-        if outside.size:
-            j = int(outside[0])
-            raise InvalidInput(f"{name}[{j}] = {p[j].tolist()} lies outside the "
-                               f"{cam.width:g}x{cam.height:g} image", field=f"{name}[{j}]")
-        p = p.copy()
-        p.flags.writeable = False
-        object.__setattr__(req, name, p)
-    n = len(req.initial)
-    if len(req.desired) != n:
-        raise InvalidInput(f"initial has {n} marks but desired has {len(req.desired)}",
-                           field="desired")
-    if n > MAX_MARKS:
-        raise InvalidInput(f"at most {MAX_MARKS} marks are accepted, got {n}", field="initial")
-    if req.plane is not None:
-        _check_indices(req.plane, n, "plane")
-    v = req.visibility
-    if v.enabled:  # margin and weight matter only when V1 acts
-        if v.margin <= 0 or v.weight <= 0:
-            raise InvalidInput("visibility.margin and visibility.weight must be positive",
-                               field="visibility.margin" if v.margin <= 0
-                               else "visibility.weight")
-        if 2 * v.margin >= min(cam.width, cam.height):
-            raise InvalidInput(f"visibility.margin={v.margin} leaves no acceptable image region",
-                               field="visibility.margin")
-    for k, c in enumerate(req.occlusions):
-        name = f"occlusions[{k}]"
-        _check_indices((c.point,), n, f"{name}.point")
-        _check_indices(c.polygon, n, f"{name}.polygon")
-        if len(c.polygon) < 3:
-            raise InvalidInput(f"{name}.polygon needs at least 3 marks", field=f"{name}.polygon")
-        if c.point in c.polygon:
-            raise InvalidInput(f"{name}.point {c.point} is a vertex of its own polygon",
-                               field=f"{name}.point")
-        if c.min_distance < 0:
-            raise InvalidInput(f"{name}.min_distance must be >= 0", field=f"{name}.min_distance")
-        for attr in ("influence", "weight"):
-            if not getattr(c, attr) > 0:
-                raise InvalidInput(f"{name}.{attr} must be positive", field=f"{name}.{attr}")
-    for name in ("refine", "rescue"):
-        if not isinstance(getattr(req, name), bool):
-            raise InvalidInput(f"{name} must be true or false", field=name)
-    for name, (lo, hi) in (("step", STEP_RANGE), ("frame_period", FRAME_PERIOD_RANGE)):
-        value = getattr(req, name)
-        if not lo <= value <= hi:
-            raise InvalidInput(f"{name} must be in [{lo:g}, {hi:g}], got {value}", field=name)
-    if not 0 <= req.seed < 2**63:
-        raise InvalidInput(f"seed must be in [0, 2**63), got {req.seed}", field="seed")
-    if not req.max_residual_px > 0:
-        raise InvalidInput("max_residual_px must be positive", field="max_residual_px")
-    if req.boundary not in BOUNDARIES:
-        raise InvalidInput(f"boundary must be one of {list(BOUNDARIES)}, got {req.boundary!r}",
-                           field="boundary")
-    if not 1 <= req.max_iterations <= MAX_ITERATIONS:
-        raise InvalidInput(f"max_iterations must be in [1, {MAX_ITERATIONS}]",
-                           field="max_iterations")
-
-
-def _check_indices(idx: Sequence[int], n: int, name: str) -> None:
-    for i in idx:
-        if not 0 <= i < n:
-            raise InvalidInput(f"{name} has index {i}, out of range for {n} marks", field=name)
-    if len(set(idx)) != len(idx):
-        raise InvalidInput(f"{name} repeats an index", field=name)

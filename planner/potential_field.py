@@ -31,7 +31,6 @@ Guarantees (what this module adds to the paper's rules):
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +42,7 @@ from .barriers import (
     visibility_potential,
 )
 from .camera import Camera
+from .cost_model import UNLIMITED, Budget, check_samples
 from .errors import PlanningFailed
 from .image_trajectories import camera_frame_points
 from .interaction_matrix import feature_jacobian
@@ -60,8 +60,10 @@ class FieldSettings:
     occlusions: the V2 constraints (each with ζ, l, χ); safety_px: the clearance every sample
     keeps from an image limit or from ζ; stall_window: steps without progress that make a
     local minimum; max_escapes: escapes tried before giving up; seed: of the random
-    component of the repulsive escape; escape: allow escapes at all; deadline: a
-    ``time.perf_counter()`` value after which planning stops with reason ``timeout``.
+    component of the repulsive escape; escape: allow escapes at all; budget: the time budget
+    (:class:`~vsplan.planner.cost_model.Budget`), checked every 64 steps; max_samples: the
+    most samples the path may have (the response-size cap of the cost model; beyond it
+    :class:`~vsplan.planner.errors.TooExpensive`), None for no cap.
     """
 
     step: float = 0.01
@@ -75,7 +77,8 @@ class FieldSettings:
     max_escapes: int = 12
     seed: int = 0
     escape: bool = True
-    deadline: float | None = None
+    budget: Budget = UNLIMITED
+    max_samples: int | None = None
 
 
 @dataclass(frozen=True)
@@ -281,8 +284,12 @@ def feasible_configurations(camera: Camera, points: np.ndarray, upsilon_initial:
     from ζ of every occlusion constraint.
     """
     fld = _field_of(camera, points, np.asarray(upsilon_initial, dtype=float), settings)
-    return np.array([fld.feasible(fld.evaluate(np.asarray(u, dtype=float)))
-                     for u in configurations], dtype=bool)
+    out = np.empty(len(configurations), dtype=bool)
+    for k, u in enumerate(configurations):
+        if k % 64 == 63:
+            settings.budget.check("checking configurations")
+        out[k] = fld.feasible(fld.evaluate(np.asarray(u, dtype=float)))
+    return out
 
 
 def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.ndarray,
@@ -326,10 +333,11 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
     it = 0
     while it < settings.max_iterations:
         it += 1
-        if (settings.deadline is not None and it % 64 == 0
-                and time.perf_counter() > settings.deadline):
-            raise PlanningFailed("planning exceeded its time budget", reason="timeout",
-                                 iterations=it, escapes=escapes)
+        if it % 64 == 0:
+            settings.budget.check("potential field", iterations=it, escapes=escapes)
+        if settings.max_samples is not None and len(states) > settings.max_samples:
+            check_samples(len(states), len(points), "the potential field's path",
+                          settings.max_samples)
         ups = st.ups
         dist = math.sqrt(float(ups @ ups))
         if dist <= eps and fld.segment_free(ups, zero, 4):

@@ -55,6 +55,9 @@ __all__ = [
     "DUPLICATE_TOL",
     "COINCIDE_TOL_PX",
     "ALL_PLANAR_TOL_PX",
+    "PLANE_FALSE_ALARM",
+    "PlaneOffset",
+    "measure_plane_offset",
 ]
 
 #: RMS symmetric transfer error (pixels) above which the marks given as ``plane`` are declared
@@ -643,7 +646,8 @@ def _homography_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     if check_coplanar and rms > COPLANAR_TOL_PX:
         raise DegenerateConfiguration(
             f"the marks given as the plane {list(plane)} are not coplanar: the best homography "
-            f"leaves an RMS transfer error of {rms:.3g} px (tolerance {COPLANAR_TOL_PX} px)")
+            f"leaves an RMS transfer error of {rms:.3g} px (tolerance {COPLANAR_TOL_PX} px)",
+            field="plane")
     ms = _homog(camera.normalize(desired))
     mi = _homog(camera.normalize(initial))
     H = Kinv @ G @ K
@@ -953,3 +957,200 @@ def _reconstruct(camera: Camera, initial: np.ndarray, desired: np.ndarray,
         parallax=state.kappa, points=P, plane=tuple(plane_t),
         residual_px=_residual_px(camera, state.R, state.t, P, initial, desired),
         method=method, warnings=tuple(dict.fromkeys(warnings)))
+
+
+# ------------------------------------------------------------------------------------------
+# coplanarity of the plane marks
+# ------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PlaneOffset:
+    """How far one of the marks given as the plane lies off the plane of the others.
+
+    mark:        index of the mark measured.
+    others:      the other plane marks; they define the plane ``Pi'`` it is measured against.
+    offset:      signed ``d_j / d*'``: distance of the mark to ``Pi'`` over the distance
+                 ``d*'`` of ``Pi'`` to the desired camera centre (dimensionless; > 0 on the far
+                 side of ``Pi'`` from that centre).
+    residual_px: RMS reprojection residual (pixels, both images, as ``residual_px`` of a
+                 :class:`Reconstruction`) of the reconstruction with ``mark`` off the plane.
+    coplanar_px: that residual with every plane mark on the plane (the reconstruction given
+                 to :func:`measure_plane_offset`), ``nan`` when none was given.
+    dof:         redundancy ``n + len(others) - 8`` of the model with ``mark`` off the plane
+                 (4 n pixel coordinates, ``3 n + 8 - len(others)`` unknowns).
+    f_ratio:     ``dof (coplanar_px^2 - residual_px^2) / residual_px^2``, the F statistic of
+                 the one constraint "``mark`` on the plane": under Gaussian pixel noise and
+                 coplanar marks it follows F(1, dof); ``nan`` when ``dof < 1`` or without a
+                 coplanar reconstruction.  ``residual_px`` is floored at 1e-9 px in the
+                 denominator (round-off of noise-free images).
+    significant: ``f_ratio`` is above the F(1, dof) quantile ``1 - PLANE_FALSE_ALARM``: pixel
+                 noise alone would explain the misfit of the coplanar reconstruction with
+                 probability below ``PLANE_FALSE_ALARM``.
+    """
+
+    mark: int
+    others: tuple[int, ...]
+    offset: float
+    residual_px: float
+    coplanar_px: float
+    dof: int
+    f_ratio: float
+    significant: bool
+
+
+#: False-alarm probability of the coplanarity test (``PlaneOffset.significant``) under pixel
+#: noise when the plane marks are coplanar (one test per request).
+PLANE_FALSE_ALARM = 1e-4
+
+
+def measure_plane_offset(camera: Camera, initial: np.ndarray, desired: np.ndarray,
+                         plane: Sequence[int] | None,
+                         coplanar: Reconstruction | None = None) -> PlaneOffset | None:
+    """Distance of a ``plane`` mark to the plane of the other ``plane`` marks, in units of d*.
+
+    camera: intrinsics; initial, desired: (n, 2) pixels; plane: >= 4 mark indices (valid,
+    distinct: as ``reconstruct`` checks them); coplanar: ``reconstruct(camera, initial,
+    desired, plane)`` when it succeeded (its motion is a start, its residual the coplanar
+    fit of the test), else ``None``.
+
+    The reconstruction is redone with one plane mark ``j`` *off* the plane, the others on it:
+
+    * 4 plane marks: the general route (the plane of the three others imposes nothing):
+      the motion minimising the Sampson distances of all marks, started from ``coplanar``'s
+      motion and, with n >= 8, from the 8-point solution; triangulation; ``Pi'`` through
+      ``plane[:3]``, ``j = plane[3]``.  Needs n >= 5 (n >= 8 without ``coplanar``); with
+      n = 5 the model has no redundancy (``dof = 0``): the offset is the exact solution's
+      but cannot be told from pixel noise.
+    * 5 or more: leaving each plane mark out in turn, the homography of the others and the
+      parallax of the mark left out (eqs. 15-16); ``j`` is the mark whose removal leaves the
+      smallest residual.
+
+    The model with ``j`` off the plane is then bundle-adjusted (unless it already reprojects
+    within ``FAST_PX``: noise-free images) and compared with ``coplanar`` (``f_ratio``).
+    Returns ``None`` when nothing can be measured: fewer than 4 plane marks or 5 marks,
+    coincident images, a pure rotation (``coplanar`` with ``t_d = 0``), or no physically
+    valid reconstruction with ``j`` off the plane.
+    """
+    initial = np.asarray(initial, dtype=float)
+    desired = np.asarray(desired, dtype=float)
+    n = len(initial)
+    if plane is None or len(plane) < 4 or n < 5:
+        return None
+    plane_t = tuple(int(i) for i in plane)
+    if np.max(np.abs(initial - desired)) <= COINCIDE_TOL_PX:
+        return None
+    if coplanar is not None and float(np.linalg.norm(coplanar.translation)) == 0.0:
+        return None
+    with np.errstate(all="ignore"):
+        try:
+            if len(plane_t) == 4:
+                general = _off_plane_general(camera, initial, desired, plane_t, coplanar)
+                if general is None:
+                    return None
+                mark, others, state, res = general
+            else:
+                loo = _off_plane_leave_one_out(camera, initial, desired, plane_t)
+                if loo is None:
+                    return None
+                mark, others, state = loo
+                on = np.zeros(n, dtype=bool)
+                on[list(others)] = True
+                res = _residual_px(camera, state.R, state.t, state.points(), initial, desired)
+                if res > FAST_PX:
+                    state = _refine(camera, initial, desired, state, on)
+                    res = _residual_px(camera, state.R, state.t, state.points(), initial,
+                                       desired)
+        except (DegenerateConfiguration, ReconstructionFailed, np.linalg.LinAlgError):
+            return None
+        P = state.points()
+        offset = float(P[mark] @ state.n - 1.0)           # (n*'^T X*_j - d*') / d*'
+    if not (math.isfinite(offset) and math.isfinite(res)):
+        return None
+    dof = n + len(others) - 8
+    r0 = math.nan if coplanar is None else float(coplanar.residual_px)
+    if dof < 1 or not math.isfinite(r0):
+        f_ratio = math.nan
+    else:
+        # residuals below _EXACT_RMS_PX are floating-point round-off, not evidence
+        floor = max(res, _EXACT_RMS_PX)
+        f_ratio = dof * (r0 * r0 - res * res) / (floor * floor)
+    significant = bool(dof >= 1 and f_ratio > _f_quantile(dof, 1.0 - PLANE_FALSE_ALARM))
+    return PlaneOffset(mark=mark, others=others, offset=offset, residual_px=res,
+                       coplanar_px=r0, dof=dof, f_ratio=f_ratio, significant=significant)
+
+
+def _f_quantile(dof: int, q: float) -> float:
+    """Quantile ``q`` of Fisher's F(1, dof) distribution."""
+    from scipy.special import fdtri
+    return float(fdtri(1.0, float(dof), q))
+
+
+def _off_plane_general(camera: Camera, initial: np.ndarray, desired: np.ndarray,
+                       plane: tuple[int, ...], coplanar: Reconstruction | None
+                       ) -> tuple[int, tuple[int, ...], _State, float] | None:
+    """Four plane marks: the general reconstruction with ``Pi'`` through ``plane[:3]``.
+
+    The motion minimises the Sampson distances (pixels) of all marks, refined from the start
+    of least Sampson cost (``coplanar``'s motion; with n >= 8 the 8-point solution, skipped
+    when ``coplanar``'s motion already has an RMS Sampson distance within ``FAST_PX``), the
+    next start if the marks triangulated with it are not all in front of both cameras.
+    Returns ``(plane[3], plane[:3], state, rms)``, ``rms`` the RMS Sampson distance over the
+    2 n image points (first-order reprojection residual of the general model), or ``None``.
+    """
+    n = len(initial)
+    ms = camera.normalize(desired)
+    mi = camera.normalize(initial)
+
+    def rms_of(R: np.ndarray, t: np.ndarray) -> float:
+        return math.sqrt(float(np.sum(_sampson_px(camera, R, t, initial, desired) ** 2))
+                         / (2 * n))
+
+    starts = []
+    if coplanar is not None:
+        R, t = np.array(coplanar.rotation), np.array(coplanar.translation)
+        starts.append((rms_of(R, t), R, t))
+    if n >= _MIN_MARKS_GENERAL and not (starts and starts[0][0] <= FAST_PX):
+        try:
+            E = _essential(ms, mi)
+        except DegenerateConfiguration:
+            E = None
+        if E is not None:
+            best = None
+            for R, t in _decompose_essential(E):
+                X = _triangulate(R, t, ms, mi)
+                front = int(np.sum((X[:, 2] > 0) & (((X - t) @ R)[:, 2] > 0)))
+                if best is None or front > best[0]:
+                    best = (front, R, t)
+            assert best is not None
+            starts.append((rms_of(best[1], best[2]), best[1], best[2]))
+    for rms, R, t in sorted(starts, key=lambda s: s[0]):
+        if rms > FAST_PX:
+            R, t = _refine_epipolar(camera, initial, desired, R, t)
+            rms = rms_of(R, t)
+        X = _triangulate(R, t, ms, mi)
+        if (np.all(np.isfinite(X)) and np.all(X[:, 2] > 0)
+                and np.all(((X - t) @ R)[:, 2] > 0)):
+            return plane[3], plane[:3], _state_from_points(R, t, X, plane[:3]), rms
+    return None
+
+
+def _off_plane_leave_one_out(camera: Camera, initial: np.ndarray, desired: np.ndarray,
+                             plane: tuple[int, ...]
+                             ) -> tuple[int, tuple[int, ...], _State] | None:
+    """Five or more plane marks: each left out in turn, the linear homography route over the
+    others.  Returns ``(j, others, state)`` for the mark ``j`` whose removal best explains
+    the images (least reprojection residual; a mark off the plane spoils every homography
+    it takes part in), or ``None`` when no such reconstruction is physically valid."""
+    found = None
+    for j in plane:
+        others = tuple(k for k in plane if k != j)
+        try:
+            state, _ = _homography_route(camera, initial, desired, others, [], refine=False,
+                                         check_coplanar=False)
+        except (DegenerateConfiguration, ReconstructionFailed):
+            continue
+        res = _residual_px(camera, state.R, state.t, state.points(), initial, desired)
+        if math.isfinite(res) and (found is None or res < found[0]):
+            found = (res, j, others, state)
+    if found is None:
+        return None
+    return found[1], found[2], found[3]

@@ -19,6 +19,9 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"vsplan scenes generate: cannot write to {args.out}: {exc}", file=sys.stderr)
         return 2
+    except ValueError as exc:
+        print(f"vsplan scenes generate: {exc}", file=sys.stderr)
+        return 2
     except RuntimeError as exc:  # rejection sampling gave up
         print(f"vsplan scenes generate: {exc}", file=sys.stderr)
         return 1

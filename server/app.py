@@ -1,30 +1,41 @@
 """The HTTP service: ``POST /plan``, ``GET /health`` (FastAPI).
 
-Handlers are thin: pydantic validates the request at the edge, the planner runs in a worker
-thread (it is CPU-bound and must not block the event loop) with the time budget of the
-settings, and domain errors map to HTTP errors:
+Handlers are thin.  ``POST /plan`` reads the body (at most ``max_body_bytes``), then, in a
+worker thread (planning is CPU-bound and must not block the event loop; so are parsing,
+validating and encoding a large document), parses it with the planner's strict JSON reader,
+validates it with the planner's one validator (``PlanRequest.from_dict``: the same document
+gets the same answer from ``plan(dict)``, ``vsplan plan`` and this service), plans within
+the time budget and encodes the answer.  Every error body has one shape, ``{"detail":
+{"code", "message", "field", "reason", ...}}``:
 
-| outcome | status | body |
+| outcome | status | code |
 |---|---|---|
-| a plan | 200 | the plan (``docs/api.md``) |
-| schema violation | 422 | FastAPI's standard ``{"detail": [...]}`` |
-| domain error | 422 | ``{"detail": {"code", "message", "field"?, "reason"?}}`` |
-| body over ``max_body_bytes`` | 413 | ``{"detail": {"code": "payload_too_large", ...}}`` |
-| plan over ``timeout_s`` | 503 | ``{"detail": {"code": "timeout", ...}}`` |
+| a plan | 200 | |
+| the body is not JSON (syntax, NaN, lone surrogate, bad UTF-8) | 400 | ``invalid_json`` |
+| body over ``max_body_bytes`` (declared or streamed) | 413 | ``payload_too_large`` |
+| a Content-Type other than JSON | 415 | ``unsupported_media_type`` |
+| invalid request, beyond a limit of the cost model, or no plan | 422 | the planner's codes |
+| time budget exceeded | 503 | ``timeout`` |
+| no planning slot free within the budget | 503 | ``overloaded`` (with Retry-After) |
 
 A plan is JSON by default; a request with ``Accept: application/msgpack`` gets the same
 document as MessagePack, its arrays as raw float64 bytes (``docs/api.md``).  The errors
-of the table are JSON whatever the ``Accept`` header says.
+are JSON whatever the ``Accept`` header says.  A request whose client disconnects is
+cancelled (the planner stops at its next budget check).  At most ``max_concurrent_plans``
+plans run at once in a worker (memory per worker is bounded by that many of the worst
+accepted request, ``docs/service.md``).
 
 Several worker processes (``vsplan serve --workers N``) serve in parallel.
 """
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import json
 import logging
 import math
+import threading
 import time
 from collections.abc import Awaitable, Callable
 from contextlib import asynccontextmanager
@@ -35,26 +46,27 @@ import numpy as np
 import orjson
 from fastapi import FastAPI, Query, Request
 from fastapi.concurrency import run_in_threadpool
-from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from vsplan.planner.errors import PlanningError, PlanningFailed
+from vsplan.planner.cost_model import MAX_RESPONSE_BYTES, Budget
+from vsplan.planner.errors import InvalidJSON, PlanningError, PlanningFailed
 from vsplan.planner.pipeline import plan as run_plan
+from vsplan.planner.request import PlanRequest, parse_json
 
 from . import package_version
-from .schemas import (
-    BadRequestModel,
-    ErrorModel,
-    HealthModel,
-    PlanRequestModel,
-    PlanResponseModel,
-    UnprocessableModel,
-)
+from .schemas import ErrorModel, HealthModel, PlanRequestModel, PlanResponseModel
 from .settings import Settings
 
 MSGPACK = "application/msgpack"
 MSGPACK_TYPES = (MSGPACK, "application/x-msgpack", "application/vnd.msgpack")
+#: Longest message an error body carries (characters); longer ones are cut.
+MAX_MESSAGE_CHARS = 2000
+#: Seconds past the time budget after which the handler answers 503 even if the plan's
+#: thread has not stopped yet (an NLP build or solve that had started).
+GRACE_S = 0.5
 
 log = logging.getLogger("vsplan.server")
 access_log = logging.getLogger("vsplan.access")
@@ -63,9 +75,41 @@ ASGIApp = Callable[[dict, Callable[[], Awaitable[dict]], Callable[[dict], Awaita
                    Awaitable[None]]
 
 
+def error_body(code: str, message: str, field: str | None = None, reason: str | None = None,
+               **extra: Any) -> dict[str, Any]:
+    """The one error body of the service: ``{"detail": {"code", "message", "field",
+    "reason", **extra}}`` (non-finite floats as strings, the message cut to
+    ``MAX_MESSAGE_CHARS``)."""
+    if len(message) > MAX_MESSAGE_CHARS:
+        message = message[:MAX_MESSAGE_CHARS] + "..."
+    detail = {"code": code, "message": message, "field": field, "reason": reason}
+    detail.update({k: v for k, v in extra.items() if k not in detail})
+    return {"detail": _finite(detail)}
+
+
+def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None,
+                   **fields: Any) -> Response:
+    """An error response with :func:`error_body`."""
+    body = orjson.dumps(error_body(code, message, **fields))
+    return Response(body, status_code=status, media_type="application/json", headers=headers)
+
+
+def _planning_error(exc: PlanningError, timeout_s: float) -> Response:
+    d = exc.to_dict()
+    code, message = d.pop("code"), d.pop("message")
+    if isinstance(exc, InvalidJSON):
+        return error_response(400, code, message, **d)
+    if isinstance(exc, PlanningFailed) and exc.reason in ("timeout", "cancelled"):
+        return error_response(503, "timeout", f"planning exceeded the server's time budget "
+                                              f"of {timeout_s:g} s", reason="timeout")
+    return error_response(422, code, message, **d)
+
+
 class BodyLimit:
-    """ASGI middleware: 413 for a request body larger than ``limit`` bytes (declared in
-    Content-Length, or counted while it streams in)."""
+    """ASGI middleware: 413 for a request body larger than ``limit`` bytes, declared in
+    Content-Length or counted while it streams in (chunked or not).  The body is read here,
+    before the app runs, and replayed to it; after it, the app receives the connection's
+    own messages (the disconnect)."""
 
     def __init__(self, app: ASGIApp, limit: int) -> None:
         self.app, self.limit = app, limit
@@ -78,34 +122,35 @@ class BodyLimit:
         if declared is not None and declared.isdigit() and int(declared) > self.limit:
             await self._reject(send)
             return
-        seen = 0
-
-        async def limited_receive() -> dict:
-            nonlocal seen
+        chunks, seen = [], 0
+        while True:
             message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > self.limit:
-                    raise _TooLarge
-            return message
+            if message["type"] != "http.request":  # the client went away
+                return
+            chunk = message.get("body", b"")
+            seen += len(chunk)
+            if seen > self.limit:
+                await self._reject(send)
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        replay: list[dict] = [{"type": "http.request", "body": b"".join(chunks),
+                               "more_body": False}]
 
-        try:
-            await self.app(scope, limited_receive, send)
-        except _TooLarge:
-            await self._reject(send)
+        async def replayed_receive() -> dict:
+            return replay.pop() if replay else await receive()
+
+        await self.app(scope, replayed_receive, send)
 
     async def _reject(self, send) -> None:
-        body = json.dumps({"detail": {
-            "code": "payload_too_large",
-            "message": f"the request body exceeds {self.limit} bytes"}}).encode()
+        body = orjson.dumps(error_body("payload_too_large",
+                                       f"the request body exceeds {self.limit} bytes"))
         await send({"type": "http.response.start", "status": 413,
                     "headers": [(b"content-type", b"application/json"),
-                                (b"content-length", str(len(body)).encode())]})
+                                (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})
         await send({"type": "http.response.body", "body": body})
-
-
-class _TooLarge(Exception):
-    pass
 
 
 class AccessLog:
@@ -141,10 +186,43 @@ class AccessLog:
                     "planning_ms": seen["planning_ms"]}))
 
 
+def _json_media(content_type: str | None) -> bool:
+    """Whether a Content-Type is JSON (``application/json``, ``*/*+json``) or absent."""
+    if not content_type:
+        return True
+    media = content_type.split(";")[0].strip().lower()
+    return media == "application/json" or (media.startswith("application/")
+                                            and media.endswith("+json"))
+
+
+def _plan_document(body: bytes, budget: Budget, msgpack_wanted: bool,
+                   arrays: str) -> tuple[bytes, str, float]:
+    """In a worker thread: parse, validate, plan and encode.  Returns (payload, media type,
+    planning_ms); raises the planner's errors."""
+    request = PlanRequest.from_dict(parse_json(body))
+    budget.check("before planning")
+    result = run_plan(request, budget=budget)
+    budget.check("before encoding the plan")
+    document = result.to_dict(arrays=True)
+    if msgpack_wanted:
+        # raw float64 bytes: ~10x cheaper to write and to read than base64 in JSON
+        payload, media = msgpack.packb(_binary_arrays(document)), MSGPACK
+    else:
+        if arrays == "base64":
+            document = _base64_arrays(document)
+        # orjson: ~20x faster than json.dumps on the ~10^5 floats of a plan (full precision)
+        payload = orjson.dumps(document, option=orjson.OPT_SERIALIZE_NUMPY)
+        media = "application/json"
+    if len(payload) > MAX_RESPONSE_BYTES:  # the cost model makes this impossible
+        raise RuntimeError(f"a response of {len(payload)} bytes broke the response cap")
+    return payload, media, result.diagnostics.planning_ms
+
+
 def create_app(settings: Settings | None = None) -> ASGIApp:
     """The service as an ASGI application for ``settings`` (default: from the environment):
     the FastAPI app inside the access-log and body-limit middlewares."""
     settings = Settings.from_env() if settings is None else settings
+    slots: dict[str, asyncio.Semaphore] = {}
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -164,61 +242,128 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
     app.state.settings = settings
 
     @app.exception_handler(RequestValidationError)
-    async def schema_violation(request, exc: RequestValidationError) -> JSONResponse:
-        # FastAPI's standard 422 body; non-finite inputs (NaN/Infinity, which Python's JSON
-        # parser accepts) are echoed as strings, since strict JSON cannot carry them
-        return JSONResponse(status_code=422,
-                            content={"detail": _finite(jsonable_encoder(exc.errors()))})
+    async def query_violation(request, exc: RequestValidationError) -> Response:
+        # only the query string is validated by FastAPI (the body is the planner's)
+        errors = exc.errors()
+        first = errors[0] if errors else {}
+        loc = [str(x) for x in first.get("loc", ())]
+        name = ".".join(loc[1:]) or None
+        return error_response(422, "invalid_input",
+                              f"{name or 'request'}: {first.get('msg', 'invalid')}",
+                              field=name)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request, exc: StarletteHTTPException) -> Response:
+        codes = {404: "not_found", 405: "method_not_allowed"}
+        return error_response(exc.status_code, codes.get(exc.status_code, "http_error"),
+                              str(exc.detail), headers=getattr(exc, "headers", None))
 
     @app.get("/health", response_model=HealthModel, summary="Liveness and version")
     async def health() -> dict[str, str]:
         return {"status": "ok", "version": package_version()}
 
+    errors_doc = {
+        400: {"model": ErrorModel, "description": "the body is not JSON (invalid_json)"},
+        413: {"model": ErrorModel, "description": "request body too large"},
+        415: {"model": ErrorModel, "description": "Content-Type is not application/json"},
+        422: {"model": ErrorModel, "description": "invalid request, too expensive, or no "
+                                                  "plan (docs/api.md)"},
+        503: {"model": ErrorModel, "description": "time budget exceeded (timeout), or no "
+                                                  "planning slot (overloaded)"},
+    }
+
     @app.post("/plan", response_model=PlanResponseModel, summary="Plan image trajectories",
-              responses={400: {"model": BadRequestModel, "description": "body is not JSON"},
-                         422: {"model": UnprocessableModel,
-                               "description": "invalid request or no plan"},
-                         413: {"model": ErrorModel, "description": "request body too large"},
-                         503: {"model": ErrorModel, "description": "time budget exceeded"},
-                         200: {"content": {MSGPACK: {"schema": {
-                             "type": "string", "format": "binary",
-                             "description": "with Accept: application/msgpack -- the same "
-                                            "document as MessagePack, each numeric array "
-                                            "{dtype: '<f8', shape, data: raw C-order "
-                                            "bytes (bin)} (docs/api.md)"}}}}})
-    async def post_plan(body: PlanRequestModel, http: Request,
+              responses={**errors_doc, 200: {"content": {MSGPACK: {"schema": {
+                  "type": "string", "format": "binary",
+                  "description": "with Accept: application/msgpack -- the same document as "
+                                 "MessagePack, each numeric array {dtype: '<f8', shape, "
+                                 "data: raw C-order bytes (bin)} (docs/api.md)"}}}}},
+              openapi_extra={"requestBody": {"required": True, "content": {
+                  "application/json": {"schema": {
+                      "$ref": "#/components/schemas/PlanRequestModel"}}}}})
+    async def post_plan(http: Request,
                         arrays: Literal["lists", "base64"] = Query(
             "lists", description="encoding of the plan's numeric arrays in a JSON response: "
                                  "nested lists (the contract) or base64 EncodedArrays -- "
                                  "the same float64 values, ~2.5x smaller and ~10x cheaper "
                                  "to parse; ignored when the Accept header asks for "
                                  "MessagePack (raw bytes)")) -> Response:
-        request = body.model_dump(exclude_unset=True)
+        t0 = time.perf_counter()
+        if not _json_media(http.headers.get("content-type")):
+            return error_response(415, "unsupported_media_type",
+                                  f"the request body must be JSON (Content-Type: "
+                                  f"application/json), not "
+                                  f"{http.headers.get('content-type', '')[:100]!r}")
+        body = await http.body()
+        slot = slots.get("plan")
+        if slot is None:  # created in the running loop
+            slot = slots["plan"] = asyncio.Semaphore(settings.max_concurrent_plans)
         try:
-            result = await run_in_threadpool(run_plan, request, timeout=settings.timeout_s)
-        except PlanningFailed as exc:
-            if exc.reason == "timeout":
-                return JSONResponse(status_code=503, content={"detail": {
-                    "code": "timeout", "reason": "timeout",
-                    "message": f"planning exceeded the server's time budget of "
-                               f"{settings.timeout_s:g} s"}})
-            return JSONResponse(status_code=422, content={"detail": _finite(exc.to_dict())})
+            await asyncio.wait_for(slot.acquire(), timeout=settings.timeout_s)
+        except TimeoutError:
+            return error_response(503, "overloaded",
+                                  f"no planning slot became free within the time budget "
+                                  f"of {settings.timeout_s:g} s", reason="overloaded",
+                                  headers={"retry-after": "1"})
+        cancel = threading.Event()
+        budget = Budget(max(0.0, settings.timeout_s - (time.perf_counter() - t0)), cancel)
+        work = asyncio.ensure_future(run_in_threadpool(
+            _plan_document, body, budget, wants_msgpack(http.headers.get("accept", "")),
+            arrays))
+        # the slot is the thread's until the thread ends, not the response's
+        work.add_done_callback(lambda _: slot.release())
+        watcher = asyncio.ensure_future(_disconnected(http))
+        try:
+            await asyncio.wait({work, watcher}, timeout=budget.remaining() + GRACE_S,
+                               return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            watcher.cancel()
+        if not work.done():
+            cancel.set()  # the planner stops at its next budget check
+            work.add_done_callback(_consume)
+            if watcher.done() and not watcher.cancelled():
+                return Response(status_code=499)  # nobody is listening
+            return error_response(503, "timeout", f"planning exceeded the server's time "
+                                                  f"budget of {settings.timeout_s:g} s",
+                                  reason="timeout")
+        try:
+            payload, media, planning_ms = work.result()
         except PlanningError as exc:
-            return JSONResponse(status_code=422, content={"detail": _finite(exc.to_dict())})
-        headers = {"x-planning-ms": f"{result.diagnostics.planning_ms:.3f}",
-                   "vary": "accept"}
-        document = result.to_dict(arrays=True)
-        if wants_msgpack(http.headers.get("accept", "")):
-            # raw float64 bytes: ~10x cheaper to write and to read than base64 in JSON
-            return Response(msgpack.packb(_binary_arrays(document)), media_type=MSGPACK,
-                            headers=headers)
-        # orjson: ~20x faster than json.dumps on the ~10^5 floats of a plan (full precision)
-        if arrays == "base64":
-            document = _base64_arrays(document)
-        payload = orjson.dumps(document, option=orjson.OPT_SERIALIZE_NUMPY)
-        return Response(payload, media_type="application/json", headers=headers)
+            return _planning_error(exc, settings.timeout_s)
+        return Response(payload, media_type=media, headers={
+            "x-planning-ms": f"{planning_ms:.3f}", "vary": "accept"})
 
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            doc = get_openapi(title=app.title, version=app.version,
+                              description=app.description, routes=app.routes)
+            schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+            req = PlanRequestModel.model_json_schema(
+                ref_template="#/components/schemas/{model}")
+            schemas.update(req.pop("$defs", {}))
+            schemas["PlanRequestModel"] = req
+            app.openapi_schema = doc
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return AccessLog(BodyLimit(app, settings.max_body_bytes))
+
+
+async def _disconnected(http: Request) -> None:
+    """Returns when the client has gone (the body has been read: the next ASGI message is
+    the disconnect)."""
+    while True:
+        message = await http.receive()
+        if message["type"] == "http.disconnect":
+            return
+
+
+def _consume(task: asyncio.Future) -> None:
+    """Retrieve an abandoned plan's outcome (so that asyncio does not log it)."""
+    if not task.cancelled():
+        exc = task.exception()
+        if exc is not None and not isinstance(exc, PlanningError):
+            log.error("an abandoned plan failed: %r", exc)
 
 
 def _encoded_arrays(value: Any, data: Callable[[np.ndarray], Any]) -> Any:

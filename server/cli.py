@@ -6,7 +6,11 @@
     vsplan serve [--host --port --workers --timeout]
 
 Exit status: 0 when every request planned, 1 when one was refused or failed, 2 on usage
-errors.  Heavy modules are imported only by the command that needs them.
+errors.  Files are read as bytes by ``vsplan.planner.request.parse_json``, the parser of
+``POST /plan``.  Every refusal is an error object (``invalid_json``, ``invalid_input``, the
+planner's, or ``internal_error`` naming an unexpected exception), never a traceback; a
+bad scene file gets its line and its error file and the batch goes on.  Heavy modules are
+imported only by the command that needs them.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,16 +32,25 @@ def request_from_scene(scene: dict[str, Any]) -> dict[str, Any]:
 
 
 def _plan_one(request: Any, server: str | None = None) -> tuple[bool, dict[str, Any]]:
-    """(ok, response or error object), planned in-process or through ``server``."""
-    if server is not None:
-        return _plan_remote(request, server)
-    from vsplan.planner.errors import PlanningError
-    from vsplan.planner.pipeline import plan
+    """(ok, response or error object), planned in-process or through ``server``.
 
+    A domain error is the planner's error object; any other exception (a bug, or a
+    request the planner did not foresee) becomes an ``internal_error`` object naming the
+    exception, so that one request never ends a batch with a traceback.
+    """
     try:
-        return True, plan(request).to_dict()
-    except PlanningError as exc:
-        return False, {"status": "error", **exc.to_dict()}
+        if server is not None:
+            return _plan_remote(request, server)
+        from vsplan.planner.errors import PlanningError
+        from vsplan.planner.pipeline import plan
+
+        try:
+            return True, plan(request).to_dict()
+        except PlanningError as exc:
+            return False, {"status": "error", **exc.to_dict()}
+    except Exception as exc:  # reported as an error object, never hidden
+        return False, _error("internal_error", f"{type(exc).__name__}: {exc}",
+                             exception=type(exc).__name__)
 
 
 def _plan_remote(request: Any, server: str) -> tuple[bool, dict[str, Any]]:
@@ -61,32 +75,140 @@ def _error(code: str, message: str, **extra: Any) -> dict[str, Any]:
 
 
 def _read_json(path: str) -> tuple[Any, dict[str, Any] | None]:
-    """(document, None) or (None, error object) for a file path ('-' is stdin)."""
+    """(document, None) or (None, error object) for a file path ('-' is stdin).
+
+    The file is read as bytes and parsed by ``vsplan.planner.request.parse_json``, the
+    parser of ``POST /plan``: the same document gets the same decision from both.  A file
+    that cannot be read is ``invalid_input``; one that is not strict JSON in UTF-8 is
+    ``invalid_json``.
+    """
+    from vsplan.planner.errors import InvalidJSON
+    from vsplan.planner.request import parse_json
+
+    shown = _printable(path)
     try:
-        text = sys.stdin.read() if path == "-" else Path(path).read_text()
+        data = sys.stdin.buffer.read() if path == "-" else Path(path).read_bytes()
     except OSError as exc:
-        return None, _error("invalid_input", f"cannot read {path}: {exc.strerror or exc}")
+        return None, _error("invalid_input", f"cannot read {shown}: {exc.strerror or exc}")
     try:
-        return json.loads(text), None
-    except json.JSONDecodeError as exc:
-        return None, _error("invalid_input", f"{path} is not valid JSON: {exc}")
+        return parse_json(data), None
+    except InvalidJSON as exc:
+        return None, {"status": "error", **exc.to_dict(),
+                      "message": f"{shown}: {exc.message}"}
+
+
+#: The longest output file stem of ``vsplan plan --scene`` (characters; and at most
+#: ``_MAX_NAME_BYTES`` bytes in UTF-8, so that "-<k>.json" still fits a file name).
+_MAX_NAME_CHARS = 100
+_MAX_NAME_BYTES = 200
+
+
+def _printable(text: str) -> str:
+    """``text`` safe to print on one line: control characters as backslash escapes, and
+    the undecodable bytes of a file name (surrogate escapes) as ``\\xNN``."""
+    out = []
+    for c in text:
+        if c.isprintable():
+            out.append(c)
+        elif 0xDC80 <= ord(c) <= 0xDCFF:
+            out.append(f"\\x{ord(c) - 0xDC00:02x}")
+        else:
+            out.append(c.encode("unicode_escape").decode("ascii"))
+    return "".join(out)
+
+
+def _safe_stem(raw: str) -> str:
+    """``raw`` as a file stem: its last path component (``/`` or ``\\``), without control,
+    format or surrogate characters, trimmed of spaces and dots, capped in length; ``""``
+    when nothing is left."""
+    import unicodedata
+
+    name = raw.replace("\\", "/").rsplit("/", 1)[-1]
+    name = "".join(c for c in name if unicodedata.category(c)[0] != "C")
+    name = name.strip(" .")[:_MAX_NAME_CHARS]
+    while len(name.encode("utf-8")) > _MAX_NAME_BYTES:
+        name = name[:-1]
+    return name.rstrip(" .")
 
 
 def _output_name(scene: Any, path: str, taken: set[str]) -> str:
-    """A safe, unique file stem: the scene's name without any directory part."""
+    """A safe, unique file stem for the response of the scene file ``path``: the scene's
+    ``name`` made safe (``_safe_stem``), else the file's stem, else ``"scene"``; ``-2``,
+    ``-3``... when taken (compared without case, for case-insensitive file systems)."""
     raw = scene.get("name") if isinstance(scene, dict) else None
-    name = Path(raw).name if isinstance(raw, str) else ""
-    if name in ("", ".", ".."):
-        name = Path(path).stem
+    name = _safe_stem(raw) if isinstance(raw, str) else ""
+    name = name or _safe_stem(Path(path).stem) or "scene"
     stem, k = name, 2
-    while name in taken:
+    while name.casefold() in taken:
         name = f"{stem}-{k}"
         k += 1
-    taken.add(name)
+    taken.add(name.casefold())
     return name
 
 
+def _one_line(text: Any, limit: int = 300) -> str:
+    """``text`` on one printable line of at most ``limit`` characters."""
+    line = _printable(" ".join(str(text).split()))
+    return line if len(line) <= limit else line[:limit - 3] + "..."
+
+
+def _plan_scene_file(path: str, server: str | None) -> tuple[Any, bool, dict[str, Any]]:
+    """(scene or None, ok, response or error object) of one scene file."""
+    scene, err = _read_json(path)
+    if err is not None:
+        return None, False, err
+    if not isinstance(scene, dict):
+        return None, False, _error("invalid_input",
+                                   f"{_printable(path)} is not a scene (a JSON object)")
+    missing = [k for k in ("camera", "initial", "desired") if k not in scene]
+    if missing:
+        return scene, False, _error("invalid_input",
+                                    f"{_printable(path)}: the scene has no '{missing[0]}' "
+                                    "(docs/scene-format.md)", field=missing[0])
+    ok, body = _plan_one(request_from_scene(scene), server)
+    return scene, ok, body
+
+
+def _plan_scenes(paths: Sequence[str], out: Path, server: str | None) -> int:
+    """Plan each scene file into ``out``, one line each; a bad scene never stops the
+    batch.  0 when every scene planned, else 1."""
+    all_ok, taken = True, set()
+    for path in paths:
+        scene, ok, body = _plan_scene_file(path, server)
+        name = _output_name(scene, path, taken)
+        shown = _printable(name)
+        all_ok &= ok
+        target = out / f"{name}.json"
+        try:
+            target.write_text(json.dumps(body, default=str))
+        except OSError as exc:
+            all_ok = False
+            print(f"{shown}: cannot write {_printable(str(target))}: {exc.strerror or exc}")
+            continue
+        if ok:
+            print(f"{shown}: ok  {_summary(body)}")
+        else:
+            reason = f" {body['reason']}" if body.get("reason") else ""
+            print(f"{shown}: {body.get('code', 'error')}{reason}: "
+                  f"{_one_line(body.get('message', ''))}")
+    return 0 if all_ok else 1
+
+
+def _summary(body: dict[str, Any]) -> str:
+    """The figures of a planned response, for its line of ``vsplan plan --scene``."""
+    try:
+        d = body["diagnostics"]
+        return (f"N={len(body['times'])}  {d['planning_ms']:.1f} ms  "
+                f"min_border={d['min_border_px']:.1f} px  escapes={d['escapes']}")
+    except (KeyError, TypeError, ValueError):  # a service's body without the figures
+        return "(no diagnostics)"
+
+
 def _cmd_plan(args: argparse.Namespace) -> int:
+    if args.server is not None and not args.server.startswith(("http://", "https://")):
+        print(f"vsplan plan: --server must be an http:// or https:// URL, got "
+              f"{_one_line(args.server)}", file=sys.stderr)
+        return 2
     if args.scene:
         if args.request is not None:
             print("vsplan plan: give either REQUEST.json or --scene, not both", file=sys.stderr)
@@ -98,37 +220,21 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            print(f"vsplan plan: cannot create the output folder {out}: {exc}", file=sys.stderr)
+            print(f"vsplan plan: cannot create the output folder {_printable(str(out))}: "
+                  f"{exc.strerror or exc}", file=sys.stderr)
             return 2
-        all_ok, taken = True, set()
-        for path in args.scene:
-            scene, err = _read_json(path)
-            if err is None and not isinstance(scene, dict):
-                err = _error("invalid_input", f"{path} is not a scene object")
-            name = _output_name(scene, path, taken)
-            if err is None:
-                ok, body = _plan_one(request_from_scene(scene), args.server)
-            else:
-                ok, body = False, err
-            all_ok &= ok
-            (out / f"{name}.json").write_text(json.dumps(body))
-            if ok:
-                d = body["diagnostics"]
-                print(f"{name}: ok  N={len(body['times'])}  {d['planning_ms']:.1f} ms  "
-                      f"min_border={d['min_border_px']:.1f} px  escapes={d['escapes']}")
-            else:
-                print(f"{name}: {body['code']} {body.get('reason', '')}: {body['message']}")
-        return 0 if all_ok else 1
+        return _plan_scenes(args.scene, out, args.server)
     if args.request is None:
         print("vsplan plan: give REQUEST.json or --scene FILE ... --out DIR", file=sys.stderr)
         return 2
     request, err = _read_json(args.request)
     ok, body = (False, err) if err is not None else _plan_one(request, args.server)
-    print(json.dumps(body, indent=args.indent))
+    print(json.dumps(body, indent=args.indent, default=str))
     return 0 if ok else 1
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
+    import math
     import os
 
     from .settings import Settings, SettingsError
@@ -148,9 +254,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     # every process (the one worker, or each of N) builds its app from these, through the
     # factory: nothing may build it before they are set
     os.environ.update(settings.to_env())
+    # the protocol adds header and body read timeouts to uvicorn's keep-alive timeout
+    # (server/protocol.py); all three are in the settings
     uvicorn.run("vsplan.server.app:create_app", factory=True, host=settings.host,
                 port=settings.port, workers=settings.workers, access_log=False,
-                log_level=settings.log_level)
+                log_level=settings.log_level,
+                http="vsplan.server.protocol:TimedHttpToolsProtocol",
+                timeout_keep_alive=max(1, math.ceil(settings.keepalive_s)))
     return 0
 
 

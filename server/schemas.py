@@ -1,8 +1,11 @@
-"""The JSON contract of ``POST /plan`` as pydantic models: validation at the edge, and the
-OpenAPI document (``/openapi.json``, ``/docs``) with every field's unit and default.
+"""The JSON contract of ``POST /plan`` as pydantic models, for the OpenAPI document
+(``/openapi.json``, ``/docs``) with every field's unit and default.
 
-The models mirror ``docs/api.md``; the planner validates the domain (marks inside the image,
-indices in range, ...) and answers with its own typed errors.
+The models document; they do not decide.  The service hands the body to the planner's one
+validator (``vsplan.planner.request``), so that a document gets the same answer over HTTP
+as from ``plan(dict)`` and ``vsplan plan``.  The request models are strict (no coercion,
+like the validator) and carry its limits; the validator checks more than a schema can say
+(marks inside the image, index ranges against n, the cost model).
 """
 
 from __future__ import annotations
@@ -11,11 +14,13 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StrictBool
 
-from vsplan.planner.pipeline import (
+from vsplan.planner.camera import MIN_PIXELS
+from vsplan.planner.request import (
     DEFAULTS,
     FRAME_PERIOD_RANGE,
     MAX_ITERATIONS,
     MAX_MARKS,
+    MAX_OCCLUSIONS,
     STEP_RANGE,
 )
 
@@ -26,19 +31,20 @@ Index = Annotated[int, Field(ge=0, lt=MAX_MARKS)]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class CameraModel(_Strict):
     """Pinhole intrinsics: ``u = fx x + skew y + cx``, ``v = fy y + cy``."""
 
-    fx: Finite = Field(gt=0, description="focal length along u, pixels")
-    fy: Finite = Field(gt=0, description="focal length along v, pixels")
+    fx: Finite = Field(ge=MIN_PIXELS, description="focal length along u, pixels")
+    fy: Finite = Field(ge=MIN_PIXELS, description="focal length along v, pixels")
     cx: Finite = Field(description="principal point u, pixels")
     cy: Finite = Field(description="principal point v, pixels")
     skew: Finite = Field(0.0, description="skew, pixels")
-    width: Finite = Field(gt=0, description="image width, pixels (0 <= u <= width)")
-    height: Finite = Field(gt=0, description="image height, pixels (0 <= v <= height)")
+    width: Finite = Field(ge=MIN_PIXELS, description="image width, pixels (0 <= u <= width)")
+    height: Finite = Field(ge=MIN_PIXELS,
+                           description="image height, pixels (0 <= v <= height)")
 
 
 class VisibilityModel(_Strict):
@@ -76,7 +82,7 @@ class PlanRequestModel(_Strict):
                     "(general target, n >= 8), or null (general target, triple chosen)")
     visibility: VisibilityModel = Field(default_factory=VisibilityModel,
                                         description="the visibility barrier V1")
-    occlusions: list[OcclusionModel] = Field(default_factory=list, max_length=64,
+    occlusions: list[OcclusionModel] = Field(default_factory=list, max_length=MAX_OCCLUSIONS,
                                              description="self-occlusion constraints (V2)")
     step: Finite = Field(DEFAULTS["step"], ge=STEP_RANGE[0], le=STEP_RANGE[1],
                          description="epsilon, the length of a full step, in Upsilon units")
@@ -185,32 +191,31 @@ class PlanResponseModel(BaseModel):
 
 
 class ErrorDetailModel(BaseModel):
-    """A domain error; ``field`` names the faulty request field, ``reason`` refines
-    ``planning_failed``."""
+    """Every error of the service: ``code`` says what went wrong, ``field`` names the faulty
+    request field (null if none), ``reason`` refines ``planning_failed`` and ``timeout``;
+    some codes add keys (``too_expensive``: ``limit``, ``value``, ``maximum``)."""
 
     model_config = ConfigDict(extra="allow")
-    code: str = Field(description="invalid_input | degenerate_configuration | "
-                                  "reconstruction_failed | planning_failed | timeout | "
-                                  "payload_too_large")
-    message: str
-    field: str | None = None
-    reason: str | None = None
+    code: Literal["invalid_json", "payload_too_large", "unsupported_media_type",
+                  "invalid_input", "degenerate_configuration", "reconstruction_failed",
+                  "planning_failed", "too_expensive", "timeout", "overloaded",
+                  "request_timeout", "not_found", "method_not_allowed", "http_error"] = Field(
+        description="400 invalid_json; 413 payload_too_large; 415 unsupported_media_type; "
+                    "422 invalid_input, degenerate_configuration, reconstruction_failed, "
+                    "planning_failed, too_expensive; 503 timeout, overloaded; 408 "
+                    "request_timeout; 404 not_found; 405 method_not_allowed")
+    message: str = Field(description="for a person; at most ~2000 characters")
+    field: str | None = Field(description="the request field at fault, e.g. 'initial[3]'")
+    reason: str | None = Field(
+        description="planning_failed: local_minimum | max_iterations | infeasible_endpoint | "
+                    "spline_violation | numerical_error; timeout: timeout; overloaded: "
+                    "overloaded")
 
 
 class ErrorModel(BaseModel):
+    """The body of every error response."""
+
     detail: ErrorDetailModel
-
-
-class BadRequestModel(BaseModel):
-    """400: the body could not be parsed (not UTF-8 / not JSON)."""
-
-    detail: str
-
-
-class UnprocessableModel(BaseModel):
-    """422: a domain error (an object), or FastAPI's schema errors (a list)."""
-
-    detail: ErrorDetailModel | list[dict[str, Any]]
 
 
 class HealthModel(BaseModel):

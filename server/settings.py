@@ -7,6 +7,11 @@
 | ``VSPLAN_WORKERS`` | ``1`` | worker processes (planning is CPU-bound: one per core) |
 | ``VSPLAN_TIMEOUT_S`` | ``10`` | time budget of one plan; beyond it 503 ``timeout`` |
 | ``VSPLAN_MAX_BODY_BYTES`` | ``1048576`` | larger request bodies get 413 |
+| ``VSPLAN_MAX_CONCURRENT_PLANS`` | ``2`` | plans running at once in one worker; others wait |
+|   |   | for a slot within the time budget, then get 503 ``overloaded`` |
+| ``VSPLAN_HEADER_TIMEOUT_S`` | ``5`` | a request's headers must arrive within this (408) |
+| ``VSPLAN_BODY_TIMEOUT_S`` | ``10`` | its body within this after the headers (closed) |
+| ``VSPLAN_KEEPALIVE_S`` | ``5`` | an idle keep-alive connection is closed after this |
 | ``VSPLAN_LOG_LEVEL`` | ``info`` | ``debug``, ``info``, ``warning``, ``error`` |
 """
 
@@ -31,6 +36,10 @@ class Settings:
     workers: int = 1
     timeout_s: float = 10.0
     max_body_bytes: int = 1 << 20
+    max_concurrent_plans: int = 2
+    header_timeout_s: float = 5.0
+    body_timeout_s: float = 10.0
+    keepalive_s: float = 5.0
     log_level: str = "info"
 
     @classmethod
@@ -60,6 +69,11 @@ class Settings:
             raise SettingsError(f"{PREFIX}TIMEOUT_S must be positive, got {self.timeout_s}")
         if self.max_body_bytes < 1024:
             raise SettingsError(f"{PREFIX}MAX_BODY_BYTES must be >= 1024")
+        if self.max_concurrent_plans < 1:
+            raise SettingsError(f"{PREFIX}MAX_CONCURRENT_PLANS must be >= 1")
+        for name in ("header_timeout_s", "body_timeout_s", "keepalive_s"):
+            if not getattr(self, name) > 0:
+                raise SettingsError(f"{PREFIX}{name.upper()} must be positive")
         if self.log_level not in LOG_LEVELS:
             raise SettingsError(f"{PREFIX}LOG_LEVEL must be one of {LOG_LEVELS}")
 

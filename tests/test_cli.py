@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from vsplan.cli import main
 from vsplan.server.cli import request_from_scene
 
@@ -78,7 +80,8 @@ def test_bad_json_is_an_error_object(tmp_path, capsys):
     f = tmp_path / "bad.json"
     f.write_text("{not json")
     assert main(["plan", str(f)]) == 1
-    assert "not valid JSON" in json.loads(capsys.readouterr().out)["message"]
+    body = json.loads(capsys.readouterr().out)
+    assert body["code"] == "invalid_json" and "not valid JSON" in body["message"]
 
 
 def test_scene_names_cannot_escape_the_output_folder(tmp_path):
@@ -114,7 +117,7 @@ def test_unreadable_scene_does_not_abandon_the_batch(tmp_path):
                  "--out", str(out)])
     assert code == 1
     assert json.loads((out / "missing.json").read_text())["code"] == "invalid_input"
-    assert json.loads((out / "broken.json").read_text())["code"] == "invalid_input"
+    assert json.loads((out / "broken.json").read_text())["code"] == "invalid_json"
     assert json.loads((out / "mixed-1-007.json").read_text())["status"] == "ok"
 
 
@@ -123,3 +126,225 @@ def test_out_is_a_file(tmp_path, capsys):
     f.write_text("x")
     assert main(["plan", "--scene", str(SCENE_FILES[0]), "--out", str(f)]) == 2
     assert "output folder" in capsys.readouterr().err
+
+
+# Bad files and names: one error (line or object) each, never a traceback, and a batch
+# goes on past them.
+
+def _scene_file(tmp_path, stem, **changes):
+    f = tmp_path / f"{stem}.json"
+    f.write_text(json.dumps(dict(load_scene("mixed-1-007"), **changes)))
+    return f
+
+
+def _lines(out):
+    return [line for line in out.splitlines() if line.strip()]
+
+
+def test_non_utf8_request_file_is_invalid_json(tmp_path, capsys):
+    f = tmp_path / "req.json"
+    f.write_bytes(b'{"camera": "\xff\xfe"}')
+    assert main(["plan", str(f)]) == 1
+    out = capsys.readouterr()
+    assert json.loads(out.out)["code"] == "invalid_json" and out.err == ""
+
+
+@pytest.mark.parametrize("text", ['{"camera": NaN}', '{"camera": {"fx": Infinity}}',
+                                  '{"camera": "\\ud800"}'], ids=["nan", "infinity",
+                                                                 "lone-surrogate"])
+def test_non_strict_json_request_is_invalid_json(tmp_path, capsys, text):
+    f = tmp_path / "req.json"
+    f.write_text(text)
+    assert main(["plan", str(f)]) == 1
+    body = json.loads(capsys.readouterr().out)
+    assert body["status"] == "error" and body["code"] == "invalid_json"
+
+
+def test_request_from_stdin_is_read_as_bytes(monkeypatch, capsys):
+    import io
+
+    stdin = io.TextIOWrapper(io.BytesIO(b'{"a": "\xff"}'), encoding="utf-8")
+    monkeypatch.setattr(sys, "stdin", stdin)
+    assert main(["plan", "-"]) == 1
+    assert json.loads(capsys.readouterr().out)["code"] == "invalid_json"
+
+
+def test_non_utf8_scene_does_not_stop_the_batch(tmp_path, capsys):
+    bad = tmp_path / "latin1.json"
+    bad.write_bytes(b'{"name": "caf\xe9"}')
+    good = _scene_file(tmp_path, "good")
+    out = tmp_path / "o"
+    assert main(["plan", "--scene", str(bad), str(good), "--out", str(out)]) == 1
+    lines = _lines(capsys.readouterr().out)
+    assert len(lines) == 2 and lines[0].startswith("latin1: invalid_json: ")
+    assert lines[1].startswith("mixed-1-007: ok")
+    assert json.loads((out / "latin1.json").read_text())["code"] == "invalid_json"
+    assert json.loads((out / "mixed-1-007.json").read_text())["status"] == "ok"
+
+
+def test_scene_named_with_300_characters_gets_a_capped_file_name(tmp_path, capsys):
+    files = [_scene_file(tmp_path, "long", name="x" * 300),
+             _scene_file(tmp_path, "long2", name="x" * 300)]
+    out = tmp_path / "o"
+    assert main(["plan", "--scene", *map(str, files), "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["x" * 100 + "-2.json", "x" * 100 + ".json"]
+    assert all(": ok" in line for line in _lines(capsys.readouterr().out))
+
+
+def test_scene_name_of_multibyte_characters_fits_a_file_name(tmp_path):
+    f = _scene_file(tmp_path, "wide", name="\U0001f600" * 300)
+    out = tmp_path / "o"
+    assert main(["plan", "--scene", str(f), "--out", str(out)]) == 0
+    (written,) = out.iterdir()
+    assert len(os.fsencode(written.name)) <= 255 and written.stem.startswith("\U0001f600")
+
+
+def test_scene_named_with_a_nul_and_control_characters(tmp_path, capsys):
+    files = [_scene_file(tmp_path, "nul", name="a\x00b"),
+             _scene_file(tmp_path, "ctl", name="c\nd\x1b[31m\u202e"),
+             _scene_file(tmp_path, "only", name="\x00\x01/..")]
+    out = tmp_path / "o"
+    assert main(["plan", "--scene", *map(str, files), "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["ab.json", "cd[31m.json", "only.json"]
+    assert len(_lines(capsys.readouterr().out)) == 3
+
+
+def test_scene_name_that_is_not_a_string_falls_back_to_the_file_stem(tmp_path):
+    files = [_scene_file(tmp_path, "number", name=5), _scene_file(tmp_path, "list", name=[1])]
+    out = tmp_path / "o"
+    assert main(["plan", "--scene", *map(str, files), "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["list.json", "number.json"]
+
+
+def test_scene_without_a_camera_does_not_stop_the_batch(tmp_path, capsys):
+    scene = load_scene("mixed-1-007")
+    del scene["camera"]
+    bad = tmp_path / "nocam.json"
+    bad.write_text(json.dumps(dict(scene, name="nocam")))
+    not_object = tmp_path / "list.json"
+    not_object.write_text("[1, 2]")
+    good = _scene_file(tmp_path, "good")
+    out = tmp_path / "o"
+    assert main(["plan", "--scene", str(bad), str(not_object), str(good),
+                 "--out", str(out)]) == 1
+    lines = _lines(capsys.readouterr().out)
+    assert lines[0].startswith("nocam: invalid_input: ") and "camera" in lines[0]
+    assert lines[1].startswith("list: invalid_input: ")
+    assert lines[2].startswith("mixed-1-007: ok")
+    assert json.loads((out / "nocam.json").read_text())["code"] == "invalid_input"
+
+
+def test_scene_with_a_subnormal_focal_length_does_not_stop_the_batch(tmp_path, capsys):
+    scene = load_scene("mixed-1-007")
+    scene["camera"]["fx"] = 1e-310
+    tiny = tmp_path / "tiny.json"
+    tiny.write_text(json.dumps(dict(scene, name="tiny")))
+    good = _scene_file(tmp_path, "good")
+    out = tmp_path / "o"
+    code = main(["plan", "--scene", str(tiny), str(good), "--out", str(out)])
+    lines = _lines(capsys.readouterr().out)
+    body = json.loads((out / "tiny.json").read_text())
+    assert code == (0 if body["status"] == "ok" else 1)
+    assert len(lines) == 2 and lines[1].startswith("mixed-1-007: ok")
+
+
+def test_unexpected_planner_exception_is_an_internal_error_and_the_batch_goes_on(
+        tmp_path, capsys, monkeypatch):
+    import vsplan.planner.pipeline as pipeline
+
+    real_plan, calls = pipeline.plan, []
+
+    def plan_once_broken(request, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            raise ZeroDivisionError("boom")
+        return real_plan(request, **kw)
+
+    monkeypatch.setattr(pipeline, "plan", plan_once_broken)
+    files = [_scene_file(tmp_path, "a", name="first"), _scene_file(tmp_path, "b")]
+    out = tmp_path / "o"
+    assert main(["plan", "--scene", *map(str, files), "--out", str(out)]) == 1
+    lines = _lines(capsys.readouterr().out)
+    assert lines[0] == "first: internal_error: ZeroDivisionError: boom"
+    assert lines[1].startswith("mixed-1-007: ok")
+    body = json.loads((out / "first.json").read_text())
+    assert body["code"] == "internal_error" and body["exception"] == "ZeroDivisionError"
+
+
+def test_unwritable_response_file_does_not_stop_the_batch(tmp_path, capsys):
+    out = tmp_path / "o"
+    (out / "first.json").mkdir(parents=True)  # a folder where the response should go
+    files = [_scene_file(tmp_path, "a", name="first"), _scene_file(tmp_path, "b")]
+    assert main(["plan", "--scene", *map(str, files), "--out", str(out)]) == 1
+    lines = _lines(capsys.readouterr().out)
+    assert lines[0].startswith("first: cannot write ") and lines[1].startswith("mixed-1-007: ok")
+
+
+def test_plan_rejects_a_server_that_is_not_a_url(tmp_path, capsys):
+    assert main(["plan", str(tmp_path / "r.json"), "--server", "localhost:8000"]) == 2
+    assert len(_lines(capsys.readouterr().err)) == 1
+
+
+def test_simulate_non_utf8_scene_is_one_line_and_exit_2(tmp_path, capsys):
+    f = tmp_path / "scene.json"
+    f.write_bytes(b'{"name": "caf\xe9"}')
+    assert main(["simulate", str(f)]) == 2
+    out = capsys.readouterr()
+    assert out.out == "" and len(_lines(out.err)) == 1 and "not valid JSON" in out.err
+
+
+@pytest.mark.parametrize("content", [None, b"[1, 2]", b'{"camera": NaN}', b"{}"],
+                         ids=["folder", "not-an-object", "nan", "no-fields"])
+def test_simulate_bad_scene_file_is_one_line_and_exit_2(tmp_path, capsys, content):
+    f = tmp_path / "scene.json"
+    if content is None:
+        f.mkdir()
+    else:
+        f.write_bytes(content)
+    assert main(["simulate", str(f)]) == 2
+    out = capsys.readouterr()
+    assert out.out == "" and len(_lines(out.err)) == 1
+
+
+def test_simulate_plot_into_a_folder_or_a_missing_one_is_refused_before_running(
+        tmp_path, capsys):
+    scene = str(SCENE_FILES[0])
+    for plot in (tmp_path, tmp_path / "missing" / "ep.png", tmp_path / "ep.unknown"):
+        assert main(["simulate", scene, "--plot", str(plot)]) == 2
+        assert len(_lines(capsys.readouterr().err)) == 1
+
+
+def test_demo_and_evaluate_refuse_an_output_they_cannot_write(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["demo", "--out", str(f)]) == 2
+    assert len(_lines(capsys.readouterr().err)) == 1
+    scenes = str(SCENE_FILES[0].parent)
+    for out in (tmp_path, f / "report.md"):
+        assert main(["evaluate", scenes, "--out", str(out), "--quiet"]) == 2
+        assert len(_lines(capsys.readouterr().err)) == 1
+
+
+def test_scenes_generate_into_a_file_is_one_line(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["scenes", "generate", "--count", "1", "--out", str(f)]) == 2
+    assert len(_lines(capsys.readouterr().err)) == 1
+
+
+def test_bad_files_never_print_a_traceback(tmp_path):
+    """The console script on a batch of bad scene files, a bad request, a bad simulate."""
+    (tmp_path / "latin1.json").write_bytes(b'{"name": "caf\xe9"}')
+    _scene_file(tmp_path, "nul", name="a\x00b" + "y" * 300)
+    (tmp_path / "nan.json").write_text('{"camera": NaN}')
+    (tmp_path / "folder.json").mkdir()
+    files = [str(tmp_path / f"{k}.json") for k in ("latin1", "nul", "nan", "folder", "gone")]
+    exe = Path(sys.executable).with_name("vsplan")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.cli"]
+    runs = [([*cmd, "plan", "--scene", *files, "--out", str(tmp_path / "o")], 1),
+            ([*cmd, "plan", files[0]], 1),
+            ([*cmd, "simulate", files[0]], 2)]
+    for args, code in runs:
+        out = subprocess.run(args, capture_output=True, text=True, timeout=120)
+        assert out.returncode == code and "Traceback" not in out.stderr, out.stderr
+    assert len(list((tmp_path / "o").iterdir())) == len(files)

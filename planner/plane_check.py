@@ -1,0 +1,126 @@
+"""What a request claims about planes, checked against its two images.
+
+* The marks given as the reference plane ``plane`` (>= 4) must be coplanar: the homography
+  route forces them onto one plane, so a mark that is off it biases the whole reconstruction
+  and no residual shows it (4 marks always fit a homography).  :func:`plane_claim` measures
+  the distance of a plane mark to the plane of the others
+  (:func:`~.scaled_reconstruction.measure_plane_offset`), in units of that plane's distance
+  ``d*`` to the desired camera, and refuses it beyond ``refuse_at`` (the planner's
+  ``COPLANAR_TOL``, 1 %) or warns beyond ``PLANE_WARN_TOL`` -- only when the images
+  resolve it (the F test of ``PlaneOffset.significant``), so that pixel noise on a correct
+  plane is never refused.
+* Each occlusion polygon is an opaque face: seen from the other side of its plane, its
+  image polygon has the opposite orientation.  :func:`face_orientation_warnings` flags a
+  polygon whose signed image area changes sign between the initial and the desired image:
+  the camera would have to cross the face's plane, where the face would hide the marks.
+
+``docs/reconstruction.md`` ("Plane claims") gives the measurements behind the thresholds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from .barriers import OcclusionConstraint
+from .camera import Camera
+from .errors import DegenerateConfiguration
+from .scaled_reconstruction import PlaneOffset, Reconstruction, measure_plane_offset
+
+__all__ = ["PLANE_WARN_TOL", "plane_claim", "face_orientation_warnings", "signed_area"]
+
+#: Distance of a plane mark off the plane of the others (fraction of d*) above which a
+#: resolved offset is reported by a warning.  0.2 % of d* biases the reconstruction of the
+#: shipped scenes by at most ~1 deg of rotation with 5 marks and 0.3 deg with 12, less than
+#: 0.5 px detection noise does; the rounding of the scene files gives < 1e-3 %.
+PLANE_WARN_TOL = 0.002
+
+
+def plane_claim(camera: Camera, initial: np.ndarray, desired: np.ndarray,
+                plane: Sequence[int] | None, coplanar: Reconstruction | None,
+                max_residual_px: float, refuse_at: float,
+                warn_at: float = PLANE_WARN_TOL) -> list[str]:
+    """Check that the marks given as ``plane`` are coplanar; returns the warnings.
+
+    camera, initial (n, 2), desired (n, 2) pixels, plane: as for ``reconstruct``.
+    coplanar: the reconstruction with every plane mark on the plane, ``None`` when it failed.
+    max_residual_px: the request's bound on the RMS residual (pixels).
+    refuse_at, warn_at: distances off the plane (fractions of d*).
+
+    The offset counts when the images resolve it: ``PlaneOffset.significant`` (F test
+    against the coplanar fit), or -- when the coplanar reconstruction failed or leaves more
+    than ``max_residual_px`` -- when the reconstruction with the mark off the plane has some
+    redundancy (``dof >= 1``) and explains the images within ``max_residual_px``.  A resolved offset beyond ``refuse_at`` raises
+    :class:`DegenerateConfiguration` (``field="plane"``) naming the mark and its distance;
+    beyond ``warn_at`` it gives a warning containing "coplanar".  Nothing is said when the
+    offset cannot be measured (see ``measure_plane_offset``) or is not resolved.
+    """
+    check = measure_plane_offset(camera, initial, desired, plane, coplanar)
+    if check is None:
+        return []
+    failed = coplanar is None or not coplanar.residual_px <= max_residual_px
+    resolved = check.significant or (failed and check.dof >= 1
+                                     and check.residual_px <= max_residual_px)
+    off = abs(check.offset)
+    if not resolved or off <= warn_at:
+        return []
+    where = (f"mark {check.mark} lies {100 * off:.1f} % of the plane's distance d* away from "
+             f"the plane through marks {list(check.others)}")
+    evidence = _evidence(check)
+    if off > refuse_at:
+        raise DegenerateConfiguration(
+            f"the marks given as the plane {list(plane or ())} are not coplanar: {where} "
+            f"(tolerance {100 * refuse_at:g} %); {evidence}", field="plane")
+    if failed:
+        return []
+    return [f"the marks given as the plane {list(plane or ())} may not be coplanar: mark "
+            f"{check.mark} lies {100 * off:.2f} % of d* off the plane through marks "
+            f"{list(check.others)} (warned above {100 * warn_at:g} %, refused above "
+            f"{100 * refuse_at:g} %); the reconstruction puts it on the plane; {evidence}"]
+
+
+def _evidence(check: PlaneOffset) -> str:
+    """What the images say, for a message."""
+    text = (f"with it off the plane the images are explained within {check.residual_px:.2g} "
+            f"px RMS")
+    if math.isfinite(check.coplanar_px):
+        text += f", against {check.coplanar_px:.2g} px with it on the plane"
+    if len(check.others) == 3:
+        text += " (with four plane marks, which one is off cannot be told)"
+    return text
+
+
+def signed_area(polygon: np.ndarray) -> float:
+    """Signed area (pixels^2) of an image polygon (m, 2) by the shoelace formula; its sign is
+    the orientation of the vertex order (positive: counter-clockwise in (u, v) axes)."""
+    p = np.asarray(polygon, dtype=float)
+    u, v = p[:, 0], p[:, 1]
+    return 0.5 * float(np.sum(u * np.roll(v, -1) - np.roll(u, -1) * v))
+
+
+def face_orientation_warnings(initial: np.ndarray, desired: np.ndarray,
+                              occlusions: Sequence[OcclusionConstraint]) -> list[str]:
+    """Warnings for the occlusion polygons seen from opposite sides in the two images.
+
+    initial, desired: (n, 2) pixels; occlusions: the constraints, whose polygons are opaque
+    faces.  A planar face in front of a camera is imaged with the orientation of its vertex
+    order seen from the camera's side of its plane, so opposite signs of the signed image
+    area mean that the initial and desired cameras are on opposite sides of the face's
+    plane: the face would hide the marks behind it from one of them.  A polygon of zero area
+    (seen edge-on) in either image is not flagged.
+    """
+    initial = np.asarray(initial, dtype=float)
+    desired = np.asarray(desired, dtype=float)
+    out = []
+    for k, c in enumerate(occlusions):
+        idx = list(c.polygon)
+        a_i, a_d = signed_area(initial[idx]), signed_area(desired[idx])
+        if a_i * a_d < 0.0:
+            out.append(
+                f"occlusion {k}: polygon {idx} is seen from opposite sides of its plane in the "
+                f"initial and desired images (signed image areas {a_i:.4g} and {a_d:.4g} "
+                f"px^2): an opaque face would hide its marks from one of the two cameras; "
+                f"check the polygon and the mark correspondences")
+    return out

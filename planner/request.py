@@ -1,0 +1,302 @@
+"""The request contract: strict JSON parsing, the request's fields, defaults and limits,
+and its validation -- the one validator of every entry point.
+
+``parse_json`` reads a document and ``PlanRequest.from_dict`` decides on it; ``plan(dict)``,
+``vsplan plan`` and ``POST /plan`` all go through these two, so that the same document gets
+the same answer everywhere (docs/api.md, docs/service.md).  Nothing is coerced: a string is
+never read as a number, a number never as a boolean, a non-integral float never as an index
+(an integer where a real is expected is fine).  Messages never echo more than a short
+excerpt of a value.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import orjson
+
+from .barriers import OcclusionConstraint, border_clearances
+from .camera import Camera
+from .errors import InvalidInput, InvalidJSON, finite_number, show, show_names
+from .timing_law import BOUNDARIES
+
+#: Defaults of the request (documented in docs/api.md).
+DEFAULTS: dict[str, Any] = {
+    "visibility": {"enabled": True, "margin": 40.0, "weight": 1.0},
+    "occlusion": {"influence": 20.0, "weight": 1.0},
+    "step": 0.01,
+    "frame_period": 0.04,
+    "boundary": "natural",
+    "max_iterations": 20000,
+    "seed": 0,
+    "max_residual_px": 1.0,
+    "refine": False,
+    "rescue": True,
+}
+MAX_MARKS = 256
+#: Most occlusion constraints a request may hold.
+MAX_OCCLUSIONS = 64
+MAX_ITERATIONS = 100_000
+#: Accepted ranges of the numeric request fields (beyond them floats lose the plan).
+STEP_RANGE = (1e-4, 0.25)
+FRAME_PERIOD_RANGE = (1e-4, 10.0)
+
+
+@dataclass(frozen=True)
+class Visibility:
+    """V1 settings: ``enabled``; ``margin`` α (pixels); ``weight`` γ (dimensionless)."""
+
+    enabled: bool = DEFAULTS["visibility"]["enabled"]
+    margin: float = DEFAULTS["visibility"]["margin"]
+    weight: float = DEFAULTS["visibility"]["weight"]
+
+
+@dataclass(frozen=True, eq=False)
+class PlanRequest:
+    """A planning request.
+
+    camera: intrinsics; initial, desired: (n, 2) pixels of the same n marks;
+    plane: indices of the marks on the reference plane Π (>= 4: homography; 3: general
+    target with that plane; None: general target, triple chosen by the planner);
+    visibility: V1 settings; occlusions: V2 constraints; step: ε (Υ units);
+    frame_period: T (seconds per full step); boundary: "natural" | "clamped";
+    max_iterations: bound on potential-field steps; seed: of the escape's random component;
+    max_residual_px: largest RMS reprojection residual (pixels) of the reconstruction that is
+    accepted as a rigid motion (above: ``reconstruction_failed``).
+    Validated on construction; the pixel arrays are stored as read-only copies.
+    """
+
+    camera: Camera
+    initial: np.ndarray
+    desired: np.ndarray
+    plane: tuple[int, ...] | None = None
+    visibility: Visibility = field(default_factory=Visibility)
+    occlusions: tuple[OcclusionConstraint, ...] = ()
+    step: float = DEFAULTS["step"]
+    frame_period: float = DEFAULTS["frame_period"]
+    boundary: str = DEFAULTS["boundary"]
+    max_iterations: int = DEFAULTS["max_iterations"]
+    seed: int = DEFAULTS["seed"]
+    max_residual_px: float = DEFAULTS["max_residual_px"]
+    refine: bool = DEFAULTS["refine"]
+    rescue: bool = DEFAULTS["rescue"]
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    @classmethod
+    def from_dict(cls, data: Any) -> PlanRequest:
+        """Parse and validate the JSON request; raises :class:`InvalidInput` naming the field."""
+        if not isinstance(data, dict):
+            raise InvalidInput("the request must be a JSON object", field="")
+        known = {"camera", "initial", "desired", "plane", "visibility", "occlusions", "step",
+                 "frame_period", "boundary", "max_iterations", "seed", "max_residual_px",
+                 "refine", "rescue"}
+        unknown = sorted((k for k in data if k not in known), key=str)
+        if unknown:
+            raise InvalidInput(f"unknown request fields {show_names(unknown)}",
+                               field=str(unknown[0])[:40])
+        for key in ("camera", "initial", "desired"):
+            if key not in data:
+                raise InvalidInput(f"the request needs '{key}'", field=key)
+        camera = Camera.from_dict(data["camera"])
+        initial = _pixels(data["initial"], "initial")
+        desired = _pixels(data["desired"], "desired")
+        plane = data.get("plane")
+        if plane is not None:
+            plane = tuple(_index(i, f"plane[{k}]") for k, i in enumerate(_list(plane, "plane")))
+        vis = data.get("visibility", {})
+        if not isinstance(vis, dict):
+            raise InvalidInput("visibility must be an object", field="visibility")
+        bad = sorted((k for k in vis if k not in ("enabled", "margin", "weight")), key=str)
+        if bad:
+            raise InvalidInput(f"unknown visibility fields {show_names(bad)}",
+                               field="visibility")
+        d_vis = DEFAULTS["visibility"]
+        enabled = vis.get("enabled", d_vis["enabled"])
+        if not isinstance(enabled, bool):
+            raise InvalidInput("visibility.enabled must be true or false",
+                               field="visibility.enabled")
+        visibility = Visibility(
+            enabled=enabled,
+            margin=_number(vis.get("margin", d_vis["margin"]), "visibility.margin"),
+            weight=_number(vis.get("weight", d_vis["weight"]), "visibility.weight"))
+        occlusions = []
+        occlusion_list = _list(data.get("occlusions", []), "occlusions")
+        if len(occlusion_list) > MAX_OCCLUSIONS:
+            raise InvalidInput(f"at most {MAX_OCCLUSIONS} occlusion constraints are accepted, "
+                               f"got {len(occlusion_list)}", field="occlusions")
+        for k, o in enumerate(occlusion_list):
+            name = f"occlusions[{k}]"
+            if not isinstance(o, dict):
+                raise InvalidInput(f"{name} must be an object", field=name)
+            bad = sorted(set(o) - {"point", "polygon", "min_distance", "influence", "weight"},
+                         key=str)
+            if bad:
+                raise InvalidInput(f"unknown {name} fields {show_names(bad)}", field=name)
+            for req in ("point", "polygon", "min_distance"):
+                if req not in o:
+                    raise InvalidInput(f"{name} needs '{req}'", field=f"{name}.{req}")
+            d_occ = DEFAULTS["occlusion"]
+            occlusions.append(OcclusionConstraint(
+                point=_index(o["point"], f"{name}.point"),
+                polygon=tuple(_index(i, f"{name}.polygon[{j}]")
+                              for j, i in enumerate(_list(o["polygon"], f"{name}.polygon"))),
+                min_distance=_number(o["min_distance"], f"{name}.min_distance"),
+                influence=_number(o.get("influence", d_occ["influence"]), f"{name}.influence"),
+                weight=_number(o.get("weight", d_occ["weight"]), f"{name}.weight")))
+        max_it = data.get("max_iterations", DEFAULTS["max_iterations"])
+        seed = data.get("seed", DEFAULTS["seed"])
+        for key, val in (("max_iterations", max_it), ("seed", seed)):
+            if isinstance(val, bool) or not isinstance(val, int):
+                raise InvalidInput(f"{key} must be an integer, got {show(val)}", field=key)
+        boundary = data.get("boundary", DEFAULTS["boundary"])
+        flags = {}
+        for key in ("refine", "rescue"):
+            flags[key] = data.get(key, DEFAULTS[key])
+            if not isinstance(flags[key], bool):
+                raise InvalidInput(f"{key} must be true or false, got {show(flags[key])}",
+                                   field=key)
+        return cls(camera=camera, initial=initial, desired=desired, plane=plane,
+                   visibility=visibility, occlusions=tuple(occlusions),
+                   step=_number(data.get("step", DEFAULTS["step"]), "step"),
+                   frame_period=_number(data.get("frame_period", DEFAULTS["frame_period"]),
+                                        "frame_period"),
+                   boundary=boundary, max_iterations=max_it, seed=seed,
+                   max_residual_px=_number(data.get("max_residual_px",
+                                                    DEFAULTS["max_residual_px"]),
+                                           "max_residual_px"), **flags)
+
+
+def parse_json(data: bytes | bytearray | memoryview | str) -> Any:
+    """The JSON value of ``data`` (bytes in UTF-8, or text).
+
+    Strict RFC 8259: NaN, Infinity, lone UTF-16 surrogates (escaped or raw), invalid UTF-8
+    and nesting deeper than 1024 levels raise :class:`InvalidJSON` (code
+    ``invalid_json``); a leading UTF-8 byte-order mark is allowed.  Integers beyond 64 bits
+    become floats (and are then refused where an integer is expected).
+    """
+    if isinstance(data, str):
+        try:
+            data = data.encode("utf-8")
+        except UnicodeEncodeError:  # a str holding a lone surrogate
+            raise InvalidJSON("the document holds a lone UTF-16 surrogate, which is not "
+                              "valid Unicode") from None
+    raw = bytes(data)
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raw = raw[3:]
+    try:
+        return orjson.loads(raw)
+    except orjson.JSONDecodeError as exc:
+        raise InvalidJSON(f"the document is not valid JSON: {_short(str(exc))}") from None
+
+
+def _short(text: str, limit: int = 200) -> str:
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _list(value: Any, name: str) -> list[Any]:
+    if not isinstance(value, list | tuple):
+        raise InvalidInput(f"{name} must be a list", field=name)
+    return list(value)
+
+
+def _number(value: Any, name: str) -> float:
+    return finite_number(value, name)
+
+
+def _index(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InvalidInput(f"{name} must be an integer index, got {show(value)}", field=name)
+    return value
+
+
+def _pixels(value: Any, name: str) -> np.ndarray:
+    rows = _list(value, name)
+    out = np.empty((len(rows), 2))
+    for j, r in enumerate(rows):
+        if not isinstance(r, list | tuple) or len(r) != 2:
+            raise InvalidInput(f"{name}[{j}] must be a pair [u, v] of pixels", field=f"{name}[{j}]")
+        out[j] = [_number(r[0], f"{name}[{j}][0]"), _number(r[1], f"{name}[{j}][1]")]
+    return out
+
+
+def _validate(req: PlanRequest) -> None:
+    """Domain checks of a request (types are assumed, values are not)."""
+    cam = req.camera
+    for name in ("initial", "desired"):
+        p = np.asarray(getattr(req, name), dtype=float)
+        if p.ndim != 2 or p.shape[1] != 2:
+            raise InvalidInput(f"{name} must be an (n, 2) array of pixels", field=name)
+        if not np.all(np.isfinite(p)):
+            raise InvalidInput(f"{name} has non-finite pixels", field=name)
+        outside = np.flatnonzero(border_clearances(p, cam.width, cam.height).min(axis=1) < 0)
+        if outside.size:
+            j = int(outside[0])
+            raise InvalidInput(f"{name}[{j}] = {p[j].tolist()} lies outside the "
+                               f"{cam.width:g}x{cam.height:g} image", field=f"{name}[{j}]")
+        p = p.copy()
+        p.flags.writeable = False
+        object.__setattr__(req, name, p)
+    n = len(req.initial)
+    if len(req.desired) != n:
+        raise InvalidInput(f"initial has {n} marks but desired has {len(req.desired)}",
+                           field="desired")
+    if n > MAX_MARKS:
+        raise InvalidInput(f"at most {MAX_MARKS} marks are accepted, got {n}", field="initial")
+    if req.plane is not None:
+        _check_indices(req.plane, n, "plane")
+    v = req.visibility
+    if v.enabled:  # margin and weight matter only when V1 acts
+        if v.margin <= 0 or v.weight <= 0:
+            raise InvalidInput("visibility.margin and visibility.weight must be positive",
+                               field="visibility.margin" if v.margin <= 0
+                               else "visibility.weight")
+        if 2 * v.margin >= min(cam.width, cam.height):
+            raise InvalidInput(f"visibility.margin={v.margin} leaves no acceptable image region",
+                               field="visibility.margin")
+    if len(req.occlusions) > MAX_OCCLUSIONS:
+        raise InvalidInput(f"at most {MAX_OCCLUSIONS} occlusion constraints are accepted, got "
+                           f"{len(req.occlusions)}", field="occlusions")
+    for k, c in enumerate(req.occlusions):
+        name = f"occlusions[{k}]"
+        _check_indices((c.point,), n, f"{name}.point")
+        _check_indices(c.polygon, n, f"{name}.polygon")
+        if len(c.polygon) < 3:
+            raise InvalidInput(f"{name}.polygon needs at least 3 marks", field=f"{name}.polygon")
+        if c.point in c.polygon:
+            raise InvalidInput(f"{name}.point {c.point} is a vertex of its own polygon",
+                               field=f"{name}.point")
+        if c.min_distance < 0:
+            raise InvalidInput(f"{name}.min_distance must be >= 0", field=f"{name}.min_distance")
+        for attr in ("influence", "weight"):
+            if not getattr(c, attr) > 0:
+                raise InvalidInput(f"{name}.{attr} must be positive", field=f"{name}.{attr}")
+    for name in ("refine", "rescue"):
+        if not isinstance(getattr(req, name), bool):
+            raise InvalidInput(f"{name} must be true or false", field=name)
+    for name, (lo, hi) in (("step", STEP_RANGE), ("frame_period", FRAME_PERIOD_RANGE)):
+        value = getattr(req, name)
+        if not lo <= value <= hi:
+            raise InvalidInput(f"{name} must be in [{lo:g}, {hi:g}], got {value}", field=name)
+    if not 0 <= req.seed < 2**63:
+        raise InvalidInput(f"seed must be in [0, 2**63), got {req.seed}", field="seed")
+    if not req.max_residual_px > 0:
+        raise InvalidInput("max_residual_px must be positive", field="max_residual_px")
+    if req.boundary not in BOUNDARIES:
+        raise InvalidInput(f"boundary must be one of {list(BOUNDARIES)}, got {show(req.boundary)}",
+                           field="boundary")
+    if not 1 <= req.max_iterations <= MAX_ITERATIONS:
+        raise InvalidInput(f"max_iterations must be in [1, {MAX_ITERATIONS}]",
+                           field="max_iterations")
+
+
+def _check_indices(idx: Sequence[int], n: int, name: str) -> None:
+    for i in idx:
+        if not 0 <= i < n:
+            raise InvalidInput(f"{name} has index {i}, out of range for {n} marks", field=name)
+    if len(set(idx)) != len(idx):
+        raise InvalidInput(f"{name} repeats an index", field=name)
