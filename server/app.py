@@ -51,7 +51,7 @@ from fastapi.openapi.utils import get_openapi
 from fastapi.responses import Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from vsplan.planner.cost_model import MAX_RESPONSE_BYTES, Budget
+from vsplan.planner.cost_model import MAX_RESPONSE_BYTES, Budget, check_request_cost
 from vsplan.planner.errors import InvalidJSON, PlanningError, PlanningFailed
 from vsplan.planner.pipeline import plan as run_plan
 from vsplan.planner.request import PlanRequest, parse_json
@@ -64,6 +64,9 @@ MSGPACK = "application/msgpack"
 MSGPACK_TYPES = (MSGPACK, "application/x-msgpack", "application/vnd.msgpack")
 #: Longest message an error body carries (characters); longer ones are cut.
 MAX_MESSAGE_CHARS = 2000
+#: Bodies up to this size are validated on the event loop (well under a millisecond);
+#: larger ones in a worker thread.
+INLINE_BODY_BYTES = 64 * 1024
 #: Seconds past the time budget after which the handler answers 503 even if the plan's
 #: thread has not stopped yet (an NLP build or solve that had started).
 GRACE_S = 0.5
@@ -195,11 +198,18 @@ def _json_media(content_type: str | None) -> bool:
                                             and media.endswith("+json"))
 
 
-def _plan_document(body: bytes, budget: Budget, msgpack_wanted: bool,
-                   arrays: str) -> tuple[bytes, str, float]:
-    """In a worker thread: parse, validate, plan and encode.  Returns (payload, media type,
-    planning_ms); raises the planner's errors."""
+def _validated(body: bytes) -> PlanRequest:
+    """Parse and validate a body, and apply the limits of the cost model that need no
+    planning (the planner's one validator; raises its errors)."""
     request = PlanRequest.from_dict(parse_json(body))
+    check_request_cost(request)
+    return request
+
+
+def _plan_document(request: PlanRequest, budget: Budget, msgpack_wanted: bool,
+                   arrays: str) -> tuple[bytes, str, float]:
+    """In a worker thread: plan and encode.  Returns (payload, media type, planning_ms);
+    raises the planner's errors."""
     budget.check("before planning")
     result = run_plan(request, budget=budget)
     budget.check("before encoding the plan")
@@ -295,6 +305,15 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
                                   f"application/json), not "
                                   f"{http.headers.get('content-type', '')[:100]!r}")
         body = await http.body()
+        # decided before queueing for a planning slot: what is not JSON, invalid or beyond
+        # a static limit is answered at once (large bodies are parsed off the event loop)
+        try:
+            if len(body) <= INLINE_BODY_BYTES:
+                request = _validated(body)
+            else:
+                request = await run_in_threadpool(_validated, body)
+        except PlanningError as exc:
+            return _planning_error(exc, settings.timeout_s)
         slot = slots.get("plan")
         if slot is None:  # created in the running loop
             slot = slots["plan"] = asyncio.Semaphore(settings.max_concurrent_plans)
@@ -308,7 +327,7 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
         cancel = threading.Event()
         budget = Budget(max(0.0, settings.timeout_s - (time.perf_counter() - t0)), cancel)
         work = asyncio.ensure_future(run_in_threadpool(
-            _plan_document, body, budget, wants_msgpack(http.headers.get("accept", "")),
+            _plan_document, request, budget, wants_msgpack(http.headers.get("accept", "")),
             arrays))
         # the slot is the thread's until the thread ends, not the response's
         work.add_done_callback(lambda _: slot.release())

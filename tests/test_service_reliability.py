@@ -22,14 +22,13 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from vsplan.cli import main
 from vsplan.planner.cost_model import MAX_RESPONSE_BYTES
 from vsplan.planner.errors import PlanningError
 from vsplan.planner.pipeline import plan
+from vsplan.scenes.stress import circle_request, refine_request, repeated_occlusions
 
 from conftest import load_scene, request_of
 
@@ -130,39 +129,6 @@ def _post(url: str, body=None, *, content=None, headers=None, timeout=60.0) -> h
         assert set(detail) >= {"code", "message", "field", "reason"}, detail
         assert len(r.content) < 8192  # an error never echoes the input
     return r
-
-
-def circle_request(step: float, n_circle: int = 200, n_other: int = 56,
-                   occlusions: int = 64) -> dict:
-    """The request that once drove a worker to 23.7 GB: 256 marks (200 on a circle at
-    z = 1 m, 56 outside it), 64 occlusions whose polygon is the 200-vertex circle,
-    min_distance 1 px, a 0.12 rad rotation about the optical axis."""
-    rng = np.random.default_rng(0)
-    f, W, H = 800.0, 640.0, 480.0
-    th = np.linspace(0, 2 * np.pi, n_circle, endpoint=False)
-    circle = np.c_[0.12 * np.cos(th), 0.12 * np.sin(th), np.ones(n_circle)]
-    ang, rad = rng.uniform(0, 2 * np.pi, n_other), rng.uniform(0.15, 0.18, n_other)
-    others = np.c_[rad * np.cos(ang), rad * np.sin(ang), rng.uniform(0.95, 1.05, n_other)]
-    X = np.vstack([circle, others])
-    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
-
-    def image(R, t):
-        p = ((X - t) @ R) @ K.T
-        return (p[:, :2] / p[:, 2:]).tolist()
-
-    R = Rotation.from_rotvec([0, 0, 0.12]).as_matrix()
-    occ = [{"point": n_circle + k % n_other, "polygon": list(range(n_circle)),
-            "min_distance": 1.0} for k in range(occlusions)]
-    return {"camera": {"fx": f, "fy": f, "cx": W / 2, "cy": H / 2, "width": W, "height": H},
-            "initial": image(R, np.array([0.02, 0.01, -0.05])),
-            "desired": image(np.eye(3), np.zeros(3)), "occlusions": occ, "step": step,
-            "max_iterations": 100_000}
-
-
-def repeated_occlusions(name: str, step: float) -> dict:
-    scene = load_scene(name)
-    return request_of(scene, occlusions=scene["occlusions"] * (64 // len(scene["occlusions"])),
-                      step=step, max_iterations=100_000)
 
 
 # -- bounded work ---------------------------------------------------------------------------
@@ -498,8 +464,9 @@ def test_z_worker_peak_memory_is_under_the_documented_figure(server):
     url, proc = server
     # the worst accepted requests once more, concurrently, on both workers
     heavy = [circle_request(step=1e-3), circle_request(step=1e-3, occlusions=32),
-             repeated_occlusions("occlusion-3-013", 1e-3), repeated_occlusions(
-                 "paper-like", 1e-3)]
+             repeated_occlusions("occlusion-3-013", 1e-3),
+             repeated_occlusions("paper-like", 1e-3),
+             refine_request(128), refine_request(64, 32), refine_request(96, 16)]
     with ThreadPoolExecutor(len(heavy)) as pool:
         list(pool.map(lambda b: _post(url, b), heavy))
     peaks = {pid: _peak_mib(pid) for pid in _workers(proc.pid)}
