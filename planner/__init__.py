@@ -7,6 +7,7 @@ One entry point, :func:`plan`, from a :class:`PlanRequest` (or its JSON form) to
 ``camera``                intrinsics ``A``, the one projection, pixel conventions
 ``parameterization``      ``Υ = [t/d*, uθ]`` and ``M`` (eq. 20)
 ``scaled_reconstruction`` homography / essential matrix, decomposition (§3.1, eq. 16)
+``plane_check``           is the claimed plane one plane? is a face seen from both sides?
 ``image_trajectories``    pixels and ``ρ = Z/d*`` along a camera path (§3.3, eqs. 13-15)
 ``interaction_matrix``    ``L`` in pixels (eqs. 9, 20), ``∂s/∂Υ = L M``
 ``barriers``              V1 visibility, V2 self-occlusion (§3.5, eqs. 18-22)

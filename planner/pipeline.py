@@ -10,7 +10,7 @@ validation are :mod:`.request`, the work limits and the time budget :mod:`.cost_
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -35,6 +35,7 @@ from .errors import (
 from .image_trajectories import image_trajectories
 from .parameterization import upsilon_from_pose
 from .path_refinement import optimise_camera_path
+from .plane_check import face_orientation_warnings, plane_claim
 from .potential_field import (
     CameraPath,
     FieldSettings,
@@ -300,8 +301,6 @@ def _reconstruction(req: PlanRequest) -> Reconstruction:
     """The scaled reconstruction (§3.1), rejected when it does not explain the images or when
     the ``plane`` marks are measured off one plane; the warnings of the plane and face
     checks (:mod:`.plane_check`) are added to its own."""
-    from dataclasses import replace
-
     try:
         rec = reconstruct(req.camera, req.initial, req.desired, req.plane)
     except ReconstructionFailed:
@@ -334,8 +333,6 @@ def _check_plane_is_coplanar(req: PlanRequest, rec: Reconstruction | None) -> li
     mark, beyond ``PLANE_WARN_TOL`` it returns a warning -- when the images resolve it.
     ``rec``: the reconstruction with every plane mark on the plane, ``None`` when it failed.
     """
-    from .plane_check import plane_claim
-
     return plane_claim(req.camera, req.initial, req.desired, req.plane, rec,
                        req.max_residual_px, COPLANAR_TOL)
 
@@ -343,8 +340,6 @@ def _check_plane_is_coplanar(req: PlanRequest, rec: Reconstruction | None) -> li
 def _check_face_orientations(req: PlanRequest) -> list[str]:
     """Warnings for the occlusion polygons (opaque faces) whose image orientation differs
     between the initial and desired images (:func:`~.plane_check.face_orientation_warnings`)."""
-    from .plane_check import face_orientation_warnings
-
     return face_orientation_warnings(req.initial, req.desired, req.occlusions)
 
 

@@ -8,7 +8,7 @@
   ``d*`` to the desired camera, and refuses it beyond ``refuse_at`` (the planner's
   ``COPLANAR_TOL``, 1 %) or warns beyond ``PLANE_WARN_TOL`` -- only when the images
   resolve it (the F test of ``PlaneOffset.significant``), so that pixel noise on a correct
-  plane is never refused.
+  plane is not taken for a false plane.
 * Each occlusion polygon is an opaque face: seen from the other side of its plane, its
   image polygon has the opposite orientation.  :func:`face_orientation_warnings` flags a
   polygon whose signed image area changes sign between the initial and the desired image:
@@ -29,13 +29,19 @@ from .camera import Camera
 from .errors import DegenerateConfiguration
 from .scaled_reconstruction import PlaneOffset, Reconstruction, measure_plane_offset
 
-__all__ = ["PLANE_WARN_TOL", "plane_claim", "face_orientation_warnings", "signed_area"]
+__all__ = ["PLANE_WARN_TOL", "FAILED_FALSE_ALARM", "plane_claim", "face_orientation_warnings",
+           "signed_area"]
 
 #: Distance of a plane mark off the plane of the others (fraction of d*) above which a
-#: resolved offset is reported by a warning.  0.2 % of d* biases the reconstruction of the
-#: shipped scenes by at most ~1 deg of rotation with 5 marks and 0.3 deg with 12, less than
-#: 0.5 px detection noise does; the rounding of the scene files gives < 1e-3 %.
+#: resolved offset is reported by a warning.  On the shipped scenes 0.2 % of d* biases the
+#: rotation by a median 0.9 / 0.4 / 0.2 deg with 5 / 8 / 12 marks, a third of the median
+#: error that 0.5 px pixel noise causes (2.4 / 1.3 / 1.1 deg); the rounding of the scene
+#: files (marks to 1e-6 m) gives offsets below 1e-4 %.
 PLANE_WARN_TOL = 0.002
+#: False-alarm probability of the F test when the coplanar reconstruction failed or leaves
+#: more than ``max_residual_px``: the request fails either way, and a false plane is then
+#: the better explanation of the failure whenever pixel noise explains it with less than 1 %.
+FAILED_FALSE_ALARM = 0.01
 
 
 def plane_claim(camera: Camera, initial: np.ndarray, desired: np.ndarray,
@@ -49,20 +55,26 @@ def plane_claim(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     max_residual_px: the request's bound on the RMS residual (pixels).
     refuse_at, warn_at: distances off the plane (fractions of d*).
 
-    The offset counts when the images resolve it: ``PlaneOffset.significant`` (F test
-    against the coplanar fit), or -- when the coplanar reconstruction failed or leaves more
-    than ``max_residual_px`` -- when the reconstruction with the mark off the plane has some
-    redundancy (``dof >= 1``) and explains the images within ``max_residual_px``.  A resolved offset beyond ``refuse_at`` raises
-    :class:`DegenerateConfiguration` (``field="plane"``) naming the mark and its distance;
-    beyond ``warn_at`` it gives a warning containing "coplanar".  Nothing is said when the
-    offset cannot be measured (see ``measure_plane_offset``) or is not resolved.
+    The offset counts when the images resolve it: ``PlaneOffset.significant``, the F test
+    of the coplanar fit against the fit with the mark off the plane (when the coplanar fit
+    has no physically valid solution at all, the latter must also explain the images within
+    ``max_residual_px``); at ``FAILED_FALSE_ALARM`` instead when the coplanar reconstruction
+    failed (``None``) or leaves more than ``max_residual_px``.  A resolved offset beyond
+    ``refuse_at`` raises :class:`DegenerateConfiguration` (``field="plane"``) naming the
+    mark and its distance; beyond ``warn_at`` it gives a warning containing "coplanar" --
+    unless the coplanar reconstruction failed or leaves more than ``max_residual_px`` (the
+    request fails anyway).  Nothing is said when the offset cannot be measured (see
+    ``measure_plane_offset``) or is not resolved.
     """
     check = measure_plane_offset(camera, initial, desired, plane, coplanar)
     if check is None:
         return []
     failed = coplanar is None or not coplanar.residual_px <= max_residual_px
-    resolved = check.significant or (failed and check.dof >= 1
-                                     and check.residual_px <= max_residual_px)
+    # a request that fails anyway only needs the likelier explanation of its failure
+    resolved = check.resolved_at(FAILED_FALSE_ALARM) if failed else check.significant
+    # a coplanar fit with no physically valid solution: only if the other one fits
+    resolved = resolved and (math.isfinite(check.coplanar_px)
+                             or check.residual_px <= max_residual_px)
     off = abs(check.offset)
     if not resolved or off <= warn_at:
         return []
@@ -87,6 +99,8 @@ def _evidence(check: PlaneOffset) -> str:
             f"px RMS")
     if math.isfinite(check.coplanar_px):
         text += f", against {check.coplanar_px:.2g} px with it on the plane"
+    else:
+        text += ", with it on the plane no reconstruction is physically valid"
     if len(check.others) == 3:
         text += " (with four plane marks, which one is off cannot be told)"
     return text

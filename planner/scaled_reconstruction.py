@@ -36,7 +36,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -969,18 +969,20 @@ class PlaneOffset:
     mark:        index of the mark measured.
     others:      the other plane marks; they define the plane ``Pi'`` it is measured against.
     offset:      signed ``d_j / d*'``: distance of the mark to ``Pi'`` over the distance
-                 ``d*'`` of ``Pi'`` to the desired camera centre (dimensionless; > 0 on the far
-                 side of ``Pi'`` from that centre).
+                 ``d*'`` of ``Pi'`` to the desired camera center (dimensionless; > 0 on the far
+                 side of ``Pi'`` from that center).
     residual_px: RMS reprojection residual (pixels, both images, as ``residual_px`` of a
-                 :class:`Reconstruction`) of the reconstruction with ``mark`` off the plane.
-    coplanar_px: that residual with every plane mark on the plane (the reconstruction given
-                 to :func:`measure_plane_offset`), ``nan`` when none was given.
+                 :class:`Reconstruction`) of the reconstruction with ``mark`` off the plane;
+                 with 4 plane marks its first-order value, the RMS Sampson distance.
+    coplanar_px: that residual with every plane mark on the plane: of the reconstruction
+                 given to :func:`measure_plane_offset`, else of one made here (homography
+                 route without the transfer-error check); ``inf`` if none is physically valid.
     dof:         redundancy ``n + len(others) - 8`` of the model with ``mark`` off the plane
                  (4 n pixel coordinates, ``3 n + 8 - len(others)`` unknowns).
     f_ratio:     ``dof (coplanar_px^2 - residual_px^2) / residual_px^2``, the F statistic of
                  the one constraint "``mark`` on the plane": under Gaussian pixel noise and
-                 coplanar marks it follows F(1, dof); ``nan`` when ``dof < 1`` or without a
-                 coplanar reconstruction.  ``residual_px`` is floored at 1e-9 px in the
+                 coplanar marks it follows F(1, dof); ``nan`` when ``dof < 1``, ``inf`` when
+                 ``coplanar_px`` is.  ``residual_px`` is floored at 1e-9 px in the
                  denominator (round-off of noise-free images).
     significant: ``f_ratio`` is above the F(1, dof) quantile ``1 - PLANE_FALSE_ALARM``: pixel
                  noise alone would explain the misfit of the coplanar reconstruction with
@@ -996,6 +998,11 @@ class PlaneOffset:
     f_ratio: float
     significant: bool
 
+    def resolved_at(self, false_alarm: float) -> bool:
+        """The F test at false-alarm probability ``false_alarm`` (``significant`` is the test
+        at ``PLANE_FALSE_ALARM``)."""
+        return bool(self.dof >= 1 and self.f_ratio > _f_quantile(self.dof, 1.0 - false_alarm))
+
 
 #: False-alarm probability of the coplanarity test (``PlaneOffset.significant``) under pixel
 #: noise when the plane marks are coplanar (one test per request).
@@ -1010,25 +1017,25 @@ def measure_plane_offset(camera: Camera, initial: np.ndarray, desired: np.ndarra
     camera: intrinsics; initial, desired: (n, 2) pixels; plane: >= 4 mark indices (valid,
     distinct: as ``reconstruct`` checks them); coplanar: ``reconstruct(camera, initial,
     desired, plane)`` when it succeeded (its motion is a start, its residual the coplanar
-    fit of the test), else ``None``.
+    fit of the test), else ``None`` (the coplanar fit is then made here).
 
     The reconstruction is redone with one plane mark ``j`` *off* the plane, the others on it:
 
     * 4 plane marks: the general route (the plane of the three others imposes nothing):
-      the motion minimising the Sampson distances of all marks, started from ``coplanar``'s
-      motion and, with n >= 8, from the 8-point solution; triangulation; ``Pi'`` through
-      ``plane[:3]``, ``j = plane[3]``.  Needs n >= 5 (n >= 8 without ``coplanar``); with
-      n = 5 the model has no redundancy (``dof = 0``): the offset is the exact solution's
-      but cannot be told from pixel noise.
+      the motion minimizing the Sampson distances of all marks, refined from the better of
+      ``coplanar``'s motion and (n >= 8) the 8-point solution; triangulation; ``Pi'``
+      through ``plane[:3]``, ``j = plane[3]``.  Needs n >= 5 (n >= 8 without ``coplanar``);
+      with n = 5 the model has no redundancy (``dof = 0``): the offset is that of an exact
+      solution, but pixel noise could explain it as well.
     * 5 or more: leaving each plane mark out in turn, the homography of the others and the
       parallax of the mark left out (eqs. 15-16); ``j`` is the mark whose removal leaves the
-      smallest residual.
+      smallest residual; that model is then bundle-adjusted (unless it already reprojects
+      within ``FAST_PX``: noise-free images).
 
-    The model with ``j`` off the plane is then bundle-adjusted (unless it already reprojects
-    within ``FAST_PX``: noise-free images) and compared with ``coplanar`` (``f_ratio``).
-    Returns ``None`` when nothing can be measured: fewer than 4 plane marks or 5 marks,
-    coincident images, a pure rotation (``coplanar`` with ``t_d = 0``), or no physically
-    valid reconstruction with ``j`` off the plane.
+    The fit is compared with the coplanar one (``f_ratio``).  Returns ``None`` when nothing
+    can be measured: fewer than 4 plane marks or 5 marks, coincident images, a pure rotation
+    (``coplanar`` with ``t_d = 0``), or no physically valid reconstruction with ``j`` off
+    the plane.
     """
     initial = np.asarray(initial, dtype=float)
     desired = np.asarray(desired, dtype=float)
@@ -1066,16 +1073,39 @@ def measure_plane_offset(camera: Camera, initial: np.ndarray, desired: np.ndarra
     if not (math.isfinite(offset) and math.isfinite(res)):
         return None
     dof = n + len(others) - 8
-    r0 = math.nan if coplanar is None else float(coplanar.residual_px)
-    if dof < 1 or not math.isfinite(r0):
+    if coplanar is not None:
+        r0 = float(coplanar.residual_px)
+    else:
+        with np.errstate(all="ignore"):
+            r0 = _coplanar_residual_px(camera, initial, desired, plane_t)
+    if dof < 1 or math.isnan(r0):
         f_ratio = math.nan
+    elif math.isinf(r0):
+        f_ratio = math.inf
     else:
         # residuals below _EXACT_RMS_PX are floating-point round-off, not evidence
         floor = max(res, _EXACT_RMS_PX)
         f_ratio = dof * (r0 * r0 - res * res) / (floor * floor)
-    significant = bool(dof >= 1 and f_ratio > _f_quantile(dof, 1.0 - PLANE_FALSE_ALARM))
-    return PlaneOffset(mark=mark, others=others, offset=offset, residual_px=res,
-                       coplanar_px=r0, dof=dof, f_ratio=f_ratio, significant=significant)
+    check = PlaneOffset(mark=mark, others=others, offset=offset, residual_px=res,
+                        coplanar_px=r0, dof=dof, f_ratio=f_ratio, significant=False)
+    return replace(check, significant=check.resolved_at(PLANE_FALSE_ALARM))
+
+
+def _coplanar_residual_px(camera: Camera, initial: np.ndarray, desired: np.ndarray,
+                          plane: tuple[int, ...]) -> float:
+    """RMS reprojection residual (pixels) of the reconstruction with every ``plane`` mark on
+    the plane (homography route and bundle adjustment, without the transfer-error check);
+    ``inf`` when it has no physically valid solution."""
+    try:
+        state, done = _homography_route(camera, initial, desired, plane, [], refine=True,
+                                        check_coplanar=False)
+    except (DegenerateConfiguration, ReconstructionFailed):
+        return math.inf
+    if not done and float(np.linalg.norm(state.t)) > 0.0:
+        on = np.zeros(len(initial), dtype=bool)
+        on[list(plane)] = True
+        state = _refine(camera, initial, desired, state, on)
+    return _residual_px(camera, state.R, state.t, state.points(), initial, desired)
 
 
 def _f_quantile(dof: int, q: float) -> float:
@@ -1089,7 +1119,7 @@ def _off_plane_general(camera: Camera, initial: np.ndarray, desired: np.ndarray,
                        ) -> tuple[int, tuple[int, ...], _State, float] | None:
     """Four plane marks: the general reconstruction with ``Pi'`` through ``plane[:3]``.
 
-    The motion minimises the Sampson distances (pixels) of all marks, refined from the start
+    The motion minimizes the Sampson distances (pixels) of all marks, refined from the start
     of least Sampson cost (``coplanar``'s motion; with n >= 8 the 8-point solution, skipped
     when ``coplanar``'s motion already has an RMS Sampson distance within ``FAST_PX``), the
     next start if the marks triangulated with it are not all in front of both cameras.
