@@ -7,6 +7,11 @@ The truth helpers use scipy's Rotation, never the planner's own rotation code.
 from __future__ import annotations
 
 import json
+import shlex
+import socket
+import subprocess
+import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -154,3 +159,46 @@ def assert_constraints_hold(p, scene: dict, factor: int) -> None:
         assert frames[..., 1].min() >= 0 and frames[..., 1].max() <= H
         d = geo.distances(frames)
         assert np.all(d >= zeta), (d.min(axis=0), zeta)
+
+
+# -- a real `vsplan serve` ---------------------------------------------------------------------
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_serve(args: list[str], env: dict[str, str], stderr=subprocess.PIPE,
+                ulimit_kib: int | None = None) -> tuple[subprocess.Popen, str]:
+    """``vsplan serve --port P *args`` on a free loopback port (under ``ulimit -v
+    ulimit_kib`` when given), once ``/health`` answers; returns the process and its URL."""
+    import httpx
+
+    port = free_port()
+    exe = Path(sys.executable).with_name("vsplan")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.cli"]
+    cmd = [*cmd, "serve", "--port", str(port), *args]
+    if ulimit_kib is not None:
+        cmd = ["bash", "-c", f"ulimit -v {int(ulimit_kib)} && exec {shlex.join(cmd)}"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=stderr)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            if httpx.get(url + "/health", timeout=1).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            err = proc.stderr.read().decode() if proc.stderr else ""
+            raise RuntimeError("vsplan serve did not start: " + err)
+        time.sleep(0.2)
+
+
+def stop_serve(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()

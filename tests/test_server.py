@@ -9,12 +9,9 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import httpx
 import msgpack
@@ -24,45 +21,21 @@ import pytest
 from vsplan.client import PlannerClient, PlanRejected, PlanTimeout, decode_array
 from vsplan.server.schemas import PlanResponseModel
 
-from conftest import SCENE_NAMES, load_scene, request_of, scene_precision_px, truth_of
+from conftest import (
+    SCENE_NAMES,
+    free_port,
+    load_scene,
+    request_of,
+    scene_precision_px,
+    start_serve,
+    stop_serve,
+    truth_of,
+)
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _start_serve(args: list[str], env: dict[str, str], stderr) -> tuple[subprocess.Popen, str]:
-    """``vsplan serve --port P *args`` on a free loopback port, once ``/health`` answers."""
-    port = _free_port()
-    exe = Path(sys.executable).with_name("vsplan")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.cli"]
-    proc = subprocess.Popen([*cmd, "serve", "--port", str(port), *args], env=env,
-                            stdout=subprocess.DEVNULL, stderr=stderr)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if httpx.get(url + "/health", timeout=1).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            err = proc.stderr.read().decode() if proc.stderr else ""
-            raise RuntimeError("vsplan serve did not start: " + err)
-        time.sleep(0.2)
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+_free_port, _start_serve, _stop = free_port, start_serve, stop_serve
 
 
 @pytest.fixture(scope="module")

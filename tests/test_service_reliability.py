@@ -14,8 +14,6 @@ from __future__ import annotations
 import json
 import os
 import socket
-import subprocess
-import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -30,7 +28,7 @@ from vsplan.planner.errors import PlanningError
 from vsplan.planner.pipeline import plan
 from vsplan.scenes.stress import circle_request, refine_request, repeated_occlusions
 
-from conftest import load_scene, request_of
+from conftest import load_scene, request_of, start_serve, stop_serve
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -42,42 +40,13 @@ ULIMIT_KIB = 6 * 1024 * 1024
 WORKER_PEAK_MIB = 2048
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _serve(env_extra: dict[str, str], workers: int) -> tuple[subprocess.Popen, str]:
-    port = _free_port()
-    exe = Path(sys.executable).with_name("vsplan")
-    cmd = f"{exe} serve" if exe.exists() else f"{sys.executable} -m vsplan.cli serve"
+def _serve(env_extra: dict[str, str], workers: int):
     env = {k: v for k, v in os.environ.items() if not k.startswith("VSPLAN_")}
     env |= {"VSPLAN_LOG_LEVEL": "warning", **env_extra}
-    proc = subprocess.Popen(
-        ["bash", "-c", f"ulimit -v {ULIMIT_KIB} && exec {cmd} --port {port} "
-                       f"--workers {workers}"],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if httpx.get(url + "/health", timeout=1).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise RuntimeError("vsplan serve did not start: " + proc.stderr.read().decode())
-        time.sleep(0.2)
+    return start_serve(["--workers", str(workers)], env, ulimit_kib=ULIMIT_KIB)
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+_stop = stop_serve
 
 
 def _workers(pid: int) -> list[int]:
@@ -471,6 +440,10 @@ def test_z_worker_peak_memory_is_under_the_documented_figure(server):
         list(pool.map(lambda b: _post(url, b), heavy))
     peaks = {pid: _peak_mib(pid) for pid in _workers(proc.pid)}
     assert peaks and max(peaks.values()) < WORKER_PEAK_MIB, peaks
+    for pid in peaks:  # every worker runs under the address-space limit
+        limits = Path(f"/proc/{pid}/limits").read_text()
+        line = next(x for x in limits.splitlines() if x.startswith("Max address space"))
+        assert line.split()[3] == str(ULIMIT_KIB * 1024), line
     print(f"worker peaks (MiB): {peaks}")
 
 
