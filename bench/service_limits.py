@@ -46,6 +46,11 @@ def corpus() -> dict[str, dict]:
         "refine 64 marks + 32 edges (NLP 128)": refine_request(64, 32),
         "refine 96 marks + 16 edges (NLP 128)": refine_request(96, 16),
         "refine 129 marks (NLP 129)": refine_request(129),
+        # many NLP shapes within the limit: the solver cache evicts and rebuilds
+        **{f"refine {n} marks + {e} edges": refine_request(n, e) for n, e in (
+            (9, 0), (16, 0), (25, 0), (36, 0), (49, 0), (64, 0), (16, 8), (25, 16), (36, 20),
+            (49, 28), (64, 24), (81, 0), (100, 0), (121, 0), (30, 40), (20, 40), (10, 56),
+            (60, 32))},
     }
 
 
@@ -71,7 +76,11 @@ def _children(pid: int) -> list[int]:
 
 
 def _hwm_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:  # gone
+        return float("nan")
+    for line in text.splitlines():
         if line.startswith("VmHWM:"):
             return int(line.split()[1]) / 1024
     return float("nan")
@@ -102,12 +111,19 @@ def main() -> int:
         health: list[float] = []
         stop = threading.Event()
 
+        peaks: dict[int, float] = {}
+
         def poll() -> None:
             with httpx.Client(timeout=30) as c:
                 while not stop.is_set():
                     t0 = time.perf_counter()
-                    c.get(url + "/health")
-                    health.append((time.perf_counter() - t0) * 1e3)
+                    try:
+                        c.get(url + "/health")
+                        health.append((time.perf_counter() - t0) * 1e3)
+                    except httpx.HTTPError:  # a worker being replaced
+                        health.append(float("nan"))
+                    for pid in _children(proc.pid):  # workers come and go (recycling)
+                        peaks[pid] = max(peaks.get(pid, 0.0), _hwm_mib(pid))
                     time.sleep(0.05)
 
         poller = threading.Thread(target=poll)
@@ -127,7 +143,8 @@ def main() -> int:
             rows = list(pool.map(send, items))
         stop.set()
         poller.join()
-        peaks = {pid: _hwm_mib(pid) for pid in _children(proc.pid)}
+        for pid in _children(proc.pid):
+            peaks[pid] = max(peaks.get(pid, 0.0), _hwm_mib(pid))
     finally:
         proc.terminate()
         proc.wait(timeout=30)
@@ -136,8 +153,8 @@ def main() -> int:
     for name, status, code, took, size in rows:
         print(f"{name:44s} {status:6d} {code:>14s} {took:7.2f} {size:9d}")
     worst = max(t for *_, t, _ in rows)
-    h = np.array(health)
-    workers = sorted(peaks.values())[-args.workers:]
+    h = np.array([x for x in health if x == x])
+    workers = sorted(v for v in peaks.values() if v == v)
     result = {"health_p50_ms": float(np.median(h)), "health_p90_ms": float(np.percentile(h, 90)),
               "health_max_ms": float(h.max()), "worst_round_trip_s": worst,
               "worker_peak_mib": max(workers)}
@@ -145,7 +162,10 @@ def main() -> int:
           f"{sum(1 for _, s, *_ in rows if s >= 500 and s != 503)}")
     print(f"/health while they ran ({len(h)} polls): p50 {result['health_p50_ms']:.1f} ms, "
           f"p90 {result['health_p90_ms']:.1f} ms, max {result['health_max_ms']:.1f} ms")
-    print("worker peak memory (VmHWM): " + ", ".join(f"{m:.0f} MiB" for m in workers))
+    print(f"worker processes seen: {len(workers)} (a worker above VSPLAN_RECYCLE_MIB is "
+          f"replaced); /health polls without an answer: {len(health) - len(h)}")
+    print("worker peak memory (VmHWM), every process: "
+          + ", ".join(f"{m:.0f} MiB" for m in workers))
     if BASELINE.exists():
         base = json.loads(BASELINE.read_text())
         print("ratio to the baseline: " + ", ".join(

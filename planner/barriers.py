@@ -262,6 +262,14 @@ def polygon_distance(point: np.ndarray,
     return float(d[0]), grads[0][m], grads[0][:m]
 
 
+def signed_area(polygon: np.ndarray) -> float:
+    """Signed area (pixels^2) of an image polygon (m, 2) by the shoelace formula; its sign is
+    the orientation of the vertex order (positive: counter-clockwise in (u, v) axes)."""
+    p = np.asarray(polygon, dtype=float)
+    u, v = p[:, 0], p[:, 1]
+    return 0.5 * float(np.sum(u * np.roll(v, -1) - np.roll(u, -1) * v))
+
+
 def occlusion_distances(pixels: np.ndarray,
                         constraints: Sequence[OcclusionConstraint]) -> np.ndarray:
     """Signed distance (pixels) of each constraint's mark to its polygon (eq. 21 with the

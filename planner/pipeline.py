@@ -187,7 +187,7 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None,
                 f"{('initial', 'desired')[e]} image, where the visibility barrier is infinite",
                 reason="infeasible_endpoint")
     budget.check("before the reconstruction")
-    rec = _reconstruction(req)
+    rec = _reconstruction(req, budget)
     budget.check("after the reconstruction")
     warnings = list(rec.warnings)
     method, refinement = "potential_field", None
@@ -297,33 +297,35 @@ def _rescue(req: PlanRequest, points: np.ndarray, ups0: np.ndarray, settings: Fi
 
 
 # -- helpers --------------------------------------------------------------------------------
-def _reconstruction(req: PlanRequest) -> Reconstruction:
+def _reconstruction(req: PlanRequest, budget: Budget = UNLIMITED) -> Reconstruction:
     """The scaled reconstruction (§3.1), rejected when it does not explain the images or when
     the ``plane`` marks are measured off one plane; the warnings of the plane and face
     checks (:mod:`.plane_check`) are added to its own."""
     try:
         rec = reconstruct(req.camera, req.initial, req.desired, req.plane)
+        budget.check("after the scaled reconstruction, before the plane check")
     except ReconstructionFailed:
-        _check_plane_is_coplanar(req, None)
+        _check_plane_is_coplanar(req, None, budget)
         raise
     except DegenerateConfiguration as exc:
         if exc.details.get("field") == "plane":  # >= 5 plane marks fit no homography
-            _check_plane_is_coplanar(req, None)
+            _check_plane_is_coplanar(req, None, budget)
         raise
     if not rec.residual_px <= req.max_residual_px:  # also rejects a NaN residual
-        _check_plane_is_coplanar(req, rec)
+        _check_plane_is_coplanar(req, rec, budget)
         raise ReconstructionFailed(
             f"the two images are not consistent with a rigid motion of a static target: the "
             f"best scaled reconstruction leaves an RMS reprojection residual of "
             f"{rec.residual_px:.3g} px (max_residual_px = {req.max_residual_px:g}); check the "
             "mark correspondences", residual_px=float(rec.residual_px))
-    notes = _check_plane_is_coplanar(req, rec) + _check_face_orientations(req)
+    notes = _check_plane_is_coplanar(req, rec, budget) + _check_face_orientations(req)
     if notes:
         rec = replace(rec, warnings=(*rec.warnings, *notes))
     return rec
 
 
-def _check_plane_is_coplanar(req: PlanRequest, rec: Reconstruction | None) -> list[str]:
+def _check_plane_is_coplanar(req: PlanRequest, rec: Reconstruction | None,
+                             budget: Budget = UNLIMITED) -> list[str]:
     """Check, on every request, that the ``plane`` marks (>= 4) are coplanar.
 
     Four marks always fit a homography, so the homography route cannot see that they are not
@@ -334,7 +336,7 @@ def _check_plane_is_coplanar(req: PlanRequest, rec: Reconstruction | None) -> li
     ``rec``: the reconstruction with every plane mark on the plane, ``None`` when it failed.
     """
     return plane_claim(req.camera, req.initial, req.desired, req.plane, rec,
-                       req.max_residual_px, COPLANAR_TOL)
+                       req.max_residual_px, COPLANAR_TOL, budget=budget)
 
 
 def _check_face_orientations(req: PlanRequest) -> list[str]:

@@ -21,10 +21,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
-from .barriers import OcclusionConstraint
+from .barriers import OcclusionConstraint, signed_area
 from .camera import Camera
 from .errors import DegenerateConfiguration
 from .scaled_reconstruction import PlaneOffset, Reconstruction, measure_plane_offset
@@ -47,13 +48,14 @@ FAILED_FALSE_ALARM = 0.01
 def plane_claim(camera: Camera, initial: np.ndarray, desired: np.ndarray,
                 plane: Sequence[int] | None, coplanar: Reconstruction | None,
                 max_residual_px: float, refuse_at: float,
-                warn_at: float = PLANE_WARN_TOL) -> list[str]:
+                warn_at: float = PLANE_WARN_TOL, budget: Any = None) -> list[str]:
     """Check that the marks given as ``plane`` are coplanar; returns the warnings.
 
     camera, initial (n, 2), desired (n, 2) pixels, plane: as for ``reconstruct``.
     coplanar: the reconstruction with every plane mark on the plane, ``None`` when it failed.
     max_residual_px: the request's bound on the RMS residual (pixels).
     refuse_at, warn_at: distances off the plane (fractions of d*).
+    budget: the plan's :class:`~vsplan.planner.cost_model.Budget` (None: no limit).
 
     The offset counts when the images resolve it: ``PlaneOffset.significant``, the F test
     of the coplanar fit against the fit with the mark off the plane (when the coplanar fit
@@ -66,7 +68,7 @@ def plane_claim(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     request fails anyway).  Nothing is said when the offset cannot be measured (see
     ``measure_plane_offset``) or is not resolved.
     """
-    check = measure_plane_offset(camera, initial, desired, plane, coplanar)
+    check = measure_plane_offset(camera, initial, desired, plane, coplanar, budget)
     if check is None:
         return []
     failed = coplanar is None or not coplanar.residual_px <= max_residual_px
@@ -104,14 +106,6 @@ def _evidence(check: PlaneOffset) -> str:
     if len(check.others) == 3:
         text += " (with four plane marks, which one is off cannot be told)"
     return text
-
-
-def signed_area(polygon: np.ndarray) -> float:
-    """Signed area (pixels^2) of an image polygon (m, 2) by the shoelace formula; its sign is
-    the orientation of the vertex order (positive: counter-clockwise in (u, v) axes)."""
-    p = np.asarray(polygon, dtype=float)
-    u, v = p[:, 0], p[:, 1]
-    return 0.5 * float(np.sum(u * np.roll(v, -1) - np.roll(u, -1) * v))
 
 
 def face_orientation_warnings(initial: np.ndarray, desired: np.ndarray,

@@ -335,8 +335,9 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
         it += 1
         if it % 64 == 0:
             settings.budget.check("potential field", iterations=it, escapes=escapes)
-        if settings.max_samples is not None and len(states) > settings.max_samples:
-            check_samples(len(states), len(points), "the potential field's path",
+        if settings.max_samples is not None and len(states) >= settings.max_samples:
+            # this step adds a sample (a sample or the goal): one more than the cap allows
+            check_samples(len(states) + 1, len(points), "the potential field's path",
                           settings.max_samples)
         ups = st.ups
         dist = math.sqrt(float(ups @ ups))

@@ -177,7 +177,8 @@ def parse_json(data: bytes | bytearray | memoryview | str) -> Any:
     Strict RFC 8259: NaN, Infinity, lone UTF-16 surrogates (escaped or raw), invalid UTF-8
     and nesting deeper than 1024 levels raise :class:`InvalidJSON` (code
     ``invalid_json``); a leading UTF-8 byte-order mark is allowed.  Integers beyond 64 bits
-    become floats (and are then refused where an integer is expected).
+    become floats (and are then refused where an integer is expected); a number beyond the
+    float64 range (``1e400``) is refused as ``invalid_json``.
     """
     if isinstance(data, str):
         try:

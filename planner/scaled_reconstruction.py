@@ -37,6 +37,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -984,9 +985,12 @@ class PlaneOffset:
                  coplanar marks it follows F(1, dof); ``nan`` when ``dof < 1``, ``inf`` when
                  ``coplanar_px`` is.  ``residual_px`` is floored at 1e-9 px in the
                  denominator (round-off of noise-free images).
-    significant: ``f_ratio`` is above the F(1, dof) quantile ``1 - PLANE_FALSE_ALARM``: pixel
-                 noise alone would explain the misfit of the coplanar reconstruction with
-                 probability below ``PLANE_FALSE_ALARM``.
+    significant: ``f_ratio`` is above the F(1, dof) quantile ``1 - PLANE_FALSE_ALARM /
+                 candidates``: pixel noise alone would explain the misfit of the coplanar
+                 reconstruction with probability below ``PLANE_FALSE_ALARM``.
+    candidates:  how many plane marks the test chose ``mark`` from (the largest of that many
+                 F statistics is tested: the false-alarm probability is divided by it,
+                 Bonferroni's bound, so that large planes are not refused for noise).
     """
 
     mark: int
@@ -997,11 +1001,13 @@ class PlaneOffset:
     dof: int
     f_ratio: float
     significant: bool
+    candidates: int = 1
 
     def resolved_at(self, false_alarm: float) -> bool:
-        """The F test at false-alarm probability ``false_alarm`` (``significant`` is the test
-        at ``PLANE_FALSE_ALARM``)."""
-        return bool(self.dof >= 1 and self.f_ratio > _f_quantile(self.dof, 1.0 - false_alarm))
+        """The F test at false-alarm probability ``false_alarm`` over all the candidates
+        (``significant`` is the test at ``PLANE_FALSE_ALARM``)."""
+        q = 1.0 - false_alarm / max(1, self.candidates)
+        return bool(self.dof >= 1 and self.f_ratio > _f_quantile(self.dof, q))
 
 
 #: False-alarm probability of the coplanarity test (``PlaneOffset.significant``) under pixel
@@ -1011,7 +1017,8 @@ PLANE_FALSE_ALARM = 1e-4
 
 def measure_plane_offset(camera: Camera, initial: np.ndarray, desired: np.ndarray,
                          plane: Sequence[int] | None,
-                         coplanar: Reconstruction | None = None) -> PlaneOffset | None:
+                         coplanar: Reconstruction | None = None,
+                         budget: Any = None) -> PlaneOffset | None:
     """Distance of a ``plane`` mark to the plane of the other ``plane`` marks, in units of d*.
 
     camera: intrinsics; initial, desired: (n, 2) pixels; plane: >= 4 mark indices (valid,
@@ -1027,10 +1034,15 @@ def measure_plane_offset(camera: Camera, initial: np.ndarray, desired: np.ndarra
       through ``plane[:3]``, ``j = plane[3]``.  Needs n >= 5 (n >= 8 without ``coplanar``);
       with n = 5 the model has no redundancy (``dof = 0``): the offset is that of an exact
       solution, but pixel noise could explain it as well.
-    * 5 or more: leaving each plane mark out in turn, the homography of the others and the
-      parallax of the mark left out (eqs. 15-16); ``j`` is the mark whose removal leaves the
-      smallest residual; that model is then bundle-adjusted (unless it already reprojects
-      within ``FAST_PX``: noise-free images).
+    * 5 or more: leaving each plane mark out in turn (at most ``LEAVE_ONE_OUT_CANDIDATES``,
+      those of largest transfer error), the homography of the others and the parallax of
+      the mark left out (eqs. 15-16); ``j`` is the mark whose removal leaves the smallest
+      residual; that model is then bundle-adjusted (unless it already reprojects within
+      ``FAST_PX``: noise-free images).  The test of the largest of these is corrected for
+      their number (``PlaneOffset.candidates``).
+
+    budget: a :class:`~vsplan.planner.cost_model.Budget` (or None), checked between the
+    candidates.
 
     The fit is compared with the coplanar one (``f_ratio``).  Returns ``None`` when nothing
     can be measured: fewer than 4 plane marks or 5 marks, coincident images, a pure rotation
@@ -1055,7 +1067,7 @@ def measure_plane_offset(camera: Camera, initial: np.ndarray, desired: np.ndarra
                     return None
                 mark, others, state, res = general
             else:
-                loo = _off_plane_leave_one_out(camera, initial, desired, plane_t)
+                loo = _off_plane_leave_one_out(camera, initial, desired, plane_t, budget)
                 if loo is None:
                     return None
                 mark, others, state = loo
@@ -1087,7 +1099,8 @@ def measure_plane_offset(camera: Camera, initial: np.ndarray, desired: np.ndarra
         floor = max(res, _EXACT_RMS_PX)
         f_ratio = dof * (r0 * r0 - res * res) / (floor * floor)
     check = PlaneOffset(mark=mark, others=others, offset=offset, residual_px=res,
-                        coplanar_px=r0, dof=dof, f_ratio=f_ratio, significant=False)
+                        coplanar_px=r0, dof=dof, f_ratio=f_ratio, significant=False,
+                        candidates=1 if len(plane_t) == 4 else len(plane_t))
     return replace(check, significant=check.resolved_at(PLANE_FALSE_ALARM))
 
 
@@ -1163,15 +1176,39 @@ def _off_plane_general(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     return None
 
 
+#: Plane marks tried in turn off the plane by the leave-one-out test: those of largest
+#: transfer error under the homography of all the plane marks (a mark off the plane has the
+#: largest, or nearly so); a bound on the test's cost for large planes.
+LEAVE_ONE_OUT_CANDIDATES = 8
+
+
+def _leave_one_out_candidates(initial: np.ndarray, desired: np.ndarray,
+                              plane: tuple[int, ...]) -> tuple[int, ...]:
+    """At most ``LEAVE_ONE_OUT_CANDIDATES`` plane marks, largest transfer error first."""
+    if len(plane) <= LEAVE_ONE_OUT_CANDIDATES:
+        return plane
+    idx = list(plane)
+    try:
+        G, _ = estimate_homography(desired[idx], initial[idx])
+        err = np.linalg.norm(_dehomog(_homog(desired[idx]) @ G.T) - initial[idx], axis=1)
+    except (DegenerateConfiguration, np.linalg.LinAlgError):
+        return plane
+    order = np.argsort(-np.nan_to_num(err, nan=np.inf), kind="stable")
+    return tuple(idx[k] for k in order[:LEAVE_ONE_OUT_CANDIDATES])
+
+
 def _off_plane_leave_one_out(camera: Camera, initial: np.ndarray, desired: np.ndarray,
-                             plane: tuple[int, ...]
+                             plane: tuple[int, ...], budget: Any = None
                              ) -> tuple[int, tuple[int, ...], _State] | None:
-    """Five or more plane marks: each left out in turn, the linear homography route over the
-    others.  Returns ``(j, others, state)`` for the mark ``j`` whose removal best explains
-    the images (least reprojection residual; a mark off the plane spoils every homography
-    it takes part in), or ``None`` when no such reconstruction is physically valid."""
+    """Five or more plane marks: each candidate (:func:`_leave_one_out_candidates`) left out
+    in turn, the linear homography route over the others.  Returns ``(j, others, state)``
+    for the mark ``j`` whose removal best explains the images (least reprojection residual;
+    a mark off the plane spoils every homography it takes part in), or ``None`` when no such
+    reconstruction is physically valid.  budget: checked before each candidate."""
     found = None
-    for j in plane:
+    for j in _leave_one_out_candidates(initial, desired, plane):
+        if budget is not None:
+            budget.check("checking the plane claim")
         others = tuple(k for k in plane if k != j)
         try:
             state, _ = _homography_route(camera, initial, desired, others, [], refine=False,

@@ -35,6 +35,8 @@ import base64
 import json
 import logging
 import math
+import os
+import signal
 import threading
 import time
 from collections.abc import Awaitable, Callable
@@ -64,9 +66,9 @@ MSGPACK = "application/msgpack"
 MSGPACK_TYPES = (MSGPACK, "application/x-msgpack", "application/vnd.msgpack")
 #: Longest message an error body carries (characters); longer ones are cut.
 MAX_MESSAGE_CHARS = 2000
-#: Bodies up to this size are validated on the event loop (well under a millisecond);
+#: Bodies up to this size are validated on the event loop (about 1 ms at most here);
 #: larger ones in a worker thread.
-INLINE_BODY_BYTES = 64 * 1024
+INLINE_BODY_BYTES = 16 * 1024
 #: Seconds past the time budget after which the handler answers 503 even if the plan's
 #: thread has not stopped yet (an NLP build or solve that had started).
 GRACE_S = 0.5
@@ -169,7 +171,9 @@ class AccessLog:
             await self.app(scope, receive, send)
             return
         t0 = time.perf_counter()
-        seen: dict[str, Any] = {"status": 500, "planning_ms": None}
+        # status stays null when no response was sent (the client left, or the connection
+        # was closed for a read timeout)
+        seen: dict[str, Any] = {"status": None, "planning_ms": None}
 
         async def watching_send(message: dict) -> None:
             if message["type"] == "http.response.start":
@@ -242,6 +246,7 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
         yield
 
     app = FastAPI(
+        redirect_slashes=False,  # /plan/ is 404 in the one error shape, not a 307
         title="vsplan",
         version=package_version(),
         description="Image-space path planning for visual servoing: camera paths that keep "
@@ -267,6 +272,14 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
         codes = {404: "not_found", 405: "method_not_allowed"}
         return error_response(exc.status_code, codes.get(exc.status_code, "http_error"),
                               str(exc.detail), headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def defect(request, exc: Exception) -> Response:
+        # a defect, never an expected outcome: the one error shape, and the traceback logged
+        log.error("unexpected %s on %s", type(exc).__name__, request.url.path, exc_info=exc)
+        return error_response(500, "internal_error", f"the service failed unexpectedly "
+                                                     f"({type(exc).__name__}); please report "
+                                                     "this request")
 
     @app.get("/health", response_model=HealthModel, summary="Liveness and version")
     async def health() -> dict[str, str]:
@@ -314,33 +327,54 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
                 request = await run_in_threadpool(_validated, body)
         except PlanningError as exc:
             return _planning_error(exc, settings.timeout_s)
+        except Exception as exc:  # a defect of the validator: the one shape, logged
+            log.exception("validation failed unexpectedly")
+            return error_response(500, "internal_error",
+                                  f"the validator failed unexpectedly ({type(exc).__name__});"
+                                  " please report this request")
         slot = slots.get("plan")
         if slot is None:  # created in the running loop
             slot = slots["plan"] = asyncio.Semaphore(settings.max_concurrent_plans)
+        watcher = asyncio.ensure_future(_disconnected(http))  # the client may leave anytime
+        cancel = threading.Event()
         try:
-            await asyncio.wait_for(slot.acquire(), timeout=settings.timeout_s)
-        except TimeoutError:
+            return await _plan_in_slot(request, slot, watcher, cancel, t0,
+                                       wants_msgpack(http.headers.get("accept", "")), arrays)
+        except asyncio.CancelledError:
+            cancel.set()  # the handler itself was cancelled (server shutdown): so is the plan
+            raise
+        finally:
+            watcher.cancel()
+
+    async def _plan_in_slot(request: PlanRequest, slot: asyncio.Semaphore,
+                            watcher: asyncio.Future, cancel: threading.Event, t0: float,
+                            msgpack_wanted: bool, arrays: str) -> Response:
+        acquire = asyncio.ensure_future(slot.acquire())
+        await asyncio.wait({acquire, watcher}, timeout=settings.timeout_s,
+                           return_when=asyncio.FIRST_COMPLETED)
+        if not acquire.done() or acquire.cancelled():
+            acquire.cancel()
+            if watcher.done():
+                return Response(status_code=499)  # the client left while queued
             return error_response(503, "overloaded",
                                   f"no planning slot became free within the time budget "
                                   f"of {settings.timeout_s:g} s", reason="overloaded",
                                   headers={"retry-after": "1"})
-        cancel = threading.Event()
         budget = Budget(max(0.0, settings.timeout_s - (time.perf_counter() - t0)), cancel)
         work = asyncio.ensure_future(run_in_threadpool(
-            _plan_document, request, budget, wants_msgpack(http.headers.get("accept", "")),
-            arrays))
+            _plan_document, request, budget, msgpack_wanted, arrays))
         # the slot is the thread's until the thread ends, not the response's
         work.add_done_callback(lambda _: slot.release())
-        watcher = asyncio.ensure_future(_disconnected(http))
-        try:
+        work.add_done_callback(lambda _: _recycle_if_large(settings.recycle_mib))
+        if not watcher.done():
             await asyncio.wait({work, watcher}, timeout=budget.remaining() + GRACE_S,
                                return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            watcher.cancel()
         if not work.done():
             cancel.set()  # the planner stops at its next budget check
-            work.add_done_callback(_consume)
-            if watcher.done() and not watcher.cancelled():
+            started = time.perf_counter()
+            gone = watcher.done()
+            work.add_done_callback(lambda task: _consume(task, started, gone))
+            if gone:
                 return Response(status_code=499)  # nobody is listening
             return error_response(503, "timeout", f"planning exceeded the server's time "
                                                   f"budget of {settings.timeout_s:g} s",
@@ -349,6 +383,11 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
             payload, media, planning_ms = work.result()
         except PlanningError as exc:
             return _planning_error(exc, settings.timeout_s)
+        except Exception as exc:  # a defect of the planner: say so, in the one shape
+            log.exception("planning failed unexpectedly")
+            return error_response(500, "internal_error",
+                                  f"the planner failed unexpectedly ({type(exc).__name__}); "
+                                  "please report this request")
         return Response(payload, media_type=media, headers={
             "x-planning-ms": f"{planning_ms:.3f}", "vary": "accept"})
 
@@ -377,12 +416,48 @@ async def _disconnected(http: Request) -> None:
             return
 
 
-def _consume(task: asyncio.Future) -> None:
-    """Retrieve an abandoned plan's outcome (so that asyncio does not log it)."""
-    if not task.cancelled():
-        exc = task.exception()
-        if exc is not None and not isinstance(exc, PlanningError):
-            log.error("an abandoned plan failed: %r", exc)
+_RECYCLING = threading.Event()
+
+
+def resident_mib() -> float | None:
+    """This process's resident memory (MiB), from /proc (None where there is none)."""
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def _recycle_if_large(limit_mib: float) -> None:
+    """After a plan: if this worker's resident memory exceeds ``limit_mib``, ask it to shut
+    down gracefully (SIGTERM: uvicorn finishes the requests in flight, then exits) so that
+    ``vsplan serve``'s supervisor starts a fresh one.  Native libraries (the NLP solvers'
+    builds) leave the heap fragmented; this bounds what a long-lived worker accumulates."""
+    rss = resident_mib()
+    if rss is None or rss <= limit_mib or _RECYCLING.is_set():
+        return
+    _RECYCLING.set()
+    log.warning("worker %d holds %.0f MiB (VSPLAN_RECYCLE_MIB %g): replacing it once its "
+                "requests in flight are done", os.getpid(), rss, limit_mib)
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _consume(task: asyncio.Future, abandoned_at: float, client_gone: bool) -> None:
+    """Log how an abandoned plan ended (and retrieve its outcome, so that asyncio does not
+    log it): stopped by its cancellation, or finished anyway (an uninterruptible NLP call
+    outlived the budget)."""
+    why = "its client disconnected" if client_gone else "it outlived the time budget"
+    late = time.perf_counter() - abandoned_at
+    exc = None if task.cancelled() else task.exception()
+    if isinstance(exc, PlanningFailed) and exc.reason in ("cancelled", "timeout"):
+        log.warning("an abandoned plan (%s) stopped: %s, %.3f s after it was abandoned", why,
+                    exc.reason, late)
+    elif exc is None or isinstance(exc, PlanningError):
+        log.warning("an abandoned plan (%s) ended %.3f s after it was abandoned", why, late)
+    else:
+        log.error("an abandoned plan failed: %r", exc)
+
 
 
 def _encoded_arrays(value: Any, data: Callable[[np.ndarray], Any]) -> Any:

@@ -250,17 +250,25 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print(f"vsplan serve: {exc}", file=sys.stderr)
         return 2
     import uvicorn
+    from uvicorn.supervisors import Multiprocess
 
-    # every process (the one worker, or each of N) builds its app from these, through the
-    # factory: nothing may build it before they are set
+    # every worker process builds its app from these, through the factory: nothing may
+    # build it before they are set
     os.environ.update(settings.to_env())
     # the protocol adds header and body read timeouts to uvicorn's keep-alive timeout
     # (server/protocol.py); all three are in the settings
-    uvicorn.run("vsplan.server.app:create_app", factory=True, host=settings.host,
-                port=settings.port, workers=settings.workers, access_log=False,
-                log_level=settings.log_level,
-                http="vsplan.server.protocol:TimedHttpToolsProtocol",
-                timeout_keep_alive=max(1, math.ceil(settings.keepalive_s)))
+    config = uvicorn.Config("vsplan.server.app:create_app", factory=True, host=settings.host,
+                            port=settings.port, workers=settings.workers, access_log=False,
+                            log_level=settings.log_level,
+                            http="vsplan.server.protocol:TimedHttpToolsProtocol",
+                            timeout_keep_alive=max(1, math.ceil(settings.keepalive_s)))
+    # uvicorn's supervisor even for one worker: it replaces a worker that has exited (one
+    # that recycles itself above VSPLAN_RECYCLE_MIB, or one that died)
+    try:
+        sock = config.bind_socket()
+    except SystemExit:  # uvicorn has logged why (address in use, permission)
+        return 1
+    Multiprocess(config, sockets=[sock]).run()
     return 0
 
 

@@ -13,12 +13,18 @@ client that sends its request slowly (or not at all).
   sends anything, and a request that has begun.
 
 ``vsplan serve`` passes this class to uvicorn (``http=``); the timeouts are read from the
-environment in each worker process (``server/settings.py``).
+environment once per worker process (``server/settings.py``).  It relies on these parts
+of uvicorn's ``HttpToolsProtocol`` (checked by ``tests/test_service_reliability.py``
+against the installed uvicorn): the callbacks ``connection_made``, ``connection_lost``,
+``on_message_begin``, ``on_headers_complete`` (which starts or parks the request cycle)
+and ``on_message_complete``, and the attributes ``loop``, ``transport``, ``cycle``
+(``response_complete``) and ``pipeline``.
 """
 
 from __future__ import annotations
 
 import asyncio
+from functools import cache
 from typing import Any
 
 import orjson
@@ -27,12 +33,18 @@ from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 from .settings import Settings
 
 
+@cache
+def _settings() -> Settings:
+    """The worker's settings, read once (``vsplan serve`` checked them before starting)."""
+    return Settings.from_env()
+
+
 class TimedHttpToolsProtocol(HttpToolsProtocol):
     """:class:`HttpToolsProtocol` with header and body read timeouts (module docstring)."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        settings = Settings.from_env()
+        settings = _settings()
         self._header_timeout = settings.header_timeout_s
         self._body_timeout = settings.body_timeout_s
         self._read_timer: asyncio.TimerHandle | None = None
@@ -54,36 +66,54 @@ class TimedHttpToolsProtocol(HttpToolsProtocol):
         self._disarm()
         super().connection_lost(exc)
 
+    def _answering(self) -> bool:
+        """Whether a response is still due on this connection (a pipelined request then
+        waits, with reading paused, and no read timer may close the connection)."""
+        return self.cycle is not None and not self.cycle.response_complete
+
     def on_message_begin(self) -> None:
         super().on_message_begin()
-        if self._read_timer is None:  # a keep-alive connection's next request
-            self._arm(self._header_timeout, self._headers_too_slow)
+        if self._read_timer is None and not self._answering():
+            self._arm(self._header_timeout, self._headers_too_slow)  # a keep-alive request
 
     def on_headers_complete(self) -> None:
-        self._arm(self._body_timeout, self._body_too_slow)
+        self._disarm()
         super().on_headers_complete()
+        # a pipelined request is parked behind the running one (uvicorn's ``pipeline``,
+        # reading paused): its body is read when its turn comes, untimed
+        if not self.pipeline:
+            self._arm(self._body_timeout, self._body_too_slow)
 
     def on_message_complete(self) -> None:
         self._disarm()
         super().on_message_complete()
 
+    def send_400_response(self, msg: str) -> None:
+        """uvicorn's answer to a request it cannot parse (bad framing, method, version...),
+        in the service's one error shape instead of plain text."""
+        self._disarm()
+        self._write_error(400, b"Bad Request", "bad_request",
+                          f"the request is not valid HTTP/1.1 ({msg.rstrip('.')})")
+
+    def _write_error(self, status: int, phrase: bytes, code: str, message: str) -> None:
+        body = orjson.dumps({"detail": {"code": code, "message": message, "field": None,
+                                        "reason": None}})
+        self.transport.write(b"HTTP/1.1 " + str(status).encode() + b" " + phrase + b"\r\n"
+                             b"content-type: application/json\r\n"
+                             b"connection: close\r\n"
+                             b"content-length: " + str(len(body)).encode() + b"\r\n\r\n"
+                             + body)
+        self.transport.close()
+
     def _headers_too_slow(self) -> None:
         self._read_timer = None
-        if self.transport.is_closing():
+        if self.transport.is_closing() or self._answering():
             return
-        if self.cycle is None or self.cycle.response_complete:
-            body = orjson.dumps({"detail": {
-                "code": "request_timeout", "field": None, "reason": None,
-                "message": f"the request's headers did not arrive within "
-                           f"{self._header_timeout:g} s"}})
-            self.transport.write(b"HTTP/1.1 408 Request Timeout\r\n"
-                                 b"content-type: application/json\r\n"
-                                 b"connection: close\r\n"
-                                 b"content-length: " + str(len(body)).encode() + b"\r\n\r\n"
-                                 + body)
-        self.transport.close()
+        self._write_error(408, b"Request Timeout", "request_timeout",
+                          f"the request's headers did not arrive within "
+                          f"{self._header_timeout:g} s")
 
     def _body_too_slow(self) -> None:
         self._read_timer = None
-        if not self.transport.is_closing():
+        if not self.transport.is_closing() and not self.pipeline:
             self.transport.close()

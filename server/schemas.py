@@ -199,7 +199,8 @@ class ErrorDetailModel(BaseModel):
     code: Literal["invalid_json", "payload_too_large", "unsupported_media_type",
                   "invalid_input", "degenerate_configuration", "reconstruction_failed",
                   "planning_failed", "too_expensive", "timeout", "overloaded",
-                  "request_timeout", "not_found", "method_not_allowed", "http_error"] = Field(
+                  "request_timeout", "not_found", "method_not_allowed", "http_error",
+                  "bad_request", "internal_error"] = Field(
         description="400 invalid_json; 413 payload_too_large; 415 unsupported_media_type; "
                     "422 invalid_input, degenerate_configuration, reconstruction_failed, "
                     "planning_failed, too_expensive; 503 timeout, overloaded; 408 "

@@ -12,6 +12,8 @@
 | ``VSPLAN_HEADER_TIMEOUT_S`` | ``5`` | a request's headers must arrive within this (408) |
 | ``VSPLAN_BODY_TIMEOUT_S`` | ``10`` | its body within this after the headers (closed) |
 | ``VSPLAN_KEEPALIVE_S`` | ``5`` | an idle keep-alive connection is closed after this |
+| ``VSPLAN_RECYCLE_MIB`` | ``1024`` | a worker whose resident memory exceeds this after a |
+|   |   | plan finishes its requests and is replaced by a fresh one |
 | ``VSPLAN_LOG_LEVEL`` | ``info`` | ``debug``, ``info``, ``warning``, ``error`` |
 """
 
@@ -40,6 +42,7 @@ class Settings:
     header_timeout_s: float = 5.0
     body_timeout_s: float = 10.0
     keepalive_s: float = 5.0
+    recycle_mib: float = 1024.0
     log_level: str = "info"
 
     @classmethod
@@ -71,7 +74,7 @@ class Settings:
             raise SettingsError(f"{PREFIX}MAX_BODY_BYTES must be >= 1024")
         if self.max_concurrent_plans < 1:
             raise SettingsError(f"{PREFIX}MAX_CONCURRENT_PLANS must be >= 1")
-        for name in ("header_timeout_s", "body_timeout_s", "keepalive_s"):
+        for name in ("header_timeout_s", "body_timeout_s", "keepalive_s", "recycle_mib"):
             if not getattr(self, name) > 0:
                 raise SettingsError(f"{PREFIX}{name.upper()} must be positive")
         if self.log_level not in LOG_LEVELS:

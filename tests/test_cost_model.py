@@ -50,6 +50,22 @@ class ScriptedBudget(Budget):
         return self.out
 
 
+def test_the_plane_check_of_a_large_plane_checks_the_budget():
+    """Regression: the plane check of 256 plane marks ran for seconds unchecked."""
+    from vsplan.scenes.stress import refine_request
+
+    r = refine_request(256) | {"refine": False}
+    r["initial"] = (np.array(r["initial"])
+                    + np.random.default_rng(0).normal(0, 0.1, (256, 2))).tolist()
+    b = ScriptedBudget()
+    plan(r, budget=b)
+    assert "checking the plane claim" in b.stages
+    k = b.stages.index("checking the plane claim")
+    with pytest.raises(PlanningFailed) as info:
+        plan(r, budget=ScriptedBudget(stop_at=k + 1))
+    assert "plane claim" in info.value.message
+
+
 def test_every_phase_checks_the_budget():
     req = request_of(load_scene("paper-like"))
     full = ScriptedBudget()
@@ -107,11 +123,18 @@ def test_the_field_stops_at_the_sample_cap_as_it_grows():
     ups0 = upsilon_from_pose(rec.rotation, rec.translation)
     settings = field_settings(req)
     full = plan_camera_path(req.camera, rec.points, ups0, settings)
-    cap = len(full.path) // 2
-    capped = FieldSettings(**{**settings.__dict__, "max_samples": cap})
-    with pytest.raises(TooExpensive) as info:
-        plan_camera_path(req.camera, rec.points, ups0, capped)
-    assert info.value.details == {"limit": "samples", "value": cap + 1, "maximum": cap}
+    N = len(full.path)
+
+    def capped(cap: int) -> FieldSettings:
+        return FieldSettings(**{**settings.__dict__, "max_samples": cap})
+
+    # a cap of exactly N admits the path, with the same samples
+    same = plan_camera_path(req.camera, rec.points, ups0, capped(N))
+    np.testing.assert_array_equal(same.path, full.path)
+    for cap in (N - 1, N // 2):
+        with pytest.raises(TooExpensive) as info:
+            plan_camera_path(req.camera, rec.points, ups0, capped(cap))
+        assert info.value.details == {"limit": "samples", "value": cap + 1, "maximum": cap}
 
 
 def test_min_samples_is_a_lower_bound_of_the_fields_path():
@@ -198,3 +221,30 @@ def test_the_largest_admitted_response_is_under_32_mib(n):
                            "influence_px": [worst] * 64},
            "warnings": ["w" * 300] * 100}
     assert len(orjson.dumps(doc)) < MAX_RESPONSE_BYTES
+
+
+def test_a_real_plan_near_the_sample_cap_is_under_32_mib_in_every_encoding():
+    import base64
+
+    import msgpack
+
+    from vsplan.scenes.stress import circle_request
+
+    p = plan(circle_request(step=5.5e-4, occlusions=0))
+    assert 0.9 * max_samples(256) < len(p.times) <= max_samples(256)
+    doc = p.to_dict(arrays=True)
+    lists = orjson.dumps(doc, option=orjson.OPT_SERIALIZE_NUMPY)
+    assert 16 * 1024 * 1024 < len(lists) < MAX_RESPONSE_BYTES
+
+    def encode(value, data):
+        if isinstance(value, np.ndarray):
+            return {"dtype": "<f8", "shape": list(value.shape), "data": data(value)}
+        if isinstance(value, dict):
+            return {k: encode(v, data) for k, v in value.items()}
+        if isinstance(value, list):
+            return [encode(v, data) for v in value]
+        return value
+
+    b64 = orjson.dumps(encode(doc, lambda a: base64.b64encode(a.tobytes()).decode()))
+    raw = msgpack.packb(encode(doc, lambda a: a.tobytes()))
+    assert len(raw) < len(b64) < len(lists)

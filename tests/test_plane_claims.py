@@ -201,3 +201,19 @@ def test_face_orientation_warnings_name_each_flipped_polygon():
     warns = face_orientation_warnings(initial, desired, occ)
     assert [w.split(":")[0] for w in warns] == ["occlusion 0", "occlusion 2"]
     assert "[0, 1, 2]" in warns[0] and "[2, 1, 0]" in warns[1]
+
+
+@pytest.mark.parametrize("n", [200, 256])
+def test_a_large_noisy_planar_target_is_not_refused_as_not_coplanar(n):
+    """Regression: the largest of n leave-one-out F statistics was tested as if it were one
+    (no correction for the choice), so 0.1 px of noise on a flat grid of 200-256 marks was
+    refused as "not coplanar" in a quarter of the seeds."""
+    from vsplan.planner.pipeline import plan
+    from vsplan.scenes.stress import refine_request
+
+    for seed in range(4):
+        r = refine_request(n) | {"refine": False}
+        r["initial"] = (np.array(r["initial"])
+                        + np.random.default_rng(seed).normal(0, 0.1, (n, 2))).tolist()
+        p = plan(r)
+        assert not [w for w in p.warnings if "coplanar" in w], (seed, p.warnings)

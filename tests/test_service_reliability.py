@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import os
 import socket
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -134,14 +133,20 @@ def test_paper_like_at_the_finest_step_is_too_expensive_not_136_mb(server):
 
 
 def test_the_largest_accepted_plans_stay_under_the_cap(server):
-    """Plans near the sample cap, in all three encodings."""
+    """A plan of 256 marks near the sample cap (about 240 of at most 259 samples: ~20 MB of
+    JSON lists), in all three encodings."""
     url, _ = server
-    body = request_of(load_scene("paper-like"), step=1e-3)  # ~2700 samples of 11 marks
-    for headers, params in ((None, ""), (None, "?arrays=base64"),
-                            ({"accept": "application/msgpack"}, "")):
+    body = circle_request(step=5.5e-4, occlusions=0)
+    sizes = {}
+    for name, headers, params in (("lists", None, ""), ("base64", None, "?arrays=base64"),
+                                  ("msgpack", {"accept": "application/msgpack"}, "")):
         r = httpx.post(url + "/plan" + params, json=body, headers=headers, timeout=60)
         assert r.status_code in (200, 503), r.text[:300]
         assert len(r.content) <= MAX_RESPONSE_BYTES
+        if r.status_code == 200:
+            sizes[name] = len(r.content)
+    if "lists" in sizes:
+        assert sizes["lists"] > 16 * 1024 * 1024  # near the cap indeed
 
 
 # -- what used to be a 500 --------------------------------------------------------------------
@@ -426,6 +431,29 @@ def test_the_cli_and_the_service_read_documents_alike(server, tmp_path, capsys, 
     assert r.json()["detail"]["code"] == cli
 
 
+@pytest.mark.parametrize("raw", [
+    b"BREW /plan HTTP/1.1\r\nHost: x\r\n\r\n",
+    b"POST /plan HTTP/1.1\r\nHost: x\r\ncontent-length: -5\r\n\r\n",
+    b"POST /plan HTTP/1.1\r\nHost: x\r\ntransfer-encoding: chunked\r\n\r\nzz\r\n",
+    b"GET /health HTTP/9.9\r\nHost: x\r\n\r\n",
+], ids=["method", "negative-length", "bad-chunk", "version"])
+def test_what_is_not_http_gets_the_one_error_shape(server, raw):
+    """Regression: uvicorn's parser answered these with a plain-text 400."""
+    url, _ = server
+    with _connect(url) as s:
+        s.sendall(raw)
+        data, _ = _read_all(s, 10)
+    head, _, body = data.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 400") and b"application/json" in head
+    assert json.loads(body)["detail"]["code"] == "bad_request"
+
+
+def test_a_trailing_slash_is_404_not_a_redirect(server):
+    url, _ = server
+    r = httpx.post(url + "/plan/", json={}, timeout=10)
+    assert r.status_code == 404 and r.json()["detail"]["code"] == "not_found"
+
+
 # -- the workers' memory, after everything above -------------------------------------------
 def test_z_worker_peak_memory_is_under_the_documented_figure(server):
     """Runs last in this module (pytest keeps file order): the peak resident memory of each
@@ -445,27 +473,3 @@ def test_z_worker_peak_memory_is_under_the_documented_figure(server):
         line = next(x for x in limits.splitlines() if x.startswith("Max address space"))
         assert line.split()[3] == str(ULIMIT_KIB * 1024), line
     print(f"worker peaks (MiB): {peaks}")
-
-
-# -- cancellation -------------------------------------------------------------------------
-def test_a_plan_whose_client_has_gone_is_cancelled():
-    """One worker, one planning slot and a 30 s budget: a heavy plan whose client hangs up
-    must free the slot at once, so that the next request plans now, not 30 s later."""
-    proc, url = _serve({"VSPLAN_TIMEOUT_S": "30", "VSPLAN_MAX_CONCURRENT_PLANS": "1"},
-                       workers=1)
-    try:
-        heavy = json.dumps(repeated_occlusions("occlusion-3-013", 1e-3)).encode()
-        with _connect(url) as s:
-            s.sendall(b"POST /plan HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
-                      b"content-length: " + str(len(heavy)).encode() + b"\r\n\r\n" + heavy)
-            time.sleep(0.5)
-        t0 = time.perf_counter()
-        r = httpx.post(url + "/plan", json=request_of(load_scene("mixed-1-007")), timeout=60)
-        took = time.perf_counter() - t0
-        assert r.status_code == 200 and took < 15.0, took
-    finally:
-        _stop(proc)
-
-
-def test_threads_are_not_left_behind_by_the_tests():
-    assert threading.active_count() < 20

@@ -1,0 +1,223 @@
+"""The handler's guards, with a stand-in planner on the ASGI app (no network): the 503 at
+the time budget when the plan's thread is stuck in an uninterruptible call, 503
+``overloaded`` with Retry-After when no planning slot frees up, a defect as a JSON 500; and,
+against a real ``vsplan serve``: a plan whose client hangs up is cancelled (its log line
+says so), a pipelined request does not get the running one's connection closed, and the
+parts of uvicorn that ``server/protocol.py`` relies on exist."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import socket
+import threading
+import time
+
+import httpx
+import pytest
+
+from vsplan.planner.errors import PlanningFailed
+from vsplan.scenes.stress import repeated_occlusions
+from vsplan.server import app as app_module
+from vsplan.server.app import GRACE_S, create_app
+from vsplan.server.settings import Settings
+
+from conftest import load_scene, request_of, start_serve, stop_serve
+
+GOOD = request_of(load_scene("mixed-1-007"))
+
+
+def _run(settings: Settings, bodies: list[dict]) -> list[tuple[httpx.Response, float]]:
+    """POST each body concurrently to the ASGI app; (response, seconds) each."""
+    app = create_app(settings)
+
+    async def go():
+        transport = httpx.ASGITransport(app=app, raise_app_exceptions=False)
+        async with httpx.AsyncClient(transport=transport,
+                                     base_url="http://vsplan", timeout=60) as c:
+            async def one(body):
+                t0 = time.perf_counter()
+                r = await c.post("/plan", json=body)
+                return r, time.perf_counter() - t0
+            return await asyncio.gather(*(one(b) for b in bodies))
+
+    return asyncio.run(go())
+
+
+@pytest.fixture
+def release():
+    """An event the stand-in planners wait on (set at the end, so no thread outlives the
+    test by more than that)."""
+    ev = threading.Event()
+    yield ev
+    ev.set()
+
+
+def test_a_plan_stuck_past_its_budget_is_answered_503_at_the_guard(monkeypatch, release):
+    def stuck(request, budget):  # an uninterruptible call: ignores its budget
+        release.wait(30)
+        raise AssertionError("not reached in time")
+
+    monkeypatch.setattr(app_module, "run_plan", stuck)
+    (r, took), = _run(Settings(timeout_s=0.3), [GOOD])
+    assert r.status_code == 503
+    assert r.json()["detail"] == {"code": "timeout", "reason": "timeout", "field": None,
+                                  "message": "planning exceeded the server's time budget "
+                                             "of 0.3 s"}
+    assert 0.3 <= took < 15.0  # the guard at 0.3 + GRACE_S, not the 30 s of the call
+    assert GRACE_S == 0.5
+
+
+def test_a_plan_that_honors_its_budget_is_503_timeout(monkeypatch):
+    def honest(request, budget):
+        while True:
+            budget.check("a stand-in phase")
+            time.sleep(0.005)
+
+    monkeypatch.setattr(app_module, "run_plan", honest)
+    (r, _), = _run(Settings(timeout_s=0.2), [GOOD])
+    assert r.status_code == 503 and r.json()["detail"]["code"] == "timeout"
+
+
+def test_no_free_slot_within_the_budget_is_503_overloaded_with_retry_after(monkeypatch,
+                                                                           release):
+    started = threading.Event()
+
+    def holds_the_slot(request, budget):
+        started.set()
+        release.wait(30)
+        raise PlanningFailed("stopped", reason="timeout")
+
+    monkeypatch.setattr(app_module, "run_plan", holds_the_slot)
+    out = _run(Settings(timeout_s=0.5, max_concurrent_plans=1), [GOOD, GOOD])
+    statuses = sorted((r.status_code, r.json()["detail"]["code"]) for r, _ in out)
+    assert statuses == [(503, "overloaded"), (503, "timeout")]
+    over = next(r for r, _ in out if r.json()["detail"]["code"] == "overloaded")
+    assert over.headers["retry-after"] == "1" and over.json()["detail"]["reason"] == "overloaded"
+
+
+def test_a_defect_of_the_planner_is_a_json_500_not_a_traceback(monkeypatch):
+    def broken(request, budget):
+        raise ValueError("a bug")
+
+    monkeypatch.setattr(app_module, "run_plan", broken)
+    (r, _), = _run(Settings(), [GOOD])
+    assert r.status_code == 500 and r.headers["content-type"] == "application/json"
+    d = r.json()["detail"]
+    assert d["code"] == "internal_error" and "ValueError" in d["message"]
+    assert "a bug" not in d["message"]  # no internals echoed
+
+
+def test_a_defect_in_validation_is_a_json_500(monkeypatch):
+    def broken(body):
+        raise KeyError("x")
+
+    monkeypatch.setattr(app_module, "_validated", broken)
+    (r, _), = _run(Settings(), [GOOD])
+    assert r.status_code == 500 and r.json()["detail"]["code"] == "internal_error"
+
+
+# -- a real server ----------------------------------------------------------------------
+def _send(url: str, raw: bytes) -> socket.socket:
+    host, port = url.removeprefix("http://").split(":")
+    s = socket.create_connection((host, int(port)), timeout=30)
+    s.sendall(raw)
+    return s
+
+
+def _post_bytes(body: dict) -> bytes:
+    data = json.dumps(body).encode()
+    return (b"POST /plan HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
+            b"content-length: " + str(len(data)).encode() + b"\r\n\r\n" + data)
+
+
+def test_a_plan_whose_client_hangs_up_is_cancelled(tmp_path):
+    log = tmp_path / "serve.log"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("VSPLAN_")}
+    env |= {"VSPLAN_TIMEOUT_S": "60", "VSPLAN_MAX_CONCURRENT_PLANS": "1",
+            "VSPLAN_LOG_LEVEL": "warning"}
+    with log.open("w") as err:
+        proc, url = start_serve(["--workers", "1"], env, stderr=err)
+        try:
+            s = _send(url, _post_bytes(repeated_occlusions("occlusion-3-013", 1e-3)))
+            time.sleep(0.5)
+            s.close()
+            r = httpx.post(url + "/plan", json=GOOD, timeout=120)
+            assert r.status_code == 200
+            deadline = time.monotonic() + 60
+            while "abandoned plan" not in log.read_text() and time.monotonic() < deadline:
+                time.sleep(0.1)
+        finally:
+            stop_serve(proc)
+    lines = [x for x in log.read_text().splitlines() if "abandoned plan" in x]
+    assert len(lines) == 1 and "client disconnected" in lines[0], lines
+    assert "stopped: cancelled" in lines[0], lines
+
+
+def test_a_parked_pipelined_request_does_not_close_the_running_ones_connection():
+    """Regression: the second request's body timer ran while it was parked behind the
+    first (uvicorn pauses reading), and closed the connection under the first's answer."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("VSPLAN_")}
+    env |= {"VSPLAN_TIMEOUT_S": "3", "VSPLAN_BODY_TIMEOUT_S": "1",
+            "VSPLAN_LOG_LEVEL": "warning"}
+    proc, url = start_serve(["--workers", "1"], env)
+    try:
+        slow = _post_bytes(repeated_occlusions("occlusion-3-013", 1e-3))  # ~3.5 s: a 503
+        parked = (b"POST /plan HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
+                  b"content-length: 100\r\n\r\n{\"camera\"")  # body never completed
+        s = _send(url, slow + parked)
+        data = b""
+        s.settimeout(30)
+        try:
+            while b"\r\n\r\n" not in data or len(data.split(b"\r\n\r\n", 1)[1]) < 50:
+                chunk = s.recv(65536)
+                if not chunk:
+                    break
+                data += chunk
+        except TimeoutError:
+            pass
+        s.close()
+    finally:
+        stop_serve(proc)
+    assert data.startswith(b"HTTP/1.1 503"), data[:200]
+    assert b'"timeout"' in data
+
+
+def test_uvicorn_has_what_the_timed_protocol_relies_on():
+    import inspect
+
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    for name in ("connection_made", "connection_lost", "on_message_begin",
+                 "on_headers_complete", "on_message_complete"):
+        assert callable(getattr(HttpToolsProtocol, name)), name
+    init = inspect.getsource(HttpToolsProtocol.__init__)
+    for attr in ("self.loop", "self.pipeline", "self.cycle"):
+        assert attr in init, attr
+    assert "response_complete" in inspect.getsource(HttpToolsProtocol.on_headers_complete)
+
+
+def test_a_worker_above_its_memory_limit_is_replaced_and_service_goes_on(tmp_path):
+    """VSPLAN_RECYCLE_MIB of 1 MiB: every plan leaves its worker above it, so the worker
+    finishes that request, exits, and uvicorn's supervisor starts a fresh one (with one
+    worker too): each plan is answered, and the log shows each replacement."""
+    log = tmp_path / "serve.log"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("VSPLAN_")}
+    env |= {"VSPLAN_RECYCLE_MIB": "1", "VSPLAN_LOG_LEVEL": "info"}
+    with log.open("w") as err:
+        proc, url = start_serve(["--workers", "1"], env, stderr=err)
+        try:
+            for k in range(3):
+                r = httpx.post(url + "/plan", json=GOOD, timeout=60)
+                assert r.status_code == 200  # the request in flight is answered
+                deadline = time.monotonic() + 60  # until the replacement has started
+                while (log.read_text().count("serving with settings") < k + 2
+                       and time.monotonic() < deadline):
+                    time.sleep(0.1)
+            assert proc.poll() is None  # the service itself goes on
+        finally:
+            stop_serve(proc)
+    text = log.read_text()
+    assert text.count("replacing it once its requests in flight are done") == 3, text
+    assert text.count("serving with settings") == 4, text  # the first worker and 3 more
