@@ -29,6 +29,7 @@ import httpx
 import numpy as np
 
 from vsplan.scenes.stress import circle_request, refine_request, repeated_occlusions
+from vsplan.server.process_memory import descendants, peak_mib
 
 BASELINE = Path(__file__).resolve().parent / "baselines" / "service_limits.json"
 ULIMIT_KIB = 6 * 1024 * 1024
@@ -58,32 +59,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _children(pid: int) -> list[int]:
-    out, todo = [], [pid]
-    while todo:
-        parent = todo.pop()
-        for stat in Path("/proc").glob("[0-9]*/stat"):
-            try:
-                fields = stat.read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == parent:
-                out.append(int(stat.parent.name))
-                todo.append(int(stat.parent.name))
-    return out
-
-
-def _hwm_mib(pid: int) -> float:
-    try:
-        text = Path(f"/proc/{pid}/status").read_text()
-    except OSError:  # gone
-        return float("nan")
-    for line in text.splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
 
 
 def main() -> int:
@@ -122,8 +97,8 @@ def main() -> int:
                         health.append((time.perf_counter() - t0) * 1e3)
                     except httpx.HTTPError:  # a worker being replaced
                         health.append(float("nan"))
-                    for pid in _children(proc.pid):  # workers come and go (recycling)
-                        peaks[pid] = max(peaks.get(pid, 0.0), _hwm_mib(pid))
+                    for pid in descendants(proc.pid):  # workers come and go (recycling)
+                        peaks[pid] = max(peaks.get(pid, 0.0), peak_mib(pid) or 0.0)
                     time.sleep(0.05)
 
         poller = threading.Thread(target=poll)
@@ -143,8 +118,8 @@ def main() -> int:
             rows = list(pool.map(send, items))
         stop.set()
         poller.join()
-        for pid in _children(proc.pid):
-            peaks[pid] = max(peaks.get(pid, 0.0), _hwm_mib(pid))
+        for pid in descendants(proc.pid):
+            peaks[pid] = max(peaks.get(pid, 0.0), peak_mib(pid) or 0.0)
     finally:
         proc.terminate()
         proc.wait(timeout=30)
@@ -162,10 +137,10 @@ def main() -> int:
           f"{sum(1 for _, s, *_ in rows if s >= 500 and s != 503)}")
     print(f"/health while they ran ({len(h)} polls): p50 {result['health_p50_ms']:.1f} ms, "
           f"p90 {result['health_p90_ms']:.1f} ms, max {result['health_max_ms']:.1f} ms")
-    print(f"worker processes seen: {len(workers)} (a worker above VSPLAN_RECYCLE_MIB is "
-          f"replaced); /health polls without an answer: {len(health) - len(h)}")
-    print("worker peak memory (VmHWM), every process: "
-          + ", ".join(f"{m:.0f} MiB" for m in workers))
+    print(f"processes below vsplan serve: {len(workers)} (its workers, replaced ones "
+          f"included, and multiprocessing's resource tracker); /health polls without an "
+          f"answer: {len(health) - len(h)}")
+    print("peak memory (VmHWM) of each: " + ", ".join(f"{m:.0f} MiB" for m in workers))
     if BASELINE.exists():
         base = json.loads(BASELINE.read_text())
         print("ratio to the baseline: " + ", ".join(

@@ -59,6 +59,7 @@ from vsplan.planner.pipeline import plan as run_plan
 from vsplan.planner.request import PlanRequest, parse_json
 
 from . import package_version
+from .process_memory import resident_mib
 from .schemas import ErrorModel, HealthModel, PlanRequestModel, PlanResponseModel
 from .settings import Settings
 
@@ -417,16 +418,6 @@ async def _disconnected(http: Request) -> None:
 
 
 _RECYCLING = threading.Event()
-
-
-def resident_mib() -> float | None:
-    """This process's resident memory (MiB), from /proc (None where there is none)."""
-    try:
-        with open("/proc/self/statm") as f:
-            pages = int(f.read().split()[1])
-    except (OSError, ValueError, IndexError):
-        return None
-    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def _recycle_if_large(limit_mib: float) -> None:

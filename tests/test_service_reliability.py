@@ -26,6 +26,7 @@ from vsplan.planner.cost_model import MAX_RESPONSE_BYTES
 from vsplan.planner.errors import PlanningError
 from vsplan.planner.pipeline import plan
 from vsplan.scenes.stress import circle_request, refine_request, repeated_occlusions
+from vsplan.server.process_memory import descendants, peak_mib
 
 from conftest import load_scene, request_of, start_serve, stop_serve
 
@@ -46,30 +47,6 @@ def _serve(env_extra: dict[str, str], workers: int):
 
 
 _stop = stop_serve
-
-
-def _workers(pid: int) -> list[int]:
-    """The processes below ``pid`` (uvicorn's supervisor and its workers)."""
-    out, todo = [], [pid]
-    while todo:
-        parent = todo.pop()
-        for stat in Path("/proc").glob("[0-9]*/stat"):
-            try:
-                fields = stat.read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == parent:
-                child = int(stat.parent.name)
-                out.append(child)
-                todo.append(child)
-    return out
-
-
-def _peak_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    raise AssertionError(f"no VmHWM for {pid}")
 
 
 @pytest.fixture(scope="module")
@@ -466,7 +443,7 @@ def test_z_worker_peak_memory_is_under_the_documented_figure(server):
              refine_request(128), refine_request(64, 32), refine_request(96, 16)]
     with ThreadPoolExecutor(len(heavy)) as pool:
         list(pool.map(lambda b: _post(url, b), heavy))
-    peaks = {pid: _peak_mib(pid) for pid in _workers(proc.pid)}
+    peaks = {pid: m for pid in descendants(proc.pid) if (m := peak_mib(pid)) is not None}
     assert peaks and max(peaks.values()) < WORKER_PEAK_MIB, peaks
     for pid in peaks:  # every worker runs under the address-space limit
         limits = Path(f"/proc/{pid}/limits").read_text()
