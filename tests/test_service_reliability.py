@@ -431,6 +431,33 @@ def test_a_trailing_slash_is_404_not_a_redirect(server):
     assert r.status_code == 404 and r.json()["detail"]["code"] == "not_found"
 
 
+# -- wrong geometry, over HTTP ---------------------------------------------------------
+@pytest.mark.parametrize("offset", [0.05, 0.10])
+def test_a_false_plane_claim_is_refused_over_http(server, offset):
+    """12 marks, plane [0, 1, 2, 3] with mark 3 5-10 % of d* off that plane: once a 200
+    with the rotation 1.8 deg and the translation direction 5.7 deg off the truth."""
+    from test_plane_claims import _off_plane
+
+    url, _ = server
+    r = _post(url, request_of(_off_plane("paper-like", 12, offset)))
+    assert r.status_code == 422
+    d = r.json()["detail"]
+    assert d["code"] == "degenerate_configuration" and d["field"] == "plane"
+    assert "mark 3" in d["message"] and "coplanar" in d["message"]
+
+
+def test_a_small_plane_offset_and_a_face_seen_from_both_sides_are_warned_over_http(server):
+    from test_plane_claims import _face_between_the_cameras, _off_plane
+
+    url, _ = server
+    r = _post(url, request_of(_off_plane("paper-like", 12, 0.005)))
+    assert r.status_code == 200
+    assert any("coplanar" in w and "mark 3" in w for w in r.json()["warnings"])
+    r = _post(url, request_of(_face_between_the_cameras("paper-like")))
+    assert r.status_code == 200
+    assert any("opposite sides" in w for w in r.json()["warnings"])
+
+
 # -- the workers' memory, after everything above -------------------------------------------
 def test_z_worker_peak_memory_is_under_the_documented_figure(server):
     """Runs last in this module (pytest keeps file order): the peak resident memory of each
