@@ -246,9 +246,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if problem is not None:
         print(f"vsplan evaluate: --out: {problem}", file=sys.stderr)
         return 2
+    bad_files = 0
     for path in paths:  # each is still run, as a failed row of the report
         if (problem := read_scene(str(path))[1]) is not None:
             print(f"vsplan evaluate: {problem} (a failed run)", file=sys.stderr)
+            bad_files += 1
     t0 = time.perf_counter()
     try:
         rows = evaluate(paths, methods, jobs=args.jobs, noise_px=args.noise,
@@ -280,6 +282,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
               f"{exc.strerror or exc}", file=sys.stderr)
         return 1
     print(f"written {out} and {out.with_suffix('.json')}")
+    if bad_files:  # the report is written, but an input was bad: say so in the exit status
+        print(f"vsplan evaluate: {bad_files} scene file(s) could not be read", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -134,8 +134,11 @@ def test_evaluation_survives_bad_files_and_writes_strict_json(tmp_path):
     ev = subprocess.run([sys.executable, "-m", "vsplan.cli", "evaluate", str(scenes),
                          "--jobs", "2", "--quiet", "--methods", "straight_line",
                          "--out", str(out)], capture_output=True, text=True, timeout=300)
-    assert ev.returncode == 0, ev.stderr
+    # the report is written and the bad file is one of its rows, but the exit status says
+    # that an input was bad
+    assert ev.returncode == 1, ev.stderr
     assert "skipping 1 JSON files" in ev.stderr
+    assert "1 scene file(s) could not be read" in ev.stderr
 
     def no_constants(name):
         raise AssertionError(f"non-standard JSON constant {name}")
