@@ -95,8 +95,11 @@ class OcclusionGeometry:
 
     def __init__(self, constraints: Sequence[OcclusionConstraint]) -> None:
         self.constraints = tuple(constraints)
-        pt, ea, eb, owner = [], [], [], []
-        starts = []
+        pt: list[int] = []
+        ea: list[int] = []
+        eb: list[int] = []
+        owner: list[int] = []
+        starts: list[int] = []
         for k, c in enumerate(self.constraints):
             poly = list(c.polygon)
             starts.append(len(ea))
@@ -222,7 +225,7 @@ class OcclusionGeometry:
         total = 0.0
         for k in active:
             c = self.constraints[k]
-            psi, dpsi = _profile(float(d[k]) - c.min_distance, float(widths[k]))
+            psi, dpsi = _profile(float(d[k]) - c.min_distance, float(widths[int(k)]))
             total += c.weight * psi
             dk, e, tau, dx, dy = nearest[k]
             if math.isfinite(dpsi) and dk != 0.0:  # at or past ζ: V2 = +inf, no gradient

@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from typing import Any
 
 from .errors import PlanningFailed, TooExpensive
 
@@ -144,11 +145,11 @@ class Budget:
 UNLIMITED = Budget()
 
 
-def check_request_cost(request: object) -> None:
+def check_request_cost(request: Any) -> None:
     """The limits a request can be held to before any work: :class:`TooExpensive` for a
     ``refine`` whose NLP is above ``MAX_NLP_SIZE``.  request: a
     :class:`~vsplan.planner.request.PlanRequest` (typed loosely: this module imports no
     other planner module but the errors)."""
-    if getattr(request, "refine", False):
-        edges = sum(len(c.polygon) for c in request.occlusions)  # type: ignore[attr-defined]
-        check_nlp_size(len(request.initial), edges, "refine")  # type: ignore[attr-defined]
+    if request.refine:
+        edges = sum(len(c.polygon) for c in request.occlusions)
+        check_nlp_size(len(request.initial), edges, "refine")

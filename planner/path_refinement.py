@@ -296,7 +296,7 @@ class _Solver:
         self.f_fn = ca.Function("f", [x, p], [f])
         self.g_fn = ca.Function("g", [x, p], [g_all])
         self.rows_per_knot = 5 * n + K
-        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+        opts: dict[str, Any] = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                 "ipopt.max_iter": max_iter, "ipopt.tol": tol, "ipopt.acceptable_tol": 1e-4,
                 "ipopt.mu_strategy": "adaptive", "ipopt.max_wall_time": MAX_WALL_S}
         self._stop = _budget_stop(6 * M, n_g, p.shape[0])

@@ -172,10 +172,11 @@ class _Field:
         for k, c in enumerate(self.occ):
             clearance = float(d_end[k]) - c.min_distance
             if clearance <= 0.0:
-                e = int(np.argmin(d[:, k]))
+                worst = int(np.argmin(d[:, k]))
                 raise PlanningFailed(
-                    f"mark {c.point} is {float(d[e, k]):.3g} px from polygon {list(c.polygon)} in "
-                    f"the {which[e]} image, less than min_distance={c.min_distance:g} px",
+                    f"mark {c.point} is {float(d[worst, k]):.3g} px from polygon "
+                    f"{list(c.polygon)} in the {which[worst]} image, less than "
+                    f"min_distance={c.min_distance:g} px",
                     reason="infeasible_endpoint")
             influences.append(min(c.influence, 0.5 * clearance))
             safety.append(min(s.safety_px, 0.5 * clearance))
@@ -360,8 +361,8 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
         direction = F / nF
         # -- backtracking: never accept an infeasible sample ----------------------------
         step = min(eps, dist)
-        cand = fld.evaluate(ups + step * direction)
-        while not fld.feasible(cand):
+        cand: _State | None = fld.evaluate(ups + step * direction)
+        while cand is not None and not fld.feasible(cand):
             step *= 0.5
             if step < eps / 256:
                 cand = None

@@ -661,7 +661,7 @@ def _homography_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
             "no physically valid reconstruction: the plane homography puts some plane marks "
             "behind the initial camera")
     off = ~on
-    cands = []
+    cands: list[tuple[float, float, int, _State]] = []
     for R, t_d, nrm in decompose_homography(H):
         if np.linalg.det(R) < 0.5:
             continue

@@ -77,8 +77,8 @@ GRACE_S = 0.5
 log = logging.getLogger("vsplan.server")
 access_log = logging.getLogger("vsplan.access")
 
-ASGIApp = Callable[[dict, Callable[[], Awaitable[dict]], Callable[[dict], Awaitable[None]]],
-                   Awaitable[None]]
+#: An ASGI application: ``await app(scope, receive, send)``.
+ASGIApp = Callable[..., Awaitable[None]]
 
 
 def error_body(code: str, message: str, field: str | None = None, reason: str | None = None,
@@ -286,7 +286,7 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
     async def health() -> dict[str, str]:
         return {"status": "ok", "version": package_version()}
 
-    errors_doc = {
+    errors_doc: dict[int | str, dict[str, Any]] = {
         400: {"model": ErrorModel, "description": "the body is not JSON (invalid_json)"},
         413: {"model": ErrorModel, "description": "request body too large"},
         415: {"model": ErrorModel, "description": "Content-Type is not application/json"},

@@ -172,7 +172,7 @@ def _plan_scene_file(path: str, server: str | None) -> tuple[Any, bool, dict[str
 def _plan_scenes(paths: Sequence[str], out: Path, server: str | None) -> int:
     """Plan each scene file into ``out``, one line each; a bad scene never stops the
     batch.  0 when every scene planned, else 1."""
-    all_ok, taken = True, set()
+    all_ok, taken = True, set[str]()
     for path in paths:
         scene, ok, body = _plan_scene_file(path, server)
         name = _output_name(scene, path, taken)

@@ -80,7 +80,7 @@ class PlanRequestModel(_Strict):
         None, max_length=MAX_MARKS,
         description=">= 4 marks on the reference plane (homography route), exactly 3 "
                     "(general target, n >= 8), or null (general target, triple chosen)")
-    visibility: VisibilityModel = Field(default_factory=VisibilityModel,
+    visibility: VisibilityModel = Field(default_factory=lambda: VisibilityModel.model_validate({}),
                                         description="the visibility barrier V1")
     occlusions: list[OcclusionModel] = Field(default_factory=list, max_length=MAX_OCCLUSIONS,
                                              description="self-occlusion constraints (V2)")
