@@ -65,6 +65,9 @@ from .settings import Settings
 
 MSGPACK = "application/msgpack"
 MSGPACK_TYPES = (MSGPACK, "application/x-msgpack", "application/vnd.msgpack")
+#: Set to "1" by ``vsplan serve`` for its workers: uvicorn's supervisor replaces a worker
+#: that exits, so a worker above ``VSPLAN_RECYCLE_MIB`` may retire (not under plain uvicorn).
+SUPERVISED_ENV = "VSPLAN_SUPERVISED"
 #: Longest message an error body carries (characters); longer ones are cut.
 MAX_MESSAGE_CHARS = 2000
 #: Bodies up to this size are validated on the event loop (about 1 ms at most here);
@@ -238,6 +241,8 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
     the FastAPI app inside the access-log and body-limit middlewares."""
     settings = Settings.from_env() if settings is None else settings
     slots: dict[str, asyncio.Semaphore] = {}
+    # a worker replaces itself only where a supervisor starts the next one (vsplan serve)
+    recycle = os.environ.get(SUPERVISED_ENV) == "1"
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -366,7 +371,8 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
             _plan_document, request, budget, msgpack_wanted, arrays))
         # the slot is the thread's until the thread ends, not the response's
         work.add_done_callback(lambda _: slot.release())
-        work.add_done_callback(lambda _: _recycle_if_large(settings.recycle_mib))
+        if recycle:
+            work.add_done_callback(lambda _: _recycle_if_large(settings.recycle_mib))
         if not watcher.done():
             await asyncio.wait({work, watcher}, timeout=budget.remaining() + GRACE_S,
                                return_when=asyncio.FIRST_COMPLETED)

@@ -255,6 +255,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     # every worker process builds its app from these, through the factory: nothing may
     # build it before they are set
     os.environ.update(settings.to_env())
+    os.environ["VSPLAN_SUPERVISED"] = "1"  # workers may retire (server/app.py)
     # the protocol adds header and body read timeouts to uvicorn's keep-alive timeout
     # (server/protocol.py); all three are in the settings
     config = uvicorn.Config("vsplan.server.app:create_app", factory=True, host=settings.host,

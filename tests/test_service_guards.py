@@ -221,3 +221,20 @@ def test_a_worker_above_its_memory_limit_is_replaced_and_service_goes_on(tmp_pat
     text = log.read_text()
     assert text.count("replacing it once its requests in flight are done") == 3, text
     assert text.count("serving with settings") == 4, text  # the first worker and 3 more
+
+
+@pytest.mark.parametrize("supervised", [False, True])
+def test_a_worker_retires_only_under_a_supervisor(monkeypatch, supervised):
+    """Under plain uvicorn no supervisor would start the next worker: no SIGTERM there."""
+    import signal
+
+    sent = []
+    monkeypatch.setattr(app_module.os, "kill", lambda pid, sig: sent.append(sig))
+    monkeypatch.setattr(app_module, "_RECYCLING", threading.Event())
+    if supervised:
+        monkeypatch.setenv("VSPLAN_SUPERVISED", "1")
+    else:
+        monkeypatch.delenv("VSPLAN_SUPERVISED", raising=False)
+    (r, _), = _run(Settings(recycle_mib=1.0), [GOOD])
+    assert r.status_code == 200
+    assert sent == ([signal.SIGTERM] if supervised else [])
