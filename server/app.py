@@ -73,6 +73,9 @@ MAX_MESSAGE_CHARS = 2000
 #: Bodies up to this size are validated on the event loop (about 1 ms at most here);
 #: larger ones in a worker thread.
 INLINE_BODY_BYTES = 16 * 1024
+#: A request that gets its planning slot with less than this fraction of its budget left
+#: is answered 503 ``overloaded`` (worth retrying), not planned into a ``timeout``.
+MIN_BUDGET_FRACTION = 0.1
 #: Seconds past the time budget after which the handler answers 503 even if the plan's
 #: thread has not stopped yet (an NLP build or solve that had started).
 GRACE_S = 0.5
@@ -366,7 +369,14 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
                                   f"no planning slot became free within the time budget "
                                   f"of {settings.timeout_s:g} s", reason="overloaded",
                                   headers={"retry-after": "1"})
-        budget = Budget(max(0.0, settings.timeout_s - (time.perf_counter() - t0)), cancel)
+        left = settings.timeout_s - (time.perf_counter() - t0)
+        if left < MIN_BUDGET_FRACTION * settings.timeout_s:  # queued nearly all its budget
+            slot.release()
+            return error_response(503, "overloaded",
+                                  f"a planning slot became free only {left:.2g} s before the "
+                                  f"time budget of {settings.timeout_s:g} s ran out",
+                                  reason="overloaded", headers={"retry-after": "1"})
+        budget = Budget(left, cancel)
         work = asyncio.ensure_future(run_in_threadpool(
             _plan_document, request, budget, msgpack_wanted, arrays))
         # the slot is the thread's until the thread ends, not the response's
@@ -423,21 +433,31 @@ async def _disconnected(http: Request) -> None:
             return
 
 
-_RECYCLING = threading.Event()
+#: When this worker last asked to be replaced (time.monotonic()), and how long it waits
+#: before asking again (the supervisor gives up a replacement whose new worker is not
+#: ready within uvicorn's health-check timeout).
+_RECYCLE_ASKED = [-math.inf]
+RECYCLE_RETRY_S = 60.0
 
 
 def _recycle_if_large(limit_mib: float) -> None:
-    """After a plan: if this worker's resident memory exceeds ``limit_mib``, ask it to shut
-    down gracefully (SIGTERM: uvicorn finishes the requests in flight, then exits) so that
-    ``vsplan serve``'s supervisor starts a fresh one.  Native libraries (the NLP solvers'
-    builds) leave the heap fragmented; this bounds what a long-lived worker accumulates."""
+    """After a plan: if this worker's resident memory exceeds ``limit_mib``, ask
+    ``vsplan serve``'s supervisor (uvicorn's) to replace its workers: SIGHUP makes it start
+    each new worker and wait until it serves before it retires the old one gracefully (its
+    requests in flight are answered), so that the service never stops accepting.  Native
+    libraries (the NLP solvers' builds) leave the heap fragmented; this bounds what a
+    long-lived worker accumulates."""
     rss = resident_mib()
-    if rss is None or rss <= limit_mib or _RECYCLING.is_set():
+    if rss is None or rss <= limit_mib:
         return
-    _RECYCLING.set()
-    log.warning("worker %d holds %.0f MiB (VSPLAN_RECYCLE_MIB %g): replacing it once its "
-                "requests in flight are done", os.getpid(), rss, limit_mib)
-    os.kill(os.getpid(), signal.SIGTERM)
+    now = time.monotonic()
+    if now - _RECYCLE_ASKED[0] < RECYCLE_RETRY_S:
+        return
+    _RECYCLE_ASKED[0] = now
+    log.warning("worker %d holds %.0f MiB (VSPLAN_RECYCLE_MIB %g): asking for fresh workers "
+                "(each starts before the one it replaces retires)", os.getpid(), rss,
+                limit_mib)
+    os.kill(os.getppid(), signal.SIGHUP)
 
 
 def _consume(task: asyncio.Future, abandoned_at: float, client_gone: bool) -> None:

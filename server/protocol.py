@@ -8,17 +8,22 @@ client that sends its request slowly (or not at all).
 - **body:** once the headers are in, the body must be complete within
   ``VSPLAN_BODY_TIMEOUT_S``; otherwise the connection is closed (the handler sees a
   disconnect);
+- **end of input:** a client that closes its sending side, even half (``shutdown(SHUT_WR)``,
+  ``nc -N``), is taken to have left, as uvicorn (and nginx) take it: its plan is cancelled
+  (a FIN from a client that hung up and one from a client that only half-closed look the
+  same until a response is written);
 - **idle:** uvicorn's own keep-alive timeout (``VSPLAN_KEEPALIVE_S``) closes a connection
   idle between requests, silently; the header timer covers a new connection that never
   sends anything, and a request that has begun.
 
 ``vsplan serve`` passes this class to uvicorn (``http=``); the timeouts are read from the
 environment once per worker process (``server/settings.py``).  It relies on these parts
-of uvicorn's ``HttpToolsProtocol`` (checked by ``tests/test_service_reliability.py``
+of uvicorn's ``HttpToolsProtocol`` (checked by ``tests/test_service_guards.py``
 against the installed uvicorn): the callbacks ``connection_made``, ``connection_lost``,
-``on_message_begin``, ``on_headers_complete`` (which starts or parks the request cycle)
-and ``on_message_complete``, and the attributes ``loop``, ``transport``, ``cycle``
-(``response_complete``) and ``pipeline``.
+``on_message_begin``, ``on_headers_complete`` (which starts or parks the request cycle),
+``on_message_complete`` and ``send_400_response``, and the attributes
+``loop``, ``transport``, ``flow``, ``cycle`` (``response_complete``, ``keep_alive``) and
+``pipeline``.
 """
 
 from __future__ import annotations
@@ -90,8 +95,14 @@ class TimedHttpToolsProtocol(HttpToolsProtocol):
 
     def send_400_response(self, msg: str) -> None:
         """uvicorn's answer to a request it cannot parse (bad framing, method, version...),
-        in the service's one error shape instead of plain text."""
+        in the service's one error shape instead of plain text.  Garbage pipelined behind a
+        request that is still being answered does not cut that answer off: the connection
+        stops reading and closes once it is sent."""
         self._disarm()
+        if self._answering():
+            self.cycle.keep_alive = False
+            self.flow.pause_reading()
+            return
         self._write_error(400, b"Bad Request", "bad_request",
                           f"the request is not valid HTTP/1.1 ({msg.rstrip('.')})")
 

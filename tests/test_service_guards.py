@@ -190,18 +190,20 @@ def test_uvicorn_has_what_the_timed_protocol_relies_on():
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
     for name in ("connection_made", "connection_lost", "on_message_begin",
-                 "on_headers_complete", "on_message_complete"):
+                 "on_headers_complete", "on_message_complete", "send_400_response"):
         assert callable(getattr(HttpToolsProtocol, name)), name
     init = inspect.getsource(HttpToolsProtocol.__init__)
-    for attr in ("self.loop", "self.pipeline", "self.cycle"):
+    for attr in ("self.loop", "self.pipeline", "self.cycle", "self.flow"):
         assert attr in init, attr
     assert "response_complete" in inspect.getsource(HttpToolsProtocol.on_headers_complete)
+    assert "keep_alive" in inspect.getsource(HttpToolsProtocol.on_headers_complete)
 
 
 def test_a_worker_above_its_memory_limit_is_replaced_and_service_goes_on(tmp_path):
-    """VSPLAN_RECYCLE_MIB of 1 MiB: every plan leaves its worker above it, so the worker
-    finishes that request, exits, and uvicorn's supervisor starts a fresh one (with one
-    worker too): each plan is answered, and the log shows each replacement."""
+    """VSPLAN_RECYCLE_MIB of 1 MiB: every plan leaves its worker above it, so it asks the
+    supervisor for a fresh worker, which starts (and serves) before the old one retires:
+    each plan is answered, /health never goes unanswered, and the log shows each
+    replacement (one worker: the case where a gap would be an outage)."""
     log = tmp_path / "serve.log"
     env = {k: v for k, v in os.environ.items() if not k.startswith("VSPLAN_")}
     env |= {"VSPLAN_RECYCLE_MIB": "1", "VSPLAN_LOG_LEVEL": "info"}
@@ -211,16 +213,19 @@ def test_a_worker_above_its_memory_limit_is_replaced_and_service_goes_on(tmp_pat
             for k in range(3):
                 r = httpx.post(url + "/plan", json=GOOD, timeout=60)
                 assert r.status_code == 200  # the request in flight is answered
-                deadline = time.monotonic() + 60  # until the replacement has started
-                while (log.read_text().count("serving with settings") < k + 2
+                deadline = time.monotonic() + 60  # until the old worker has retired
+                while (log.read_text().count("Terminated child process") < k + 1
                        and time.monotonic() < deadline):
-                    time.sleep(0.1)
+                    # meanwhile the service keeps answering (a new connection each time)
+                    assert httpx.get(url + "/health", timeout=10).status_code == 200
+                    time.sleep(0.05)
             assert proc.poll() is None  # the service itself goes on
         finally:
             stop_serve(proc)
     text = log.read_text()
-    assert text.count("replacing it once its requests in flight are done") == 3, text
+    assert text.count("asking for fresh workers") == 3, text
     assert text.count("serving with settings") == 4, text  # the first worker and 3 more
+    assert text.count("Terminated child process") >= 3, text  # and the last at the stop
 
 
 @pytest.mark.parametrize("supervised", [False, True])
@@ -229,12 +234,44 @@ def test_a_worker_retires_only_under_a_supervisor(monkeypatch, supervised):
     import signal
 
     sent = []
-    monkeypatch.setattr(app_module.os, "kill", lambda pid, sig: sent.append(sig))
-    monkeypatch.setattr(app_module, "_RECYCLING", threading.Event())
+    monkeypatch.setattr(app_module.os, "kill", lambda pid, sig: sent.append((pid, sig)))
+    monkeypatch.setattr(app_module, "_RECYCLE_ASKED", [-float("inf")])
     if supervised:
         monkeypatch.setenv("VSPLAN_SUPERVISED", "1")
     else:
         monkeypatch.delenv("VSPLAN_SUPERVISED", raising=False)
     (r, _), = _run(Settings(recycle_mib=1.0), [GOOD])
     assert r.status_code == 200
-    assert sent == ([signal.SIGTERM] if supervised else [])
+    # the supervisor (the parent) is asked: it starts new workers before retiring old ones
+    assert sent == ([(os.getppid(), signal.SIGHUP)] if supervised else [])
+
+
+def _pipelined(url: str, first: dict, then: bytes) -> bytes:
+    s = _send(url, _post_bytes(first) + then)
+    data = b""
+    s.settimeout(30)
+    try:
+        while chunk := s.recv(65536):
+            data += chunk
+    except TimeoutError:
+        pass
+    s.close()
+    return data
+
+
+@pytest.fixture(scope="module")
+def plain_server():
+    env = {k: v for k, v in os.environ.items() if not k.startswith("VSPLAN_")}
+    env |= {"VSPLAN_LOG_LEVEL": "warning"}
+    proc, url = start_serve(["--workers", "1"], env)
+    yield url
+    stop_serve(proc)
+
+
+@pytest.mark.parametrize("junk", [b"GARBAGE\r\n\r\n", b"GET /health HTTP/1.1\r\nno colon\r\n\r\n"])
+def test_garbage_pipelined_behind_a_plan_does_not_cut_its_answer_off(plain_server, junk):
+    """Regression: uvicorn answered the garbage at once and closed the connection, and the
+    valid plan in front of it was cancelled, never answered."""
+    data = _pipelined(plain_server, GOOD, junk)
+    assert data.startswith(b"HTTP/1.1 200"), data[:200]
+    assert b'"status":"ok"' in data
