@@ -22,8 +22,8 @@ of uvicorn's ``HttpToolsProtocol`` (checked by ``tests/test_service_guards.py``
 against the installed uvicorn): the callbacks ``connection_made``, ``connection_lost``,
 ``on_message_begin``, ``on_headers_complete`` (which starts or parks the request cycle),
 ``on_message_complete`` and ``send_400_response``, and the attributes
-``loop``, ``transport``, ``flow``, ``cycle`` (``response_complete``, ``keep_alive``) and
-``pipeline``.
+``loop``, ``transport``, ``flow``, ``cycle`` (``response_complete``, ``keep_alive``,
+``more_body``) and ``pipeline``.
 """
 
 from __future__ import annotations
@@ -99,7 +99,8 @@ class TimedHttpToolsProtocol(HttpToolsProtocol):
         request that is still being answered does not cut that answer off: the connection
         stops reading and closes once it is sent."""
         self._disarm()
-        if self._answering():
+        if self._answering() and not self.cycle.more_body:
+            # the request being answered is whole: the garbage is what follows it
             self.cycle.keep_alive = False
             self.flow.pause_reading()
             return

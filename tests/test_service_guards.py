@@ -197,6 +197,7 @@ def test_uvicorn_has_what_the_timed_protocol_relies_on():
         assert attr in init, attr
     assert "response_complete" in inspect.getsource(HttpToolsProtocol.on_headers_complete)
     assert "keep_alive" in inspect.getsource(HttpToolsProtocol.on_headers_complete)
+    assert "more_body" in inspect.getsource(HttpToolsProtocol.on_message_complete)
 
 
 def test_a_worker_above_its_memory_limit_is_replaced_and_service_goes_on(tmp_path):
