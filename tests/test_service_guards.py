@@ -215,7 +215,7 @@ def test_a_worker_above_its_memory_limit_is_replaced_and_service_goes_on(tmp_pat
                 r = httpx.post(url + "/plan", json=GOOD, timeout=60)
                 assert r.status_code == 200  # the request in flight is answered
                 deadline = time.monotonic() + 60  # until the old worker has retired
-                while (log.read_text().count("Terminated child process") < k + 1
+                while (log.read_text().count("Finished server process") < k + 1
                        and time.monotonic() < deadline):
                     # meanwhile the service keeps answering (a new connection each time)
                     assert httpx.get(url + "/health", timeout=10).status_code == 200
