@@ -98,7 +98,8 @@ def main() -> int:
                     except httpx.HTTPError:  # a worker being replaced
                         health.append(float("nan"))
                     for pid in descendants(proc.pid):  # workers come and go (recycling)
-                        peaks[pid] = max(peaks.get(pid, 0.0), peak_mib(pid) or 0.0)
+                        if (m := peak_mib(pid)) is not None:  # not gone meanwhile
+                            peaks[pid] = max(peaks.get(pid, 0.0), m)
                     time.sleep(0.05)
 
         poller = threading.Thread(target=poll)
@@ -119,7 +120,8 @@ def main() -> int:
         stop.set()
         poller.join()
         for pid in descendants(proc.pid):
-            peaks[pid] = max(peaks.get(pid, 0.0), peak_mib(pid) or 0.0)
+            if (m := peak_mib(pid)) is not None:
+                peaks[pid] = max(peaks.get(pid, 0.0), m)
     finally:
         proc.terminate()
         proc.wait(timeout=30)

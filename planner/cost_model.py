@@ -84,8 +84,10 @@ def nlp_size(n: int, edges: int) -> int:
     return n + 2 * edges
 
 
-def check_nlp_size(n: int, edges: int, kind: str) -> None:
-    """:class:`TooExpensive` if the NLP of ``kind`` ('refine', 'rescue') is too large."""
+def check_nlp_size(n: int, occlusions: Any, kind: str) -> None:
+    """:class:`TooExpensive` if the NLP of ``kind`` ('refine', 'rescue') over ``n`` marks and
+    the occlusion constraints ``occlusions`` (each with a ``polygon``) is too large."""
+    edges = sum(len(c.polygon) for c in occlusions)
     size = nlp_size(n, edges)
     if size > MAX_NLP_SIZE:
         raise TooExpensive(
@@ -151,5 +153,4 @@ def check_request_cost(request: Any) -> None:
     :class:`~vsplan.planner.request.PlanRequest` (typed loosely: this module imports no
     other planner module but the errors)."""
     if request.refine:
-        edges = sum(len(c.polygon) for c in request.occlusions)
-        check_nlp_size(len(request.initial), edges, "refine")
+        check_nlp_size(len(request.initial), request.occlusions, "refine")

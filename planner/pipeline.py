@@ -17,20 +17,20 @@ import numpy as np
 
 from .barriers import OcclusionGeometry, border_clearances, occlusion_distances
 from .cost_model import (
-    MAX_NLP_SIZE,
     UNLIMITED,
     Budget,
+    check_nlp_size,
     check_request_cost,
     check_samples,
     chunk_rows,
     max_samples,
     min_samples,
-    nlp_size,
 )
 from .errors import (
     DegenerateConfiguration,
     PlanningFailed,
     ReconstructionFailed,
+    TooExpensive,
 )
 from .image_trajectories import image_trajectories
 from .parameterization import upsilon_from_pose
@@ -270,12 +270,11 @@ def _rescue(req: PlanRequest, points: np.ndarray, ups0: np.ndarray, settings: Fi
             failure: PlanningFailed) -> tuple[CameraPath, dict[str, Any]]:
     """The camera path from the NLP started on the straight line, where the potential field
     failed (``failure``); re-raises ``failure`` (with the rescue's outcome) if it fails."""
-    edges = sum(len(c.polygon) for c in req.occlusions)
-    size = nlp_size(len(points), edges)
-    if size > MAX_NLP_SIZE:
-        raise PlanningFailed(f"{failure.message} -- the rescue NLP was not tried: its size "
-                             f"n + 2E = {size} is above the limit {MAX_NLP_SIZE}",
-                             **failure.details)
+    try:
+        check_nlp_size(len(points), req.occlusions, "rescue")
+    except TooExpensive as exc:
+        raise PlanningFailed(f"{failure.message} -- the rescue NLP was not tried: "
+                             f"{exc.message}", **failure.details) from None
     straight = np.stack([ups0, np.zeros(6)])
     got = optimise_camera_path(req.camera, points, straight, settings,
                                require_lower_cost=False)

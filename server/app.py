@@ -106,6 +106,15 @@ def error_response(status: int, code: str, message: str, headers: dict[str, str]
     return Response(body, status_code=status, media_type="application/json", headers=headers)
 
 
+def _defect(what: str, exc: BaseException) -> Response:
+    """A defect, never an expected outcome: its traceback in the log, and a 500
+    ``internal_error`` in the one shape that names only the exception's type."""
+    log.error("%s failed unexpectedly", what, exc_info=exc)
+    return error_response(500, "internal_error", f"{what} failed unexpectedly "
+                                                 f"({type(exc).__name__}); please report "
+                                                 "this request")
+
+
 def _planning_error(exc: PlanningError, timeout_s: float) -> Response:
     d = exc.to_dict()
     code, message = d.pop("code"), d.pop("message")
@@ -243,7 +252,8 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
     """The service as an ASGI application for ``settings`` (default: from the environment):
     the FastAPI app inside the access-log and body-limit middlewares."""
     settings = Settings.from_env() if settings is None else settings
-    slots: dict[str, asyncio.Semaphore] = {}
+    # the planning slots of this worker (a semaphore binds to the loop that first waits on it)
+    slot = asyncio.Semaphore(settings.max_concurrent_plans)
     # a worker replaces itself only where a supervisor starts the next one (vsplan serve)
     recycle = os.environ.get(SUPERVISED_ENV) == "1"
 
@@ -285,10 +295,7 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
     @app.exception_handler(Exception)
     async def defect(request, exc: Exception) -> Response:
         # a defect, never an expected outcome: the one error shape, and the traceback logged
-        log.error("unexpected %s on %s", type(exc).__name__, request.url.path, exc_info=exc)
-        return error_response(500, "internal_error", f"the service failed unexpectedly "
-                                                     f"({type(exc).__name__}); please report "
-                                                     "this request")
+        return _defect("the service", exc)
 
     @app.get("/health", response_model=HealthModel, summary="Liveness and version")
     async def health() -> dict[str, str]:
@@ -337,13 +344,7 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
         except PlanningError as exc:
             return _planning_error(exc, settings.timeout_s)
         except Exception as exc:  # a defect of the validator: the one shape, logged
-            log.exception("validation failed unexpectedly")
-            return error_response(500, "internal_error",
-                                  f"the validator failed unexpectedly ({type(exc).__name__});"
-                                  " please report this request")
-        slot = slots.get("plan")
-        if slot is None:  # created in the running loop
-            slot = slots["plan"] = asyncio.Semaphore(settings.max_concurrent_plans)
+            return _defect("the validator", exc)
         watcher = asyncio.ensure_future(_disconnected(http))  # the client may leave anytime
         cancel = threading.Event()
         try:
@@ -401,10 +402,7 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
         except PlanningError as exc:
             return _planning_error(exc, settings.timeout_s)
         except Exception as exc:  # a defect of the planner: say so, in the one shape
-            log.exception("planning failed unexpectedly")
-            return error_response(500, "internal_error",
-                                  f"the planner failed unexpectedly ({type(exc).__name__}); "
-                                  "please report this request")
+            return _defect("the planner", exc)
         return Response(payload, media_type=media, headers={
             "x-planning-ms": f"{planning_ms:.3f}", "vary": "accept"})
 

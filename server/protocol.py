@@ -35,6 +35,7 @@ from typing import Any
 import orjson
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
+from .app import error_body
 from .settings import Settings
 
 
@@ -108,8 +109,7 @@ class TimedHttpToolsProtocol(HttpToolsProtocol):
                           f"the request is not valid HTTP/1.1 ({msg.rstrip('.')})")
 
     def _write_error(self, status: int, phrase: bytes, code: str, message: str) -> None:
-        body = orjson.dumps({"detail": {"code": code, "message": message, "field": None,
-                                        "reason": None}})
+        body = orjson.dumps(error_body(code, message))
         self.transport.write(b"HTTP/1.1 " + str(status).encode() + b" " + phrase + b"\r\n"
                              b"content-type: application/json\r\n"
                              b"connection: close\r\n"
