@@ -2,7 +2,8 @@
 
     python bench/reference_consistency.py [--calibration-error 0.05] [--noise 0.5]
                                           [--seeds 1] [--scenes NAME ...] [--every 1]
-                                          [--gain 4] [--refine]
+                                          [--gain 4] [--refine] [--evaluate-seeding]
+                                          [--open-loop]
 
 With a calibration error (and pixel noise on the two images the planner gets) the planner
 reconstructs a distorted target, and its image trajectories ``s*(t)`` are not exactly
@@ -18,13 +19,16 @@ fits the pose of the true target (true intrinsics, warm-started along the path) 
   the lower bound of the max tracking error of any controller
 
 (``vsplan.control.reference_consistency``), next to the tracker's measured maximum in the
-simulation with the same perturbation.
+simulation with the same perturbation (closed loop unless ``--open-loop``).  With
+``--evaluate-seeding`` the perturbation of each scene is seeded as ``vsplan evaluate`` seeds
+it (``scene_seed(seed, name)``), so the bound is that of the evaluation's run.
 """
 
 from __future__ import annotations
 
 import argparse
 
+from vsplan.control.evaluation import scene_seed
 from vsplan.control.reference_consistency import reference_consistency
 from vsplan.control.robot import load_ur5
 from vsplan.control.servoing import Perturbation, SceneTruth, simulate_scene
@@ -42,6 +46,9 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=1)
     ap.add_argument("--gain", type=float, default=4.0, help="the tracker's λ (1/s)")
     ap.add_argument("--refine", action="store_true", help="plan with the NLP refinement")
+    ap.add_argument("--evaluate-seeding", action="store_true",
+                    help="seed each scene as vsplan evaluate does")
+    ap.add_argument("--open-loop", action="store_true", help="track with the §5 law alone")
     args = ap.parse_args()
     robot = load_ur5()
     print(f"calibration error {args.calibration_error:g}, noise {args.noise:g} px, "
@@ -53,10 +60,11 @@ def main() -> None:
         truth = SceneTruth.from_scene(scene)
         for seed in args.seeds:
             pert = Perturbation(noise_px=args.noise, calibration_error=args.calibration_error,
-                                seed=seed)
+                                seed=scene_seed(seed, name) if args.evaluate_seeding
+                                else seed)
             run = simulate_scene(scene, robot=robot, perturbation=pert,
                                  settings=SimulationSettings(converge_px=1.5),
-                                 gain=Gain(lam0=args.gain),
+                                 gain=Gain(lam0=args.gain), closed_loop=not args.open_loop,
                                  plan_options={"refine": True} if args.refine else None)
             bound = reference_consistency(truth.camera, truth.points, run.plan.features,
                                           truth.initial.rotation, truth.initial.translation,

@@ -9,8 +9,10 @@ the camera path ratio and the simulation's speed (simulated s per wall s, the ep
 alone).  Then a summary per controller: how often it converged, kept every mark in view,
 respected every occlusion constraint; the median camera path ratio; the median speed.
 
-Controllers: ``planned`` (noise-free), ``planned+noise+calib`` (0.5 px and 5 % calibration
-error), ``classical-<L>`` (noise-free point-to-point IBVS with L at the desired features,
+Controllers: ``planned`` (the §5 law alone, noise-free), ``planned+noise+calib`` (0.5 px
+and 5 % calibration error), ``closed`` and ``closed+noise+calib`` (the same with the safety
+filter in the loop: the difference of the wall time per vision frame is the filter's cost),
+``classical-<L>`` (noise-free point-to-point IBVS with L at the desired features,
 the current ones, or their mean; same gain and Cartesian speed limits).
 """
 
@@ -28,8 +30,10 @@ from vsplan.control.simulation import SimulationSettings
 from vsplan.scenes import load, names
 
 CONTROLLERS = {
-    "planned": dict(controller="planned"),
-    "planned+noise+calib": dict(controller="planned", noisy=True),
+    "planned": dict(controller="planned", closed_loop=False),
+    "planned+noise+calib": dict(controller="planned", noisy=True, closed_loop=False),
+    "closed": dict(controller="planned", closed_loop=True),
+    "closed+noise+calib": dict(controller="planned", noisy=True, closed_loop=True),
     "classical-desired": dict(controller="classical", interaction="desired"),
     "classical-current": dict(controller="classical", interaction="current"),
     "classical-mean": dict(controller="classical", interaction="mean"),
@@ -57,12 +61,13 @@ def main() -> None:
                 if noisy else Perturbation(seed=args.seed)
             run = simulate_scene(scene, controller=spec["controller"], robot=robot,
                                  interaction=spec.get("interaction", "desired"),
-                                 perturbation=pert,
+                                 perturbation=pert, closed_loop=spec.get("closed_loop", False),
                                  settings=SimulationSettings(converge_px=1.5 if noisy else 0.5))
             m = dict(run.episode.metrics)
             occ = np.array(m["min_occlusion_px"]) - zetas
             m["occlusion_margin_px"] = float(occ.min()) if len(occ) else float("inf")
             m["speed"] = m["duration_s"] / m["wall_s"]
+            m["frame_us"] = 1e6 * m["wall_s"] / max(1, len(run.episode.times))
             results[label].append(m)
             print(f"{name:16s} {label:18s} {m['outcome']:9s} {m['final_error_px']:9.2f} "
                   f"{m['max_tracking_error_px'] or float('nan'):9.2f} "
@@ -72,8 +77,8 @@ def main() -> None:
     print()
     print("| controller | converged | marks kept in view | occlusions respected | "
           "median camera path ratio | max tracking error px (median, max) | "
-          "simulation speed (median) |")
-    print("|---|---|---|---|---|---|---|")
+          "simulation speed (median) | wall per vision frame (median) |")
+    print("|---|---|---|---|---|---|---|---|")
     n = len(scenes)
     for label, ms in results.items():
         conv = sum(m["converged"] for m in ms)
@@ -82,10 +87,11 @@ def main() -> None:
         ratio = np.median([m["camera_path_ratio"] for m in ms if m["converged"]] or [np.nan])
         track = [m["max_tracking_error_px"] or np.nan for m in ms]
         speed = np.median([m["speed"] for m in ms])
-        tr = (f"{np.median(track):.2f}, {np.max(track):.2f}" if label.startswith("planned")
+        frame = np.median([m["frame_us"] for m in ms])
+        tr = (f"{np.median(track):.2f}, {np.max(track):.2f}" if not label.startswith("class")
               else "n/a (no reference)")
         print(f"| {label} | {conv}/{n} | {view}/{n} | {occ}/{n} | {ratio:.2f} | {tr} | "
-              f"{speed:.0f}x real time |")
+              f"{speed:.0f}x real time | {frame:.0f} µs |")
     print("camera path ratio: over the converged episodes only")
 
 

@@ -76,8 +76,9 @@ def build_request(camera: Any, initial: Any, desired: Any, plane: Sequence[int] 
     desired: (n, 2) pixels (lists or arrays), finite; plane: mark indices (integers);
     occlusions: dicts ``point, polygon, min_distance, influence, weight``; options:
     ``visibility``, ``step``, ``frame_period``, ``boundary``, ``max_iterations``, ``seed``,
-    ``max_residual_px``, ``refine``, ``rescue``.  Raises ``ValueError`` / ``TypeError``
-    naming the argument that is malformed.
+    ``max_residual_px``, ``refine``, ``rescue``, ``noise_px``, ``timing`` (a dict: ``law``,
+    ``d_star``, ``max_speed``, ``max_acceleration``, ``max_image_speed``).  Raises
+    ``ValueError`` / ``TypeError`` naming the argument that is malformed.
     """
     body: dict[str, Any] = {"camera": _camera(camera), "initial": _pixels(initial, "initial"),
                             "desired": _pixels(desired, "desired")}

@@ -16,7 +16,8 @@ from typing import Any
 #: The keys of ``vsplan simulate --json``, in order.
 JSON_KEYS = ("converged", "final_error_px", "max_tracking_error_px", "min_border_px",
              "min_occlusion_px", "camera_path_ratio", "joint_limit_margin_rad", "duration_s",
-             "wall_s")
+             "wall_s", "max_camera_speed", "max_camera_acceleration", "filter_active_frames",
+             "replans", "remeasured")
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -40,7 +41,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         SceneTruth.from_scene(scene)
         perturbation = Perturbation(noise_px=args.noise, calibration_error=args.calibration_error,
                                     depth_error=args.depth_error, seed=args.seed)
-        settings = SimulationSettings(converge_px=converge, latency_frames=int(args.latency))
+        acceleration = None if args.max_acceleration is None else tuple(args.max_acceleration)
+        settings = SimulationSettings(converge_px=converge, latency_frames=int(args.latency),
+                                      max_acceleration=acceleration)
         gain = Gain(args.gain, adaptive=args.adaptive_gain)
     except SceneError as exc:
         print(f"vsplan simulate: {_one_line(args.scene)}: {_one_line(exc)}", file=sys.stderr)
@@ -49,9 +52,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         print(f"vsplan simulate: {_one_line(exc)}", file=sys.stderr)
         return 2
     try:
+        options = {} if acceleration is None else {
+            "timing": {"max_acceleration": list(acceleration)}}
         run = simulate_scene(scene, controller=args.controller, server=args.server,
                              perturbation=perturbation, settings=settings, gain=gain,
-                             interaction=args.interaction)
+                             interaction=args.interaction, plan_options=options,
+                             closed_loop=not args.open_loop)
     except PlannerError as exc:
         print(f"vsplan simulate: no plan: {exc}", file=sys.stderr)
         return 1
@@ -85,7 +91,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({k: _strict(m[k]) for k in JSON_KEYS}, allow_nan=False))
     else:
-        _print_human(name, args.controller, m)
+        label = args.controller if args.controller == "classical" or not args.open_loop \
+            else f"{args.controller}, open loop"
+        _print_human(name, label, m)
     return status
 
 
@@ -164,8 +172,18 @@ def _print_human(name: str, controller: str, m: dict[str, Any]) -> None:
     print(f"  joint-limit margin {m['joint_limit_margin_rad']:.2f} rad, "
           f"{m['duration_s']:.2f} s simulated in {m['wall_s']:.2f} s "
           f"({m['duration_s'] / max(m['wall_s'], 1e-9):.0f}x real time)")
+    v, w = m["max_camera_speed"]
+    a, b = m["max_camera_acceleration"]
+    print(f"  max camera speed {v:.3f} m/s, {w:.3f} rad/s; max acceleration {a:.2f} m/s², "
+          f"{b:.2f} rad/s²")
+    loop = [f"{m[k]} {label}" for k, label in (
+        ("filter_active_frames", "frames changed by the safety filter"),
+        ("remeasured", "new initial images at rest")) if m.get(k)]
+    if loop:
+        print("  closed loop: " + "; ".join(loop))
     bound = [f"{m[k]} {label}" for k, label in (
         ("speed_limited_frames", "frames at the Cartesian speed limit"),
+        ("acceleration_limited_frames", "frames at the acceleration limit"),
         ("velocity_limit_steps", "steps at a joint velocity limit"),
         ("position_limit_steps", "steps at a joint position limit")) if m[k]]
     if bound:
@@ -306,6 +324,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     sp.add_argument("--depth-error", type=float, default=0.0, metavar="REL",
                     help="relative error of the estimate of d* (default 0)")
     sp.add_argument("--latency", action="store_true", help="one frame of vision latency")
+    sp.add_argument("--open-loop", action="store_true",
+                    help="the paper's tracking law alone (default: closed loop, through the "
+                         "safety filter, with new initial images when the reconstruction "
+                         "fails)")
+    sp.add_argument("--max-acceleration", type=float, nargs=2, default=None,
+                    metavar=("LIN", "ANG"),
+                    help="camera acceleration limits, m/s² and rad/s²: the plan's timing "
+                         "law and the robot controller's limit on the twist's change")
     sp.add_argument("--gain", type=float, default=4.0, metavar="LAMBDA",
                     help="λ, 1/s (default 4; the adaptive gain's value at zero error)")
     sp.add_argument("--adaptive-gain", action="store_true", help="adaptive λ (ViSP's law)")
@@ -337,7 +363,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     ep = sub.add_parser("evaluate", help="success rates of the planner and the baselines",
                         description="Servo every scene of DIR with each method (straight "
                                     "line, classical IBVS, the planner with and without "
-                                    "rescue and refine) and write a Markdown table and JSON.")
+                                    "rescue and refine, open loop; the planner in closed "
+                                    "loop) and write a Markdown table and JSON.")
     ep.add_argument("dir", metavar="DIR", help="a folder of scene files")
     ep.add_argument("--out", default="evaluation.md", metavar="REPORT.md",
                     help="the report (and REPORT.json beside it)")
@@ -351,6 +378,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "(room for the tracking error); success is judged on the scene's")
     ep.add_argument("--methods", nargs="+", metavar="METHOD",
                     help="a subset of: straight_line ibvs_current ibvs_desired planner_pf "
-                         "planner_rescue planner_refine (default all)")
+                         "planner_rescue planner_refine planner_closed_loop (default all)")
     ep.add_argument("--quiet", action="store_true", help="no progress bar")
     ep.set_defaults(func=_cmd_evaluate)

@@ -73,9 +73,10 @@ def run_demo(out: str | Path, *, server: str | None = None, scene_name: str = "p
     for key, label, options in CASES:
         t0 = time.perf_counter()
         print(f"[{key}] {label}: planning and tracking ...", file=progress, flush=True)
+        # the paper's experiment: its tracking law alone (no safety filter in the loop)
         run = simulate_scene(scene, server=server, plan_options=options, robot=robot,
                              perturbation=perturbation or Perturbation(),
-                             settings=settings)
+                             settings=settings, closed_loop=False)
         runs[key] = run
         m = run.episode.metrics
         planned_occ = _planned_occlusion(run, constraints)

@@ -11,18 +11,26 @@ Methods (the same robot, gain and Cartesian speed limits for all; ``docs/control
 | ``planner_pf`` | the planner, potential field only (``rescue: false``), tracked |
 | ``planner_rescue`` | the planner with the NLP rescue (the default), tracked |
 | ``planner_refine`` | the planner with ``refine: true`` (and rescue), tracked |
+| ``planner_closed_loop`` | rescue + closed loop (safety filter, new image at rest) |
+
+Every method but ``planner_closed_loop`` runs open loop (``closed_loop=False``: the
+paper's law alone, or classical IBVS).  Every method of a scene starts from the same robot
+set-up (``servoing.scene_placement``: placed once, from the scene's noise-free plan).
 
 A run *succeeds* when it converged (final error below ``converge_px`` = 0.5 + 2σ px), kept
 every mark in the image and every occlusion distance at least ζ along the whole executed
 motion (checked every millisecond).  A plan, or a robot set-up, that fails counts as a
-failure of its method.  The "in view" and "occlusion-free" counts are of the executed
-motions, which stop at the first lost or hidden mark.
+failure of its method: ``outcome`` ``no_plan`` (``error`` "no plan: ...") or
+``no_placement`` (``error`` "placement: ..."); ``error`` otherwise.  The "in view" and
+"occlusion-free" counts are of the executed motions, which stop at the first lost or
+hidden mark.
 
 :func:`evaluate_scene` is a pure function of its arguments (a scene dict, a method, the
 perturbation): :func:`evaluate` maps it over ``concurrent.futures`` processes, and the same
 function maps unchanged onto a distributed engine, e.g. with Dask
 ``client.map(evaluate_scene, scenes, methods)`` or Ray
-``ray.get([ray.remote(evaluate_scene).remote(s, m) for s, m in tasks])``.
+``ray.get([ray.remote(evaluate_scene).remote(s, m) for s, m in tasks])``.  (The only state a
+process keeps is a cache of the robot set-ups of the scenes it has seen: the same rows.)
 """
 
 from __future__ import annotations
@@ -41,7 +49,7 @@ from typing import Any
 import numpy as np
 
 METHODS = ("straight_line", "ibvs_current", "ibvs_desired", "planner_pf", "planner_rescue",
-           "planner_refine")
+           "planner_refine", "planner_closed_loop")
 _SPEC: dict[str, dict[str, Any]] = {
     "straight_line": {"controller": "planned",
                       "plan_options": {"visibility": {"enabled": False}, "occlusions": []}},
@@ -50,7 +58,10 @@ _SPEC: dict[str, dict[str, Any]] = {
     "planner_pf": {"controller": "planned", "plan_options": {"rescue": False}},
     "planner_rescue": {"controller": "planned", "plan_options": {}},
     "planner_refine": {"controller": "planned", "plan_options": {"refine": True}},
+    "planner_closed_loop": {"controller": "planned", "plan_options": {}, "closed_loop": True},
 }
+#: The ``outcome`` of a row whose episode did not run.
+NO_PLAN, NO_PLACEMENT, ERROR = "no_plan", "no_placement", "error"
 
 
 @lru_cache(maxsize=1)
@@ -70,8 +81,8 @@ def scene_seed(seed: int, name: str) -> int:
 def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
                    calibration_error: float = 0.0, seed: int = 0,
                    occlusion_margin_px: float = 0.0) -> dict[str, Any]:
-    """One scene with one method: a JSON-ready row (``success``, the episode's metrics,
-    ``plan_ms``, ``plan_method``, ``error``).  The perturbation is seeded by
+    """One scene with one method: a JSON-ready row (``success``, ``outcome``, the episode's
+    metrics, ``plan_ms``, ``plan_method``, ``error``).  The perturbation is seeded by
     :func:`scene_seed`.  occlusion_margin_px: the planner methods plan with every ζ raised
     by this much (room for the tracking error); success is still judged on the scene's ζ.
     A scene that cannot be simulated is a row with ``error``."""
@@ -79,7 +90,7 @@ def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
     from vsplan.planner.errors import PlanningError
 
     from .robot import RobotError
-    from .servoing import Perturbation, SceneError, simulate_scene
+    from .servoing import Perturbation, PlacementFailed, SceneError, simulate_scene
     from .simulation import SimulationSettings
 
     if method not in _SPEC:
@@ -92,19 +103,26 @@ def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
                                       + occlusion_margin_px)
                                  for o in scene.get("occlusions", ())]
     row: dict[str, Any] = {"scene": scene.get("name", "?"), "method": method,
-                           "kind": _kind(scene), "success": False, "error": None,
-                           "plan_ms": None, "plan_method": None}
+                           "kind": _kind(scene), "success": False, "outcome": ERROR,
+                           "error": None, "plan_ms": None, "plan_method": None}
     t0 = time.perf_counter()
     try:
         run = simulate_scene(scene, controller=spec["controller"], robot=_robot(),
                              interaction=spec.get("interaction", "desired"),
                              plan_options=options,
+                             closed_loop=bool(spec.get("closed_loop", False)),
                              perturbation=Perturbation(
                                  noise_px=noise_px, calibration_error=calibration_error,
                                  seed=scene_seed(seed, str(row["scene"]))),
                              settings=SimulationSettings(converge_px=0.5 + 2.0 * noise_px))
     except PlannerError as exc:
+        row["outcome"] = NO_PLAN
         row["error"] = f"no plan: {getattr(exc, 'code', 'error')}: {exc}"[:300]
+        row["wall_s"] = time.perf_counter() - t0
+        return row
+    except PlacementFailed as exc:
+        row["outcome"] = NO_PLACEMENT
+        row["error"] = f"placement: {exc}"[:300]
         row["wall_s"] = time.perf_counter() - t0
         return row
     except RobotError as exc:
@@ -141,7 +159,8 @@ def _task(args: tuple[str, str, float, float, int, float]) -> dict[str, Any]:
         scene = json.loads(Path(path).read_text())
     except (OSError, ValueError) as exc:
         return {"scene": Path(path).stem, "method": method, "kind": "?", "success": False,
-                "error": f"unreadable: {exc}"[:300], "plan_ms": None, "plan_method": None}
+                "outcome": ERROR, "error": f"unreadable: {exc}"[:300], "plan_ms": None,
+                "plan_method": None}
     return evaluate_scene(scene, method, noise, cal, seed, margin)
 
 
@@ -206,8 +225,14 @@ def _pct(values: Iterable[float], q: float) -> float:
     return float(np.percentile(v, q)) if v else float("nan")
 
 
+def _no_placement(row: dict[str, Any]) -> bool:
+    return str(row.get("error") or "").startswith("placement:")
+
+
 def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One summary per (kind, method), then per method over all kinds."""
+    """One summary per (kind, method), then per method over all kinds.  ``no_placement``:
+    runs without a robot set-up; ``no_plan``: every other run that did not run (no plan,
+    or an unusable scene)."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault((r["kind"], r["method"]), []).append(r)
@@ -222,13 +247,14 @@ def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         track = [r["max_tracking_error_px"] for r in ran if r.get("max_tracking_error_px")
                  is not None]
         plan_ms = [r["plan_ms"] for r in rs if r["plan_ms"] is not None]
+        no_placement = sum(_no_placement(r) for r in rs)
         out.append({
             "kind": kind, "method": method, "scenes": len(rs), "success": len(ok),
             "success_rate": len(ok) / len(rs),
             "converged": sum(bool(r.get("converged")) for r in ran),
             "in_view": sum(bool(r.get("in_view")) for r in ran),
             "occlusion_free": sum(bool(r.get("occlusion_free")) for r in ran),
-            "no_plan": len(rs) - len(ran),
+            "no_plan": len(rs) - len(ran) - no_placement, "no_placement": no_placement,
             "path_ratio_median": _pct(ratio, 50), "path_ratio_p90": _pct(ratio, 90),
             "path_ratio_max": max(ratio) if ratio else float("nan"),
             "tracking_median_px": _pct(track, 50), "tracking_max_px": _pct(track, 100),
@@ -245,15 +271,16 @@ def report_markdown(summary: Sequence[dict[str, Any]], header: str = "") -> str:
 
     lines = [header] if header else []
     lines += ["| scenes | method | success | converged | in view | occlusion-free | no plan | "
-              "path ratio median / p90 / max | max tracking px median / max | "
+              "no placement | path ratio median / p90 / max | max tracking px median / max | "
               "planning ms p50 / p90 |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         n = s["scenes"]
         lines.append(
             f"| {s['kind']} ({n}) | {s['method']} | {s['success']}/{n} "
             f"({100 * s['success_rate']:.1f} %) | {s['converged']} | {s['in_view']} | "
-            f"{s['occlusion_free']} | {s['no_plan']} | {f(s['path_ratio_median'])} / "
+            f"{s['occlusion_free']} | {s['no_plan']} | {s.get('no_placement', 0)} | "
+            f"{f(s['path_ratio_median'])} / "
             f"{f(s['path_ratio_p90'])} / {f(s['path_ratio_max'])} | "
             f"{f(s['tracking_median_px'])} / {f(s['tracking_max_px'])} | "
             f"{f(s['plan_ms_p50'], '.1f')} / {f(s['plan_ms_p90'], '.1f')} |")

@@ -11,11 +11,29 @@ and the controller get only what a real system would have:
   plane.
 
 The plan comes through the SDK from ``server`` (a URL) or from the in-process planner.
+
+**One placement per scene.**  The target is placed in the robot's workspace
+(:func:`~vsplan.control.scene_placement.place_scene`) once per scene, from the noise-free
+plan with the true intrinsics (exact images, the scene's plane and occlusions, the
+planner's defaults) -- not from the plan under test -- and used for every controller and
+every perturbation of that scene, so that they all start from the same robot set-up
+(:func:`scene_placement`, cached per process).  A failed placement raises
+:class:`PlacementFailed`.
+
+**Closed loop** (``closed_loop=True``, the default for the planned controller): the
+tracking law of §5 runs through the safety filter
+(:class:`vsplan.control.safety_filter.SafetyFilter`), and a plan refused because the
+reconstruction failed on the noisy initial image is asked again from a new image taken at
+rest (up to :data:`MAX_REMEASURE` new frames).  ``closed_loop=False`` is the paper's law
+alone, planned once.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+from collections import OrderedDict
 from dataclasses import dataclass, replace
 from typing import Any, Literal
 
@@ -27,14 +45,25 @@ from vsplan.planner.barriers import OcclusionConstraint
 from vsplan.planner.camera import Camera
 from vsplan.planner.parameterization import rotation_from_utheta
 
-from .robot import Robot, load_ur5
+from .robot import Robot, RobotError, load_ur5
 from .scene_placement import Placement, place_scene
 from .simulation import Episode, SimulationSettings, run_episode
 from .tracking_law import ClassicalIBVS, Gain, PlannedTracker
 
+#: New frames at rest the closed loop takes of the initial image when the plan is refused
+#: for its reconstruction (:data:`REMEASURE_CODES`) before giving up.
+MAX_REMEASURE = 3
+#: The refusals a new measurement of the initial image may cure.
+REMEASURE_CODES = ("reconstruction_failed", "degenerate_configuration")
+
 
 class SceneError(ValueError):
     """A scene file that cannot be simulated (the message names the field)."""
+
+
+class PlacementFailed(RobotError):
+    """No placement of the scene's target lets the robot follow the scene's noise-free
+    plan (:func:`scene_placement`)."""
 
 
 def _array(value: Any, name: str) -> np.ndarray:
@@ -213,6 +242,80 @@ def _straight_poses(M: pin.SE3, k: int = 40) -> list[pin.SE3]:
     return [pin.exp6(xi * (1.0 - a)) for a in np.linspace(0.0, 1.0, k)]
 
 
+def scene_key(scene: dict[str, Any]) -> str:
+    """The identity of a scene: the SHA-256 of its canonical JSON (sorted keys)."""
+    text = json.dumps(scene, sort_keys=True, separators=(",", ":"),
+                      default=lambda o: np.asarray(o).tolist())  # numpy arrays too
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _robot_key(robot: Robot) -> str:
+    """The identity of a robot set-up: its name, camera frame and joint limits."""
+    frame = robot.model.frames[robot.camera_frame]
+    h = hashlib.sha256(robot.name.encode())
+    for a in (frame.placement.homogeneous, robot.q_min, robot.q_max,
+              np.array([frame.parentJoint], dtype=float)):
+        h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+    return h.hexdigest()
+
+
+#: Placements already found in this process: (scene key, robot key) -> Placement, or the
+#: message of the failure (a failed placement is not searched again either).
+_PLACEMENTS: OrderedDict[tuple[str, str], Placement | str] = OrderedDict()
+_PLACEMENT_CACHE_SIZE = 1024
+
+
+def clean_request(truth: SceneTruth, scene: dict[str, Any]) -> dict[str, Any]:
+    """The noise-free request of a scene: true intrinsics, exact images, the scene's plane
+    and occlusions, every planner option at its default."""
+    return {"camera": truth.camera.to_dict(), "initial": truth.initial_px.tolist(),
+            "desired": truth.desired_px.tolist(), "plane": list(truth.plane),
+            "occlusions": [dict(o) for o in scene.get("occlusions", ())]}
+
+
+def placement_poses(truth: SceneTruth, scene: dict[str, Any]) -> list[pin.SE3]:
+    """The camera poses ``*M_c`` a placement must make reachable: the initial pose, then
+    the noise-free plan's camera path in metres (true ``d*``); the screw motion
+    (:func:`_straight_poses`) when the noise-free plan does not exist."""
+    try:
+        clean = fetch_plan(clean_request(truth, scene))
+    except PlanRejected:
+        return _straight_poses(truth.initial)
+    return [truth.initial, *_path_poses(clean, truth.d_star(clean.reconstruction["plane"]))]
+
+
+def scene_placement(scene: dict[str, Any], robot: Robot,
+                    truth: SceneTruth | None = None) -> Placement:
+    """The one placement of ``scene`` for ``robot``, whatever the controller and the
+    perturbation: :func:`place_scene` on :func:`placement_poses`, cached per process (key:
+    :func:`scene_key` and the robot set-up).  Raises :class:`PlacementFailed`."""
+    key = (scene_key(scene), _robot_key(robot))
+    got = _PLACEMENTS.get(key)
+    if got is None:
+        truth = truth or SceneTruth.from_scene(scene)
+        try:
+            got = place_scene(robot, truth.points, placement_poses(truth, scene))
+        except RobotError as exc:
+            got = str(exc)
+        _PLACEMENTS[key] = got
+        while len(_PLACEMENTS) > _PLACEMENT_CACHE_SIZE:
+            _PLACEMENTS.popitem(last=False)
+    else:
+        _PLACEMENTS.move_to_end(key)
+    if isinstance(got, str):
+        raise PlacementFailed(got)
+    return got
+
+
+def _merged_request(base: dict[str, Any], options: dict[str, Any]) -> dict[str, Any]:
+    """``base`` updated with ``options``; their ``timing`` objects merged key by key (the
+    options' keys win)."""
+    out = {**base, **options}
+    if isinstance(base.get("timing"), dict) and isinstance(options.get("timing"), dict):
+        out["timing"] = {**base["timing"], **options["timing"]}
+    return out
+
+
 def simulate_scene(scene: dict[str, Any], *,
                    controller: Literal["planned", "classical"] = "planned",
                    server: str | None = None, perturbation: Perturbation = Perturbation(),
@@ -220,13 +323,27 @@ def simulate_scene(scene: dict[str, Any], *,
                    interaction: Literal["current", "desired", "mean"] = "desired",
                    feedforward: Literal["frame", "instant"] = "frame",
                    plan_options: dict[str, Any] | None = None,
-                   robot: Robot | None = None) -> SceneRun:
+                   robot: Robot | None = None, closed_loop: bool = True,
+                   filter_settings: Any = None) -> SceneRun:
     """Plan (for ``controller="planned"``) and servo ``scene`` on the simulated UR5.
 
     plan_options: extra request fields (e.g. ``{"visibility": {"enabled": False},
-    "occlusions": []}``); settings: the simulation (its ``noise_px``/``seed`` are taken from
-    ``perturbation``; its ``frame_period`` from the request, default 0.04 s).
+    "occlusions": []}``; a ``timing`` object is merged with the one set here); settings: the
+    simulation (its ``noise_px``/``seed`` are taken from ``perturbation``; its
+    ``frame_period`` from the request, default 0.04 s).  The request declares the noise
+    (``noise_px`` = σ) and the believed ``d̂*`` (``timing.d_star``).
+
+    closed_loop (planned controller only; classical IBVS is never filtered): the tracking
+    law through the safety filter (``filter_settings``: its ``FilterSettings``, default
+    ones), and up to :data:`MAX_REMEASURE` new images at rest when the plan is refused for
+    its reconstruction; False: the paper's law alone, planned once.
+
+    The robot set-up is :func:`scene_placement` (the same for every controller and
+    perturbation).  Raises :class:`~vsplan.client.PlanRejected` (no plan),
+    :class:`PlacementFailed` (no placement), :class:`SceneError` (a bad scene).
     """
+    if controller not in ("planned", "classical"):
+        raise ValueError(f"controller must be 'planned' or 'classical', got {controller!r}")
     truth = SceneTruth.from_scene(scene)
     rng = np.random.default_rng(perturbation.seed)
     cam_hat = believed_camera(truth.camera, perturbation.calibration_error, rng)
@@ -235,34 +352,54 @@ def simulate_scene(scene: dict[str, Any], *,
     def measure(px: np.ndarray) -> np.ndarray:
         return px + rng.normal(0.0, noise, px.shape) if noise > 0 else px.copy()
 
-    request = {"camera": cam_hat.to_dict(), "initial": measure(truth.initial_px).tolist(),
-               "desired": measure(truth.desired_px).tolist(), "plane": list(truth.plane),
-               "occlusions": [dict(o) for o in scene.get("occlusions", ())],
-               **(plan_options or {})}
+    d_hat_plane = truth.d_star(truth.plane) * (1.0 + perturbation.depth_error)
+    request = _merged_request(
+        {"camera": cam_hat.to_dict(), "initial": measure(truth.initial_px).tolist(),
+         "desired": measure(truth.desired_px).tolist(), "plane": list(truth.plane),
+         "occlusions": [dict(o) for o in scene.get("occlusions", ())],
+         "noise_px": noise, "timing": {"d_star": d_hat_plane}},
+        dict(plan_options or {}))
     frame_period = float(request.get("frame_period", 0.04))
     settings = replace(settings or SimulationSettings(), noise_px=noise,
                        frame_period=frame_period, seed=perturbation.seed + 1)
     robot = robot or load_ur5()
+    # the robot set-up comes first, and is the scene's (not this plan's): the same for
+    # every controller and perturbation
+    placement = scene_placement(scene, robot, truth)
+    remeasured = 0
     if controller == "planned":
-        plan = fetch_plan(request, server)
+        while True:
+            try:
+                plan = fetch_plan(request, server)
+                break
+            except PlanRejected as exc:
+                # the same image gives the same answer: only a noisy one is worth retaking
+                if (not closed_loop or noise <= 0 or remeasured >= MAX_REMEASURE
+                        or exc.code not in REMEASURE_CODES):
+                    raise
+                remeasured += 1  # a new frame, the camera still at rest at the initial pose
+                request = {**request, "initial": measure(truth.initial_px).tolist()}
         d_true = truth.d_star(plan.reconstruction["plane"])
         d_hat = d_true * (1.0 + perturbation.depth_error)
-        poses = [truth.initial, *_path_poses(plan, d_true)]
-        law = PlannedTracker(plan, cam_hat, d_hat, gain or Gain(), frame_period,
-                             feedforward)
+        law: Any = PlannedTracker(plan, cam_hat, d_hat, gain or Gain(), frame_period,
+                                  feedforward)
+        if closed_loop:
+            from .safety_filter import FilterSettings, SafetyFilter
+
+            law = SafetyFilter(law, cam_hat, d_hat, plan.rho_at, occlusions=truth.occlusions,
+                               noise_px=noise,
+                               settings=filter_settings if filter_settings is not None
+                               else FilterSettings())
         reference_end = plan.duration
-    elif controller == "classical":
+    else:
         plan = None
         d_true = truth.d_star(truth.plane)
         d_hat = d_true * (1.0 + perturbation.depth_error)
-        poses = _straight_poses(truth.initial)
         law = ClassicalIBVS(np.asarray(request["desired"]), truth.depths_desired() / d_true,
                             cam_hat, d_hat, gain or Gain(), interaction)
         reference_end = 0.0
-    else:
-        raise ValueError(f"controller must be 'planned' or 'classical', got {controller!r}")
-    placement = place_scene(robot, truth.points, poses)
     episode = run_episode(robot, placement, law, truth.camera, truth.points, truth.desired_px,
                           list(truth.occlusions), settings, reference_end=reference_end,
                           tracks_plan=controller == "planned")
+    episode.metrics["remeasured"] = remeasured
     return SceneRun(episode, plan, placement, cam_hat)

@@ -15,7 +15,10 @@ The loop (times in seconds, ``dt = 1/rate_hz``, vision every ``frame_period``):
   velocity); both events are counted.
 
 The camera twist is first limited to the robot controller's Cartesian speeds
-(``max_linear``, ``max_angular``: scaled down as a whole).
+(``max_linear``, ``max_angular``: scaled down as a whole), then, with ``max_acceleration``
+set, its change from the previous frame's twist (zero before the first frame: the robot
+starts at rest) to ``max_acceleration * frame_period`` (the linear and the angular parts
+each scaled down on its own).
 
 The episode ends once the (noise-free) image error to the desired image is below
 ``converge_px`` after the reference has reached it (the plan's end, for a plan): outcome
@@ -26,7 +29,8 @@ image processing of a real system would lose it, so the servoing stops there.
 
 Everything the metrics need is recorded at 1 kHz: the border clearance and the occlusion
 distances are those of the true marks along the executed motion, not only at the vision
-instants.
+instants; the executed camera twist of each step is ``J_c(q_k) (q_{k+1} - q_k) / dt`` (what
+the joints did, after every limit), its mean over each frame ``executed_twists``.
 """
 
 from __future__ import annotations
@@ -59,7 +63,10 @@ class SimulationSettings:
     noise_px: σ of the pixel noise; converge_px: final-error threshold; hold_s: time allowed
     after the reference reaches the desired image; max_time_s: episode cap; damping: of the
     velocity resolution (DLS); max_linear (m/s), max_angular (rad/s): the robot controller's
-    Cartesian speed limits (a larger twist is scaled down as a whole, and counted); seed:
+    Cartesian speed limits (a larger twist is scaled down as a whole, and counted);
+    max_acceleration: None, or ``(linear m/s², angular rad/s²)``: the change of the
+    commanded twist from one frame to the next is limited to ``max_acceleration *
+    frame_period`` (linear and angular parts scaled down separately, and counted); seed:
     of the noise."""
 
     rate_hz: float = 1000.0
@@ -72,6 +79,7 @@ class SimulationSettings:
     damping: float = 1e-3
     max_linear: float = 0.5
     max_angular: float = 1.5
+    max_acceleration: tuple[float, float] | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -84,6 +92,15 @@ class SimulationSettings:
                 raise ValueError(f"{name} must be positive, got {v!r}")
         if not (math.isfinite(self.noise_px) and self.noise_px >= 0):
             raise ValueError("noise_px must be >= 0")
+        if self.max_acceleration is not None:
+            try:
+                acc = tuple(float(a) for a in self.max_acceleration)
+            except (TypeError, ValueError):
+                acc = ()
+            if len(acc) != 2 or not all(math.isfinite(a) and a > 0 for a in acc):
+                raise ValueError("max_acceleration must be None or two positive numbers "
+                                 f"(m/s², rad/s²), got {self.max_acceleration!r}")
+            object.__setattr__(self, "max_acceleration", acc)
         steps = self.frame_period * self.rate_hz
         if steps < 1 - 1e-9 or abs(steps - round(steps)) > 1e-6:
             raise ValueError(f"frame_period ({self.frame_period:g} s) must be a whole number "
@@ -96,7 +113,9 @@ class Episode:
 
     Per vision frame (F frames): ``times`` (F,) s, ``features`` (F, n, 2) true pixels,
     ``measured`` (F, n, 2) what the controller got, ``reference`` (F, n, 2) ``s*(t_k)``,
-    ``twists`` (F, 6) ``T_c`` sent, ``occlusion_px`` (F, K).  Along the motion (1 kHz):
+    ``twists`` (F, 6) ``T_c`` sent, ``occlusion_px`` (F, K), ``executed_twists`` (F, 6) the
+    camera twist the joints executed, camera frame, mean over each frame's steps (the last
+    frame, where the episode ends, has none: zero).  Along the motion (1 kHz):
     ``camera_positions`` (S, 3) metres in F*, ``q`` (S, nq) rad.  ``metrics``: the summary
     (``vsplan simulate --json``); ``outcome``: converged | lost | occluded | timeout.
     """
@@ -112,6 +131,7 @@ class Episode:
     desired: np.ndarray
     outcome: str
     metrics: dict[str, Any] = field(default_factory=dict)
+    executed_twists: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
 
 
 def _true_pixels(camera: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarray
@@ -121,6 +141,16 @@ def _true_pixels(camera: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarra
     Xc = np.einsum("...ji,...nj->...ni", R, points[None, :, :] - t[..., None, :]) \
         if R.ndim == 3 else (points - t) @ R
     return camera.project(Xc)
+
+
+def _attribute(controller: Any, name: str) -> Any:
+    """``name`` of the controller or of the first controller it wraps (``nominal``) that
+    has it; None if none has."""
+    while controller is not None:
+        if hasattr(controller, name):
+            return getattr(controller, name)
+        controller = getattr(controller, "nominal", None)
+    return None
 
 
 def run_episode(robot: Robot, placement: Placement, controller: Controller,
@@ -151,7 +181,12 @@ def run_episode(robot: Robot, placement: Placement, controller: Controller,
     qs = np.empty((max_steps, model.nq))
     homog = np.empty((max_steps, 4, 4))  # oMc at every step
     f_t, f_true, f_meas, f_ref, f_tw = [], [], [], [], []
-    vel_bound = pos_bound = twist_bound = 0
+    vel_bound = pos_bound = twist_bound = acc_bound = 0
+    if settings.max_acceleration is not None:
+        dv_max = settings.max_acceleration[0] * settings.frame_period
+        dw_max = settings.max_acceleration[1] * settings.frame_period
+    commanded = np.zeros(6)  # the previous frame's twist: at rest before the start
+    done = np.empty((max_steps, 6))  # the executed camera twist of every step
     previous = None
     outcome, twist, step, settled = "timeout", np.zeros(6), 0, 0
     settle_frames = max(1, round(0.2 / settings.frame_period))
@@ -211,6 +246,10 @@ def run_episode(robot: Robot, placement: Placement, controller: Controller,
             if scale > 1.0:
                 twist = twist / scale
                 twist_bound += 1
+            if settings.max_acceleration is not None:
+                twist, limited = _rate_limited(twist, commanded, dv_max, dw_max)
+                acc_bound += limited
+            commanded = twist
             f_tw.append(twist)
         # damped_pinv_solve, inlined (the 1 kHz loop's main cost)
         _, x, info = dposv(J @ J.T + damp, twist)
@@ -219,12 +258,14 @@ def run_episode(robot: Robot, placement: Placement, controller: Controller,
         if over > 1.0:
             qd /= over
             vel_bound += 1
-        q = q + qd * dt
+        q_next = q + qd * dt
         # |q̇| <= v_max: a joint farther than v_max * frame_period from its limits at the
         # frame's start cannot reach them before the next frame
-        if near_limit and (np.abs(q - q_mid) > q_half).any():
-            q = np.clip(q, q_min, q_max)
+        if near_limit and (np.abs(q_next - q_mid) > q_half).any():
+            q_next = np.clip(q_next, q_min, q_max)
             pos_bound += 1
+        done[step] = J @ ((q_next - q) * settings.rate_hz)  # J_c(q_k) q̇_k, as executed
+        q = q_next
         step += 1
 
     S = step + 1
@@ -246,6 +287,17 @@ def run_episode(robot: Robot, placement: Placement, controller: Controller,
     final = float(np.max(np.linalg.norm(features[-1] - desired, axis=1)))
     tracking = np.linalg.norm(features - reference, axis=-1).max(axis=-1)
     margins = np.minimum(qs - q_min, q_max - qs).min()
+    # the executed motion: S - 1 steps, per_frame in each frame but the last (where the
+    # episode ends); the twist of a frame is its mean over the frame's steps
+    steps = done[:S - 1]
+    frames_done = steps.reshape(-1, per_frame, 6).mean(axis=1)
+    exec_tw = np.vstack([frames_done, np.zeros((1, 6))])
+    # the change of the executed twist from frame to frame, from rest before the first
+    accel = np.diff(np.vstack([np.zeros((1, 6)), frames_done]), axis=0) / settings.frame_period
+    speed = [float(np.linalg.norm(steps[:, p], axis=1).max(initial=0.0))
+             for p in (slice(0, 3), slice(3, 6))]
+    acceleration = [float(np.linalg.norm(accel[:, p], axis=1).max(initial=0.0))
+                    for p in (slice(0, 3), slice(3, 6))]
     if outcome == "converged":
         # between two vision frames a mark may have left the image or entered its polygon
         if float(border.min()) < 0.0:
@@ -261,12 +313,33 @@ def run_episode(robot: Robot, placement: Placement, controller: Controller,
         "camera_path_ratio": length / straight if straight > 0 else 1.0,
         "joint_limit_margin_rad": float(margins),
         "duration_s": float(times[-1]),
+        "max_camera_speed": speed,
+        "max_camera_acceleration": acceleration,
+        "filter_active_frames": int(_attribute(controller, "active_frames") or 0),
+        "replans": 0,  # nothing is re-planned during an episode
+        "remeasured": 0,  # new initial images before the plan: set by simulate_scene
         "wall_s": time.perf_counter() - wall0,
     }
     extra = {"outcome": outcome, "speed_limited_frames": twist_bound,
+             "acceleration_limited_frames": acc_bound,
              "velocity_limit_steps": vel_bound,
              "position_limit_steps": pos_bound, "steps": S}
     return Episode(times=times, features=features, measured=np.array(f_meas),
                    reference=reference, twists=np.array(f_tw), occlusion_px=occ_frames,
                    camera_positions=pos, q=qs, desired=np.asarray(desired, dtype=float),
-                   outcome=outcome, metrics={**metrics, **extra})
+                   outcome=outcome, metrics={**metrics, **extra}, executed_twists=exec_tw)
+
+
+def _rate_limited(twist: np.ndarray, previous: np.ndarray, dv_max: float, dw_max: float
+                  ) -> tuple[np.ndarray, bool]:
+    """``twist`` (6,) with its change from ``previous`` limited to ``dv_max`` (m/s, linear
+    part) and ``dw_max`` (rad/s, angular part), each part scaled down on its own; and
+    whether a part was limited."""
+    change = twist - previous
+    limited = False
+    for part, bound in ((slice(0, 3), dv_max), (slice(3, 6), dw_max)):
+        n = float(np.linalg.norm(change[part]))
+        if n > bound:
+            change[part] *= bound / n
+            limited = True
+    return (previous + change, True) if limited else (twist, False)

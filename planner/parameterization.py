@@ -126,3 +126,53 @@ def velocity_jacobian_inverse(upsilon: np.ndarray, d_star: float = 1.0) -> np.nd
     Mi[:3, :3] = R / d_star
     Mi[3:, 3:] = right_jacobian_inverse(np.asarray(upsilon)[3:])
     return Mi
+
+
+# -- batched forms (the timing law evaluates them at every sample) ---------------------------
+def rotations_from_utheta(utheta: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula for many vectors: ``uθ`` (N, 3) radians -> rotations (N, 3, 3).
+
+    The same map as :func:`rotation_from_utheta` (which the tests keep as its oracle)."""
+    w = np.asarray(utheta, dtype=float).reshape(-1, 3)
+    t2 = np.einsum("ij,ij->i", w, w)
+    theta = np.sqrt(t2)
+    small = theta < 1e-6
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - t2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(safe)) / np.where(small, 1.0, t2))
+    W = _skews(w)
+    return np.eye(3) + a[:, None, None] * W + b[:, None, None] * (W @ W)
+
+
+def right_jacobians(utheta: np.ndarray) -> np.ndarray:
+    """:func:`right_jacobian` for many vectors: ``uθ`` (N, 3) -> ``J_r`` (N, 3, 3)."""
+    w = np.asarray(utheta, dtype=float).reshape(-1, 3)
+    t2 = np.einsum("ij,ij->i", w, w)
+    theta = np.sqrt(t2)
+    small = theta < 1e-5
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    b = np.where(small, 1.0 / 6.0 - t2 / 120.0, (safe - np.sin(safe)) / safe**3)
+    W = _skews(w)
+    return np.eye(3) - a[:, None, None] * W + b[:, None, None] * (W @ W)
+
+
+def camera_twists(upsilon: np.ndarray, upsilon_rate: np.ndarray,
+                  d_star: float = 1.0) -> np.ndarray:
+    """``T_c = M(Υ) dΥ/dt`` (eq. 20) at many configurations: (N, 6) m/s and rad/s in the
+    camera frame, for ``upsilon`` (N, 6), ``upsilon_rate`` (N, 6) 1/s and d* metres
+    (:func:`velocity_jacobian` is the oracle)."""
+    U = np.asarray(upsilon, dtype=float).reshape(-1, 6)
+    Ud = np.asarray(upsilon_rate, dtype=float).reshape(-1, 6)
+    R = rotations_from_utheta(U[:, 3:])
+    v = d_star * np.einsum("nji,nj->ni", R, Ud[:, :3])            # d* R^T d(t/d*)/dt
+    w = np.einsum("nij,nj->ni", right_jacobians(U[:, 3:]), Ud[:, 3:])
+    return np.concatenate([v, w], axis=1)
+
+
+def _skews(w: np.ndarray) -> np.ndarray:
+    """``[w]_x`` for (N, 3) vectors: (N, 3, 3)."""
+    W = np.zeros((len(w), 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    return W

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from .barriers import OcclusionGeometry, border_clearances, occlusion_distances
+from .corner_rounding import round_corners
 from .cost_model import (
     UNLIMITED,
     Budget,
@@ -48,13 +49,26 @@ from .request import (  # noqa: F401  (the request contract, re-exported)
     FRAME_PERIOD_RANGE,
     MAX_ITERATIONS,
     MAX_MARKS,
+    SAFETY_PX,
     STEP_RANGE,
     PlanRequest,
     Visibility,
 )
 from .scaled_reconstruction import Reconstruction, reconstruct
-from .timing_law import TimingLaw, bernstein_bounds, sample_times, timing_law
+from .timing_law import (
+    TimingLaw,
+    TimingLimits,
+    bernstein_bounds,
+    limit_ratio,
+    peak_rates,
+    rest_to_rest_times,
+    sample_times,
+    stretched,
+    timing_law,
+)
 
+#: Potential-field failures that the rescue NLP (and a narrower clearance) may solve.
+STUCK = ("local_minimum", "max_iterations")
 #: Points per spline interval at which the occlusion constraints are verified.
 OCCLUSION_CHECK_POINTS = 16
 #: Rounds of sample insertion allowed to repair a spline that may break a constraint.
@@ -84,6 +98,8 @@ class Diagnostics:
     influence_px: tuple[float, ...]
     inserted_samples: int = 0
     refinement: dict[str, Any] | None = None
+    timing: dict[str, Any] | None = None
+    rounded_samples: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -151,6 +167,8 @@ class Plan:
                 "influence_px": list(d.influence_px),
                 "inserted_samples": d.inserted_samples,
                 "refinement": None if d.refinement is None else dict(d.refinement),
+                "timing": None if d.timing is None else dict(d.timing),
+                "rounded_samples": d.rounded_samples,
             },
             "warnings": list(self.warnings),
         }
@@ -202,25 +220,47 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None,
         path = np.zeros((2, 6))
         feats = np.stack([req.desired, req.desired])
         rho = np.stack([np.asarray(rec.points)[:, 2]] * 2)
-        iterations, escapes = 0, 0
+        iterations, escapes, rounded = 0, 0, 0
         margin = req.visibility.margin if req.visibility.enabled else 0.0
         influences = tuple(c.influence for c in req.occlusions)
         settings = None
     else:
+        rounded = 0
         settings = field_settings(req, budget=budget)
         ups0 = upsilon_from_pose(rec.rotation, rec.translation)
         check_samples(min_samples(float(np.linalg.norm(ups0)), req.step), len(req.initial),
                       f"the shortest path from the initial configuration (|Υ_i| = "
                       f"{float(np.linalg.norm(ups0)):.3g}) at step {req.step:g}")
         try:
-            cp = plan_camera_path(cam, rec.points, ups0, settings)
+            try:
+                cp = plan_camera_path(cam, rec.points, ups0, settings)
+            except PlanningFailed as exc:
+                if not (exc.reason in STUCK and settings.safety_px > SAFETY_PX):
+                    raise
+                # the noise's clearance left the field no way through: the base clearance
+                # (the closed loop keeps the rest), said in a warning
+                wide = settings.safety_px
+                settings = replace(settings, safety_px=SAFETY_PX)
+                cp = plan_camera_path(cam, rec.points, ups0, settings)
+                warnings.append(
+                    f"no path keeps the clearance {wide:.3g} px of noise_px = "
+                    f"{req.noise_px:g} (the potential field: {exc.reason}); planned with "
+                    f"the base clearance {SAFETY_PX:g} px")
         except PlanningFailed as exc:
-            if not (req.rescue and exc.reason in ("local_minimum", "max_iterations")):
+            if not (req.rescue and exc.reason in STUCK):
                 raise
             cp, refinement = _rescue(req, rec.points, ups0, settings, exc)
             method = "rescued"
         warnings += cp.warnings
         path, feats, rho = cp.path, cp.features.copy(), cp.rho
+        if req.timing.law == "rest_to_rest" and method == "potential_field":
+            budget.check("rounding the path's corners")
+            round_path, moved, keep = round_corners(cam, rec.points, path, settings)
+            rounded = int(moved.sum())
+            if rounded:
+                feats, rho = feats.copy(), rho.copy()
+                feats[moved], rho[moved] = image_trajectories(cam, rec.points, round_path[moved])
+                path, feats, rho = round_path[keep], feats[keep], rho[keep]
         iterations, escapes = cp.iterations, cp.escapes
         margin, influences = cp.margin, cp.influences
         # the plan starts and ends at the measured images; they differ from the projections
@@ -250,7 +290,8 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None,
                        planning_ms=(time.perf_counter() - t0) * 1e3,
                        min_border_px=check.min_border, min_occlusion_px=check.min_occlusion,
                        escapes=escapes, margin_px=margin, influence_px=tuple(influences),
-                       inserted_samples=check.inserted, refinement=refinement)
+                       inserted_samples=check.inserted, refinement=refinement,
+                       timing=check.timing, rounded_samples=rounded)
     return Plan(times=law.times, features=feats, rho=rho, camera_path=path, timing=law,
                 reconstruction=rec, diagnostics=diag, method=method,
                 warnings=tuple(warnings))
@@ -262,8 +303,18 @@ def field_settings(req: PlanRequest, budget: Budget = UNLIMITED) -> FieldSetting
     return FieldSettings(step=req.step, max_iterations=req.max_iterations,
                          visibility=req.visibility.enabled, margin=req.visibility.margin,
                          visibility_weight=req.visibility.weight, occlusions=req.occlusions,
-                         seed=req.seed, budget=budget,
+                         seed=req.seed, budget=budget, safety_px=req.safety_px,
                          max_samples=max_samples(len(req.initial)))
+
+
+def timing_limits(req: PlanRequest) -> TimingLimits:
+    """The limits of the rest-to-rest law of a request (the path speed: one full step per
+    frame period, the paper's speed)."""
+    tm = req.timing
+    return TimingLimits(d_star=tm.d_star, max_speed=tuple(tm.max_speed),  # type: ignore
+                        max_acceleration=tuple(tm.max_acceleration),  # type: ignore
+                        max_image_speed=tm.max_image_speed,
+                        max_path_speed=req.step / req.frame_period)
 
 
 def _rescue(req: PlanRequest, points: np.ndarray, ups0: np.ndarray, settings: FieldSettings,
@@ -350,6 +401,7 @@ class _SplineCheck:
     min_border: float
     min_occlusion: tuple[float, ...]
     inserted: int = 0
+    timing: dict[str, Any] | None = None
 
 
 def _check_splines(req: PlanRequest, law: TimingLaw, feats: np.ndarray,
@@ -405,17 +457,41 @@ def _feasible_splines(req: PlanRequest, points: np.ndarray, path: np.ndarray,
     the potential field (:func:`feasible_configurations`)."""
     inserted = 0
     budget = UNLIMITED if settings is None else settings.budget
+    rest = req.timing.law == "rest_to_rest"
+    boundary = "clamped" if rest else req.boundary
     for refinement in range(MAX_SPLINE_REFINEMENTS + 1):
         budget.check("fitting the splines")
         if settings is None:  # the zero-length plan
             times = np.array([0.0, req.frame_period])
+        elif rest:
+            times = _rest_to_rest_times(req, path, feats)
         else:
             times = sample_times(path, req.step, req.frame_period)
-        law = timing_law(times, feats, rho, req.boundary)
+        law = timing_law(times, feats, rho, boundary, path=path if rest else None)
         check = _check_splines(req, law, feats, budget)
         if not check.bad.any():
+            timing = {"law": req.timing.law, "boundary": boundary, "stretch": 1.0}
+            if rest:
+                limits = timing_limits(req)
+                timing["limits"] = limits.to_dict()
+                if settings is not None:
+                    budget.check("measuring the timing law's rates")
+                    peaks = peak_rates(law, limits.d_star)
+                    k = limit_ratio(peaks, limits)
+                    if k > 1.0:
+                        # interpolation overshot a limit: slow the whole law down; the
+                        # interpolation is invariant under time scaling (same curve,
+                        # zero end velocities), so the constraints checked above still hold
+                        k *= 1.0 + 1e-9
+                        law = stretched(law, k)
+                        peaks = {key: ([v / k**2 for v in val] if key == "acceleration"
+                                       else [v / k for v in val] if isinstance(val, list)
+                                       else val / k) for key, val in peaks.items()}
+                        timing["stretch"] = k
+                    timing["peaks"] = peaks
             return path, feats, rho, law, _SplineCheck(check.bad, check.min_border,
-                                                       check.min_occlusion, inserted)
+                                                       check.min_occlusion, inserted,
+                                                       timing)
         if settings is None or refinement == MAX_SPLINE_REFINEMENTS:
             break
         idx = np.flatnonzero(check.bad)
@@ -433,3 +509,13 @@ def _feasible_splines(req: PlanRequest, points: np.ndarray, path: np.ndarray,
         "the interpolating spline leaves the image or breaks an occlusion constraint between "
         "samples and inserting samples did not repair it; try a smaller step",
         reason="spline_violation")
+
+
+def _rest_to_rest_times(req: PlanRequest, path: np.ndarray, feats: np.ndarray) -> np.ndarray:
+    """The sample times of the rest-to-rest law (:func:`~.timing_law.rest_to_rest_times`),
+    as a planning error when the path cannot be timed."""
+    try:
+        return rest_to_rest_times(path, feats, timing_limits(req))
+    except ValueError as exc:
+        raise PlanningFailed(f"the rest-to-rest timing law failed: {exc}",
+                             reason="numerical_error") from None

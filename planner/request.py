@@ -21,7 +21,7 @@ import orjson
 from .barriers import OcclusionConstraint, border_clearances
 from .camera import Camera
 from .errors import InvalidInput, InvalidJSON, finite_number, show, show_names
-from .timing_law import BOUNDARIES
+from .timing_law import BOUNDARIES, LAWS
 
 #: Defaults of the request (documented in docs/api.md).
 DEFAULTS: dict[str, Any] = {
@@ -35,6 +35,9 @@ DEFAULTS: dict[str, Any] = {
     "max_residual_px": 1.0,
     "refine": False,
     "rescue": True,
+    "noise_px": 0.0,
+    "timing": {"law": "rest_to_rest", "d_star": 1.0, "max_speed": [0.25, 1.0],
+               "max_acceleration": [0.5, 2.0], "max_image_speed": 300.0},
 }
 MAX_MARKS = 256
 #: Most occlusion constraints a request may hold.
@@ -43,6 +46,30 @@ MAX_ITERATIONS = 100_000
 #: Accepted ranges of the numeric request fields (beyond them floats lose the plan).
 STEP_RANGE = (1e-4, 0.25)
 FRAME_PERIOD_RANGE = (1e-4, 10.0)
+#: Largest accepted declared noise (pixels) and timing limit (any unit).
+MAX_NOISE_PX = 50.0
+MAX_LIMIT = 1e6
+#: The safety clearance (pixels) of the samples: ``SAFETY_PX + SAFETY_SIGMAS * noise_px``.
+SAFETY_PX = 0.5
+SAFETY_SIGMAS = 3.0
+#: Without an explicit ``max_residual_px``, the accepted residual grows with the noise:
+#: ``max(DEFAULTS["max_residual_px"], RESIDUAL_SIGMAS * noise_px)``.
+RESIDUAL_SIGMAS = 2.5
+
+
+@dataclass(frozen=True)
+class Timing:
+    """The timing law: ``law`` ``"rest_to_rest"`` (default) or ``"constant_speed"`` (the
+    paper's); for the rest-to-rest law, ``d_star`` d̂* (metres, converts the linear
+    limits), ``max_speed`` (m/s, rad/s), ``max_acceleration`` (m/s², rad/s²) of the camera
+    twist and ``max_image_speed`` (px/s) of any mark (``docs/timing-law.md``)."""
+
+    law: str = DEFAULTS["timing"]["law"]
+    d_star: float = DEFAULTS["timing"]["d_star"]
+    max_speed: tuple[float, float] = tuple(DEFAULTS["timing"]["max_speed"])
+    max_acceleration: tuple[float, float] = tuple(
+        DEFAULTS["timing"]["max_acceleration"])
+    max_image_speed: float = DEFAULTS["timing"]["max_image_speed"]
 
 
 @dataclass(frozen=True)
@@ -65,7 +92,9 @@ class PlanRequest:
     frame_period: T (seconds per full step); boundary: "natural" | "clamped";
     max_iterations: bound on potential-field steps; seed: of the escape's random component;
     max_residual_px: largest RMS reprojection residual (pixels) of the reconstruction that is
-    accepted as a rigid motion (above: ``reconstruction_failed``).
+    accepted as a rigid motion (above: ``reconstruction_failed``); noise_px: the declared σ
+    of the pixel measurements (the safety clearances grow with it); timing: the timing law
+    (``boundary`` applies to the ``constant_speed`` law only: rest-to-rest is clamped).
     Validated on construction; the pixel arrays are stored as read-only copies.
     """
 
@@ -83,6 +112,13 @@ class PlanRequest:
     max_residual_px: float = DEFAULTS["max_residual_px"]
     refine: bool = DEFAULTS["refine"]
     rescue: bool = DEFAULTS["rescue"]
+    noise_px: float = DEFAULTS["noise_px"]
+    timing: Timing = field(default_factory=Timing)
+
+    @property
+    def safety_px(self) -> float:
+        """The clearance (pixels) every sample keeps from an image limit and from ζ."""
+        return SAFETY_PX + SAFETY_SIGMAS * self.noise_px
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -94,7 +130,7 @@ class PlanRequest:
             raise InvalidInput("the request must be a JSON object", field="")
         known = {"camera", "initial", "desired", "plane", "visibility", "occlusions", "step",
                  "frame_period", "boundary", "max_iterations", "seed", "max_residual_px",
-                 "refine", "rescue"}
+                 "refine", "rescue", "noise_px", "timing"}
         unknown = sorted((k for k in data if k not in known), key=str)
         if unknown:
             raise InvalidInput(f"unknown request fields {show_names(unknown)}",
@@ -160,15 +196,52 @@ class PlanRequest:
             if not isinstance(flags[key], bool):
                 raise InvalidInput(f"{key} must be true or false, got {show(flags[key])}",
                                    field=key)
+        noise = _number(data.get("noise_px", DEFAULTS["noise_px"]), "noise_px")
+        timing = _timing(data.get("timing", {}))
+        if "boundary" in data and boundary in BOUNDARIES and timing.law == "rest_to_rest":
+            raise InvalidInput("boundary applies to the constant_speed timing law only (the "
+                               "rest_to_rest law starts and ends at rest); set "
+                               "timing.law = \"constant_speed\" or leave boundary out",
+                               field="boundary")
+        if "max_residual_px" in data:
+            residual = _number(data["max_residual_px"], "max_residual_px")
+        else:
+            residual = max(DEFAULTS["max_residual_px"],
+                           RESIDUAL_SIGMAS * noise if 0 <= noise <= MAX_NOISE_PX else 0.0)
         return cls(camera=camera, initial=initial, desired=desired, plane=plane,
                    visibility=visibility, occlusions=tuple(occlusions),
                    step=_number(data.get("step", DEFAULTS["step"]), "step"),
                    frame_period=_number(data.get("frame_period", DEFAULTS["frame_period"]),
                                         "frame_period"),
                    boundary=boundary, max_iterations=max_it, seed=seed,
-                   max_residual_px=_number(data.get("max_residual_px",
-                                                    DEFAULTS["max_residual_px"]),
-                                           "max_residual_px"), **flags)
+                   max_residual_px=residual, noise_px=noise, timing=timing, **flags)
+
+
+def _timing(value: Any) -> Timing:
+    """The ``timing`` object of a request (types only; values in :func:`_validate`)."""
+    if not isinstance(value, dict):
+        raise InvalidInput("timing must be an object", field="timing")
+    names = ("law", "d_star", "max_speed", "max_acceleration", "max_image_speed")
+    bad = sorted((k for k in value if k not in names), key=str)
+    if bad:
+        raise InvalidInput(f"unknown timing fields {show_names(bad)}", field="timing")
+    d = DEFAULTS["timing"]
+    law = value.get("law", d["law"])
+    if not isinstance(law, str):
+        raise InvalidInput(f"timing.law must be one of {list(LAWS)}, got {show(law)}",
+                           field="timing.law")
+    pairs = {}
+    for key in ("max_speed", "max_acceleration"):
+        items = _list(value.get(key, d[key]), f"timing.{key}")
+        if len(items) != 2:
+            raise InvalidInput(f"timing.{key} must be [linear, angular], got {len(items)} "
+                               "numbers", field=f"timing.{key}")
+        pairs[key] = (_number(items[0], f"timing.{key}[0]"),
+                      _number(items[1], f"timing.{key}[1]"))
+    return Timing(law=law, d_star=_number(value.get("d_star", d["d_star"]), "timing.d_star"),
+                  max_speed=pairs["max_speed"], max_acceleration=pairs["max_acceleration"],
+                  max_image_speed=_number(value.get("max_image_speed", d["max_image_speed"]),
+                                          "timing.max_image_speed"))
 
 
 def parse_json(data: bytes | bytearray | memoryview | str) -> Any:
@@ -290,6 +363,21 @@ def _validate(req: PlanRequest) -> None:
     if req.boundary not in BOUNDARIES:
         raise InvalidInput(f"boundary must be one of {list(BOUNDARIES)}, got {show(req.boundary)}",
                            field="boundary")
+    if not 0 <= req.noise_px <= MAX_NOISE_PX:
+        raise InvalidInput(f"noise_px must be in [0, {MAX_NOISE_PX:g}] pixels, got "
+                           f"{req.noise_px}", field="noise_px")
+    tm = req.timing
+    if tm.law not in LAWS:
+        raise InvalidInput(f"timing.law must be one of {list(LAWS)}, got {show(tm.law)}",
+                           field="timing.law")
+    for name, value in (("d_star", tm.d_star), ("max_speed[0]", tm.max_speed[0]),
+                        ("max_speed[1]", tm.max_speed[1]),
+                        ("max_acceleration[0]", tm.max_acceleration[0]),
+                        ("max_acceleration[1]", tm.max_acceleration[1]),
+                        ("max_image_speed", tm.max_image_speed)):
+        if not 0 < value <= MAX_LIMIT:
+            raise InvalidInput(f"timing.{name} must be positive and at most {MAX_LIMIT:g}, "
+                               f"got {value}", field=f"timing.{name}")
     if not 1 <= req.max_iterations <= MAX_ITERATIONS:
         raise InvalidInput(f"max_iterations must be in [1, {MAX_ITERATIONS}]",
                            field="max_iterations")

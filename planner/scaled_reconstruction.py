@@ -29,6 +29,13 @@ positive, and skipped on the homography route when the linear solution is decisi
 already reprojects within ``FAST_PX`` (noise-free images).  The essential route first
 refines ``(R, t/|t|)`` on the Sampson distances; the homography route bundle-adjusts from every
 valid decomposition and (n >= 8) from the essential-matrix solution, and keeps the lowest optimum.
+
+Fallback: pixel noise on a plane seen nearly edge-on in an image can leave the homography
+route without a physically valid solution, or three of four plane marks nearly collinear.
+With n >= 8 marks the reconstruction then falls back to the essential-matrix solution over
+all marks (or the homography's motions refined on the epipolar geometry) with ``Pi`` fitted
+through the plane marks, bundle-adjusted with them on ``Pi``, if it explains the images within
+``FALLBACK_MAX_PX``; ``method`` names the start used and a warning says why.
 """
 
 from __future__ import annotations
@@ -42,7 +49,12 @@ from typing import Any
 import numpy as np
 
 from .camera import Camera
-from .errors import DegenerateConfiguration, InvalidInput, ReconstructionFailed
+from .errors import (
+    DegenerateConfiguration,
+    InvalidInput,
+    PlanningError,
+    ReconstructionFailed,
+)
 from .parameterization import right_jacobian, rotation_from_utheta, skew
 
 __all__ = [
@@ -53,10 +65,12 @@ __all__ = [
     "decompose_homography",
     "COPLANAR_TOL_PX",
     "COLLINEAR_TOL",
+    "COLLINEAR_EXACT_TOL",
     "DUPLICATE_TOL",
     "COINCIDE_TOL_PX",
     "ALL_PLANAR_TOL_PX",
     "PLANE_FALSE_ALARM",
+    "FALLBACK_MAX_PX",
     "PlaneOffset",
     "measure_plane_offset",
 ]
@@ -68,6 +82,13 @@ COPLANAR_TOL_PX = 2.0
 #: Collinearity measure (smallest / largest singular value of the centred pixels of a set of
 #: marks, ~ height / base of a triangle) below which the marks are declared collinear.
 COLLINEAR_TOL = 1e-3
+#: Three of four plane marks with a collinearity measure below ``COLLINEAR_TOL`` but above
+#: this are *nearly* collinear: with n >= 8 marks they are not refused, the reconstruction
+#: falls back to the essential-matrix method (``FALLBACK_MAX_PX``).  Pixel noise leaves a
+#: triangle whose true height is a few pixels below ``COLLINEAR_TOL`` (~0.1 px over a base of
+#: 100 px) in a few percent of the images, but below this (~1e-7 px) with probability
+#: ~1e-7: only noise-free images of collinear marks are; the homography is then undetermined.
+COLLINEAR_EXACT_TOL = 1e-9
 #: Two marks closer than ``DUPLICATE_TOL`` times the image diagonal (pixels) are duplicates.
 DUPLICATE_TOL = 1e-6
 #: All marks within this many pixels in both images: the images coincide (zero-length plan).
@@ -87,6 +108,12 @@ PURE_ROTATION_TOL = 1e-9
 DECISIVE_RATIO = 3.0
 DECISIVE_PX = 1.0
 AMBIGUOUS_RATIO = 1.5
+#: Homography route without a physically valid solution (pixel noise on a plane seen nearly
+#: edge-on): the fallback (essential-matrix method over all marks, bundle adjustment of the
+#: decompositions) is kept only when it explains the images within this RMS reprojection
+#: residual (pixels), the transfer error that ``COPLANAR_TOL_PX`` still ascribes to noise;
+#: 1 px noise gives ~0.8 px, wrong correspondences several pixels.
+FALLBACK_MAX_PX = COPLANAR_TOL_PX
 #: Homography route: when the best linear solution is decisive and already reprojects within
 #: this RMS residual (pixels) -- noise-free images, up to their rounding -- the bundle
 #: adjustment is skipped (it could only move the answer by ~1e-9 and costs ~20 ms).
@@ -117,8 +144,10 @@ class Reconstruction:
     residual_px: RMS over both images of the 2-D pixel distance between the observed marks
                  and the projections of ``points`` through the desired camera and through the
                  reconstructed initial camera ``(rotation, translation)``.
-    method:      ``"homography"`` or ``"essential"``.
-    warnings:    notes for a person (ambiguities, fallbacks).
+    method:      ``"homography"`` or ``"essential"``: the route that gave the answer (with
+                 >= 4 plane marks ``"essential"`` after a fallback, see ``FALLBACK_MAX_PX``).
+    warnings:    notes for a person (ambiguities, fallbacks: "fallback from the homography
+                 method: <why> ...").
     """
 
     rotation: np.ndarray
@@ -618,19 +647,35 @@ def _check_duplicates(pts: np.ndarray, tol: float, image: str) -> None:
             f"(closer than {tol:.3g} px); every mark must be distinct")
 
 
-def _check_plane_shape(plane: tuple[int, ...], initial: np.ndarray, desired: np.ndarray
-                       ) -> None:
+def _check_plane_shape(plane: tuple[int, ...], initial: np.ndarray, desired: np.ndarray,
+                       tolerate: bool = False) -> str | None:
+    """Refuse plane marks collinear in an image, and 4 plane marks of which 3 are.
+
+    tolerate (with >= 4 plane marks): marks only *nearly* collinear (collinearity measure
+    between ``COLLINEAR_EXACT_TOL`` and ``COLLINEAR_TOL``) are not refused; the description
+    of the first such set is returned instead (the homography route cannot be used, its
+    fallback can).  Returns ``None`` when there is none.
+    """
+    near: list[str] = []
+    tolerate = tolerate and len(plane) >= 4
+
+    def check(pts: np.ndarray, image: str, marks: list[int], what: str, why: str) -> None:
+        c = _collinearity(pts[marks])
+        if c >= COLLINEAR_TOL:
+            return
+        if not tolerate or c < COLLINEAR_EXACT_TOL:
+            raise DegenerateConfiguration(f"{what} are collinear in the {image} image: {why}")
+        near.append(f"{what} are nearly collinear in the {image} image (collinearity {c:.2g} "
+                    f"< {COLLINEAR_TOL:g}): the plane homography is ill-conditioned")
+
     for pts, image in ((initial, "initial"), (desired, "desired")):
-        if _collinearity(pts[list(plane)]) < COLLINEAR_TOL:
-            raise DegenerateConfiguration(
-                f"the plane marks {list(plane)} are collinear in the {image} image: they do not "
-                f"define a plane")
+        check(pts, image, list(plane), f"the plane marks {list(plane)}",
+              "they do not define a plane")
         if len(plane) == 4:
             for tri in itertools.combinations(plane, 3):
-                if _collinearity(pts[list(tri)]) < COLLINEAR_TOL:
-                    raise DegenerateConfiguration(
-                        f"three of the four plane marks, {list(tri)}, are collinear in the "
-                        f"{image} image: the homography of the plane is undetermined")
+                check(pts, image, list(tri), f"three of the four plane marks, {list(tri)},",
+                      "the homography of the plane is undetermined")
+    return near[0] if near else None
 
 
 # ------------------------------------------------------------------------------------------
@@ -843,6 +888,110 @@ def _state_from_points(R: np.ndarray, t: np.ndarray, X: np.ndarray, plane: tuple
     return _State(R, t / d, nrm, ms_hat, kappa)
 
 
+def _homography_motions(camera: Camera, initial: np.ndarray, desired: np.ndarray,
+                        plane: tuple[int, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The motions ``(R, t_d)`` of the decompositions of the plane homography, unchecked.
+
+    As the homography route (eqs. 9-12) but without its physical checks: the sign of ``H``
+    puts most plane marks in front of the initial camera (the route refuses mixed signs),
+    each decomposition with ``det R > 0``, a translation and most plane marks in front of
+    ``F*`` is kept.
+    """
+    on = np.zeros(len(initial), dtype=bool)
+    on[list(plane)] = True
+    G, _ = estimate_homography(desired[on], initial[on])
+    ms = _homog(camera.normalize(desired))[on]
+    H = camera.K_inv @ G @ camera.K
+    H /= np.linalg.svd(H, compute_uv=False)[1]
+    if float(np.sum(np.sign((ms @ H.T)[:, 2]))) < 0:
+        H = -H
+    return [(R, t_d) for R, t_d, nrm in decompose_homography(H)
+            if np.linalg.det(R) > 0.5 and float(np.linalg.norm(t_d)) > 0.0
+            and float(np.sum(np.sign(ms @ nrm))) > 0]
+
+
+def _homography_fallback(camera: Camera, initial: np.ndarray, desired: np.ndarray,
+                         plane: tuple[int, ...], refine: bool
+                         ) -> tuple[float, str, _State] | None:
+    """A reconstruction with the ``plane`` marks on ``Pi`` when the homography route cannot
+    give one: ``(residual_px, method, state)``, or ``None``.
+
+    The route fails on noise when ``Pi`` is seen nearly edge-on in an image: its marks are
+    then nearly collinear there, and pixel noise of the order of the height of their
+    triangles flips the orientation of one of them: no homography maps the plane marks with
+    a consistent sign, or every decomposition of the one found puts a mark behind a camera,
+    or three of them end up nearly collinear.  The other marks are not affected, and with
+    n >= 8 of them the general two-view model is well determined.  Starts:
+
+    * ``"essential"``: the essential-matrix solution over all marks (8-point, cheirality,
+      Sampson refinement, triangulation) with ``Pi`` fitted (least squares) through the
+      triangulated plane marks;
+    * ``"homography"``: the motion of each decomposition of the plane homography
+      (:func:`_homography_motions`), refined on the Sampson distances of all marks (which
+      do not see on which side of a camera a mark is), then triangulation and ``Pi`` as
+      above -- for when the 8-point solution puts a mark behind a camera;
+
+    each bundle-adjusted (unless not ``refine``) with the plane marks on ``Pi``: the
+    maximum-likelihood model of the homography route.  The physically valid result of least
+    residual is kept if it explains the images within ``FALLBACK_MAX_PX`` (pixel noise does;
+    wrong correspondences do not).  ``None`` with fewer than 8 marks: with 5-7 marks the
+    model is too weakly determined to tell a wrong solution by its residual (measured on the
+    scene of the tests cut to 5 and 6 marks: 19 of 29 and 11 of 32 such answers were off by
+    more than 15 deg, with a sub-pixel residual).
+    """
+    n = len(initial)
+    if n < _MIN_MARKS_GENERAL:
+        return None
+    on = np.zeros(n, dtype=bool)
+    on[list(plane)] = True
+    ms, mi = camera.normalize(desired), camera.normalize(initial)
+    starts: list[tuple[str, _State]] = []
+    with np.errstate(all="ignore"):
+        try:
+            R, t, X = _essential_points(camera, initial, desired)
+            starts.append(("essential", _state_from_points(R, t, X, plane)))
+        except (DegenerateConfiguration, ReconstructionFailed, np.linalg.LinAlgError):
+            pass
+        try:
+            motions = _homography_motions(camera, initial, desired, plane)
+        except (DegenerateConfiguration, ReconstructionFailed, np.linalg.LinAlgError):
+            motions = []
+        for R, t in motions:
+            R, t = _refine_epipolar(camera, initial, desired, R, t)
+            X = _triangulate(R, t, ms, mi)
+            if np.all(np.isfinite(X)):
+                try:
+                    starts.append(("homography", _state_from_points(R, t, X, plane)))
+                except DegenerateConfiguration:
+                    pass
+        found: list[tuple[float, int, str, _State]] = []
+        for k, (method, st) in enumerate(starts):
+            if refine:
+                st = _refine(camera, initial, desired, st, on)
+            if not _valid(st):
+                continue
+            res = _residual_px(camera, st.R, st.t, st.points(), initial, desired)
+            if math.isfinite(res):
+                found.append((res, k, method, st))
+    found.sort(key=lambda f: (f[0], f[1]))
+    if not found or not found[0][0] <= FALLBACK_MAX_PX:
+        return None
+    res, _, method, state = found[0]
+    return res, method, state
+
+
+def _fallback_warning(failure: str, method: str, plane: tuple[int, ...], n: int,
+                      residual: float) -> str:
+    """The warning of a reconstruction made by :func:`_homography_fallback`."""
+    how = ("the essential-matrix method over all" if method == "essential" else
+           "the motion of a decomposition of the plane homography refined on the epipolar "
+           "geometry of all")
+    return (f"fallback from the homography method: {failure} (pixel noise does this to a plane "
+            f"seen nearly edge-on); used {how} {n} marks, the plane fitted through the plane "
+            f"marks {list(plane)}, and a bundle adjustment with the plane marks on the plane, "
+            f"which explains the images within {residual:.3g} px RMS")
+
+
 def _essential_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
                      plane: tuple[int, ...] | None, refine: bool
                      ) -> tuple[_State, tuple[int, ...]]:
@@ -865,14 +1014,17 @@ def reconstruct(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     desired: (n, 2) pixels of the same marks, same order, in the desired image (``F*``).
     plane:   indices of marks on the reference plane ``Pi``: >= 4 -> homography route
              (eqs. 9-12, parallax eq. 15-16); exactly 3 or ``None`` (chosen) -> essential-matrix
-             route (needs n >= 8).
+             route (needs n >= 8).  When the homography route finds no physically valid
+             solution, or three of four plane marks are nearly (not exactly) collinear in an
+             image, and n >= 8: the fallback (:func:`_homography_fallback`, with a warning).
     Returns a :class:`Reconstruction` (rotation ``*R_i``, ``t_d = *t_i/d*``, ``n*``, ``G``,
     ``kappa_j = d_j/Z*_j``, ``P_j = X*_j/d*``, ...).  Coincident images give ``R = I``,
     ``t_d = 0``, ``n* = (0, 0, 1)`` with a warning (zero-length plan).
 
     Raises ``InvalidInput`` (shapes, non-finite pixels, bad plane indices),
     ``DegenerateConfiguration`` (too few / duplicated / collinear marks, plane marks not
-    coplanar) and ``ReconstructionFailed`` (no physically valid solution).
+    coplanar) and ``ReconstructionFailed`` (no physically valid solution, and no fallback
+    within ``FALLBACK_MAX_PX``).
     """
     return _reconstruct(camera, initial, desired, plane, refine=True)
 
@@ -898,8 +1050,10 @@ def _reconstruct(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     tol = DUPLICATE_TOL * math.hypot(camera.width, camera.height)
     _check_duplicates(initial, tol, "initial")
     _check_duplicates(desired, tol, "desired")
+    near_collinear = None
     if plane_t is not None:
-        _check_plane_shape(plane_t, initial, desired)
+        near_collinear = _check_plane_shape(plane_t, initial, desired,
+                                            tolerate=n >= _MIN_MARKS_GENERAL)
 
     warnings: list[str] = []
     K, Kinv = camera.K, camera.K_inv
@@ -917,7 +1071,30 @@ def _reconstruct(camera: Camera, initial: np.ndarray, desired: np.ndarray,
 
     if plane_t is not None and len(plane_t) >= 4:
         method = "homography"
-        state, done = _homography_route(camera, initial, desired, plane_t, warnings, refine)
+        route_notes: list[str] = []
+        failure: PlanningError | None = None
+        if near_collinear is not None:
+            failure = DegenerateConfiguration(near_collinear)
+        else:
+            try:
+                state, done = _homography_route(camera, initial, desired, plane_t,
+                                                route_notes, refine)
+            except ReconstructionFailed as exc:
+                failure = exc
+        if failure is not None:
+            fallback = _homography_fallback(camera, initial, desired, plane_t, refine)
+            if fallback is None:
+                if n < _MIN_MARKS_GENERAL:
+                    raise failure          # no fallback with fewer than 8 marks
+                raise type(failure)(
+                    f"{failure.message}; no fallback (the essential-matrix method over all "
+                    f"marks, the motions of the plane homography refined on the epipolar "
+                    f"geometry) explains the images within {FALLBACK_MAX_PX:g} px RMS either",
+                    **failure.details) from None
+            res, method, state = fallback
+            done = True
+            route_notes = [_fallback_warning(failure.message, method, plane_t, n, res)]
+        warnings += route_notes
         on_plane_idx: tuple[int, ...] = plane_t
     else:
         if n < _MIN_MARKS_GENERAL:

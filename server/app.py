@@ -262,6 +262,9 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
         configure_logging(settings.log_level)  # in each worker process
         log.info("vsplan %s serving with settings %s", package_version(),
                  json.dumps(settings.__dict__, sort_keys=True))
+        from vsplan.planner.timing_law import warm_up
+
+        await run_in_threadpool(warm_up)  # the first plan does not pay the solver's import
         yield
 
     app = FastAPI(

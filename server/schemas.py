@@ -19,7 +19,9 @@ from vsplan.planner.request import (
     DEFAULTS,
     FRAME_PERIOD_RANGE,
     MAX_ITERATIONS,
+    MAX_LIMIT,
     MAX_MARKS,
+    MAX_NOISE_PX,
     MAX_OCCLUSIONS,
     STEP_RANGE,
 )
@@ -68,6 +70,28 @@ class OcclusionModel(_Strict):
     weight: Finite = Field(DEFAULTS["occlusion"]["weight"], gt=0, description="chi")
 
 
+Limit = Annotated[float, Field(gt=0, le=MAX_LIMIT, allow_inf_nan=False)]
+
+
+class TimingModel(_Strict):
+    """The timing law (``docs/timing-law.md``)."""
+
+    law: Literal["rest_to_rest", "constant_speed"] = Field(
+        DEFAULTS["timing"]["law"],
+        description="rest_to_rest: time-optimal under the limits, starting and ending at "
+                    "rest; constant_speed: the paper's law (one full step per frame period)")
+    d_star: Limit = Field(DEFAULTS["timing"]["d_star"],
+                          description="estimate of d*, metres (converts the linear limits)")
+    max_speed: list[Limit] = Field(DEFAULTS["timing"]["max_speed"], min_length=2,
+                                   max_length=2,
+                                   description="[m/s, rad/s] of the camera twist")
+    max_acceleration: list[Limit] = Field(DEFAULTS["timing"]["max_acceleration"],
+                                          min_length=2, max_length=2,
+                                          description="[m/s^2, rad/s^2] of the camera twist")
+    max_image_speed: Limit = Field(DEFAULTS["timing"]["max_image_speed"],
+                                   description="px/s of any mark")
+
+
 class PlanRequestModel(_Strict):
     """A planning request (``docs/api.md``)."""
 
@@ -89,8 +113,9 @@ class PlanRequestModel(_Strict):
     frame_period: Finite = Field(DEFAULTS["frame_period"], ge=FRAME_PERIOD_RANGE[0],
                                  le=FRAME_PERIOD_RANGE[1],
                                  description="T, seconds per full step")
-    boundary: Literal["natural", "clamped"] = Field(DEFAULTS["boundary"],
-                                                    description="spline end conditions")
+    boundary: Literal["natural", "clamped"] = Field(
+        DEFAULTS["boundary"], description="spline end conditions of the constant_speed law "
+                                          "(refused with rest_to_rest, which is clamped)")
     max_iterations: int = Field(DEFAULTS["max_iterations"], ge=1, le=MAX_ITERATIONS,
                                 description="bound on potential-field steps")
     seed: int = Field(DEFAULTS["seed"], ge=0, lt=2**63,
@@ -102,6 +127,13 @@ class PlanRequestModel(_Strict):
                          description="smooth the potential-field path with the CasADi NLP "
                                      "(barriers as hard constraints); method 'refined' if "
                                      "that lowers the smoothness cost")
+    noise_px: Finite = Field(DEFAULTS["noise_px"], ge=0, le=MAX_NOISE_PX,
+                             description="declared sigma of the pixel measurements; the "
+                                         "safety clearances are 0.5 + 3 sigma px and, when "
+                                         "max_residual_px is not given, it is max(1, 2.5 "
+                                         "sigma)")
+    timing: TimingModel = Field(default_factory=lambda: TimingModel.model_validate({}),
+                                description="the timing law")
     rescue: StrictBool = Field(DEFAULTS["rescue"],
                          description="when the potential field ends in a local minimum or "
                                      "runs out of iterations, solve the NLP from the "
@@ -173,6 +205,12 @@ class DiagnosticsModel(BaseModel):
     inserted_samples: int = Field(description="samples inserted to keep the splines feasible")
     refinement: RefinementModel | None = Field(
         None, description="the NLP solve (refine or rescue), null when none ran")
+    timing: dict[str, Any] | None = Field(
+        None, description="the timing law: law, boundary, and for rest_to_rest its limits, "
+                          "the peaks measured on the splines (speed [m/s, rad/s], "
+                          "acceleration [m/s^2, rad/s^2], image_speed px/s, path_speed) and "
+                          "the uniform stretch applied")
+    rounded_samples: int = Field(0, description="samples moved by the corner rounding")
 
 
 class PlanResponseModel(BaseModel):

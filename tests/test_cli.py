@@ -348,3 +348,78 @@ def test_bad_files_never_print_a_traceback(tmp_path):
         out = subprocess.run(args, capture_output=True, text=True, timeout=120)
         assert out.returncode == code and "Traceback" not in out.stderr, out.stderr
     assert len(list((tmp_path / "o").iterdir())) == len(files)
+
+
+def _sent_plans(monkeypatch):
+    """The plan requests of ``vsplan simulate`` (not the placement's noise-free one)."""
+    from vsplan.control import servoing
+
+    original, sent = servoing.fetch_plan, []
+
+    def record(request, server=None, timeout=60.0):
+        if "noise_px" in request:
+            sent.append(json.loads(json.dumps(request)))
+        return original(request, server, timeout)
+
+    monkeypatch.setattr(servoing, "fetch_plan", record)
+    return sent
+
+
+def test_simulate_max_acceleration_plans_and_tracks_with_the_limit(capsys, monkeypatch):
+    from vsplan.control.cli import JSON_KEYS
+
+    sent = _sent_plans(monkeypatch)
+    scene = str(SCENE_FILES[0].parent / "paper-like.json")
+    assert main(["simulate", scene, "--max-acceleration", "0.2", "0.5", "--noise", "0.3",
+                 "--json"]) == 0
+    body = json.loads(capsys.readouterr().out)
+    assert tuple(body) == JSON_KEYS
+    (req,) = sent
+    assert req["timing"]["max_acceleration"] == [0.2, 0.5] and req["noise_px"] == 0.3
+    assert req["timing"]["d_star"] > 0
+    lin, ang = body["max_camera_acceleration"]
+    assert lin <= 0.2 * 1.01 and ang <= 0.5 * 1.01  # the robot controller's limit
+    assert body["replans"] == 0 and body["remeasured"] == 0
+    sent.clear()
+    assert main(["simulate", scene, "--json"]) == 0
+    free = json.loads(capsys.readouterr().out)
+    assert "max_acceleration" not in sent[0]["timing"]  # the planner's default
+    assert free["max_camera_acceleration"][0] > 0.2 * 1.5 or \
+        free["max_camera_acceleration"][1] > 0.5 * 1.5
+    for bad in (["0.2", "0"], ["nan", "1"]):
+        assert main(["simulate", scene, "--max-acceleration", *bad]) == 2
+        assert len(_lines(capsys.readouterr().err)) == 1
+
+
+def test_simulate_is_closed_loop_unless_open_loop_is_asked(capsys):
+    scene = str(SCENE_FILES[0].parent / "occlusion-3-000.json")
+    noisy = ["--noise", "0.5", "--calibration-error", "0.05", "--seed", "3", "--json"]
+    assert main(["simulate", scene, *noisy]) == 0  # converged: error < 0.5 + 2σ px
+    closed = json.loads(capsys.readouterr().out)
+    assert main(["simulate", scene, *noisy, "--open-loop"]) in (0, 1)
+    opened = json.loads(capsys.readouterr().out)
+    assert closed["filter_active_frames"] > 0 and opened["filter_active_frames"] == 0
+    assert main(["simulate", scene, "--noise", "0.5", "--seed", "3", "--open-loop"]) in (0, 1)
+    human = capsys.readouterr().out
+    assert "open loop" in human and "max camera speed" in human
+
+
+def test_evaluate_planner_closed_loop_writes_the_report(tmp_path, capsys):
+    scenes = tmp_path / "s"
+    scenes.mkdir()
+    (scenes / "occlusion-3-000.json").write_text(
+        (SCENE_FILES[0].parent / "occlusion-3-000.json").read_text())
+    out = tmp_path / "r.md"
+    assert main(["evaluate", str(scenes), "--methods", "planner_closed_loop", "--jobs", "1",
+                 "--noise", "0.5", "--calibration-error", "0.05", "--seed", "1", "--quiet",
+                 "--out", str(out)]) == 0
+    body = json.loads(out.with_suffix(".json").read_text())
+    (row,) = body["runs"]
+    assert {"scene", "method", "success", "outcome", "error", "final_error_px",
+            "max_tracking_error_px"} <= set(row)
+    assert row["method"] == "planner_closed_loop" and row["outcome"] == "converged"
+    assert row["success"] and row["filter_active_frames"] > 0
+    (total,) = [s for s in body["summary"] if s["kind"] == "all"]
+    assert total["no_placement"] == 0 and total["no_plan"] == 0
+    assert "| all (1) | planner_closed_loop | 1/1 (100.0 %) |" in out.read_text()
+    capsys.readouterr()

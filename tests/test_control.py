@@ -429,8 +429,12 @@ def test_cli_simulate_json_prints_exactly_one_object(tmp_path):
     body = json.loads(out.stdout)
     assert list(body) == ["converged", "final_error_px", "max_tracking_error_px",
                           "min_border_px", "min_occlusion_px", "camera_path_ratio",
-                          "joint_limit_margin_rad", "duration_s", "wall_s"]
+                          "joint_limit_margin_rad", "duration_s", "wall_s",
+                          "max_camera_speed", "max_camera_acceleration",
+                          "filter_active_frames", "replans", "remeasured"]
     assert body["converged"] is True and body["final_error_px"] < 0.5
+    assert body["replans"] == 0 and body["remeasured"] == 0  # no noise: nothing to retake
+    assert len(body["max_camera_speed"]) == len(body["max_camera_acceleration"]) == 2
     assert (tmp_path / "ep.png").stat().st_size > 10_000
 
 
@@ -506,3 +510,261 @@ def test_demo_reproduces_the_papers_three_cases(tmp_path):
     for name in ("fig5.png", "fig6.png", "fig7.png", "summary.md", "summary.json",
                  "episode-a.png", "episode-b.png", "episode-c.png"):
         assert (tmp_path / name).stat().st_size > 100, name
+
+
+# -- one placement per scene, the closed loop, the executed motion, the acceleration limit
+
+
+def _scipy_pose(upsilon, d_star):
+    """The metric pose ``*M_c`` of a planned configuration (scipy's rotation)."""
+    return pin.SE3(Rotation.from_rotvec(upsilon[3:]).as_matrix(), upsilon[:3] * d_star)
+
+
+def test_placement_is_the_scenes_for_every_controller_and_perturbation(robot):
+    """The robot set-up of a scene comes from its noise-free plan (true intrinsics, exact
+    images), not from the plan or the controller under test: the same ``oMstar`` and
+    ``q_initial`` for the planned law (closed and open loop), classical IBVS and any
+    perturbation, and the one found from the noise-free plan's camera path directly."""
+    from vsplan.control import servoing
+
+    scene = load_scene("occlusion-3-006")
+    servoing._PLACEMENTS.clear()
+    noisy = Perturbation(noise_px=0.8, calibration_error=0.08, depth_error=0.2, seed=3)
+    runs = [simulate_scene(scene, robot=robot),
+            simulate_scene(scene, robot=robot, closed_loop=False),
+            simulate_scene(scene, robot=robot, perturbation=noisy),
+            simulate_scene(scene, robot=robot, perturbation=noisy, closed_loop=False,
+                           plan_options={"refine": True}),
+            simulate_scene(scene, robot=robot, controller="classical"),
+            simulate_scene(scene, robot=robot, controller="classical", perturbation=noisy,
+                           interaction="current")]
+    assert len(servoing._PLACEMENTS) == 1  # placed once, then taken from the cache
+    # the independent answer: the noise-free plan of the exact images, true intrinsics
+    tr = truth_of(scene)
+    px_i, _ = tr.project(tr.R, tr.t)
+    px_d, _ = tr.project(np.eye(3), np.zeros(3))
+    clean = fetch_plan({"camera": scene["camera"], "initial": px_i.tolist(),
+                        "desired": px_d.tolist(), "plane": scene["plane"],
+                        "occlusions": scene["occlusions"]})
+    d = truth_of(scene, clean.reconstruction["plane"]).d_star
+    ups = clean.camera_path
+    idx = sorted(set(range(0, len(ups), 3)) | {len(ups) - 1})
+    expected = place_scene(robot, tr.X, [pin.SE3(tr.R, tr.t),
+                                         *[_scipy_pose(ups[k], d) for k in idx]])
+    for run in runs:
+        np.testing.assert_allclose(run.placement.oMstar.homogeneous,
+                                   expected.oMstar.homogeneous, atol=1e-12)
+        np.testing.assert_allclose(run.placement.q_initial, expected.q_initial, atol=1e-6)
+        np.testing.assert_array_equal(run.episode.q[0], runs[0].episode.q[0])
+    # what each would get from its own path: the screw motion for classical IBVS, the
+    # perturbed plan's camera path (a distorted reconstruction) -- other set-ups
+    own = [place_scene(robot, tr.X, _straight_poses(pin.SE3(tr.R, tr.t))),
+           place_scene(robot, tr.X, [pin.SE3(tr.R, tr.t), *[
+               _scipy_pose(u, d) for u in runs[3].plan.camera_path[::3]]])]
+    for other in own:
+        assert not np.allclose(other.q_initial, expected.q_initial, atol=1e-3)
+
+
+def test_executed_speed_and_acceleration_are_those_of_the_camera_poses(robot):
+    """``max_camera_speed`` and ``max_camera_acceleration`` against finite differences of
+    the camera poses along the recorded joint motion (``log6`` between consecutive 1 ms
+    poses, forward kinematics of ``q``): the twist of each step, its mean over each 40 ms
+    frame, the change from frame to frame (from rest) over 40 ms.  ``J_c(q_k) q̇_k`` and
+    ``log6(M_k⁻¹ M_{k+1}) / dt`` differ by about ``dt/2 J̇ q̇`` (1e-4 of the speeds here)."""
+    run = simulate_scene(load_scene("occlusion-3-013"), robot=robot,
+                         perturbation=Perturbation(noise_px=0.5, calibration_error=0.05,
+                                                   seed=2))
+    ep, m = run.episode, run.episode.metrics
+    data = robot.create_data()
+    poses = [robot.camera_placement(data, q).copy() for q in ep.q]
+    step_twist = np.array([pin.log6(a.actInv(b)).vector
+                           for a, b in zip(poses[:-1], poses[1:], strict=True)]) * 1000.0
+    speed = [np.linalg.norm(step_twist[:, :3], axis=1).max(),
+             np.linalg.norm(step_twist[:, 3:], axis=1).max()]
+    frames = step_twist.reshape(len(ep.times) - 1, 40, 6).mean(axis=1)
+    acc = np.diff(np.vstack([np.zeros(6), frames]), axis=0) / 0.04
+    acceleration = [np.linalg.norm(acc[:, :3], axis=1).max(),
+                    np.linalg.norm(acc[:, 3:], axis=1).max()]
+    np.testing.assert_allclose(m["max_camera_speed"], speed, rtol=1e-3)
+    np.testing.assert_allclose(m["max_camera_acceleration"], acceleration, rtol=1e-3)
+    np.testing.assert_allclose(ep.executed_twists[:-1], frames, atol=2e-3)
+    # the executed twist is the commanded one here (no joint limit bound)
+    assert m["velocity_limit_steps"] == m["position_limit_steps"] == 0
+    np.testing.assert_allclose(ep.executed_twists, ep.twists, atol=1e-4)
+    assert m["replans"] == 0 and m["filter_active_frames"] > 0
+
+
+class _Step:
+    """A controller asking for one constant twist from the start (a step from rest)."""
+
+    def __init__(self, twist, desired):
+        self._twist, self._desired = np.asarray(twist, dtype=float), desired
+
+    def twist(self, t, s, t_image=None):
+        return self._twist.copy()
+
+    def reference(self, t):
+        return self._desired
+
+
+def test_the_acceleration_limit_ramps_a_step_of_the_twist(robot):
+    """A step from rest to ``T`` with ``max_acceleration = (a, α)``: each part of the
+    commanded twist ramps at ``a T_f`` (resp. ``α T_f``) per frame along its own direction
+    until it reaches ``T`` -- the linear part in 8 frames, the angular one in 10 -- and the
+    executed motion's largest acceleration is ``(a, α)``.  Without the limit the step itself
+    is the acceleration: ``|T| / T_f``."""
+    truth = SceneTruth.from_scene(load_scene("mixed-1-007"))
+    placement = place_scene(robot, truth.points, _straight_poses(truth.initial))
+    target = np.array([0.02, -0.01, 0.02, 0.05, -0.04, 0.1])
+    v, w = np.linalg.norm(target[:3]), np.linalg.norm(target[3:])  # 0.03 m/s, 0.1187 rad/s
+    a, alpha, T = 0.1, 0.3, 0.04
+    common = dict(hold_s=1.0, max_time_s=1.0, frame_period=T)
+    ep = run_episode(robot, placement, _Step(target, truth.desired_px), truth.camera,
+                     truth.points, truth.desired_px, [],
+                     SimulationSettings(max_acceleration=(a, alpha), **common))
+    k = np.arange(len(ep.times) - 1)[:, None]  # the last frame ends the episode
+    expected = np.hstack([np.minimum((k + 1) * a * T, v) * target[:3] / v,
+                          np.minimum((k + 1) * alpha * T, w) * target[3:] / w])
+    np.testing.assert_allclose(ep.twists[:-1], expected, atol=1e-12)
+    # limited while a part is still ramping: frames 0-6 (linear), 0-8 (angular)
+    assert ep.metrics["acceleration_limited_frames"] == 9
+    np.testing.assert_allclose(ep.metrics["max_camera_acceleration"], [a, alpha], rtol=1e-4)
+    np.testing.assert_allclose(ep.metrics["max_camera_speed"], [v, w], rtol=1e-4)
+    free = run_episode(robot, placement, _Step(target, truth.desired_px), truth.camera,
+                       truth.points, truth.desired_px, [], SimulationSettings(**common))
+    assert free.metrics["acceleration_limited_frames"] == 0
+    np.testing.assert_allclose(free.metrics["max_camera_acceleration"], [v / T, w / T],
+                               rtol=1e-4)
+
+
+def test_the_acceleration_limit_bounds_every_twist_change_of_an_episode(robot):
+    """On a tracked plan: no commanded twist differs from the previous frame's (zero before
+    the start) by more than ``max_acceleration * frame_period`` in its linear or angular
+    part, and the limit binds (the same episode without it changes faster)."""
+    scene = load_scene("paper-like")
+    lin, ang = 0.2, 0.5
+    limited = simulate_scene(scene, robot=robot, closed_loop=False,
+                             settings=SimulationSettings(max_acceleration=(lin, ang)))
+    free = simulate_scene(scene, robot=robot, closed_loop=False)
+
+    def changes(ep):
+        d = np.diff(np.vstack([np.zeros(6), ep.twists[:-1]]), axis=0)
+        return np.linalg.norm(d[:, :3], axis=1), np.linalg.norm(d[:, 3:], axis=1)
+
+    dv, dw = changes(limited.episode)
+    assert dv.max() <= lin * 0.04 * (1 + 1e-12) and dw.max() <= ang * 0.04 * (1 + 1e-12)
+    fv, fw = changes(free.episode)
+    assert fv.max() > lin * 0.04 * 1.5 or fw.max() > ang * 0.04 * 1.5
+    assert limited.episode.metrics["acceleration_limited_frames"] > 0
+    assert free.episode.metrics["acceleration_limited_frames"] == 0
+    # the executed motion follows the commanded one: its accelerations stay at the limit
+    a, alpha = limited.episode.metrics["max_camera_acceleration"]
+    assert a <= lin * 1.01 and alpha <= ang * 1.01
+    assert limited.episode.metrics["converged"]
+    with pytest.raises(ValueError, match="max_acceleration"):
+        SimulationSettings(max_acceleration=(0.5, 0.0))
+    with pytest.raises(ValueError, match="max_acceleration"):
+        SimulationSettings(max_acceleration=(0.5,))
+
+
+def test_the_closed_loop_filters_the_planned_law_only(robot, monkeypatch):
+    """Closed loop (the default): the plan's tracker runs through the safety filter, which
+    changes some twists on a perturbed occlusion scene (counted); open loop it never does,
+    and classical IBVS is never filtered."""
+    from vsplan.control import safety_filter
+
+    calls = []
+    original = safety_filter.SafetyFilter.twist
+
+    def counted(self, t, s, t_image=None):
+        calls.append(t)
+        return original(self, t, s, t_image)
+
+    scene = load_scene("occlusion-3-000")
+    pert = Perturbation(noise_px=0.5, calibration_error=0.05, seed=3)
+    monkeypatch.setattr(safety_filter.SafetyFilter, "twist", counted)
+    closed = simulate_scene(scene, robot=robot, perturbation=pert).episode
+    n_closed = len(calls)
+    opened = simulate_scene(scene, robot=robot, perturbation=pert, closed_loop=False).episode
+    classical = simulate_scene(scene, robot=robot, controller="classical",
+                               perturbation=pert).episode
+    assert n_closed == len(closed.times) - 1 == len(calls)  # every frame but the last
+    assert closed.metrics["filter_active_frames"] > 0
+    assert opened.metrics["filter_active_frames"] == 0
+    assert classical.metrics["filter_active_frames"] == 0
+    changed = np.abs(closed.twists[:len(opened.twists)] - opened.twists[:len(closed.twists)])
+    assert changed.max() > 1e-6
+
+
+def _recording_fetch(monkeypatch, reject=0, code="reconstruction_failed"):
+    """Record the requests ``simulate_scene`` sends for its plan (the noise-free request of
+    the placement passes through unrecorded); refuse the first ``reject`` ones."""
+    from vsplan.client import PlanRejected
+    from vsplan.control import servoing
+
+    original = servoing.fetch_plan
+    sent = []
+
+    def fake(request, server=None, timeout=60.0):
+        if "noise_px" not in request:
+            return original(request, server, timeout)
+        sent.append(json.loads(json.dumps(request)))
+        if len(sent) <= reject:
+            raise PlanRejected(422, code, "no valid reconstruction", {"code": code})
+        return original(request, server, timeout)
+
+    monkeypatch.setattr(servoing, "fetch_plan", fake)
+    return sent
+
+
+def test_the_request_declares_the_noise_and_the_believed_distance(robot, monkeypatch):
+    scene = load_scene("mixed-1-004")
+    sent = _recording_fetch(monkeypatch)
+    pert = Perturbation(noise_px=0.4, depth_error=0.25, seed=2)
+    simulate_scene(scene, robot=robot, perturbation=pert,
+                   plan_options={"timing": {"max_acceleration": [0.3, 0.9]}, "step": 0.02})
+    (req,) = sent
+    assert req["noise_px"] == 0.4 and req["step"] == 0.02
+    d_hat = truth_of(scene).d_star * 1.25
+    assert req["timing"]["d_star"] == pytest.approx(d_hat, rel=1e-12)
+    assert req["timing"]["max_acceleration"] == [0.3, 0.9]
+
+
+def test_a_refused_reconstruction_is_planned_again_from_a_new_image_at_rest(
+        robot, monkeypatch):
+    """Closed loop: the initial image is taken again (a new noise draw, the camera at
+    rest) up to 3 times; the desired image is not; open loop, or without noise, or for
+    another refusal, the first refusal is final."""
+    from vsplan.client import PlanRejected
+
+    scene = load_scene("mixed-1-007")
+    tr = truth_of(scene)
+    n = len(scene["points"])
+    sigma, seed = 0.7, 4
+    sent = _recording_fetch(monkeypatch, reject=2)
+    run = simulate_scene(scene, robot=robot, perturbation=Perturbation(noise_px=sigma,
+                                                                        seed=seed))
+    assert run.episode.metrics["remeasured"] == 2 and len(sent) == 3
+    # the noise draws in order: initial, desired, then each new initial image
+    rng = np.random.default_rng(seed)
+    draws = [rng.normal(0.0, sigma, (n, 2)) for _ in range(4)]
+    px_i, _ = tr.project(tr.R, tr.t)
+    px_d, _ = tr.project(np.eye(3), np.zeros(3))
+    for k, req in enumerate(sent):
+        np.testing.assert_allclose(req["initial"], px_i + draws[0 if k == 0 else k + 1],
+                                   atol=1e-6)
+        np.testing.assert_allclose(req["desired"], px_d + draws[1], atol=1e-6)
+    assert run.episode.metrics["converged"]
+    # three new frames at most
+    sent = _recording_fetch(monkeypatch, reject=10)
+    with pytest.raises(PlanRejected):
+        simulate_scene(scene, robot=robot, perturbation=Perturbation(noise_px=sigma))
+    assert len(sent) == 4
+    for kwargs, pert, code in (({"closed_loop": False}, Perturbation(noise_px=sigma), None),
+                               ({}, Perturbation(), None),
+                               ({}, Perturbation(noise_px=sigma), "planning_failed")):
+        sent = _recording_fetch(monkeypatch, reject=10,
+                                code=code or "degenerate_configuration")
+        with pytest.raises(PlanRejected):
+            simulate_scene(scene, robot=robot, perturbation=pert, **kwargs)
+        assert len(sent) == 1

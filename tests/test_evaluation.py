@@ -171,3 +171,63 @@ def test_cli_generate_and_evaluate(tmp_path):
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "no scene files" in bad.stderr
     assert set(METHODS) >= {"straight_line", "planner_refine"}
+
+
+def _scaled(scene: dict, k: float) -> dict:
+    """``scene`` with every length times ``k``: the same images (so the same plans), a
+    target ``k`` times farther from the camera."""
+    out = json.loads(json.dumps(scene))
+    out["name"] = f"{scene['name']}-x{k:g}"
+    out["points"] = (k * np.asarray(scene["points"])).tolist()
+    out["initial_pose"]["t"] = (k * np.asarray(scene["initial_pose"]["t"])).tolist()
+    return out
+
+
+def test_a_placement_failure_is_its_own_outcome():
+    """A target 5 times farther (the same images, so the same plans) is out of the UR5's
+    reach: every method of that scene fails as ``no_placement``, not ``no_plan``."""
+    from vsplan.control.evaluation import report_markdown
+    from vsplan.control.servoing import PlacementFailed, simulate_scene
+
+    from conftest import load_scene
+
+    far = _scaled(load_scene("mixed-1-007"), 5.0)
+    assert plan(planner_view(far)).method in ("potential_field", "rescued")  # a plan exists
+    with pytest.raises(PlacementFailed):
+        simulate_scene(far)
+    rows = [evaluate_scene(far, m) for m in ("planner_rescue", "ibvs_desired",
+                                             "planner_closed_loop")]
+    for r in rows:
+        assert r["outcome"] == "no_placement" and r["error"].startswith("placement:")
+        assert not r["success"]
+    near = evaluate_scene(load_scene("mixed-1-007"), "planner_rescue")
+    assert near["success"] and near["outcome"] == "converged" and near["error"] is None
+    summary = summarise([*rows, near])
+    total = {s["method"]: s for s in summary if s["kind"] == "all"}
+    assert total["planner_rescue"]["no_placement"] == 1
+    assert total["planner_rescue"]["no_plan"] == 0
+    assert total["planner_rescue"]["success"] == 1
+    assert total["ibvs_desired"]["no_placement"] == 1
+    table = report_markdown(summary)
+    assert "| no plan | no placement |" in table
+    assert "| all (2) | planner_rescue | 1/2 (50.0 %) | 1 | 1 | 1 | 0 | 1 |" in table
+
+
+def test_planner_closed_loop_on_a_shipped_scene():
+    """The closed-loop method: the filter acts on a perturbed occlusion scene and the run
+    succeeds, judged against the scene file itself (ζ, the image, 0.5 + 2σ px); the
+    open-loop methods never filter."""
+    from conftest import load_scene
+
+    scene = load_scene("occlusion-3-000")
+    rows = {m: evaluate_scene(scene, m, noise_px=0.5, calibration_error=0.05, seed=1)
+            for m in ("planner_rescue", "planner_closed_loop")}
+    closed = rows["planner_closed_loop"]
+    assert closed["method"] == "planner_closed_loop" and closed["error"] is None
+    assert closed["outcome"] == "converged" and closed["success"]
+    assert closed["final_error_px"] < 0.5 + 2 * 0.5
+    assert closed["min_border_px"] >= 0
+    assert closed["min_occlusion_px"][0] >= scene["occlusions"][0]["min_distance"]
+    assert closed["filter_active_frames"] > 0 and closed["replans"] == 0
+    assert rows["planner_rescue"]["filter_active_frames"] == 0
+    assert "planner_closed_loop" in METHODS

@@ -219,9 +219,13 @@ def test_the_straight_line_breaks_constraints_that_the_plan_keeps(name):
     assert all(d >= z for d, z in zip(p.diagnostics.min_occlusion_px, zeta, strict=True))
 
 
+CONSTANT_SPEED = {"law": "constant_speed"}
+
+
 @pytest.mark.parametrize("name", ["paper-like", "mixed-1-000"])
 def test_sample_times_follow_the_camera_displacement(name):
-    p = _ok(name)
+    """The paper's constant-speed law, by name."""
+    p = plan(request_of(load_scene(name), timing=CONSTANT_SPEED))
     step, T = 0.01, 0.04
     dU = np.linalg.norm(np.diff(p.camera_path, axis=0), axis=1)
     np.testing.assert_allclose(np.diff(p.times), T * dU / step, rtol=1e-12)
@@ -233,10 +237,10 @@ def test_sample_times_follow_the_camera_displacement(name):
 
 def test_clamped_boundary_starts_and_stops_at_rest():
     scene = load_scene("mixed-1-000")
-    p = plan(request_of(scene, boundary="clamped"))
+    p = plan(request_of(scene, boundary="clamped", timing=CONSTANT_SPEED))
     v = p.timing.features.derivative()(p.times[[0, -1]])
     np.testing.assert_allclose(v, 0.0, atol=1e-9)
-    nat = _ok("mixed-1-000")
+    nat = plan(request_of(scene, timing=CONSTANT_SPEED))
     a = nat.timing.features.derivative(2)(nat.times[[0, -1]])
     np.testing.assert_allclose(a, 0.0, atol=1e-6)
 

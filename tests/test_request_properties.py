@@ -27,7 +27,9 @@ from conftest import load_scene, request_of
 BASE = request_of(load_scene("mixed-1-007"), visibility={"enabled": True, "margin": 40.0,
                                                          "weight": 1.0},
                   step=0.01, frame_period=0.04, boundary="natural", max_iterations=20000,
-                  seed=0, max_residual_px=1.0, refine=False, rescue=True)
+                  seed=0, max_residual_px=1.0, refine=False, rescue=True, noise_px=0.5,
+                  timing={"law": "constant_speed", "d_star": 1.0, "max_speed": [0.25, 1.0],
+                          "max_acceleration": [0.5, 2.0], "max_image_speed": 300.0})
 SETTINGS = settings(max_examples=100, derandomize=True, deadline=None,
                     suppress_health_check=list(HealthCheck))
 

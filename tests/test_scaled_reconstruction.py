@@ -514,3 +514,165 @@ def test_error_no_physical_solution(plane) -> None:
     with pytest.raises(ReconstructionFailed, match="no physically valid") as e:
         reconstruct(cam, qi, qs, plane)
     assert e.value.code == "reconstruction_failed"
+
+
+# ------------------------------------------------------------------------------------------
+# noisy plane seen nearly edge-on: the homography route fails, the fallback reconstructs
+# ------------------------------------------------------------------------------------------
+# Generated scene occlusion-1-092 (``scenes.generator.generate(200, 1, "occlusion")``), true
+# intrinsics: its reference face P1 (marks 0-3) is seen nearly edge-on from the initial camera
+# (the four marks within 4 px of one image column over 180 px).  Its truth, marks in metres in
+# F* (rounded to 1e-6 m) and the initial pose ``X* = R X_c + t``:
+EDGE_ON_CAMERA = {"fx": 800.0, "fy": 800.0, "cx": 320.0, "cy": 240.0, "skew": 0.0,
+                  "width": 640, "height": 480}
+EDGE_ON_POINTS = np.array([
+    [-0.066027, 0.073685, 0.479595], [0.047545, 0.076844, 0.516893],
+    [0.059880, -0.065895, 0.510688], [-0.058484, -0.053990, 0.472905],
+    [-0.139262, 0.003840, 0.425843], [-0.071378, 0.019216, 0.423067],
+    [-0.068494, -0.052898, 0.423498], [-0.133894, -0.060128, 0.426115],
+    [0.043261, -0.007169, 0.490030], [0.097091, -0.039972, 0.462068],
+    [0.061445, -0.061437, 0.469702]])
+EDGE_ON_R = np.array([[0.300046114915, -0.237413819162, 0.923908549260],
+                      [0.051122718161, 0.971144209042, 0.232949335548],
+                      [-0.952553828722, -0.022662826733, 0.303525286709]])
+EDGE_ON_T = np.array([-0.677004270, -0.180726848, 0.248080192])
+EDGE_ON_PLANE = [0, 1, 2, 3]
+# Its exact images plus 1 px Gaussian noise on both (np.random.default_rng(seed), rounded to
+# 1e-3 px), for three seeds on which the homography route has no physically valid solution:
+# seed -> (initial, desired, why the homography route fails).
+EDGE_ON_NOISY = {
+    6: ([[293.155, 353.322], [292.300, 310.912], [297.461, 170.850], [294.243, 206.997],
+         [322.250, 304.610], [350.824, 295.263], [346.456, 210.246], [318.783, 219.546],
+         [315.663, 233.654], [355.033, 190.273], [336.138, 172.809]],
+        [[209.944, 363.194], [391.987, 357.201], [414.159, 135.911], [222.272, 149.062],
+         [58.686, 247.423], [185.922, 276.183], [191.698, 139.548], [68.399, 126.434],
+         [391.224, 228.332], [487.236, 172.796], [424.290, 135.244]],
+        "puts some plane marks behind the initial camera"),
+    2: ([[292.291, 351.023], [294.440, 308.609], [298.247, 170.642], [293.263, 206.274],
+         [322.241, 303.505], [351.623, 296.026], [346.974, 209.074], [319.819, 218.175],
+         [314.915, 231.248], [355.186, 187.997], [337.885, 173.813]],
+        [[210.193, 363.323], [392.575, 359.715], [415.860, 135.135], [219.334, 147.162],
+         [59.220, 247.343], [186.105, 277.059], [190.823, 140.358], [68.454, 127.983],
+         [389.496, 227.875], [488.341, 172.596], [423.889, 134.281]],
+        "every decomposition of the plane homography puts some mark behind a camera"),
+    32: ([[293.011, 352.297], [294.828, 311.703], [295.797, 167.669], [295.267, 205.976],
+          [319.894, 303.000], [350.026, 296.678], [348.630, 210.174], [318.931, 218.742],
+          [314.148, 232.038], [354.393, 187.682], [338.327, 173.305]],
+         [[209.981, 362.312], [393.041, 358.578], [414.461, 137.992], [221.606, 148.113],
+          [61.175, 248.054], [185.970, 275.789], [190.369, 140.683], [66.884, 126.340],
+          [391.026, 230.718], [488.522, 169.757], [423.436, 136.339]],
+         "nearly collinear"),
+}
+# Bounds on the error against the truth at this noise level, measured on this scene: over 400
+# draws of 1 px noise (seeds 0-399 as above; docs/reconstruction.md, "Fallback") the old code
+# refused 85, and the reconstruction (the route, or for those 85 the fallback) is off by at
+# most 9.2 deg in rotation (fallback: 8.5), 0.12 in the scaled marks (|P_j| ~ 1; fallback:
+# 0.065) and 10.0 deg in the normal (fallback: 7.9), residual 0.90 px at most.  The bounds
+# leave ~25 % over those maxima and are far below the error of a wrong solution (the twin
+# decomposition: tens of degrees).  The residual: 1 px noise, 7 of 44 coordinates redundant.
+EDGE_ON_ROT_DEG, EDGE_ON_P, EDGE_ON_N_DEG, EDGE_ON_RES_PX = 12.0, 0.15, 12.0, 1.0
+
+
+def _edge_on(seed: int) -> tuple[Camera, np.ndarray, np.ndarray, str]:
+    ini, des, why = EDGE_ON_NOISY[seed]
+    return Camera.from_dict(EDGE_ON_CAMERA), np.array(ini), np.array(des), why
+
+
+def _edge_on_truth() -> dict:
+    """R, t_d, n* and P_j = X*_j / d* of the scene, d* the distance of the desired camera's
+    origin to the plane through the plane marks."""
+    return _truth(EDGE_ON_POINTS, EDGE_ON_R, EDGE_ON_T, EDGE_ON_PLANE)
+
+
+def _check_edge_on(r: Reconstruction, cam: Camera, ini: np.ndarray, des: np.ndarray) -> None:
+    """The contract of a Reconstruction, and its error against the truth."""
+    tr = _edge_on_truth()
+    assert r.plane == tuple(EDGE_ON_PLANE)
+    assert abs(np.linalg.det(r.rotation) - 1.0) < 1e-12
+    np.testing.assert_allclose(r.rotation.T @ r.rotation, np.eye(3), atol=1e-12)
+    assert abs(np.linalg.norm(r.normal) - 1.0) < 1e-12
+    np.testing.assert_array_equal(r.parallax[EDGE_ON_PLANE], 0.0)
+    np.testing.assert_allclose(r.points[EDGE_ON_PLANE] @ r.normal, 1.0, atol=1e-12)
+    G = cam.K @ compose_homography(r.rotation, r.translation, r.normal) @ cam.K_inv
+    np.testing.assert_allclose(r.homography, G, atol=1e-9 * np.abs(G).max())
+    assert r.residual_px == pytest.approx(
+        sr._residual_px(cam, r.rotation, r.translation, r.points, ini, des), rel=1e-12)
+    assert 0.1 < r.residual_px < EDGE_ON_RES_PX
+    assert _rot_deg(r.rotation, tr["R"]) < EDGE_ON_ROT_DEG
+    assert np.max(np.linalg.norm(r.points - tr["P"], axis=1)) < EDGE_ON_P
+    assert _angle(r.normal, tr["n"]) < EDGE_ON_N_DEG
+
+
+@pytest.mark.parametrize("seed", [6, 2])
+def test_noisy_plane_marks_behind_camera_falls_back_to_essential_route(seed: int) -> None:
+    """Regression: 1 px noise on a plane seen nearly edge-on flips the orientation of the plane
+    marks' triangles in one image; the plane homography then puts some plane marks behind the
+    initial camera (or every decomposition puts a mark behind a camera), and the valid scene
+    used to be refused with ReconstructionFailed."""
+    cam, ini, des, why = _edge_on(seed)
+    with pytest.raises(ReconstructionFailed, match=why):        # the route alone still fails
+        sr._homography_route(cam, ini, des, tuple(EDGE_ON_PLANE), [], refine=True)
+    r = reconstruct(cam, ini, des, EDGE_ON_PLANE)
+    assert r.method == "essential"
+    assert len(r.warnings) == 1
+    w = r.warnings[0]
+    assert w.startswith("fallback from the homography method") and why in w
+    assert "essential-matrix method over all 11 marks" in w
+    _check_edge_on(r, cam, ini, des)
+
+
+def test_noisy_nearly_collinear_plane_marks_fall_back_to_essential_route() -> None:
+    """Regression: the same noise can leave three of the four plane marks nearly collinear in
+    the initial image (measure below COLLINEAR_TOL), which used to be refused as collinear."""
+    cam, ini, des, _ = _edge_on(32)
+    assert sr._collinearity(ini[[0, 2, 3]]) < sr.COLLINEAR_TOL        # the old refusal
+    with pytest.raises(DegenerateConfiguration, match="collinear"):
+        sr._check_plane_shape(tuple(EDGE_ON_PLANE), ini, des)
+    r = reconstruct(cam, ini, des, EDGE_ON_PLANE)
+    assert r.method == "essential"
+    assert len(r.warnings) == 1 and "[0, 2, 3], are nearly collinear" in r.warnings[0]
+    _check_edge_on(r, cam, ini, des)
+
+
+def test_exactly_collinear_plane_marks_with_noise_elsewhere_are_refused() -> None:
+    """Only nearly collinear plane marks fall back: marks collinear to round-off are still
+    refused, whatever the other marks (n = 11 >= 8 here)."""
+    cam, ini, des, _ = _edge_on(32)
+    ini = ini.copy()
+    ini[3] = ini[0] + 0.25 * (ini[2] - ini[0])              # on the line of marks 0 and 2
+    with pytest.raises(DegenerateConfiguration, match=r"\[0, 2, 3\], are collinear"):
+        reconstruct(cam, ini, des, EDGE_ON_PLANE)
+
+
+# a permutation of the 11 marks (np.random.default_rng(0).permutation(11)), and a plane mark
+# exchanged with an off-plane mark
+EDGE_ON_WRONG = {"permuted": [4, 6, 7, 2, 0, 3, 5, 10, 9, 8, 1],
+                 "swapped": [4, 1, 2, 3, 0, 5, 6, 7, 8, 9, 10]}
+
+
+@pytest.mark.parametrize("wrong", sorted(EDGE_ON_WRONG))
+def test_noisy_plane_fallback_refuses_permuted_correspondences(wrong: str) -> None:
+    """Wrong correspondences make the homography route fail too, but no fallback explains them
+    within FALLBACK_MAX_PX: still refused, by reconstruct and by the planner."""
+    from vsplan.planner.pipeline import plan
+
+    cam, ini, des, _ = _edge_on(6)
+    bad = ini[EDGE_ON_WRONG[wrong]]
+    with pytest.raises(ReconstructionFailed, match="no physically valid") as info:
+        reconstruct(cam, bad, des, EDGE_ON_PLANE)
+    assert "no fallback" in info.value.message and info.value.code == "reconstruction_failed"
+    with pytest.raises(ReconstructionFailed):
+        plan({"camera": cam.to_dict(), "initial": bad.tolist(), "desired": des.tolist(),
+              "plane": EDGE_ON_PLANE})
+
+
+def test_noisy_plane_marks_behind_camera_are_planned() -> None:
+    """The planner plans the fallback's reconstruction and passes its warning on."""
+    from vsplan.planner.pipeline import plan
+
+    cam, ini, des, why = _edge_on(6)
+    p = plan({"camera": cam.to_dict(), "initial": ini.tolist(), "desired": des.tolist(),
+              "plane": EDGE_ON_PLANE})
+    assert p.reconstruction.method == "essential"
+    assert any(w.startswith("fallback from the homography method") and why in w
+               for w in p.warnings)
