@@ -82,12 +82,12 @@ COPLANAR_TOL_PX = 2.0
 #: Collinearity measure (smallest / largest singular value of the centred pixels of a set of
 #: marks, ~ height / base of a triangle) below which the marks are declared collinear.
 COLLINEAR_TOL = 1e-3
-#: Three of four plane marks with a collinearity measure below ``COLLINEAR_TOL`` but above
-#: this are *nearly* collinear: with n >= 8 marks they are not refused, the reconstruction
-#: falls back to the essential-matrix method (``FALLBACK_MAX_PX``).  Pixel noise leaves a
-#: triangle whose true height is a few pixels below ``COLLINEAR_TOL`` (~0.1 px over a base of
-#: 100 px) in a few percent of the images, but below this (~1e-7 px) with probability
-#: ~1e-7: only noise-free images of collinear marks are; the homography is then undetermined.
+#: Plane marks (>= 4, or three of four) with a collinearity measure below ``COLLINEAR_TOL``
+#: but above this are *nearly* collinear: with n >= 8 marks they are not refused, the
+#: reconstruction falls back (``FALLBACK_MAX_PX``).  Pixel noise leaves a triangle whose true
+#: height is a few pixels below ``COLLINEAR_TOL`` (~0.1 px over a base of 100 px) in a few
+#: percent of the images, but below this (~1e-7 px) with probability ~1e-7: marks that
+#: collinear are noise-free images of collinear marks, whose homography is undetermined.
 COLLINEAR_EXACT_TOL = 1e-9
 #: Two marks closer than ``DUPLICATE_TOL`` times the image diagonal (pixels) are duplicates.
 DUPLICATE_TOL = 1e-6
@@ -109,10 +109,11 @@ DECISIVE_RATIO = 3.0
 DECISIVE_PX = 1.0
 AMBIGUOUS_RATIO = 1.5
 #: Homography route without a physically valid solution (pixel noise on a plane seen nearly
-#: edge-on): the fallback (essential-matrix method over all marks, bundle adjustment of the
-#: decompositions) is kept only when it explains the images within this RMS reprojection
-#: residual (pixels), the transfer error that ``COPLANAR_TOL_PX`` still ascribes to noise;
-#: 1 px noise gives ~0.8 px, wrong correspondences several pixels.
+#: edge-on): the fallback (the essential-matrix solution over all marks, or the homography's
+#: motions refined on the epipolar geometry, then a bundle adjustment) is kept only when it
+#: explains the images within this RMS reprojection residual (pixels), the transfer error that
+#: ``COPLANAR_TOL_PX`` still ascribes to noise; 1 px noise gives 0.5-0.9 px, wrong
+#: correspondences several pixels.
 FALLBACK_MAX_PX = COPLANAR_TOL_PX
 #: Homography route: when the best linear solution is decisive and already reprojects within
 #: this RMS residual (pixels) -- noise-free images, up to their rounding -- the bundle
@@ -144,8 +145,9 @@ class Reconstruction:
     residual_px: RMS over both images of the 2-D pixel distance between the observed marks
                  and the projections of ``points`` through the desired camera and through the
                  reconstructed initial camera ``(rotation, translation)``.
-    method:      ``"homography"`` or ``"essential"``: the route that gave the answer (with
-                 >= 4 plane marks ``"essential"`` after a fallback, see ``FALLBACK_MAX_PX``).
+    method:      ``"homography"`` or ``"essential"``: the route that gave the answer (after
+                 a fallback, see ``FALLBACK_MAX_PX``, the start it kept: mostly
+                 ``"essential"``).
     warnings:    notes for a person (ambiguities, fallbacks: "fallback from the homography
                  method: <why> ...").
     """
