@@ -345,12 +345,13 @@ class SafetyFilter:
 
     def _goal_clearance(self, shape: tuple[int, ...]) -> np.ndarray:
         """The clearances (4n + K,) of the nominal controller's last reference (its goal,
-        ``reference(inf)``), computed once; -inf (no effect) when it has none."""
+        ``reference(inf)``), computed once; +inf when it has none (the noise floor then
+        holds everywhere)."""
         goal = getattr(self, "_goal", None)
         if goal is None:
             ref = np.asarray(self.reference(math.inf), dtype=float)
             if ref.shape != shape or not np.all(np.isfinite(ref)):
-                goal = np.array(-np.inf)
+                goal = np.array(np.inf)
             else:
                 W, H = self.camera.width, self.camera.height
                 border = (ref @ _BORDER + np.array([0.0, W, 0.0, H])).ravel()

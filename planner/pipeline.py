@@ -235,17 +235,17 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None,
             try:
                 cp = plan_camera_path(cam, rec.points, ups0, settings)
             except PlanningFailed as exc:
-                if not (exc.reason in STUCK and settings.safety_px > SAFETY_PX):
+                if not (exc.reason == "local_minimum" and settings.safety_px > SAFETY_PX):
                     raise
-                # the noise's clearance left the field no way through: the base clearance
-                # (the closed loop keeps the rest), said in a warning
-                wide = settings.safety_px
-                settings = replace(settings, safety_px=SAFETY_PX)
-                cp = plan_camera_path(cam, rec.points, ups0, settings)
+                # the noise's clearance left the field stuck: the base clearance (the closed
+                # loop keeps the rest), said in a warning whatever comes next (the field
+                # again, or the rescue, both with the base clearance)
                 warnings.append(
-                    f"no path keeps the clearance {wide:.3g} px of noise_px = "
+                    f"no path keeps the clearance {settings.safety_px:.3g} px of noise_px = "
                     f"{req.noise_px:g} (the potential field: {exc.reason}); planned with "
                     f"the base clearance {SAFETY_PX:g} px")
+                settings = replace(settings, safety_px=SAFETY_PX)
+                cp = plan_camera_path(cam, rec.points, ups0, settings)
         except PlanningFailed as exc:
             if not (req.rescue and exc.reason in STUCK):
                 raise
@@ -451,8 +451,9 @@ def _check_splines(req: PlanRequest, law: TimingLaw, feats: np.ndarray,
 def _feasible_splines(req: PlanRequest, points: np.ndarray, path: np.ndarray,
                       feats: np.ndarray, rho: np.ndarray, settings: FieldSettings | None):
     """Fit the timing law; where a spline interval may break a constraint, insert the exact
-    sample of the midpoint configuration (a point of the same piecewise-linear camera path,
-    so the times of the other samples do not change) and fit again, at most
+    sample of the midpoint configuration (a point of the same piecewise-linear camera path;
+    with the constant-speed law the times of the other samples do not change, the
+    rest-to-rest law re-times the whole path) and fit again, checking every interval, at most
     ``MAX_SPLINE_REFINEMENTS`` times.  Inserted samples pass the same test as the samples of
     the potential field (:func:`feasible_configurations`)."""
     inserted = 0

@@ -189,7 +189,11 @@ class PlanRequest:
         for key, val in (("max_iterations", max_it), ("seed", seed)):
             if isinstance(val, bool) or not isinstance(val, int):
                 raise InvalidInput(f"{key} must be an integer, got {show(val)}", field=key)
-        boundary = data.get("boundary", DEFAULTS["boundary"])
+        # null is "the law's own ends" (what a client sends for an unset field)
+        boundary = data.get("boundary")
+        explicit = boundary is not None
+        if not explicit:
+            boundary = DEFAULTS["boundary"]
         flags = {}
         for key in ("refine", "rescue"):
             flags[key] = data.get(key, DEFAULTS[key])
@@ -198,10 +202,10 @@ class PlanRequest:
                                    field=key)
         noise = _number(data.get("noise_px", DEFAULTS["noise_px"]), "noise_px")
         timing = _timing(data.get("timing", {}))
-        if "boundary" in data and boundary in BOUNDARIES and timing.law == "rest_to_rest":
-            raise InvalidInput("boundary applies to the constant_speed timing law only (the "
-                               "rest_to_rest law starts and ends at rest); set "
-                               "timing.law = \"constant_speed\" or leave boundary out",
+        if explicit and boundary == "natural" and timing.law == "rest_to_rest":
+            raise InvalidInput("boundary \"natural\" applies to the constant_speed timing law "
+                               "only (the rest_to_rest law starts and ends at rest: clamped); "
+                               "set timing.law = \"constant_speed\" or leave boundary out",
                                field="boundary")
         if "max_residual_px" in data:
             residual = _number(data["max_residual_px"], "max_residual_px")

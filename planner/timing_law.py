@@ -37,6 +37,8 @@ from .parameterization import camera_twists
 
 BOUNDARIES = ("natural", "clamped")
 LAWS = ("rest_to_rest", "constant_speed")
+#: Fewest grid intervals of the parameterization (shorter paths have their intervals split).
+MIN_GRID_INTERVALS = 8
 #: Points per spline interval (ends included) at which the limits are measured: within an
 #: interval ``Ϋ`` is linear, so the acceleration peaks at its ends up to the slow variation
 #: of ``M(Υ)``; the speed is quadratic and may peak inside.
@@ -140,7 +142,9 @@ def _directions(k: int = 24) -> tuple[np.ndarray, float]:
     rr = np.sqrt(1.0 - zz * zz)
     pp = math.pi * (1.0 + math.sqrt(5.0)) * j
     S = np.stack([rr * np.cos(pp), rr * np.sin(pp), zz], axis=1)
-    return d, float(np.abs(S @ d.T).max(axis=1).min()) - 1e-3
+    # the lattice misses the exact worst direction by up to ~1e-3 in cosine: a margin of 5e-3
+    # (the test checks the polytope's vertices against the unit ball exactly)
+    return d, float(np.abs(S @ d.T).max(axis=1).min()) - 5e-3
 
 
 _DIRS, _COVER = _directions(48)
@@ -182,25 +186,34 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray,
         raise ValueError("the path's samples must be distinct")
     geo = CubicSpline(sigma, U)
     d = limits.d_star
+    # the grid of the parameterization: the samples, each interval subdivided when the path
+    # has few of them (a path of one interval cannot start and end at rest on its own grid)
+    sub = max(1, -(-MIN_GRID_INTERVALS // (len(U) - 1)))
+    grid = np.append((sigma[:-1, None] + np.diff(sigma)[:, None]
+                      * (np.arange(sub) / sub)[None, :]).ravel(), sigma[-1])
 
     def a_of(s: np.ndarray) -> np.ndarray:
         return camera_twists(geo(s), geo(s, 1), d)
 
-    a = a_of(sigma)
-    h = 1e-5 * float(sigma[-1]) / max(1, len(sigma) - 1)
-    lo, hi = np.maximum(sigma - h, 0.0), np.minimum(sigma + h, sigma[-1])
+    a = a_of(grid)
+    h = 1e-5 * float(grid[-1]) / max(1, len(grid) - 1)
+    lo, hi = np.maximum(grid - h, 0.0), np.minimum(grid + h, grid[-1])
     b = (a_of(hi) - a_of(lo)) / (hi - lo)[:, None]
-    # |ds_j/dσ| of the fastest mark: the chord slopes of the two intervals at each sample
+    # |ds_j/dσ| of the fastest mark: the chord slope of the sample interval (of both, at a
+    # sample)
     chord = np.linalg.norm(np.diff(F, axis=0).reshape(len(U) - 1, -1, 2), axis=2).max(axis=1)
     chord /= np.diff(sigma)
-    speed = np.maximum(np.concatenate([chord[:1], chord]), np.concatenate([chord, chord[-1:]]))
+    seg = np.arange(len(grid)) // sub
+    speed = np.maximum(chord[np.minimum(seg, len(chord) - 1)],
+                       chord[np.clip(seg - (np.arange(len(grid)) % sub == 0), 0,
+                                     len(chord) - 1)])
     tiny = 1e-24
     v_lin, v_ang = limits.max_speed
     x_max = np.minimum.reduce([
         v_lin**2 / np.maximum(np.einsum("ij,ij->i", a[:, :3], a[:, :3]), tiny),
         v_ang**2 / np.maximum(np.einsum("ij,ij->i", a[:, 3:], a[:, 3:]), tiny),
         limits.max_image_speed**2 / np.maximum(speed**2, tiny),
-        np.full(len(U), limits.max_path_speed**2)])
+        np.full(len(grid), limits.max_path_speed**2)])
     x_max = np.minimum(x_max, 1e30)
     k = len(_DIRS)
     Fm = np.zeros((4 * k, 6))
@@ -208,7 +221,7 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray,
                                                                         _DIRS, -_DIRS)
     g = np.concatenate([np.full(2 * k, limits.max_acceleration[0] * _COVER),
                         np.full(2 * k, limits.max_acceleration[1] * _COVER)])
-    xbound = np.stack([np.zeros(len(U)), x_max], axis=1)
+    xbound = np.stack([np.zeros(len(grid)), x_max], axis=1)
 
     class _Limits(toppra.constraint.LinearConstraint):
         def __init__(self) -> None:
@@ -220,9 +233,9 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray,
             return a, b, np.zeros_like(a), Fm, g, None, xbound
 
     class _Grid:  # the algorithm reads only the interval of the path parameter
-        path_interval = np.array([sigma[0], sigma[-1]])
+        path_interval = np.array([grid[0], grid[-1]])
 
-    algo = toppra.algorithm.TOPPRA([_Limits()], _Grid(), gridpoints=sigma,
+    algo = toppra.algorithm.TOPPRA([_Limits()], _Grid(), gridpoints=grid,
                                    solver_wrapper="seidel")
     _, sd, _ = algo.compute_parameterization(0.0, 0.0)
     if sd is None or not np.all(np.isfinite(sd)):
@@ -231,7 +244,7 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray,
     mean = 0.5 * (sd[1:] + sd[:-1])
     if not (mean > 0).all():
         raise ValueError("the parameterization stops inside the path")
-    return np.concatenate([[0.0], np.cumsum(np.diff(sigma) / mean)])
+    return np.concatenate([[0.0], np.cumsum(np.diff(grid) / mean)])[::sub]
 
 
 def stretched(law: TimingLaw, k: float) -> TimingLaw:

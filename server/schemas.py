@@ -113,9 +113,9 @@ class PlanRequestModel(_Strict):
     frame_period: Finite = Field(DEFAULTS["frame_period"], ge=FRAME_PERIOD_RANGE[0],
                                  le=FRAME_PERIOD_RANGE[1],
                                  description="T, seconds per full step")
-    boundary: Literal["natural", "clamped"] = Field(
-        DEFAULTS["boundary"], description="spline end conditions of the constant_speed law "
-                                          "(refused with rest_to_rest, which is clamped)")
+    boundary: Literal["natural", "clamped"] | None = Field(
+        None, description="spline end conditions of the constant_speed law (null: natural); "
+                          "the rest_to_rest law is clamped ('natural' is refused with it)")
     max_iterations: int = Field(DEFAULTS["max_iterations"], ge=1, le=MAX_ITERATIONS,
                                 description="bound on potential-field steps")
     seed: int = Field(DEFAULTS["seed"], ge=0, lt=2**63,

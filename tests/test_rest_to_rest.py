@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from vsplan.planner.barriers import border_clearances
+from vsplan.planner.barriers import OcclusionConstraint, OcclusionGeometry
 from vsplan.planner.camera import Camera
 from vsplan.planner.corner_rounding import smooth_path
 from vsplan.planner.errors import InvalidInput
@@ -168,18 +168,68 @@ def test_the_escapes_corners_are_rounded(name):
 
 
 def test_the_declared_noise_widens_the_safety_clearance_and_the_residual():
-    scene = load_scene("paper-like")
+    """occlusion-3-003: without noise the plan passes 2.46 px above ζ; with noise_px = 1
+    every sample keeps the clearance 0.5 + 3 px above ζ (the field is not stuck there)."""
+    scene = load_scene("occlusion-3-003")
     req = PlanRequest.from_dict(request_of(scene, noise_px=1.0))
     assert field_settings(req).safety_px == pytest.approx(0.5 + 3 * 1.0)
     assert req.max_residual_px == pytest.approx(2.5)
-    p = plan(req)
-    cam = scene["camera"]
-    ends = border_clearances(np.stack([np.array(scene["initial"]), np.array(scene["desired"])]),
-                             cam["width"], cam["height"]).min()
-    got = border_clearances(p.features, cam["width"], cam["height"]).min()
-    assert got >= min(3.5, 0.5 * ends) - 1e-9
+    geo = OcclusionGeometry([OcclusionConstraint(o["point"], tuple(o["polygon"]),
+                                                 o["min_distance"])
+                             for o in scene["occlusions"]])
+    zeta = np.array([o["min_distance"] for o in scene["occlusions"]])
+    ends = geo.distances(np.stack([np.array(scene["initial"]), np.array(scene["desired"])]))
+    wanted = np.minimum(3.5, 0.5 * (ends.min(axis=0) - zeta))
+
+    def clearance(p):
+        return (geo.distances(p.features[1:-1]) - zeta).min(axis=0)
+
+    quiet = plan(request_of(scene))
+    noisy = plan(req)
+    assert not any("base clearance" in w for w in noisy.warnings)
+    assert (clearance(quiet) < wanted).any()             # the test can fail
+    assert (clearance(noisy) >= wanted - 1e-9).all()
     assert PlanRequest.from_dict(request_of(scene, noise_px=1.0,
                                             max_residual_px=1.0)).max_residual_px == 1.0
+
+
+@pytest.mark.parametrize("shift", [0.5, 2.0, 8.0, 12.0])
+def test_a_move_shorter_than_a_step_starts_and_ends_at_rest(shift):
+    """A one-interval path (a correction of a few pixels) is timed on a split grid."""
+    scene = load_scene("paper-like")
+    desired = np.array(scene["desired"])
+    p = plan(request_of(scene, initial=(desired + [shift, 0.0]).tolist()))
+    assert len(p.times) <= 3
+    assert np.abs(p.timing.features(p.times[[0, -1]], 1)).max() <= 1e-6
+    lim = p.diagnostics.timing["limits"]
+    t = np.linspace(0.0, p.times[-1], 400)
+    acc = np.abs(p.timing.features(t, 2)).max()
+    assert acc > 0 and np.abs(p.timing.features(t, 1)).max() <= lim["max_image_speed"]
+
+
+def test_the_acceleration_polytope_lies_inside_the_unit_ball():
+    """Every vertex of {x: |d·x| <= c for the 48 directions d} has norm <= 1 (the exact
+    vertices, by half-space intersection)."""
+    from scipy.spatial import HalfspaceIntersection
+
+    from vsplan.planner.timing_law import _DIRS
+
+    A = np.vstack([_DIRS, -_DIRS])
+    halfspaces = np.hstack([A, -_COVER * np.ones((len(A), 1))])   # A x - c <= 0
+    vertices = HalfspaceIntersection(halfspaces, np.zeros(3)).intersections
+    assert np.linalg.norm(vertices, axis=1).max() <= 1.0
+    assert np.linalg.norm(vertices, axis=1).max() >= 0.99  # and not needlessly small
+
+
+def test_the_schemas_defaults_are_accepted_by_the_validator():
+    """A client that sends every field of the OpenAPI model at its default gets a plan."""
+    from vsplan.server.schemas import PlanRequestModel
+
+    body = request_of(load_scene("mixed-1-000"))
+    full = PlanRequestModel.model_validate(body).model_dump()
+    assert "boundary" in full and "timing" in full
+    PlanRequest.from_dict(full)
+    assert PlanRequest.from_dict(dict(full, boundary="clamped")).boundary == "clamped"
 
 
 @pytest.mark.parametrize("change,field", [
