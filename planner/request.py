@@ -190,7 +190,7 @@ class PlanRequest:
             if isinstance(val, bool) or not isinstance(val, int):
                 raise InvalidInput(f"{key} must be an integer, got {show(val)}", field=key)
         # null is "the law's own ends" (what a client sends for an unset field)
-        boundary = data.get("boundary")
+        boundary: Any = data.get("boundary")
         explicit = boundary is not None
         if not explicit:
             boundary = DEFAULTS["boundary"]
