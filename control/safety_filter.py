@@ -124,7 +124,7 @@ from dataclasses import dataclass
 import numpy as np
 import quadprog
 
-from vsplan.planner.barriers import OcclusionConstraint, OcclusionGeometry
+from vsplan.planner.barriers import OcclusionConstraint, OcclusionGeometry, border_clearances
 from vsplan.planner.camera import Camera
 from vsplan.planner.interaction_matrix import interaction_matrix
 
@@ -132,8 +132,6 @@ from .tracking_law import Controller
 
 #: Relative ridge added to ``L̂ᵀL̂`` (times its trace) so quadprog's Hessian is definite.
 _RIDGE = 1e-9
-#: ``s_j @ _BORDER + (0, W, 0, H)`` is ``border_clearances`` of mark j: ``u, W-u, v, H-v``.
-_BORDER = np.array([[1.0, -1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -1.0]])
 #: A filtered twist farther than this (relative) from the nominal one is an active frame.
 _ACTIVE = 1e-9
 
@@ -314,10 +312,8 @@ class SafetyFilter:
         clearance = np.empty(nb + K)
         h_ref = np.empty(nb + K)
         wanted = np.empty(nb + K)
-        # border_clearances (u, W - u, v, H - v per mark) as one product
-        offset = np.array([0.0, W, 0.0, H])
-        clearance[:nb] = (s @ _BORDER + offset).ravel()
-        h_ref[:nb] = (ref @ _BORDER + offset).ravel()
+        clearance[:nb] = border_clearances(s, W, H).ravel()  # u, W - u, v, H - v per mark
+        h_ref[:nb] = border_clearances(ref, W, H).ravel()
         wanted[:nb] = np.repeat(speed, 4)
         if self._geometry is None:
             gradient = self._border_rows(n)
@@ -353,8 +349,7 @@ class SafetyFilter:
             if ref.shape != shape or not np.all(np.isfinite(ref)):
                 goal = np.array(np.inf)
             else:
-                W, H = self.camera.width, self.camera.height
-                border = (ref @ _BORDER + np.array([0.0, W, 0.0, H])).ravel()
+                border = border_clearances(ref, self.camera.width, self.camera.height).ravel()
                 occ = (self._geometry.distances(ref) - self._zeta
                        if self._geometry is not None else np.zeros(0))
                 goal = np.concatenate([border, occ])

@@ -64,6 +64,7 @@ from .timing_law import (
     rest_to_rest_times,
     sample_times,
     stretched,
+    stretched_peaks,
     timing_law,
 )
 
@@ -311,8 +312,8 @@ def timing_limits(req: PlanRequest) -> TimingLimits:
     """The limits of the rest-to-rest law of a request (the path speed: one full step per
     frame period, the paper's speed)."""
     tm = req.timing
-    return TimingLimits(d_star=tm.d_star, max_speed=tuple(tm.max_speed),  # type: ignore
-                        max_acceleration=tuple(tm.max_acceleration),  # type: ignore
+    return TimingLimits(d_star=tm.d_star, max_speed=tm.max_speed,
+                        max_acceleration=tm.max_acceleration,
                         max_image_speed=tm.max_image_speed,
                         max_path_speed=req.step / req.frame_period)
 
@@ -484,10 +485,7 @@ def _feasible_splines(req: PlanRequest, points: np.ndarray, path: np.ndarray,
                         # interpolation is invariant under time scaling (same curve,
                         # zero end velocities), so the constraints checked above still hold
                         k *= 1.0 + 1e-9
-                        law = stretched(law, k)
-                        peaks = {key: ([v / k**2 for v in val] if key == "acceleration"
-                                       else [v / k for v in val] if isinstance(val, list)
-                                       else val / k) for key, val in peaks.items()}
+                        law, peaks = stretched(law, k), stretched_peaks(peaks, k)
                         timing["stretch"] = k
                     timing["peaks"] = peaks
             return path, feats, rho, law, _SplineCheck(check.bad, check.min_border,

@@ -26,6 +26,7 @@ choice) or ``"clamped"`` (zero velocity at both ends: the robot starts and stops
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -48,8 +49,7 @@ LIMIT_CHECK_POINTS = 5
 def sample_times(path: np.ndarray, step: float, frame_period: float) -> np.ndarray:
     """Times (N,) seconds of the samples of ``path`` (N, 6) ``Υ_k``, for the full step ``ε``
     (Υ units) and the frame period ``T`` (s): ``Δt_k = T ||Υ_{k+1} - Υ_k|| / ε`` (§4)."""
-    dU = np.linalg.norm(np.diff(np.asarray(path, dtype=float), axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(dU) * (frame_period / step)])
+    return path_parameter(path) * (frame_period / step)
 
 
 @dataclass(frozen=True)
@@ -126,10 +126,12 @@ class TimingLimits:
                 "max_path_speed": self.max_path_speed}
 
 
-def _directions(k: int = 24) -> tuple[np.ndarray, float]:
+@functools.cache
+def acceleration_polytope(k: int = 48) -> tuple[np.ndarray, float]:
     """``k`` unit vectors spread over a hemisphere (a Fibonacci lattice) and the cosine
     ``c`` of their covering angle: ``|d·x| <= c A`` for every direction implies
-    ``|x| <= A`` (every unit vector is within that angle of some ``±d``)."""
+    ``|x| <= A`` (every unit vector is within that angle of some ``±d``).  Computed on
+    first use (~10 ms), not at import; the arrays are read-only."""
     i = np.arange(k) + 0.5
     z = 1.0 - i / k
     r = np.sqrt(1.0 - z * z)
@@ -144,10 +146,8 @@ def _directions(k: int = 24) -> tuple[np.ndarray, float]:
     S = np.stack([rr * np.cos(pp), rr * np.sin(pp), zz], axis=1)
     # the lattice misses the exact worst direction by up to ~1e-3 in cosine: a margin of 5e-3
     # (the test checks the polytope's vertices against the unit ball exactly)
+    d.flags.writeable = False
     return d, float(np.abs(S @ d.T).max(axis=1).min()) - 5e-3
-
-
-_DIRS, _COVER = _directions(48)
 
 
 def warm_up() -> None:
@@ -173,7 +173,7 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray,
     with ``x = σ̇²``, ``u = σ̈`` the twist is ``a(σ) σ̇`` and its rate ``a u + a' x``
     (``a = M(Υ) dΥ/dσ``, eq. 20), the image velocity ``(ds/dσ) σ̇``: the speed limits bound
     ``x``, the acceleration limits are linear in ``(u, x)`` (each norm ball written as the
-    polytope of :data:`_DIRS` inside it) -- toppra's canonical linear form.
+    polytope of :func:`acceleration_polytope` inside it) -- toppra's canonical linear form.
     """
     import toppra
     import toppra.algorithm
@@ -203,10 +203,10 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray,
     # sample)
     chord = np.linalg.norm(np.diff(F, axis=0).reshape(len(U) - 1, -1, 2), axis=2).max(axis=1)
     chord /= np.diff(sigma)
-    seg = np.arange(len(grid)) // sub
-    speed = np.maximum(chord[np.minimum(seg, len(chord) - 1)],
-                       chord[np.clip(seg - (np.arange(len(grid)) % sub == 0), 0,
-                                     len(chord) - 1)])
+    g_idx = np.arange(len(grid))
+    before = np.clip((g_idx - 1) // sub, 0, len(chord) - 1)  # the interval ending at it
+    after = np.minimum(g_idx // sub, len(chord) - 1)         # the one starting at it
+    speed = np.maximum(chord[before], chord[after])
     tiny = 1e-24
     v_lin, v_ang = limits.max_speed
     x_max = np.minimum.reduce([
@@ -215,12 +215,13 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray,
         limits.max_image_speed**2 / np.maximum(speed**2, tiny),
         np.full(len(grid), limits.max_path_speed**2)])
     x_max = np.minimum(x_max, 1e30)
-    k = len(_DIRS)
+    dirs, cover = acceleration_polytope()
+    k = len(dirs)
     Fm = np.zeros((4 * k, 6))
-    Fm[:k, :3], Fm[k:2 * k, :3], Fm[2 * k:3 * k, 3:], Fm[3 * k:, 3:] = (_DIRS, -_DIRS,
-                                                                        _DIRS, -_DIRS)
-    g = np.concatenate([np.full(2 * k, limits.max_acceleration[0] * _COVER),
-                        np.full(2 * k, limits.max_acceleration[1] * _COVER)])
+    Fm[:k, :3], Fm[k:2 * k, :3], Fm[2 * k:3 * k, 3:], Fm[3 * k:, 3:] = (dirs, -dirs,
+                                                                        dirs, -dirs)
+    g = np.concatenate([np.full(2 * k, limits.max_acceleration[0] * cover),
+                        np.full(2 * k, limits.max_acceleration[1] * cover)])
     xbound = np.stack([np.zeros(len(grid)), x_max], axis=1)
 
     class _Limits(toppra.constraint.LinearConstraint):
@@ -289,6 +290,16 @@ def peak_rates(law: TimingLaw, d_star: float,
                              float(np.linalg.norm(acc[:, 3:], axis=1).max())],
             "image_speed": float(img.max()),
             "path_speed": float(np.linalg.norm(Ud, axis=1).max())}
+
+
+def stretched_peaks(peaks: dict[str, Any], k: float) -> dict[str, Any]:
+    """:func:`peak_rates` of ``stretched(law, k)`` from those of ``law``: speeds over
+    ``k``, accelerations over ``k²``."""
+    out: dict[str, Any] = {}
+    for key, val in peaks.items():
+        div = k * k if key == "acceleration" else k
+        out[key] = [v / div for v in val] if isinstance(val, list) else val / div
+    return out
 
 
 def limit_ratio(peaks: dict[str, Any], limits: TimingLimits) -> float:

@@ -24,11 +24,12 @@ from vsplan.planner.parameterization import (
 )
 from vsplan.planner.pipeline import field_settings, plan
 from vsplan.planner.request import PlanRequest
-from vsplan.planner.timing_law import _COVER, TimingLimits, rest_to_rest_times
+from vsplan.planner.timing_law import TimingLimits, acceleration_polytope, rest_to_rest_times
 
 from conftest import SCENE_NAMES, assert_constraints_hold, load_scene, request_of
 
 HUGE = 1e9
+_DIRS, _COVER = acceleration_polytope()
 
 
 def _trapezoid_duration(length: float, v: float, a: float) -> float:
@@ -211,8 +212,6 @@ def test_the_acceleration_polytope_lies_inside_the_unit_ball():
     """Every vertex of {x: |d·x| <= c for the 48 directions d} has norm <= 1 (the exact
     vertices, by half-space intersection)."""
     from scipy.spatial import HalfspaceIntersection
-
-    from vsplan.planner.timing_law import _DIRS
 
     A = np.vstack([_DIRS, -_DIRS])
     halfspaces = np.hstack([A, -_COVER * np.ones((len(A), 1))])   # A x - c <= 0
