@@ -3,7 +3,7 @@
     python bench/reference_consistency.py [--calibration-error 0.05] [--noise 0.5]
                                           [--seeds 1] [--scenes NAME ...] [--every 1]
                                           [--gain 4] [--refine] [--evaluate-seeding]
-                                          [--open-loop]
+                                          [--open-loop] [--no-integral]
 
 With a calibration error (and pixel noise on the two images the planner gets) the planner
 reconstructs a distorted target, and its image trajectories ``s*(t)`` are not exactly
@@ -19,7 +19,8 @@ fits the pose of the true target (true intrinsics, warm-started along the path) 
   the lower bound of the max tracking error of any controller
 
 (``vsplan.control.reference_consistency``), next to the tracker's measured maximum in the
-simulation with the same perturbation (closed loop unless ``--open-loop``).  With
+simulation with the same perturbation (closed loop unless ``--open-loop``; its integral
+action off with ``--no-integral``).  With
 ``--evaluate-seeding`` the perturbation of each scene is seeded as ``vsplan evaluate`` seeds
 it (``scene_seed(seed, name)``), so the bound is that of the evaluation's run.
 """
@@ -49,6 +50,8 @@ def main() -> None:
     ap.add_argument("--evaluate-seeding", action="store_true",
                     help="seed each scene as vsplan evaluate does")
     ap.add_argument("--open-loop", action="store_true", help="track with the §5 law alone")
+    ap.add_argument("--no-integral", action="store_true",
+                    help="closed loop with the proportional law (no integral action)")
     args = ap.parse_args()
     robot = load_ur5()
     print(f"calibration error {args.calibration_error:g}, noise {args.noise:g} px, "
@@ -65,6 +68,7 @@ def main() -> None:
             run = simulate_scene(scene, robot=robot, perturbation=pert,
                                  settings=SimulationSettings(converge_px=1.5),
                                  gain=Gain(lam0=args.gain), closed_loop=not args.open_loop,
+                                 integral=0.0 if args.no_integral else None,
                                  plan_options={"refine": True} if args.refine else None)
             bound = reference_consistency(truth.camera, truth.points, run.plan.features,
                                           truth.initial.rotation, truth.initial.translation,

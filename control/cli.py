@@ -57,7 +57,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         run = simulate_scene(scene, controller=args.controller, server=args.server,
                              perturbation=perturbation, settings=settings, gain=gain,
                              interaction=args.interaction, plan_options=options,
-                             closed_loop=not args.open_loop)
+                             closed_loop=not args.open_loop, integral=args.integral)
     except PlannerError as exc:
         print(f"vsplan simulate: no plan: {exc}", file=sys.stderr)
         return 1
@@ -335,6 +335,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     sp.add_argument("--gain", type=float, default=4.0, metavar="LAMBDA",
                     help="λ, 1/s (default 4; the adaptive gain's value at zero error)")
     sp.add_argument("--adaptive-gain", action="store_true", help="adaptive λ (ViSP's law)")
+    sp.add_argument("--integral", type=float, default=None, metavar="KI",
+                    help="the planned tracker's integral gain k_i, 1/s² (default λ²/4 in "
+                         "closed loop, 0 with --open-loop: the paper's proportional law)")
     sp.add_argument("--interaction", choices=("current", "desired", "mean"),
                     default="desired",
                     help="classical IBVS only: where L is taken (default desired)")

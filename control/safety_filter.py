@@ -399,4 +399,8 @@ class SafetyFilter:
         scale = max(float(np.linalg.norm(t_nom)), float(np.linalg.norm(T)), 1e-300)
         if np.linalg.norm(T - t_nom) > _ACTIVE * scale:
             self.active_frames += 1
+            # the error the filter leaves is not the nominal law's lag: no integral of it
+            hold = getattr(self.nominal, "hold_integral", None)
+            if hold is not None:
+                hold()
         return T

@@ -21,11 +21,11 @@ every perturbation of that scene, so that they all start from the same robot set
 :class:`PlacementFailed`.
 
 **Closed loop** (``closed_loop=True``, the default for the planned controller): the
-tracking law of §5 runs through the safety filter
-(:class:`vsplan.control.safety_filter.SafetyFilter`), and a plan refused because the
-reconstruction failed on the noisy initial image is asked again from a new image taken at
-rest (up to :data:`MAX_REMEASURE` new frames).  ``closed_loop=False`` is the paper's law
-alone, planned once.
+tracking law of §5 with integral action (:func:`closed_loop_integral`) runs through the
+safety filter (:class:`vsplan.control.safety_filter.SafetyFilter`), and a plan refused
+because the reconstruction failed on the noisy initial image is asked again from a new
+image taken at rest (up to :data:`MAX_REMEASURE` new frames).  ``closed_loop=False`` is
+the paper's law alone, planned once.
 """
 
 from __future__ import annotations
@@ -55,6 +55,12 @@ from .tracking_law import ClassicalIBVS, Gain, PlannedTracker
 MAX_REMEASURE = 3
 #: The refusals a new measurement of the initial image may cure.
 REMEASURE_CODES = ("reconstruction_failed", "degenerate_configuration")
+
+
+def closed_loop_integral(gain: Gain) -> float:
+    """``k_i`` (1/s²) of the closed loop's tracker: ``λ²/4`` (``λ = gain.lam0``), both poles
+    of the tracking error at ``-λ/2`` (``tracking_law``'s integral action)."""
+    return 0.25 * gain.lam0 ** 2
 
 
 class SceneError(ValueError):
@@ -324,7 +330,7 @@ def simulate_scene(scene: dict[str, Any], *,
                    feedforward: Literal["frame", "instant"] = "frame",
                    plan_options: dict[str, Any] | None = None,
                    robot: Robot | None = None, closed_loop: bool = True,
-                   filter_settings: Any = None) -> SceneRun:
+                   filter_settings: Any = None, integral: float | None = None) -> SceneRun:
     """Plan (for ``controller="planned"``) and servo ``scene`` on the simulated UR5.
 
     plan_options: extra request fields (e.g. ``{"visibility": {"enabled": False},
@@ -334,9 +340,12 @@ def simulate_scene(scene: dict[str, Any], *,
     (``noise_px`` = σ) and the believed ``d̂*`` (``timing.d_star``).
 
     closed_loop (planned controller only; classical IBVS is never filtered): the tracking
-    law through the safety filter (``filter_settings``: its ``FilterSettings``, default
-    ones), and up to :data:`MAX_REMEASURE` new images at rest when the plan is refused for
-    its reconstruction; False: the paper's law alone, planned once.
+    law with integral action (:func:`closed_loop_integral`) through the safety filter
+    (``filter_settings``: its ``FilterSettings``, default ones), and up to
+    :data:`MAX_REMEASURE` new images at rest when the plan is refused for its
+    reconstruction; False: the paper's law alone, planned once.  integral: the tracker's
+    ``k_i`` (1/s²); default :func:`closed_loop_integral` in closed loop, 0 (the paper's
+    proportional law) in open loop.
 
     The robot set-up is :func:`scene_placement` (the same for every controller and
     perturbation).  Raises :class:`~vsplan.client.PlanRejected` (no plan),
@@ -381,8 +390,11 @@ def simulate_scene(scene: dict[str, Any], *,
                 request = {**request, "initial": measure(truth.initial_px).tolist()}
         d_true = truth.d_star(plan.reconstruction["plane"])
         d_hat = d_true * (1.0 + perturbation.depth_error)
-        law: Any = PlannedTracker(plan, cam_hat, d_hat, gain or Gain(), frame_period,
-                                  feedforward)
+        g = gain or Gain()
+        law: Any = PlannedTracker(plan, cam_hat, d_hat, g, frame_period, feedforward,
+                                  integral=(integral if integral is not None
+                                            else closed_loop_integral(g) if closed_loop
+                                            else 0.0))
         if closed_loop:
             from .safety_filter import FilterSettings, SafetyFilter
 

@@ -12,6 +12,17 @@ with ``s*(t)``, ``∂s*/∂t`` (eq. 24) and ``ρ*(t)`` from the plan's splines; 
 the plan ``s*`` holds the desired image and ``∂s*/∂t = 0``.  Since the twist is held over a
 vision period, ``∂s*/∂t`` is by default its mean over that period (``PlannedTracker``).
 
+Integral action (``PlannedTracker(integral=k_i)``, off by default: the paper's law is
+proportional): ``T_c = -λ e - k_i Σ e Δt + L̂⁺ ∂s*/∂t`` with ``e = L̂⁺ (s - s*)``.  With a
+wrong ``L̂`` (calibration, depths) the feed-forward is wrong by a slowly varying twist, and a
+proportional law lags the reference by about that error over λ; the integral removes the
+lag.  ``k_i = λ²/4`` puts both closed-loop poles of ``ë + λ ė + k_i e = 0`` at ``-λ/2``
+(critical damping).  The integral is kept from winding up: it grows only while the plan
+runs and every mark is within ``integral_band_px`` of its reference, and fades at the rate
+λ/2 otherwise (a larger error is a transient or a saturated robot, not a lag; after the
+plan's end the lag is gone); a frame whose twist a safety filter changed neither grows nor
+fades it (:meth:`PlannedTracker.hold_integral`).
+
 Classical IBVS (the baseline, no planning): ``T_c = -λ L̂⁺ (s - s_d)`` with ``L̂`` at the
 current features, at the desired ones, or their mean, and the depths of the desired pose
 (``Ẑ_j = ρ_j d̂*`` of the desired image: the usual "depth at the goal" approximation).
@@ -24,7 +35,7 @@ Gains: constant ``λ``, or ViSP's adaptive gain
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
@@ -70,6 +81,19 @@ class Controller(Protocol):
         """(n, 2) pixels: the features the controller wants at ``t``."""
 
 
+class _Integral:
+    """The integral of a :class:`PlannedTracker`: ``current`` with the frame at ``t``,
+    ``committed`` up to the frame before; ``dt`` (s) the frame's length."""
+
+    __slots__ = ("committed", "current", "dt", "t")
+
+    def __init__(self) -> None:
+        self.committed = np.zeros(6)
+        self.current = np.zeros(6)
+        self.dt = 0.0
+        self.t: float | None = None
+
+
 @dataclass(frozen=True, eq=False)
 class PlannedTracker:
     """The tracking law of §5 on a plan.
@@ -82,6 +106,12 @@ class PlannedTracker:
     is held for, ``(s*(t+T) - s*(t)) / T`` -- the exact integral of eq. 24 over the
     zero-order hold, which also stops the feed-forward exactly at the plan's end instead of
     overshooting by up to ``|∂s*/∂t| T``; ``"instant"`` is the paper's ``∂s*/∂t`` at ``t``.
+
+    integral: ``k_i`` (1/s²), 0 for the paper's proportional law; integral_band_px: the
+    integral grows only while every mark is within this distance (pixels) of its reference,
+    and fades otherwise (module docstring).  The integral is the tracker's one piece of
+    state: one tracker per episode, its frames in time order; calls at the same ``t`` give
+    the same twist.
     """
 
     plan: Plan
@@ -90,6 +120,9 @@ class PlannedTracker:
     gain: Gain = Gain()
     frame_period: float = 0.04
     feedforward: Literal["frame", "instant"] = "frame"
+    integral: float = 0.0
+    integral_band_px: float = 10.0
+    _state: _Integral = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.d_star) and self.d_star > 0):
@@ -99,9 +132,42 @@ class PlannedTracker:
         if self.feedforward not in ("frame", "instant"):
             raise ValueError(f"feedforward must be 'frame' or 'instant', "
                              f"got {self.feedforward!r}")
+        for name in ("integral", "integral_band_px"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        object.__setattr__(self, "_state", _Integral())
 
     def reference(self, t: float) -> np.ndarray:
         return self.plan.s(t)
+
+    @property
+    def integral_twist(self) -> np.ndarray:
+        """(6,) m/s, rad/s: the integral term ``k_i Σ e Δt`` of the last frame."""
+        st = self._state
+        return self.integral * st.current
+
+    def hold_integral(self) -> None:
+        """Take back the last frame's growth of the integral (a safety filter changed that
+        frame's twist: the error it then leaves is not the tracker's lag)."""
+        st = self._state
+        st.current = st.committed.copy()
+
+    def _integrated(self, t: float, e: np.ndarray, error_px: float) -> np.ndarray:
+        """The integral ``Σ e Δt`` (6,) with the frame at ``t`` (task error ``e``, largest
+        mark error ``error_px``) included; the frame before it is committed."""
+        st = self._state
+        if st.t is None or t != st.t:
+            if st.t is not None and t < st.t:
+                raise ValueError(f"frames must come in time order: t = {t} after {st.t}")
+            st.committed = st.current.copy()
+            st.dt = self.frame_period if st.t is None else t - st.t
+            st.t = t
+        if t <= self.plan.duration and error_px <= self.integral_band_px:
+            st.current = st.committed + e * st.dt
+        else:  # the plan has ended, or the error is no lag: what was learnt fades out
+            st.current = st.committed * math.exp(-0.5 * self.gain.lam0 * st.dt)
+        return st.current
 
     def reference_velocity(self, t: float, s_ref: np.ndarray | None = None) -> np.ndarray:
         """(n, 2) pixels/s: the feed-forward velocity used at ``t`` (see ``feedforward``);
@@ -120,9 +186,14 @@ class PlannedTracker:
         L = interaction_matrix(self.camera, s_ref, self.plan.rho_at(t), self.d_star)
         L_pinv = np.linalg.pinv(L)
         seen_ref = s_ref if t_img == t else self.plan.s(t_img)
-        e = L_pinv @ (np.asarray(s, dtype=float) - seen_ref).ravel()
+        diff = np.asarray(s, dtype=float) - seen_ref
+        e = L_pinv @ diff.ravel()
         ff = L_pinv @ self.reference_velocity(t, s_ref).ravel()
-        return -self.gain(float(np.max(np.abs(e)))) * e + ff
+        twist = -self.gain(float(np.max(np.abs(e)))) * e + ff
+        if self.integral > 0.0:
+            error_px = float(np.sqrt(np.max(np.sum(diff * diff, axis=1))))
+            twist = twist - self.integral * self._integrated(t, e, error_px)
+        return twist
 
 
 @dataclass(frozen=True, eq=False)

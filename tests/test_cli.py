@@ -404,6 +404,24 @@ def test_simulate_is_closed_loop_unless_open_loop_is_asked(capsys):
     assert "open loop" in human and "max camera speed" in human
 
 
+def test_simulate_integral_option(capsys):
+    """--integral 0 is the proportional law through the filter: on the run where the lag
+    matters (occlusion-3-013, evaluation seed 3) it tracks worse than the default; a
+    negative gain is refused in one line."""
+    from vsplan.control.evaluation import scene_seed
+
+    scene = str(SCENE_FILES[0].parent / "occlusion-3-013.json")
+    noisy = ["--noise", "0.5", "--calibration-error", "0.05", "--converge-px", "1.5",
+             "--seed", str(scene_seed(3, "occlusion-3-013")), "--json"]
+    assert main(["simulate", scene, *noisy]) == 0
+    pi = json.loads(capsys.readouterr().out)["max_tracking_error_px"]
+    assert main(["simulate", scene, *noisy, "--integral", "0"]) == 0
+    p = json.loads(capsys.readouterr().out)["max_tracking_error_px"]
+    assert pi < 5.0 < p
+    assert main(["simulate", scene, "--integral", "-1"]) == 2
+    assert "integral" in capsys.readouterr().err
+
+
 def test_evaluate_planner_closed_loop_writes_the_report(tmp_path, capsys):
     scenes = tmp_path / "s"
     scenes.mkdir()

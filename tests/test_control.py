@@ -239,7 +239,7 @@ def test_noise_and_calibration_error_still_converge(perturbed_runs, name):
 #: With a 5 % calibration error the planned image trajectories are those of a distorted
 #: reconstruction, which no motion of the true target reproduces exactly: on
 #: occlusion-3-013 (seed 1) the best least-squares image of the true target is already
-#: 5.18 px away from s*(t) somewhere (docs/control.md; checked below), so no
+#: 5.16 px away from s*(t) somewhere (docs/control.md; checked below), so no
 #: least-squares image-based law can stay within 5 px there.
 _INCONSISTENT = {"occlusion-3-013"}
 

@@ -274,3 +274,16 @@ def test_a_noise_clearance_that_blocks_the_field_falls_back_to_the_base_clearanc
     assert p.method == "potential_field"
     assert any("base clearance 0.5 px" in w for w in p.warnings)
     assert_constraints_hold(p, scene, 8)
+
+
+def test_the_base_clearance_warning_survives_the_rescue():
+    """A generated occlusion scene (seed 3, index 24) with noise_px = 1: the field is stuck
+    with the noise's clearance and again with the base one, so the rescue plans it; the
+    plan still says that it keeps only the base clearance."""
+    from vsplan.scenes.generator import generate
+
+    scene = generate(25, 3, "occlusion")[24]
+    p = plan(PlanRequest.from_dict(request_of(scene, noise_px=1.0)))
+    assert p.method == "rescued"
+    assert any("base clearance 0.5 px" in w for w in p.warnings)
+    assert_constraints_hold(p, scene, 8)
