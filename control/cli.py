@@ -45,6 +45,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         settings = SimulationSettings(converge_px=converge, latency_frames=int(args.latency),
                                       max_acceleration=acceleration)
         gain = Gain(args.gain, adaptive=args.adaptive_gain)
+        if args.integral is not None:
+            if args.controller != "planned":
+                raise ValueError("--integral is a gain of the planned tracker; classical IBVS "
+                                 "has none")
+            if not (math.isfinite(args.integral) and args.integral >= 0):
+                raise ValueError(f"--integral must be a finite number >= 0, "
+                                 f"got {args.integral!r}")
     except SceneError as exc:
         print(f"vsplan simulate: {_one_line(args.scene)}: {_one_line(exc)}", file=sys.stderr)
         return 2

@@ -11,7 +11,7 @@ Methods (the same robot, gain and Cartesian speed limits for all; ``docs/control
 | ``planner_pf`` | the planner, potential field only (``rescue: false``), tracked |
 | ``planner_rescue`` | the planner with the NLP rescue (the default), tracked |
 | ``planner_refine`` | the planner with ``refine: true`` (and rescue), tracked |
-| ``planner_closed_loop`` | rescue + closed loop (safety filter, new image at rest) |
+| ``planner_closed_loop`` | rescue + closed loop (safety filter, integral, new image at rest) |
 
 Every method but ``planner_closed_loop`` runs open loop (``closed_loop=False``: the
 paper's law alone, or classical IBVS).  Every method of a scene starts from the same robot

@@ -14,8 +14,9 @@ camera stay 5 cm above it.  A cheap reach test (every required camera position w
 are then solved exactly: damped least-squares IK of the initial pose from a few elbow-up
 seeds, then IK warm-started along the required poses in order (the path the robot will
 follow) up to the desired pose, each solution within ``MAX_JOINT_JUMP`` of the previous one
-(no jump to another IK branch).  Self-collisions and collisions with the target are not
-modelled.  The first candidate whose whole chain converges with every configuration at
+(no jump to another IK branch).  Self-collisions, collisions with the target and with the
+mounting plane (the links may pass below it; only the marks and the camera are kept above
+it) are not modeled.  The first candidate whose whole chain converges with every configuration at
 least ``MIN_LIMIT_MARGIN`` from the joint limits and at least ``MIN_SINGULAR`` from a
 singularity (smallest singular value of ``J_c``) is kept, the best conditioned of the first
 few that pass.
@@ -30,14 +31,14 @@ wrist offsets; skipped for another kinematic structure).  Every camera pose fixe
 singularity-free path (shoulder left/right, wrist flipped or not) this gives in closed form
 the shoulder pan angle, the sine of the wrist angle ``q5`` and the distance ``rho`` in the
 arm's plane from the shoulder-lift axis to the ``wrist_1`` axis, which the two links must
-span.  The placement ``oMstar`` (translation and rotation, 6 parameters) is optimised with
-scipy's SLSQP to maximise the smallest of the kinematic margins over the path -- stretch
+span.  The placement ``oMstar`` (translation and rotation, 6 parameters) is optimized with
+scipy's SLSQP to maximize the smallest of the kinematic margins over the path -- stretch
 ``a2 + a3 - rho``, fold ``rho - rho_fold`` (elbow at its limit less ``MIN_LIMIT_MARGIN``),
 shoulder ``h - d4`` (distance of the wrist from the pan axis) and ``WRIST_WEIGHT * |sin
 q5|`` -- under the two height constraints, from the :data:`FALLBACK_STARTS` best grid
-candidates of each branch (ranked by the same margin).  The optimised placements with a
+candidates of each branch (ranked by the same margin).  The optimized placements with a
 positive margin are then checked exactly like the grid's (same IK chain and checks; seeds
-on the optimised branch first, then :data:`SEEDS`), and the best conditioned of the first
+on the optimized branch first, then :data:`SEEDS`), and the best conditioned of the first
 ``keep`` that pass is kept.  No randomness: the same inputs give the same placement.
 """
 
@@ -76,10 +77,12 @@ SEEDS = (
 )
 #: Fallback: metres of kinematic margin one unit of ``|sin q5|`` is worth.
 WRIST_WEIGHT = 0.3
-#: Fallback: optimisations started from the best grid candidates of each IK branch.
+#: Fallback: optimizations started from the best grid candidates of each IK branch.
 FALLBACK_STARTS = 3
-#: Fallback: the optimised heights keep this much (m) above the minimum ones.
+#: Fallback: the optimized heights keep this much (m) above the minimum ones.
 HEIGHT_BUFFER = 1e-3
+#: Fallback: tolerance (m, and on rotation entries) of the test of the UR structure.
+ARM_TOL = 1e-6
 #: The four IK branches (shoulder side, sign of ``sin q5``) of the fallback.
 BRANCHES = ((1, 1), (1, -1), (-1, 1), (-1, -1))
 
@@ -146,7 +149,7 @@ def place_scene(
     points: (n, 3) the marks in ``F*``, metres; star_poses: the camera poses ``starMc`` the
     robot must reach, in order (the first is the initial pose; the desired pose, identity,
     is appended if missing).  The grid is tried first; only when none of its candidates
-    passes, the optimised fallback (module docstring).  Raises :class:`RobotError` if
+    passes, the optimized fallback (module docstring).  Raises :class:`RobotError` if
     neither finds a placement.
     """
     poses = list(star_poses)
@@ -175,13 +178,16 @@ def place_scene(
             passed.append(got)
             if len(passed) >= keep:
                 break
+    fallback = "the optimized fallback found none"
     if not passed:
-        passed = _fallback(robot, data, pts, poses, keep)
+        if _arm_geometry(robot) is None:
+            fallback = "no optimized fallback: the robot is not a UR-type arm"
+        else:
+            passed = _fallback(robot, data, pts, poses, keep)
     if not passed:
         raise RobotError(
             f"no placement of the target makes the {len(poses)} camera poses "
-            f"reachable ({min(len(scored), max_exact)} candidates solved, and the "
-            f"optimised fallback found none)"
+            f"reachable ({min(len(scored), max_exact)} candidates solved; {fallback})"
         )
     return max(passed, key=lambda p: p.min_singular)
 
@@ -216,7 +222,7 @@ def _solve_chain(
     return None
 
 
-# --- fallback: optimised placement on the UR arm's geometry ---------------------------
+# --- fallback: optimized placement on the UR arm's geometry ---------------------------
 
 
 @dataclass(frozen=True)
@@ -255,15 +261,22 @@ def _arm_geometry(robot: Robot) -> _ArmGeometry | None:
     R = [np.asarray(model.jointPlacements[j].rotation) for j in range(7)]
     t = [np.asarray(model.jointPlacements[j].translation) for j in range(7)]
     w_axis = np.eye(3)[axes[names[5]]]
+    tol = ARM_TOL
+
+    def near(a: np.ndarray | float, b: np.ndarray | float) -> bool:
+        return bool(np.all(np.abs(np.asarray(a) - np.asarray(b)) <= tol))
+
     ok = (
-        np.allclose(R[1], np.eye(3))
-        and all(np.allclose(R[j][:, 1], [0.0, 1.0, 0.0]) for j in (2, 3, 4))
-        and abs(R[5][1, 2]) < 1e-9  # the wrist_2 axis is normal to y_arm
-        and abs((R[6] @ w_axis)[2]) < 1e-9  # the wrist_3 axis is normal to wrist_2's
-        and np.allclose(t[2][[0, 2]], 0.0)
-        and np.allclose([t[3][0], t[4][0]], 0.0)
-        and np.allclose(t[5][[0, 2]], 0.0)
-        and np.allclose(t[6][:2], 0.0)
+        all(model.parents[j] == j - 1 for j in range(1, 7))  # a serial chain
+        and near(R[1], np.eye(3))
+        and all(near(R[j][:, 1], [0.0, 1.0, 0.0]) for j in (2, 3, 4))
+        and near(R[3], np.eye(3))  # the elbow is straight at q3 = 0 (rho_fold assumes it)
+        and near(R[5][1, 2], 0.0)  # the wrist_2 axis is normal to y_arm
+        and near((R[6] @ w_axis)[2], 0.0)  # the wrist_3 axis is normal to wrist_2's
+        and near(t[2][[0, 2]], 0.0)
+        and near([t[3][0], t[4][0]], 0.0)
+        and near(t[5][[0, 2]], 0.0)
+        and near(t[6][:2], 0.0)
         and model.frames[robot.camera_frame].parentJoint == 6
     )
     if not ok:
@@ -323,7 +336,7 @@ def _kinematic_margins(
 def _fallback(
     robot: Robot, data: pin.Data, pts: np.ndarray, poses: Sequence[pin.SE3], keep: int
 ) -> list[Placement]:
-    """The placements of the optimised fallback that pass the exact checks (at most
+    """The placements of the optimized fallback that pass the exact checks (at most
     ``keep``; empty when none does or the robot is not a UR arm)."""
     arm = _arm_geometry(robot)
     if arm is None:
@@ -353,7 +366,7 @@ def _fallback(
 
     results = []
     for i, (branch, start) in enumerate(starts):
-        margin, oMstar = _optimise(arm, start, branch, w_pos, w_axis, pts, cams)
+        margin, oMstar = _optimize(arm, start, branch, w_pos, w_axis, pts, cams)
         marks = pts @ oMstar.rotation.T + oMstar.translation
         world = cams @ oMstar.rotation.T + oMstar.translation
         if (
@@ -376,7 +389,7 @@ def _fallback(
     return passed
 
 
-def _optimise(
+def _optimize(
     arm: _ArmGeometry,
     start: pin.SE3,
     branch: tuple[int, int],
@@ -385,7 +398,7 @@ def _optimise(
     pts: np.ndarray,
     cams: np.ndarray,
 ) -> tuple[float, pin.SE3]:
-    """SLSQP from ``start``: the ``oMstar`` maximising the smallest kinematic margin on
+    """SLSQP from ``start``: the ``oMstar`` maximizing the smallest kinematic margin on
     ``branch`` with the marks and cameras above their minimum heights; returns ``(margin,
     oMstar)``.  Variables: translation, rotation vector applied on the right of the start's
     rotation, and the margin."""

@@ -343,9 +343,9 @@ def simulate_scene(scene: dict[str, Any], *,
     law with integral action (:func:`closed_loop_integral`) through the safety filter
     (``filter_settings``: its ``FilterSettings``, default ones), and up to
     :data:`MAX_REMEASURE` new images at rest when the plan is refused for its
-    reconstruction; False: the paper's law alone, planned once.  integral: the tracker's
-    ``k_i`` (1/s²); default :func:`closed_loop_integral` in closed loop, 0 (the paper's
-    proportional law) in open loop.
+    reconstruction; False: the paper's law alone, planned once.  integral: the planned
+    tracker's ``k_i`` (1/s²); default :func:`closed_loop_integral` in closed loop, 0 (the
+    paper's proportional law) in open loop; refused for classical IBVS.
 
     The robot set-up is :func:`scene_placement` (the same for every controller and
     perturbation).  Raises :class:`~vsplan.client.PlanRejected` (no plan),
@@ -353,6 +353,10 @@ def simulate_scene(scene: dict[str, Any], *,
     """
     if controller not in ("planned", "classical"):
         raise ValueError(f"controller must be 'planned' or 'classical', got {controller!r}")
+    if integral is not None and controller != "planned":
+        raise ValueError("integral is a gain of the planned tracker; classical IBVS has none")
+    if integral is not None and not (math.isfinite(integral) and integral >= 0):
+        raise ValueError(f"integral must be a finite number >= 0, got {integral!r}")
     truth = SceneTruth.from_scene(scene)
     rng = np.random.default_rng(perturbation.seed)
     cam_hat = believed_camera(truth.camera, perturbation.calibration_error, rng)

@@ -17,7 +17,11 @@ proportional): ``T_c = -λ e - k_i Σ e Δt + L̂⁺ ∂s*/∂t`` with ``e = L̂
 wrong ``L̂`` (calibration, depths) the feed-forward is wrong by a slowly varying twist, and a
 proportional law lags the reference by about that error over λ; the integral removes the
 lag.  ``k_i = λ²/4`` puts both closed-loop poles of ``ë + λ ė + k_i e = 0`` at ``-λ/2``
-(critical damping).  The integral is kept from winding up: it grows only while the plan
+(critical damping; with the adaptive gain, λ is ``lam0`` here, which the gain stays close
+to while the error is small enough for the integral to grow).  The errors ``e`` (m, rad:
+a pose error) of successive frames are summed as they are, each in its own camera frame:
+the bias the integral learns is itself a camera-frame twist, slowly varying along the
+path.  The integral is kept from winding up: it grows only while the plan
 runs and every mark is within ``integral_band_px`` of its reference, and fades at the rate
 λ/2 otherwise (a larger error is a transient or a saturated robot, not a lag; after the
 plan's end the lag is gone); a frame whose twist a safety filter changed neither grows nor
@@ -83,14 +87,17 @@ class Controller(Protocol):
 
 class _Integral:
     """The integral of a :class:`PlannedTracker`: ``current`` with the frame at ``t``,
-    ``committed`` up to the frame before; ``dt`` (s) the frame's length."""
+    ``committed`` up to the frame before; ``dt`` (s) the frame's length; ``grew``: the
+    frame at ``t`` added to it; ``held``: its growth was taken back."""
 
-    __slots__ = ("committed", "current", "dt", "t")
+    __slots__ = ("committed", "current", "dt", "grew", "held", "t")
 
     def __init__(self) -> None:
         self.committed = np.zeros(6)
         self.current = np.zeros(6)
         self.dt = 0.0
+        self.grew = False
+        self.held = False
         self.t: float | None = None
 
 
@@ -149,9 +156,14 @@ class PlannedTracker:
 
     def hold_integral(self) -> None:
         """Take back the last frame's growth of the integral (a safety filter changed that
-        frame's twist: the error it then leaves is not the tracker's lag)."""
+        frame's twist: the error it then leaves is not the tracker's lag).  A frame in
+        which the integral fades keeps fading; asking again about the held frame does not
+        grow it again."""
         st = self._state
-        st.current = st.committed.copy()
+        if st.grew:
+            st.current = st.committed.copy()
+            st.grew = False
+        st.held = True
 
     def _integrated(self, t: float, e: np.ndarray, error_px: float) -> np.ndarray:
         """The integral ``Σ e Δt`` (6,) with the frame at ``t`` (task error ``e``, largest
@@ -162,10 +174,12 @@ class PlannedTracker:
                 raise ValueError(f"frames must come in time order: t = {t} after {st.t}")
             st.committed = st.current.copy()
             st.dt = self.frame_period if st.t is None else t - st.t
-            st.t = t
+            st.t, st.held = t, False
         if t <= self.plan.duration and error_px <= self.integral_band_px:
-            st.current = st.committed + e * st.dt
+            st.grew = not st.held
+            st.current = st.committed + e * st.dt if st.grew else st.committed.copy()
         else:  # the plan has ended, or the error is no lag: what was learnt fades out
+            st.grew = False
             st.current = st.committed * math.exp(-0.5 * self.gain.lam0 * st.dt)
         return st.current
 
@@ -178,9 +192,10 @@ class PlannedTracker:
         return (self.plan.s(t + T) - (self.plan.s(t) if s_ref is None else s_ref)) / T
 
     def twist(self, t: float, s: np.ndarray, t_image: float | None = None) -> np.ndarray:
-        """``T_c = -λ L̂⁺ (s - s*(t_image)) + L̂⁺ ∂s*/∂t`` (§5): (6,) m/s, rad/s, camera
-        frame.  The image is compared with the reference of the instant it was taken; the
-        feed-forward is the one of the frame starting at ``t``."""
+        """``T_c = -λ e - k_i Σ e Δt + L̂⁺ ∂s*/∂t`` with ``e = L̂⁺ (s - s*(t_image))`` (§5
+        with the optional integral): (6,) m/s, rad/s, camera frame.  The image is compared
+        with the reference of the instant it was taken; the feed-forward is the one of the
+        frame starting at ``t``."""
         t_img = t if t_image is None else t_image
         s_ref = self.plan.s(t)
         L = interaction_matrix(self.camera, s_ref, self.plan.rho_at(t), self.d_star)

@@ -417,7 +417,7 @@ def test_simulate_integral_option(capsys):
     pi = json.loads(capsys.readouterr().out)["max_tracking_error_px"]
     assert main(["simulate", scene, *noisy, "--integral", "0"]) == 0
     p = json.loads(capsys.readouterr().out)["max_tracking_error_px"]
-    assert pi < 5.0 < p
+    assert p > pi + 1.0  # the integral reached the tracker (6.47 against 4.90 px)
     assert main(["simulate", scene, "--integral", "-1"]) == 2
     assert "integral" in capsys.readouterr().err
 

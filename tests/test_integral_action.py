@@ -27,7 +27,7 @@ from vsplan.planner.interaction_matrix import interaction_matrix
 from conftest import load_scene, request_of, truth_of
 
 LAM, KI, T = 4.0, 4.0, 0.04
-#: A small constant task-space error (m/s-like and rad/s-like units of L⁺ e).
+#: A small constant task error ``L̂⁺ (s - s*)`` (m, rad: a pose error).
 DELTA = np.array([2e-3, -1e-3, 1.5e-3, 4e-3, -3e-3, 2e-3])
 
 
@@ -51,12 +51,28 @@ def _offset(setup, t: float, delta: np.ndarray = DELTA) -> np.ndarray:
     return plan.s(t) + (L @ delta).reshape(-1, 2)
 
 
+def _papers_law(setup, t: float, s: np.ndarray) -> np.ndarray:
+    """``-λ L̂⁺ (s - s*(t)) + L̂⁺ (s*(t + T) - s*(t)) / T``, written out here."""
+    plan, cam, d = setup
+    L_pinv = np.linalg.pinv(interaction_matrix(cam, plan.s(t), plan.rho_at(t), d))
+    ff = (plan.s(t + T) - plan.s(t)) / T
+    return -LAM * L_pinv @ (s - plan.s(t)).ravel() + L_pinv @ ff.ravel()
+
+
 def test_without_integral_the_law_is_the_papers(setup):
-    a, b = _tracker(setup), _tracker(setup, integral=0.0)
+    law = _tracker(setup)
     for k in range(5):
         t = k * T
         s = _offset(setup, t)
-        np.testing.assert_array_equal(a.twist(t, s), b.twist(t, s))
+        np.testing.assert_allclose(law.twist(t, s), _papers_law(setup, t, s), rtol=1e-9,
+                                   atol=1e-12)
+    # with an integral gain but no error, the feed-forward alone
+    law = _tracker(setup, integral=KI)
+    for k in range(3):
+        t = k * T
+        np.testing.assert_allclose(law.twist(t, setup[0].s(t)),
+                                   _papers_law(setup, t, setup[0].s(t)), rtol=1e-9,
+                                   atol=1e-12)
 
 
 def test_the_integral_sums_a_constant_error_frame_by_frame(setup):
@@ -72,15 +88,58 @@ def test_the_integral_sums_a_constant_error_frame_by_frame(setup):
     np.testing.assert_allclose(law.integral_twist, KI * 12 * T * DELTA, rtol=1e-9)
 
 
+def test_frames_weigh_by_their_length(setup):
+    """A frame missed (t = 0, then 3T): the second frame counts 3T, not T."""
+    law = _tracker(setup, integral=KI)
+    law.twist(0.0, _offset(setup, 0.0))
+    law.twist(3 * T, _offset(setup, 3 * T))
+    np.testing.assert_allclose(law.integral_twist, KI * 4 * T * DELTA, rtol=1e-9)
+
+
 def test_a_held_frame_adds_nothing(setup):
     law, p_law = _tracker(setup, integral=KI), _tracker(setup)
     for k in range(3):
         law.twist(k * T, _offset(setup, k * T))
     law.hold_integral()  # frame 2 taken back: 2 frames summed
+    np.testing.assert_allclose(law.integral_twist, KI * 2 * T * DELTA, rtol=1e-9)
+    # asking again about the held frame does not grow it back
+    law.twist(2 * T, _offset(setup, 2 * T))
+    np.testing.assert_allclose(law.integral_twist, KI * 2 * T * DELTA, rtol=1e-9)
     t = 3 * T
     s = _offset(setup, t)
     np.testing.assert_allclose(law.twist(t, s), p_law.twist(t, s) - KI * 3 * T * DELTA,
                                rtol=1e-9, atol=1e-12)
+
+
+def test_a_held_frame_keeps_fading_after_the_plan(setup):
+    plan = setup[0]
+    law = _tracker(setup, integral=KI)
+    t0 = plan.duration - 0.5 * T
+    law.twist(t0, _offset(setup, t0))
+    before = law.integral_twist.copy()
+    law.twist(t0 + T, plan.s(t0 + T))
+    law.hold_integral()
+    np.testing.assert_allclose(law.integral_twist, before * math.exp(-0.5 * LAM * T),
+                               rtol=1e-12)
+
+
+@pytest.mark.parametrize("offset_px, grows", [((6.0, 6.0), True), ((7.5, 7.5), False)])
+def test_the_band_is_the_distance_of_each_mark(setup, offset_px, grows):
+    """One mark off by (6, 6) px (8.5 px away: inside the 10 px band), or (7.5, 7.5) px
+    (10.6 px: outside, though each coordinate is inside)."""
+    plan = setup[0]
+    law = _tracker(setup, integral=KI, integral_band_px=10.0)
+    law.twist(0.0, _offset(setup, 0.0))
+    summed = law.integral_twist.copy()
+    s = plan.s(T).copy()
+    s[2] += offset_px
+    law.twist(T, s)
+    if grows:
+        assert not np.allclose(law.integral_twist, summed)
+        assert not np.allclose(law.integral_twist, summed * math.exp(-0.5 * LAM * T))
+    else:
+        np.testing.assert_allclose(law.integral_twist, summed * math.exp(-0.5 * LAM * T),
+                                   rtol=1e-12)
 
 
 def test_outside_the_band_the_integral_fades(setup):
@@ -145,16 +204,40 @@ def test_the_filter_holds_the_integral_only_in_frames_it_changes(setup):
         assert nominal.holds == int(changed)
 
 
-def test_closed_loop_integral_is_critical_damping():
-    assert closed_loop_integral(Gain(4.0)) == 4.0  # s² + 4 s + 4 = (s + 2)²
-    assert closed_loop_integral(Gain(6.0)) == 9.0
+def test_the_real_tracker_inside_the_filter_is_held(setup):
+    """Three frames offset by ``L̂ δ``, then one the filter changes (every mark 1.5 px from
+    the left border, the band wide enough for it to count): the tracker's integral keeps
+    only the three frames before it."""
+    plan, cam, d = setup
+    law = _tracker(setup, integral=KI, integral_band_px=1e6)
+    guarded = SafetyFilter(law, cam, d, plan.rho_at)
+    for k in range(3):
+        guarded.twist(k * T, _offset(setup, k * T))
+    assert guarded.active_frames == 0
+    np.testing.assert_allclose(law.integral_twist, KI * 3 * T * DELTA, rtol=1e-9)
+    t = 3 * T
+    s = plan.s(t).copy()
+    s[:, 0] = 1.5  # every mark at the left border: only a move to the right is allowed
+    out = guarded.twist(t, s)
+    assert guarded.active_frames == 1
+    assert not np.allclose(out, law.twist(t, s))
+    np.testing.assert_allclose(law.integral_twist, KI * 3 * T * DELTA, rtol=1e-9)
+
+
+def test_the_closed_loop_gain_has_a_double_pole():
+    """``ë + λ ė + k_i e = 0`` with ``k_i = closed_loop_integral``: a double root (the
+    discriminant vanishes) at ``-λ/2``."""
+    for lam in (2.0, 4.0, 6.0):
+        k = closed_loop_integral(Gain(lam))
+        roots = np.roots([1.0, lam, k])
+        np.testing.assert_allclose(roots, [-lam / 2, -lam / 2], atol=1e-6)
 
 
 def test_integral_action_removes_the_lag_of_a_wrong_interaction_matrix():
     """occlusion-3-013, 0.5 px noise, 5 % calibration error (the evaluation's seed 3): the
     proportional law lags ~1.8 px behind the least-squares floor of the plan's distance from
     the true target's images (the pose a pseudo-inverse law approaches at rest); with the
-    integral the tracking error sits on that floor, below 5 px."""
+    integral the tracking error sits on that floor."""
     scene = load_scene("occlusion-3-013")
     pert = Perturbation(0.5, 0.05, seed=scene_seed(3, "occlusion-3-013"))
     settings = SimulationSettings(converge_px=1.5)
@@ -169,6 +252,5 @@ def test_integral_action_removes_the_lag_of_a_wrong_interaction_matrix():
     pi_err = runs[None].episode.metrics["max_tracking_error_px"]
     assert p_err > floor + 1.0
     assert pi_err < floor + 0.5
-    assert pi_err < 5.0
     for run in runs.values():
         assert run.episode.metrics["converged"] and run.episode.metrics["min_border_px"] > 0

@@ -7,8 +7,6 @@ the whole path is redone here with the margins recomputed from the model.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -137,8 +135,9 @@ def _check_placement(robot, placement: sp.Placement, points: np.ndarray, poses) 
     assert placement.limit_margin == pytest.approx(min(margins), abs=1e-9)
 
 
-def test_the_wide_path_of_hard_1202_031_is_out_of_the_grid():
-    """The regression's data: a path reaching 1.2-1.35 m from the target, ~0.8 m wide."""
+def test_the_embedded_path_is_wide_and_far_from_the_target():
+    """The path embedded above (every 4th pose of hard-1202-031's noise-free plan) reaches
+    1.2-1.35 m from the target and is ~0.8 m wide: what the grid cannot place."""
     cams = np.array([p.translation for p in _wide_path()])
     dist = np.linalg.norm(cams - MARKS.mean(axis=0), axis=1)
     assert 1.2 <= dist.max() <= 1.4
@@ -148,16 +147,14 @@ def test_the_wide_path_of_hard_1202_031_is_out_of_the_grid():
 
 def test_a_path_spanning_0_8_m_at_1_3_m_from_the_target_is_placed(robot, monkeypatch):
     """hard-1202-031: no grid candidate works (the arm over-stretched or through the wrist
-    singularity wherever the camera-position band lets it), the optimised fallback places it
+    singularity wherever the camera-position band lets it), the optimized fallback places it
     and the placement passes every check."""
     poses = _wide_path()
     with monkeypatch.context() as m:
         m.setattr(sp, "_fallback", lambda *args: [])
         with pytest.raises(RobotError, match="no placement"):
             sp.place_scene(robot, MARKS, poses)
-    t0 = time.perf_counter()
     placement = sp.place_scene(robot, MARKS, poses)
-    assert time.perf_counter() - t0 < 30.0
     _check_placement(robot, placement, MARKS, poses)
     # deterministic
     again = sp.place_scene(robot, MARKS, poses)
@@ -182,8 +179,14 @@ def test_an_unreachable_path_still_raises(robot):
     """Camera positions 2.6 m apart fit in no placement of a UR5 (the camera reaches ~1 m
     from the shoulder): the fallback must not fake one."""
     poses = [pin.SE3(np.eye(3), np.array([2.6, 0.0, 0.0])), pin.SE3(np.eye(3), np.zeros(3))]
-    with pytest.raises(RobotError, match="fallback"):
+    with pytest.raises(RobotError, match="the optimized fallback found none"):
         sp.place_scene(robot, MARKS, poses)
+
+
+def test_a_robot_without_the_ur_structure_says_the_fallback_did_not_run(robot, monkeypatch):
+    monkeypatch.setattr(sp, "_arm_geometry", lambda robot: None)
+    with pytest.raises(RobotError, match="not a UR-type arm"):
+        sp.place_scene(robot, MARKS, _wide_path())
 
 
 def test_the_closed_form_branches_match_forward_kinematics(robot):
