@@ -2,9 +2,9 @@
 
 Frames and units as in ``docs/api.md``: ``features`` (N, n, 2) pixels, ``rho`` (N, n)
 ``Z/d*``, ``camera_path`` (N, 6) ``[t/d*, uθ]`` of the planned frame in ``F*``, ``times``
-(N,) seconds.  ``s(t)``, ``s_dot(t)`` and ``rho_at(t)`` evaluate the C2 splines (scipy
-``PPoly``) at any time, clamped to ``[0, duration]`` (the plan holds the desired image
-after its end).
+(N,) seconds.  ``s(t)``, ``s_dot(t)``, ``s_ddot(t)`` and ``rho_at(t)`` evaluate the C2
+splines (scipy ``PPoly``) at any time, clamped to ``[0, duration]`` (the plan holds the
+desired image after its end; the derivatives are zero outside it).
 """
 
 from __future__ import annotations
@@ -187,6 +187,14 @@ class Plan:
         v = self._s.derivative()(self._clamp(tt)).reshape(tt.shape + (self.n_marks, 2))
         after = (tt > self.duration) | (tt < 0.0)
         return np.where(after[..., None, None], 0.0, v)
+
+    def s_ddot(self, t: float | np.ndarray) -> np.ndarray:
+        """``∂²s*/∂t²``: pixels/s², shape ``t.shape + (n, 2)``; zero before the start and
+        after the end."""
+        tt = np.asarray(t, dtype=float)
+        a = self._s.derivative(2)(self._clamp(tt)).reshape(tt.shape + (self.n_marks, 2))
+        after = (tt > self.duration) | (tt < 0.0)
+        return np.where(after[..., None, None], 0.0, a)
 
     def rho_at(self, t: float | np.ndarray) -> np.ndarray:
         """``ρ*(t) = Z/d*``: shape ``t.shape + (n,)``."""

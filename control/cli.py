@@ -26,7 +26,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
     from .robot import RobotError
     from .servoing import Perturbation, SceneError, SceneTruth, simulate_scene
-    from .simulation import SimulationSettings
+    from .simulation import SimulationSettings, converge_threshold
     from .tracking_law import Gain
 
     scene, problem = read_scene(args.scene)
@@ -36,7 +36,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.plot and (problem := _unwritable_figure(args.plot)) is not None:
         print(f"vsplan simulate: --plot: {problem}", file=sys.stderr)
         return 2
-    converge = args.converge_px if args.converge_px is not None else 0.5 + 2.0 * args.noise
+    converge = (args.converge_px if args.converge_px is not None
+                else converge_threshold(args.noise))
     try:
         SceneTruth.from_scene(scene)
         perturbation = Perturbation(noise_px=args.noise, calibration_error=args.calibration_error,

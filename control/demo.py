@@ -33,7 +33,7 @@ from vsplan.planner.camera import Camera
 
 from .robot import load_ur5
 from .servoing import Perturbation, SceneRun, simulate_scene
-from .simulation import SimulationSettings
+from .simulation import SimulationSettings, converge_threshold
 
 CASES = (
     ("a", "no repulsive potential", {"visibility": {"enabled": False}, "occlusions": []}),
@@ -67,7 +67,7 @@ def run_demo(out: str | Path, *, server: str | None = None, scene_name: str = "p
     zetas = [c.min_distance for c in constraints]
     robot = load_ur5()
     noise = perturbation.noise_px if perturbation else 0.0
-    settings = SimulationSettings(converge_px=0.5 + 2.0 * noise)
+    settings = SimulationSettings(converge_px=converge_threshold(noise))
     runs: dict[str, SceneRun] = {}
     rows = []
     for key, label, options in CASES:

@@ -91,7 +91,7 @@ def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
 
     from .robot import RobotError
     from .servoing import Perturbation, PlacementFailed, SceneError, simulate_scene
-    from .simulation import SimulationSettings
+    from .simulation import SimulationSettings, converge_threshold
 
     if method not in _SPEC:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -114,7 +114,7 @@ def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
                              perturbation=Perturbation(
                                  noise_px=noise_px, calibration_error=calibration_error,
                                  seed=scene_seed(seed, str(row["scene"]))),
-                             settings=SimulationSettings(converge_px=0.5 + 2.0 * noise_px))
+                             settings=SimulationSettings(converge_px=converge_threshold(noise_px)))
     except PlannerError as exc:
         row["outcome"] = NO_PLAN
         row["error"] = f"no plan: {getattr(exc, 'code', 'error')}: {exc}"[:300]

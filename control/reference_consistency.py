@@ -101,7 +101,7 @@ def reference_consistency(camera: Camera, points: np.ndarray, features: np.ndarr
 
     def marks(x: np.ndarray, k: int) -> np.ndarray:
         R = Rotation.from_rotvec(x[:3]).as_matrix()
-        px, _ = camera.project((P - x[3:]) @ R)
+        px, _ = camera.project_pose(P, R, x[3:])
         return px - F[k]
 
     x = np.concatenate([Rotation.from_matrix(start_rotation).as_rotvec(),

@@ -47,7 +47,7 @@ from vsplan.planner.parameterization import rotation_from_utheta
 
 from .robot import Robot, RobotError, load_ur5
 from .scene_placement import Placement, place_scene
-from .simulation import Episode, SimulationSettings, run_episode
+from .simulation import FRAME_PERIOD, Episode, SimulationSettings, run_episode
 from .tracking_law import ClassicalIBVS, Gain, PlannedTracker
 
 #: New frames at rest the closed loop takes of the initial image when the plan is refused
@@ -175,7 +175,7 @@ class SceneTruth:
                                  "min_distance >= 0 are needed")
             occ.append(OcclusionConstraint(j, tuple(poly), zeta))
         M = pin.SE3(R, t)
-        initial_px, z_i = cam.project((X - t) @ R)
+        initial_px, z_i = cam.project_pose(X, R, t)
         desired_px, z_d = cam.project(X)
         if min(z_i.min(), z_d.min()) <= 0:
             raise SceneError("a mark is behind the initial or the desired camera")
@@ -372,7 +372,7 @@ def simulate_scene(scene: dict[str, Any], *,
          "occlusions": [dict(o) for o in scene.get("occlusions", ())],
          "noise_px": noise, "timing": {"d_star": d_hat_plane}},
         dict(plan_options or {}))
-    frame_period = float(request.get("frame_period", 0.04))
+    frame_period = float(request.get("frame_period", FRAME_PERIOD))
     settings = replace(settings or SimulationSettings(), noise_px=noise,
                        frame_period=frame_period, seed=perturbation.seed + 1)
     robot = robot or load_ur5()

@@ -51,10 +51,21 @@ from vsplan.planner.barriers import (
     occlusion_distances,
 )
 from vsplan.planner.camera import Camera
+from vsplan.planner.request import DEFAULTS
 
 from .robot import Robot, damped_pinv_solve
 from .scene_placement import Placement
 from .tracking_law import Controller
+
+#: The vision period (s) the planner's requests default to; the simulator's and the
+#: tracker's default too.
+FRAME_PERIOD = float(DEFAULTS["frame_period"])
+
+
+def converge_threshold(noise_px: float) -> float:
+    """The final-error threshold (pixels) of an episode with pixel noise σ = ``noise_px``:
+    ``0.5 + 2σ`` (a measured image is within ~2σ of the true one)."""
+    return 0.5 + 2.0 * noise_px
 
 
 @dataclass(frozen=True)
@@ -70,7 +81,7 @@ class SimulationSettings:
     of the noise."""
 
     rate_hz: float = 1000.0
-    frame_period: float = 0.04
+    frame_period: float = FRAME_PERIOD
     latency_frames: int = 0
     noise_px: float = 0.0
     converge_px: float = 0.5
@@ -138,9 +149,7 @@ def _true_pixels(camera: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarra
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (..., n, 2) and depths (..., n) of ``points`` (n, 3) in F* seen from the
     camera poses ``*R_c`` (..., 3, 3), ``*t_c`` (..., 3)."""
-    Xc = np.einsum("...ji,...nj->...ni", R, points[None, :, :] - t[..., None, :]) \
-        if R.ndim == 3 else (points - t) @ R
-    return camera.project(Xc)
+    return camera.project_pose(points, R, t)
 
 
 def _attribute(controller: Any, name: str) -> Any:

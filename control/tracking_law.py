@@ -40,13 +40,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from vsplan.client import Plan
 from vsplan.planner.camera import Camera
 from vsplan.planner.interaction_matrix import interaction_matrix
+from vsplan.planner.request import DEFAULTS
 
 
 @dataclass(frozen=True)
@@ -73,6 +73,28 @@ class Gain:
             return self.lam0
         a = self.lam0 - self.lam_inf
         return a * math.exp(-self.slope * x / a) + self.lam_inf
+
+
+@runtime_checkable
+class ReferenceTrajectory(Protocol):
+    """What the tracking law needs of a plan: the reference image trajectory and its depth
+    ratios at any time ``t`` (s).  Both the planner's ``Plan`` and the SDK's ``Plan``
+    satisfy it (so a plan made in-process is tracked without going through JSON).
+
+    ``s(t)`` (n, 2) pixels, ``s_dot(t)`` pixels/s, ``s_ddot(t)`` pixels/s², ``rho_at(t)``
+    (n,) ``Z/d*``; ``duration`` s.  After the end ``s`` holds the desired image and the
+    derivatives are zero."""
+
+    @property
+    def duration(self) -> float: ...
+
+    def s(self, t: float | np.ndarray) -> np.ndarray: ...
+
+    def s_dot(self, t: float | np.ndarray) -> np.ndarray: ...
+
+    def s_ddot(self, t: float | np.ndarray) -> np.ndarray: ...
+
+    def rho_at(self, t: float | np.ndarray) -> np.ndarray: ...
 
 
 class Controller(Protocol):
@@ -105,7 +127,8 @@ class _Integral:
 class PlannedTracker:
     """The tracking law of §5 on a plan.
 
-    plan: the SDK's plan (splines ``s*``, ``∂s*/∂t``, ``ρ*``); camera: the intrinsics the
+    plan: a :class:`ReferenceTrajectory` (the planner's or the SDK's plan: splines ``s*``,
+    ``∂s*/∂t``, ``ρ*``); camera: the intrinsics the
     controller believes (``Â``); d_star: ``d̂*`` metres; gain: λ; frame_period: the vision
     period ``T`` (s) over which the twist is held.
 
@@ -121,11 +144,11 @@ class PlannedTracker:
     the same twist.
     """
 
-    plan: Plan
+    plan: ReferenceTrajectory
     camera: Camera
     d_star: float
     gain: Gain = Gain()
-    frame_period: float = 0.04
+    frame_period: float = float(DEFAULTS["frame_period"])
     feedforward: Literal["frame", "instant"] = "frame"
     integral: float = 0.0
     integral_band_px: float = 10.0

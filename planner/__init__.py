@@ -4,7 +4,7 @@ One entry point, :func:`plan`, from a :class:`PlanRequest` (or its JSON form) to
 :class:`Plan`.  The modules follow the paper, one idea each:
 
 ========================  ==========================================================
-``camera``                intrinsics ``A``, the one projection, pixel conventions
+``camera``                intrinsics ``A``, the one frame transform and projection
 ``parameterization``      ``Υ = [t/d*, uθ]`` and ``M`` (eq. 20)
 ``scaled_reconstruction`` homography / essential matrix, decomposition (§3.1, eq. 16)
 ``plane_check``           is the claimed plane one plane? is a face seen from both sides?
@@ -12,6 +12,8 @@ One entry point, :func:`plan`, from a :class:`PlanRequest` (or its JSON form) to
 ``interaction_matrix``    ``L`` in pixels (eqs. 9, 20), ``∂s/∂Υ = L M``
 ``barriers``              V1 visibility, V2 self-occlusion (§3.5, eqs. 18-22)
 ``potential_field``       the modified potential field and its escape (§2, §3.4)
+``corner_rounding``       the field's corners rounded before the timing law
+``path_refinement``       the CasADi NLP: smoothing and rescue with hard barriers
 ``timing_law``            sample times and C2 splines (§4, eq. 23)
 ``request``               the request: strict JSON, fields, defaults, the one validator
 ``cost_model``            the work limits of a request and its time budget

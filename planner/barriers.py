@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import PlanningFailed
+
 #: Up to this many polygon edges, one image is evaluated in plain floats (faster).
 _SCALAR_EDGES = 64
 
@@ -67,6 +69,47 @@ def border_clearances(pixels: np.ndarray, width: float, height: float) -> np.nda
     p = np.asarray(pixels, dtype=float)
     u, v = p[..., 0], p[..., 1]
     return np.stack([u, width - u, v, height - v], axis=-1)
+
+
+#: A mark closer than this (pixels) to an image limit at an end of the path lies on it: the
+#: visibility barrier is infinite there.
+ON_LIMIT_PX = 1e-6
+
+
+def endpoint_clearances(ends: np.ndarray, width: float, height: float,
+                        constraints: Sequence[OcclusionConstraint], *, visibility: bool = True,
+                        geometry: OcclusionGeometry | None = None
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """The clearances of the path's two ends, refused where a barrier is infinite.
+
+    ends: (2, n, 2) pixels of the initial and the desired image; visibility: whether the
+    visibility barrier acts; geometry: ``OcclusionGeometry(constraints)`` if already built.
+    Returns the border clearances (2, n, 4) (zeros when ``visibility`` is off) and the
+    signed occlusion distances (2, K) pixels.  Raises ``PlanningFailed`` (reason
+    ``infeasible_endpoint``) for a mark within :data:`ON_LIMIT_PX` of an image limit, or a
+    constrained mark at or below its ``min_distance`` from its polygon, in either image.
+    """
+    which = ("initial", "desired")
+    E = np.asarray(ends, dtype=float)
+    clear = np.zeros(E.shape[:2] + (4,))
+    if visibility:
+        clear = border_clearances(E, width, height)
+        if float(clear.min()) < ON_LIMIT_PX:
+            e, j, _ = np.unravel_index(int(np.argmin(clear)), clear.shape)
+            raise PlanningFailed(
+                f"mark {j} lies on the image limit (within {ON_LIMIT_PX:g} px) in the "
+                f"{which[e]} image, where the visibility barrier is infinite",
+                reason="infeasible_endpoint")
+    geo = geometry if geometry is not None else OcclusionGeometry(constraints)
+    d = geo.distances(E) if len(constraints) else np.zeros((len(E), 0))
+    for k, c in enumerate(constraints):
+        if float(d[:, k].min()) - c.min_distance <= 0.0:
+            worst = int(np.argmin(d[:, k]))
+            raise PlanningFailed(
+                f"mark {c.point} is {float(d[worst, k]):.3g} px from polygon "
+                f"{list(c.polygon)} in the {which[worst]} image, less than "
+                f"min_distance={c.min_distance:g} px", reason="infeasible_endpoint")
+    return clear, d
 
 
 def visibility_potential(pixels: np.ndarray, width: float, height: float,

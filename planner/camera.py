@@ -1,4 +1,9 @@
-"""Pinhole camera: intrinsics and the one projection of the project.
+"""Pinhole camera: intrinsics, the one frame transform and the one projection of the project.
+
+Frames (Pinocchio's ``aMb`` convention, the paper's ``*R_c``, ``*t_c``): a pose ``*M_c`` of the
+camera in the desired frame ``F*`` maps a mark ``X*`` given in ``F*`` to
+``X_c = *R_c^T (X* - *t_c)`` in the camera frame (:func:`to_camera_frame`); the planner,
+the simulator, the scene generator and the bounds all go through it.
 
 Pixel convention (``scene-format.md``): ``u = fx*x + skew*y + cx``, ``v = fy*y + cy`` with
 ``x = X/Z``, ``y = Y/Z`` in the camera frame (+z optical axis, +x right, +y down); the image
@@ -21,6 +26,22 @@ MAX_PIXELS = 1e6
 #: field of view near 180°, or normalized coordinates given for pixels) and ``A^-1``
 #: overflows for tiny values.
 MIN_PIXELS = 1.0
+
+
+def to_camera_frame(points: np.ndarray, rotation: np.ndarray, translation: np.ndarray
+                    ) -> np.ndarray:
+    """Marks in the camera frame: ``X_c = *R_c^T (X* - *t_c)``, row-wise.
+
+    points: (n, 3) in ``F*`` (any length unit: metres, or scaled by ``d*``); rotation
+    ``*R_c`` (3, 3) or (N, 3, 3); translation ``*t_c`` (3,) or (N, 3), the unit of
+    ``points``.  Returns (n, 3), or (N, n, 3) for N poses.
+    """
+    P = np.asarray(points, dtype=float)
+    R = np.asarray(rotation, dtype=float)
+    t = np.asarray(translation, dtype=float)
+    if R.ndim == 2:
+        return (P - t) @ R
+    return np.einsum("...ji,...nj->...ni", R, P[None, :, :] - t[..., None, :])
 
 
 @dataclass(frozen=True)
@@ -104,6 +125,13 @@ class Camera:
         """
         pixels, depth, _ = self.project_normalized(points)
         return pixels, depth
+
+    def project_pose(self, points: np.ndarray, rotation: np.ndarray, translation: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`project` of marks ``points`` (n, 3) given in ``F*``, seen from the camera
+        pose(s) ``*R_c`` (3, 3) or (N, 3, 3), ``*t_c`` (3,) or (N, 3)
+        (:func:`to_camera_frame`): pixels (..., n, 2), depths (..., n)."""
+        return self.project(to_camera_frame(points, rotation, translation))
 
     def project_normalized(self, points: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

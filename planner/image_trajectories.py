@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import Camera
+from .camera import Camera, to_camera_frame
 from .parameterization import rotation_from_utheta
 
 
@@ -29,7 +29,7 @@ def camera_frame_points(points: np.ndarray, upsilon: np.ndarray,
     """
     ups = np.asarray(upsilon, dtype=float)
     R = rotation_from_utheta(ups[3:]) if rotation is None else rotation
-    return (np.asarray(points, dtype=float) - ups[:3]) @ R  # row-wise R^T (P - t)
+    return to_camera_frame(points, R, ups[:3])
 
 
 def image_features(camera: Camera, points: np.ndarray,

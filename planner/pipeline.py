@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .barriers import OcclusionGeometry, border_clearances, occlusion_distances
+from .barriers import OcclusionGeometry, border_clearances, endpoint_clearances
 from .corner_rounding import round_corners
 from .cost_model import (
     UNLIMITED,
@@ -54,7 +54,7 @@ from .request import (  # noqa: F401  (the request contract, re-exported)
     PlanRequest,
     Visibility,
 )
-from .scaled_reconstruction import Reconstruction, reconstruct
+from .scaled_reconstruction import COINCIDE_TOL_PX, Reconstruction, reconstruct
 from .timing_law import (
     TimingLaw,
     TimingLimits,
@@ -74,10 +74,6 @@ STUCK = ("local_minimum", "max_iterations")
 OCCLUSION_CHECK_POINTS = 16
 #: Rounds of sample insertion allowed to repair a spline that may break a constraint.
 MAX_SPLINE_REFINEMENTS = 6
-#: A mark closer than this (pixels) to an image limit at an end lies on it (V1 infinite).
-ON_LIMIT_PX = 1e-6
-#: Images closer than this (pixels, every mark) are the same image: a zero-length plan.
-COINCIDE_PX = 1e-9
 #: Distance (relative to d*) beyond which a 'plane' mark is off the plane of the others.
 COPLANAR_TOL = 0.01
 
@@ -110,6 +106,8 @@ class Plan:
     times: (N,) s; features: (N, n, 2) pixels; rho: (N, n) ``Z/d*``; camera_path: (N, 6)
     ``Υ_k = [t_k/d*, (uθ)_k]`` of the planned frame in ``F*``; timing: the C2 splines;
     reconstruction: the scaled Euclidean reconstruction; diagnostics; method; warnings.
+    ``s``, ``s_dot``, ``s_ddot``, ``rho_at`` evaluate the splines at any time as the SDK's
+    plan does (the reference-trajectory protocol of the control laws).
     The arrays are the plan's own copies (left writeable: scipy's ``Rotation.from_rotvec``
     rejects read-only input).
     """
@@ -123,6 +121,41 @@ class Plan:
     diagnostics: Diagnostics
     method: str = "potential_field"
     warnings: tuple[str, ...] = ()
+
+    @property
+    def duration(self) -> float:
+        """Seconds from the initial to the desired image."""
+        return self.timing.duration
+
+    def _clamp(self, t: float | np.ndarray) -> np.ndarray:
+        return np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
+
+    def _features_at(self, t: float | np.ndarray, order: int) -> np.ndarray:
+        """The features spline's ``order``-th derivative at ``t`` (clamped), shape
+        ``t.shape + (n, 2)``; derivatives are zero outside ``[0, duration]``."""
+        tt = np.asarray(t, dtype=float)
+        spline = self.timing.features if order == 0 else self.timing.features.derivative(order)
+        v = spline(self._clamp(tt)).reshape(tt.shape + (self.features.shape[1], 2))
+        if order == 0:
+            return v
+        return np.where(((tt > self.duration) | (tt < 0.0))[..., None, None], 0.0, v)
+
+    def s(self, t: float | np.ndarray) -> np.ndarray:
+        """``s*(t)``: pixels, shape ``t.shape + (n, 2)``; the ends' images outside
+        ``[0, duration]``."""
+        return self._features_at(t, 0)
+
+    def s_dot(self, t: float | np.ndarray) -> np.ndarray:
+        """``∂s*/∂t`` (eq. 24): pixels/s, shape ``t.shape + (n, 2)``; zero outside."""
+        return self._features_at(t, 1)
+
+    def s_ddot(self, t: float | np.ndarray) -> np.ndarray:
+        """``∂²s*/∂t²``: pixels/s², shape ``t.shape + (n, 2)``; zero outside."""
+        return self._features_at(t, 2)
+
+    def rho_at(self, t: float | np.ndarray) -> np.ndarray:
+        """``ρ*(t) = Z/d*``: shape ``t.shape + (n,)``, clamped to ``[0, duration]``."""
+        return self.timing.rho(self._clamp(t))
 
     def to_dict(self, arrays: bool = False) -> dict[str, Any]:
         """The JSON response of the contract.
@@ -197,27 +230,19 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None,
     req = request if isinstance(request, PlanRequest) else PlanRequest.from_dict(request)
     check_request_cost(req)
     cam = req.camera
-    if req.visibility.enabled:
-        clear = border_clearances(np.stack([req.initial, req.desired]), cam.width, cam.height)
-        if float(clear.min()) < ON_LIMIT_PX:
-            e, j, _ = np.unravel_index(int(np.argmin(clear)), clear.shape)
-            raise PlanningFailed(
-                f"mark {j} lies on the image limit (within {ON_LIMIT_PX:g} px) in the "
-                f"{('initial', 'desired')[e]} image, where the visibility barrier is infinite",
-                reason="infeasible_endpoint")
+    ends = np.stack([req.initial, req.desired])
+    # a mark on an image limit at an end (V1 infinite): refused before any work; the
+    # occlusion constraints at the ends are checked after the reconstruction (whose
+    # refusals come first), by the same function
+    endpoint_clearances(ends, cam.width, cam.height, (), visibility=req.visibility.enabled)
     budget.check("before the reconstruction")
     rec = _reconstruction(req, budget)
     budget.check("after the reconstruction")
     warnings = list(rec.warnings)
     method, refinement = "potential_field", None
-    if np.max(np.abs(req.initial - req.desired)) <= COINCIDE_PX:
+    if np.max(np.abs(req.initial - req.desired)) <= COINCIDE_TOL_PX:
         # the camera is already at the goal: a zero-length plan of two equal samples
-        for c, d in zip(req.occlusions, occlusion_distances(req.desired, req.occlusions),
-                        strict=True):
-            if d < c.min_distance:
-                raise PlanningFailed(f"mark {c.point} is {d:.3g} px from polygon "
-                                     f"{list(c.polygon)} at the goal, less than min_distance="
-                                     f"{c.min_distance:g} px", reason="infeasible_endpoint")
+        endpoint_clearances(ends, cam.width, cam.height, req.occlusions, visibility=False)
         path = np.zeros((2, 6))
         feats = np.stack([req.desired, req.desired])
         rho = np.stack([np.asarray(rec.points)[:, 2]] * 2)

@@ -38,7 +38,7 @@ import numpy as np
 from .barriers import (
     OcclusionConstraint,
     OcclusionGeometry,
-    border_clearances,
+    endpoint_clearances,
     visibility_potential,
 )
 from .camera import Camera
@@ -46,7 +46,7 @@ from .cost_model import UNLIMITED, Budget, check_samples
 from .errors import PlanningFailed
 from .image_trajectories import camera_frame_points
 from .interaction_matrix import feature_jacobian
-from .parameterization import right_jacobian, right_jacobian_inverse, rotation_from_utheta
+from .parameterization import right_jacobian_inverse, rotation_from_utheta, velocity_jacobian
 
 CARTESIAN, CENTRED, REPULSE = "cartesian", "centred", "repulse"
 
@@ -145,16 +145,11 @@ class _Field:
         at the ends.  A constraint already broken at an end raises ``infeasible_endpoint``.
         """
         s = self.s
-        which = ("initial", "desired")
         self.margins = np.zeros((ends.shape[1], 4))
         self.safety = s.safety_px
+        clear, d = endpoint_clearances(ends, self.cam.width, self.cam.height, self.occ,
+                                       visibility=s.visibility, geometry=self.geo)
         if s.visibility:
-            clear = border_clearances(ends, self.cam.width, self.cam.height)  # (2, n, 4)
-            if float(clear.min()) <= 0.0:
-                e, j, _ = np.unravel_index(int(np.argmin(clear)), clear.shape)
-                raise PlanningFailed(
-                    f"mark {j} lies on the image limit in the {which[e]} image, where the "
-                    "visibility barrier is infinite", reason="infeasible_endpoint")
             clear_end = clear.min(axis=0)
             self.margins = np.minimum(s.margin, 0.5 * clear_end)
             self.safety = min(s.safety_px, 0.5 * float(clear_end.min()))
@@ -166,18 +161,10 @@ class _Field:
                     "limit in the initial or desired image: their visibility margin was narrowed "
                     f"to half that clearance (smallest {float(self.margins.min()):.3g} px)")
         self.margin_max = float(self.margins.max())
-        d = self.geo.distances(ends)  # (2, K)
-        d_end = d.min(axis=0) if len(self.occ) else np.zeros(0)
+        d_end = d.min(axis=0) if len(self.occ) else np.zeros(0)  # d: (2, K)
         influences, safety = [], []
         for k, c in enumerate(self.occ):
             clearance = float(d_end[k]) - c.min_distance
-            if clearance <= 0.0:
-                worst = int(np.argmin(d[:, k]))
-                raise PlanningFailed(
-                    f"mark {c.point} is {float(d[worst, k]):.3g} px from polygon "
-                    f"{list(c.polygon)} in the {which[worst]} image, less than "
-                    f"min_distance={c.min_distance:g} px",
-                    reason="infeasible_endpoint")
             influences.append(min(c.influence, 0.5 * clearance))
             safety.append(min(s.safety_px, 0.5 * clearance))
             if influences[-1] < c.influence:
@@ -260,12 +247,8 @@ class _Field:
         Lf[1] = [0, -1 / Z, y / Z, 1 + y * y, -x * y, -x]
         Lf[2] = [0, 0, -1 / Z, -y, x, 0]
         Lf[3:, 3:] = right_jacobian_inverse(ups[3:])
-        R = rotation_from_utheta(ups[3:])
-        M = np.zeros((6, 6))
-        M[:3, :3] = R.T
-        M[3:, 3:] = right_jacobian(ups[3:])
         e = np.array([x, y, np.log(Z), *ups[3:]]) - self.f_goal
-        return -np.linalg.solve(Lf @ M, e)
+        return -np.linalg.solve(Lf @ velocity_jacobian(ups), e)
 
 
 def _field_of(camera: Camera, points: np.ndarray, upsilon_initial: np.ndarray,

@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from .camera import Camera
+from .camera import Camera, to_camera_frame
 from .errors import (
     DegenerateConfiguration,
     InvalidInput,
@@ -212,8 +212,7 @@ def _project_initial(camera: Camera, R: np.ndarray, t_d: np.ndarray, P: np.ndarr
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (n, 2) and scaled depths (n,) of scaled marks ``P`` (n, 3, F*) in the initial
     camera: ``X_c / d* = R^T (P - t_d)``."""
-    Xc = (P - t_d) @ R
-    return camera.project(Xc)
+    return camera.project_pose(P, R, t_d)
 
 
 def _residual_px(camera: Camera, R: np.ndarray, t_d: np.ndarray, P: np.ndarray,
@@ -477,7 +476,7 @@ def _valid(state: _State) -> bool:
     with np.errstate(all="ignore"):
         P = state.points()
         Zs = P[:, 2]
-        Zc = ((P - state.t) @ state.R)[:, 2]
+        Zc = to_camera_frame(P, state.R, state.t)[:, 2]
         return bool(np.all(np.isfinite(P)) and np.all(Zs > 0) and np.all(Zc > 0))
 
 
@@ -543,7 +542,7 @@ def _bundle_adjust(camera: Camera, initial: np.ndarray, desired: np.ndarray, sta
         mh = _homog(s.ms)
         w = mh @ s.n - s.kappa
         P = mh / w[:, None]
-        Xc = (P - s.t) @ s.R
+        Xc = to_camera_frame(P, s.R, s.t)
         Z = Xc[:, 2]
         Jp = np.zeros((n, 2, 3))
         Jp[:, 0, 0] = 1.0 / Z
@@ -798,7 +797,7 @@ def _essential_points(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     best = None
     for R, t in _decompose_essential(E):
         X = _triangulate(R, t, ms, mi)
-        Zc = ((X - t) @ R)[:, 2]
+        Zc = to_camera_frame(X, R, t)[:, 2]
         good = np.isfinite(X[:, 2]) & (X[:, 2] > 0) & (Zc > 0)
         count = int(good.sum())
         if best is None or count > best[0]:
@@ -1000,7 +999,7 @@ def _essential_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     """General route: ``E``, triangulation, ``Pi`` through 3 marks (chosen if ``None``)."""
     R, t, X = _essential_points(camera, initial, desired, refine)
     if plane is None:
-        plane = _choose_triple(X, (X - t) @ R, initial, desired)
+        plane = _choose_triple(X, to_camera_frame(X, R, t), initial, desired)
     return _state_from_points(R, t, X, plane), plane
 
 
@@ -1339,7 +1338,7 @@ def _off_plane_general(camera: Camera, initial: np.ndarray, desired: np.ndarray,
             best = None
             for R, t in _decompose_essential(E):
                 X = _triangulate(R, t, ms, mi)
-                front = int(np.sum((X[:, 2] > 0) & (((X - t) @ R)[:, 2] > 0)))
+                front = int(np.sum((X[:, 2] > 0) & (to_camera_frame(X, R, t)[:, 2] > 0)))
                 if best is None or front > best[0]:
                     best = (front, R, t)
             assert best is not None
@@ -1350,7 +1349,7 @@ def _off_plane_general(camera: Camera, initial: np.ndarray, desired: np.ndarray,
             rms = rms_of(R, t)
         X = _triangulate(R, t, ms, mi)
         if (np.all(np.isfinite(X)) and np.all(X[:, 2] > 0)
-                and np.all(((X - t) @ R)[:, 2] > 0)):
+                and np.all(to_camera_frame(X, R, t)[:, 2] > 0)):
             return plane[3], plane[:3], _state_from_points(R, t, X, plane[:3]), rms
     return None
 

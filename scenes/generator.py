@@ -123,11 +123,6 @@ def _behind(points: np.ndarray, face: tuple[int, ...], candidates: tuple[int, ..
     return [j for j in candidates if np.sign(n @ (points[j] - c)) == -sides[0]]
 
 
-def _project(cam: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray]:
-    return cam.project((points - t) @ R)  # X_c = R^T (X* - t), row-wise
-
-
 def _straight_line(cam: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarray,
                    occ: list[OcclusionConstraint]) -> tuple[float, list[float]]:
     """Smallest border clearance and occlusion distances along the straight-line camera
@@ -136,7 +131,7 @@ def _straight_line(cam: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarray
     rots = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([R, np.eye(3)])))(s).as_matrix()
     border, dmin = np.inf, np.full(len(occ), np.inf)
     for Rk, sk in zip(rots, s, strict=True):
-        px, z = _project(cam, points, Rk, (1.0 - sk) * t)
+        px, z = cam.project_pose(points, Rk, (1.0 - sk) * t)
         if z.min() <= 0:
             return -np.inf, [-np.inf] * len(occ)
         border = min(border, float(border_clearances(px, cam.width, cam.height).min()))
@@ -157,7 +152,7 @@ def generate_scene(rng: np.random.Generator, kind: str, name: str,
     cam = Camera.from_dict(cam_d)
     for _ in range(max_tries):
         points, faces = _target(rng)
-        desired, zd = _project(cam, points, np.eye(3), np.zeros(3))
+        desired, zd = cam.project_pose(points, np.eye(3), np.zeros(3))
         if zd.min() <= 0.1 or border_clearances(desired, cam.width, cam.height).min() \
                 < MIN_CLEARANCE_PX:
             continue
@@ -173,7 +168,7 @@ def generate_scene(rng: np.random.Generator, kind: str, name: str,
         angle = np.degrees(Rotation.from_matrix(R).magnitude())
         if not ranges.rotation_deg[0] <= angle <= ranges.rotation_deg[1]:
             continue
-        initial, zi = _project(cam, points, R, position)
+        initial, zi = cam.project_pose(points, R, position)
         if zi.min() <= 0.1 or border_clearances(initial, cam.width, cam.height).min() \
                 < MIN_CLEARANCE_PX:
             continue

@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from vsplan.planner.camera import Camera
+
 from . import load, planner_view
 
 _F, _W, _H = 800.0, 640.0, 480.0
@@ -24,9 +26,7 @@ def _camera() -> dict[str, float]:
 
 def _image(X: np.ndarray, R: np.ndarray, t: np.ndarray) -> list[list[float]]:
     """Pixels (n, 2) of the marks ``X`` (n, 3) in F*, metres, seen from the pose (R, t)."""
-    K = np.array([[_F, 0, _W / 2], [0, _F, _H / 2], [0, 0, 1]])
-    p = ((X - t) @ R) @ K.T
-    return (p[:, :2] / p[:, 2:]).tolist()
+    return Camera.from_dict(_camera()).project_pose(X, R, t)[0].tolist()
 
 
 def _rot_z(angle: float) -> np.ndarray:
