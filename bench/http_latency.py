@@ -50,9 +50,12 @@ def _start(workers: int) -> tuple[subprocess.Popen, str]:
     port = _free_port()
     exe = Path(sys.executable).with_name("vsplan")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.cli"]
-    proc = subprocess.Popen([*cmd, "serve", "--port", str(port), "--workers", str(workers)],
-                            env=os.environ | {"VSPLAN_LOG_LEVEL": "warning"},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [*cmd, "serve", "--port", str(port), "--workers", str(workers)],
+        env=os.environ | {"VSPLAN_LOG_LEVEL": "warning"},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     url = f"http://127.0.0.1:{port}"
     for _ in range(300):
         try:
@@ -71,10 +74,13 @@ def main() -> None:
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--requests", type=int, default=25)
     args = ap.parse_args()
-    print(f"machine: {platform.machine()} cores={os.cpu_count()} "
-          f"python={platform.python_version()}; server workers={args.workers}")
-    reqs = {f.stem: request_from_scene(json.loads(f.read_text()))
-            for f in sorted(SCENES.glob("*.json"))}
+    print(
+        f"machine: {platform.machine()} cores={os.cpu_count()} "
+        f"python={platform.python_version()}; server workers={args.workers}"
+    )
+    reqs = {
+        f.stem: request_from_scene(json.loads(f.read_text())) for f in sorted(SCENES.glob("*.json"))
+    }
     proc, url = _start(args.workers)
     try:
         rows, rt_json, rt_sdk, edge_json, edge_sdk = [], [], [], [], []
@@ -104,22 +110,29 @@ def main() -> None:
                 rt_json += rj
                 rt_sdk += rs
                 edge_sdk += es
-                rows.append((name, np.median(inproc), np.median(rj), np.median(rs),
-                             np.median(es), samples))
-        print(f"{'scene':18s} {'plan ms':>8s} {'JSON ms':>8s} {'SDK ms':>8s} "
-              f"{'SDK edge':>9s} {'samples':>8s}")
+                rows.append(
+                    (name, np.median(inproc), np.median(rj), np.median(rs), np.median(es), samples)
+                )
+        print(
+            f"{'scene':18s} {'plan ms':>8s} {'JSON ms':>8s} {'SDK ms':>8s} "
+            f"{'SDK edge':>9s} {'samples':>8s}"
+        )
         for name, a, b, d, e, n in rows:
             print(f"{name:18s} {a:8.2f} {b:8.2f} {d:8.2f} {e:9.2f} {n:8d}")
         inproc_all = [row[1] for row in rows]
         print(f"in-process plan(): median over scenes {np.median(inproc_all):.2f} ms")
-        for label, rt, same, col in (("JSON lists", rt_json, edge_json, 2),
-                                     ("SDK msgpack", rt_sdk, edge_sdk, 3)):
+        for label, rt, same, col in (
+            ("JSON lists", rt_json, edge_json, 2),
+            ("SDK msgpack", rt_sdk, edge_sdk, 3),
+        ):
             edge = [row[col] - row[1] for row in rows]
-            print(f"{label}: round trip p50 {np.percentile(rt, 50):.2f} ms, p90 "
-                  f"{np.percentile(rt, 90):.2f} ms, p99 {np.percentile(rt, 99):.2f} ms; "
-                  f"edge vs in-process, median over scenes {np.median(edge):.2f} ms; "
-                  f"same-request edge (round trip - server planning_ms) p50 "
-                  f"{np.percentile(same, 50):.2f} ms, p90 {np.percentile(same, 90):.2f} ms")
+            print(
+                f"{label}: round trip p50 {np.percentile(rt, 50):.2f} ms, p90 "
+                f"{np.percentile(rt, 90):.2f} ms, p99 {np.percentile(rt, 99):.2f} ms; "
+                f"edge vs in-process, median over scenes {np.median(edge):.2f} ms; "
+                f"same-request edge (round trip - server planning_ms) p50 "
+                f"{np.percentile(same, 50):.2f} ms, p90 {np.percentile(same, 90):.2f} ms"
+            )
         names = list(reqs)
 
         def client(k: int) -> int:
@@ -133,8 +146,10 @@ def main() -> None:
         with ThreadPoolExecutor(args.clients) as pool:
             done = sum(pool.map(client, range(args.clients)))
         dt = time.perf_counter() - t0
-        print(f"throughput: {done} plans in {dt:.2f} s = {done / dt:.1f} plans/s "
-              f"({args.clients} clients, {args.workers} workers)")
+        print(
+            f"throughput: {done} plans in {dt:.2f} s = {done / dt:.1f} plans/s "
+            f"({args.clients} clients, {args.workers} workers)"
+        )
     finally:
         proc.terminate()
         proc.wait(timeout=10)

@@ -40,9 +40,11 @@ def main() -> None:
                 except PlanningError as exc:
                     outcomes[f"{exc.code}/{exc.details.get('reason', '-')}"] += 1
         total = sum(outcomes.values())
-        print(f"sigma={sigma:g} px: {outcomes['ok']}/{total} planned; "
-              f"{dict(outcomes)}; residual median {np.median(residuals):.3f} px, "
-              f"max {np.max(residuals):.3f} px")
+        print(
+            f"sigma={sigma:g} px: {outcomes['ok']}/{total} planned; "
+            f"{dict(outcomes)}; residual median {np.median(residuals):.3f} px, "
+            f"max {np.max(residuals):.3f} px"
+        )
 
 
 if __name__ == "__main__":

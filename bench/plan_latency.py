@@ -31,8 +31,10 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=15)
     ap.add_argument("--scenes", type=Path, default=DEFAULT_SCENES)
     args = ap.parse_args()
-    print(f"machine: {platform.machine()} {platform.processor() or ''} cores={os.cpu_count()} "
-          f"python={platform.python_version()} numpy={np.__version__}")
+    print(
+        f"machine: {platform.machine()} {platform.processor() or ''} cores={os.cpu_count()} "
+        f"python={platform.python_version()} numpy={np.__version__}"
+    )
     files = sorted(args.scenes.glob("*.json"))
     rows, all_ms, p50s = [], [], []
     for f in files:
@@ -50,13 +52,22 @@ def main() -> None:
             ms.append((time.perf_counter() - t0) * 1e3)
         all_ms += ms
         p50s.append(np.median(ms))
-        rows.append((f.stem, np.percentile(ms, 50), np.percentile(ms, 90), len(p.times),
-                     p.diagnostics.escapes))
+        rows.append(
+            (
+                f.stem,
+                np.percentile(ms, 50),
+                np.percentile(ms, 90),
+                len(p.times),
+                p.diagnostics.escapes,
+            )
+        )
     print(f"{'scene':18s} {'p50 ms':>8s} {'p90 ms':>8s} {'N':>5s} {'escapes':>7s}")
     for name, p50, p90, n, esc in rows:
         print(f"{name:18s} {p50:8.2f} {p90:8.2f} {n:5d} {esc:7d}")
-    print(f"{'overall':18s} {np.percentile(all_ms, 50):8.2f} {np.percentile(all_ms, 90):8.2f}"
-          f"   ({len(rows)} scenes x {args.repeat} runs)")
+    print(
+        f"{'overall':18s} {np.percentile(all_ms, 50):8.2f} {np.percentile(all_ms, 90):8.2f}"
+        f"   ({len(rows)} scenes x {args.repeat} runs)"
+    )
     print(f"median of per-scene p50: {np.median(p50s):.2f} ms")
 
 

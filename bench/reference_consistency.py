@@ -47,39 +47,59 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=1)
     ap.add_argument("--gain", type=float, default=4.0, help="the tracker's λ (1/s)")
     ap.add_argument("--refine", action="store_true", help="plan with the NLP refinement")
-    ap.add_argument("--evaluate-seeding", action="store_true",
-                    help="seed each scene as vsplan evaluate does")
+    ap.add_argument(
+        "--evaluate-seeding", action="store_true", help="seed each scene as vsplan evaluate does"
+    )
     ap.add_argument("--open-loop", action="store_true", help="track with the §5 law alone")
-    ap.add_argument("--no-integral", action="store_true",
-                    help="closed loop with the proportional law (no integral action)")
+    ap.add_argument(
+        "--no-integral",
+        action="store_true",
+        help="closed loop with the proportional law (no integral action)",
+    )
     args = ap.parse_args()
     robot = load_ur5()
-    print(f"calibration error {args.calibration_error:g}, noise {args.noise:g} px, "
-          f"seeds {args.seeds}, λ {args.gain:g}{', refined plans' if args.refine else ''}")
+    print(
+        f"calibration error {args.calibration_error:g}, noise {args.noise:g} px, "
+        f"seeds {args.seeds}, λ {args.gain:g}{', refined plans' if args.refine else ''}"
+    )
     print(f"{'scene':16s} {'seed':>4s} {'lsq px':>7s} {'minimax px':>10s} {'tracker px':>10s}")
     over = []
     for name in args.scenes or names():
         scene = load(name)
         truth = SceneTruth.from_scene(scene)
         for seed in args.seeds:
-            pert = Perturbation(noise_px=args.noise, calibration_error=args.calibration_error,
-                                seed=scene_seed(seed, name) if args.evaluate_seeding
-                                else seed)
-            run = simulate_scene(scene, robot=robot, perturbation=pert,
-                                 settings=SimulationSettings(converge_px=1.5),
-                                 gain=Gain(lam0=args.gain), closed_loop=not args.open_loop,
-                                 integral=0.0 if args.no_integral else None,
-                                 plan_options={"refine": True} if args.refine else None)
-            bound = reference_consistency(truth.camera, truth.points, run.plan.features,
-                                          truth.initial.rotation, truth.initial.translation,
-                                          every=args.every)
+            pert = Perturbation(
+                noise_px=args.noise,
+                calibration_error=args.calibration_error,
+                seed=scene_seed(seed, name) if args.evaluate_seeding else seed,
+            )
+            run = simulate_scene(
+                scene,
+                robot=robot,
+                perturbation=pert,
+                settings=SimulationSettings(converge_px=1.5),
+                gain=Gain(lam0=args.gain),
+                closed_loop=not args.open_loop,
+                integral=0.0 if args.no_integral else None,
+                plan_options={"refine": True} if args.refine else None,
+            )
+            bound = reference_consistency(
+                truth.camera,
+                truth.points,
+                run.plan.features,
+                truth.initial.rotation,
+                truth.initial.translation,
+                every=args.every,
+            )
             lsq, mm = bound.lsq_px, bound.minimax_px
             tracked = run.episode.metrics["max_tracking_error_px"]
             over.append((tracked >= 5.0, lsq >= 5.0, mm >= 5.0))
             print(f"{name:16s} {seed:4d} {lsq:7.2f} {mm:10.2f} {tracked:10.2f}", flush=True)
     t, lq, m = (sum(col) for col in zip(*over, strict=True))
-    print(f"runs {len(over)}: tracker >= 5 px in {t}; least-squares bound >= 5 px in {lq}; "
-          f"minimax bound >= 5 px in {m}")
+    print(
+        f"runs {len(over)}: tracker >= 5 px in {t}; least-squares bound >= 5 px in {lq}; "
+        f"minimax bound >= 5 px in {m}"
+    )
 
 
 if __name__ == "__main__":

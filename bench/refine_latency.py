@@ -29,10 +29,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
-    print(f"machine: {platform.machine()} cores={os.cpu_count()} "
-          f"python={platform.python_version()}")
-    print(f"{'scene':16s} {'build ms':>9s} {'refine ms':>10s} {'it':>4s} {'used':>5s} "
-          f"{'rescue ms':>10s} {'it':>4s} {'ok':>4s}")
+    print(
+        f"machine: {platform.machine()} cores={os.cpu_count()} python={platform.python_version()}"
+    )
+    print(
+        f"{'scene':16s} {'build ms':>9s} {'refine ms':>10s} {'it':>4s} {'used':>5s} "
+        f"{'rescue ms':>10s} {'it':>4s} {'ok':>4s}"
+    )
     refine_ms, rescue_ms = [], []
     for name in names():
         req = PlanRequest.from_dict(planner_view(load(name)))
@@ -53,14 +56,18 @@ def main() -> None:
         refine_ms.append(rows["refine"][0])
         rescue_ms.append(rows["rescue"][0])
         rf, rs = rows["refine"][1], rows["rescue"][1]
-        print(f"{name:16s} {build:9.0f} {rows['refine'][0]:10.1f} {rf.refinement.iterations:4d} "
-              f"{'yes' if rf.path is not None else 'no':>5s} {rows['rescue'][0]:10.1f} "
-              f"{rs.refinement.iterations:4d} {'yes' if rs.path is not None else 'NO':>4s}",
-              flush=True)
-    print(f"refine: p50 {np.percentile(refine_ms, 50):.0f} ms, p90 "
-          f"{np.percentile(refine_ms, 90):.0f} ms; rescue: p50 "
-          f"{np.percentile(rescue_ms, 50):.0f} ms, p90 {np.percentile(rescue_ms, 90):.0f} ms "
-          f"(solver cached; {args.repeat} runs per scene)")
+        print(
+            f"{name:16s} {build:9.0f} {rows['refine'][0]:10.1f} {rf.refinement.iterations:4d} "
+            f"{'yes' if rf.path is not None else 'no':>5s} {rows['rescue'][0]:10.1f} "
+            f"{rs.refinement.iterations:4d} {'yes' if rs.path is not None else 'NO':>4s}",
+            flush=True,
+        )
+    print(
+        f"refine: p50 {np.percentile(refine_ms, 50):.0f} ms, p90 "
+        f"{np.percentile(refine_ms, 90):.0f} ms; rescue: p50 "
+        f"{np.percentile(rescue_ms, 50):.0f} ms, p90 {np.percentile(rescue_ms, 90):.0f} ms "
+        f"(solver cached; {args.repeat} runs per scene)"
+    )
 
 
 if __name__ == "__main__":

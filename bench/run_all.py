@@ -75,12 +75,17 @@ def main() -> None:
     ap.add_argument("--json", metavar="FILE", help="also write the table as JSON")
     args = ap.parse_args()
     rows: list[tuple[str, str]] = []
-    print(f"machine: {platform.machine()} {platform.processor() or ''} cores={os.cpu_count()} "
-          f"python={platform.python_version()} ({platform.platform()})", flush=True)
+    print(
+        f"machine: {platform.machine()} {platform.processor() or ''} cores={os.cpu_count()} "
+        f"python={platform.python_version()} ({platform.platform()})",
+        flush=True,
+    )
 
     # -- planning in-process, per kind
-    sets = {kind: [planner_view(s) for s in generate(args.scenes, 1, kind)]
-            for kind in ("mixed", "hard", "occlusion")}
+    sets = {
+        kind: [planner_view(s) for s in generate(args.scenes, 1, kind)]
+        for kind in ("mixed", "hard", "occlusion")
+    }
     sets["shipped"] = [planner_view(load(n)) for n in names()]
     for kind, reqs in sets.items():
         times, methods = [], {}
@@ -91,9 +96,13 @@ def main() -> None:
                 p = plan(req)
                 times.append((time.perf_counter() - t0) * 1e3)
             methods[p.method] = methods.get(p.method, 0) + 1
-        rows.append((f"planning in-process, {kind} ({len(reqs)} scenes x {args.repeat})",
-                     f"p50 {np.percentile(times, 50):.1f} ms, p90 "
-                     f"{np.percentile(times, 90):.1f} ms ({methods})"))
+        rows.append(
+            (
+                f"planning in-process, {kind} ({len(reqs)} scenes x {args.repeat})",
+                f"p50 {np.percentile(times, 50):.1f} ms, p90 "
+                f"{np.percentile(times, 90):.1f} ms ({methods})",
+            )
+        )
         print(rows[-1], flush=True)
 
     # -- HTTP: round trips, throughput, server memory
@@ -112,12 +121,18 @@ def main() -> None:
                     t0 = time.perf_counter()
                     orjson.loads(c.post("/plan", json=req).content)
                     rt_json.append((time.perf_counter() - t0) * 1e3)
-        rows.append(("HTTP round trip, SDK (MessagePack)",
-                     f"p50 {np.percentile(rt_sdk, 50):.1f} ms, p99 "
-                     f"{np.percentile(rt_sdk, 99):.1f} ms"))
-        rows.append(("HTTP round trip, JSON lists",
-                     f"p50 {np.percentile(rt_json, 50):.1f} ms, p99 "
-                     f"{np.percentile(rt_json, 99):.1f} ms"))
+        rows.append(
+            (
+                "HTTP round trip, SDK (MessagePack)",
+                f"p50 {np.percentile(rt_sdk, 50):.1f} ms, p99 {np.percentile(rt_sdk, 99):.1f} ms",
+            )
+        )
+        rows.append(
+            (
+                "HTTP round trip, JSON lists",
+                f"p50 {np.percentile(rt_json, 50):.1f} ms, p99 {np.percentile(rt_json, 99):.1f} ms",
+            )
+        )
 
         def client(k: int) -> int:
             with PlannerClient(url, timeout=120) as c:
@@ -129,14 +144,17 @@ def main() -> None:
         with ThreadPoolExecutor(8) as pool:
             done = sum(pool.map(client, range(8)))
         dt = time.perf_counter() - t0
-        rows.append(("throughput, 8 clients x 25 plans, --workers 2",
-                     f"{done / dt:.1f} plans/s"))
+        rows.append(("throughput, 8 clients x 25 plans, --workers 2", f"{done / dt:.1f} plans/s"))
         pids = [proc.pid, *_children(proc.pid)]
         hwm = {pid: _vm_hwm_kb(pid) for pid in pids}
         workers = [hwm[p] for p in pids[1:]] or [0]
-        rows.append(("server peak memory (VmHWM) under that load",
-                     f"{max(workers) / 1024:.0f} MiB per worker, "
-                     f"{sum(hwm.values()) / 1024:.0f} MiB all {len(pids)} processes"))
+        rows.append(
+            (
+                "server peak memory (VmHWM) under that load",
+                f"{max(workers) / 1024:.0f} MiB per worker, "
+                f"{sum(hwm.values()) / 1024:.0f} MiB all {len(pids)} processes",
+            )
+        )
         for r in rows[-4:]:
             print(r, flush=True)
     finally:
@@ -160,12 +178,18 @@ def main() -> None:
             t0 = time.perf_counter()
             optimise_camera_path(req.camera, P, start, fs, require_lower_cost=lower)
             acc.append((time.perf_counter() - t0) * 1e3)
-    rows.append(("NLP refine (shipped scenes, solver cached)",
-                 f"p50 {np.percentile(refine_ms, 50):.0f} ms, p90 "
-                 f"{np.percentile(refine_ms, 90):.0f} ms"))
-    rows.append(("NLP rescue from the straight line",
-                 f"p50 {np.percentile(rescue_ms, 50):.0f} ms, p90 "
-                 f"{np.percentile(rescue_ms, 90):.0f} ms"))
+    rows.append(
+        (
+            "NLP refine (shipped scenes, solver cached)",
+            f"p50 {np.percentile(refine_ms, 50):.0f} ms, p90 {np.percentile(refine_ms, 90):.0f} ms",
+        )
+    )
+    rows.append(
+        (
+            "NLP rescue from the straight line",
+            f"p50 {np.percentile(rescue_ms, 50):.0f} ms, p90 {np.percentile(rescue_ms, 90):.0f} ms",
+        )
+    )
     print(rows[-2], rows[-1], flush=True)
 
     # -- the simulation
@@ -177,8 +201,12 @@ def main() -> None:
     for n in names():
         m = simulate_scene(load(n), robot=robot).episode.metrics
         factors.append(m["duration_s"] / m["wall_s"])
-    rows.append(("simulation real-time factor (1 kHz joints, planned tracker)",
-                 f"median {np.median(factors):.0f}x, min {np.min(factors):.0f}x"))
+    rows.append(
+        (
+            "simulation real-time factor (1 kHz joints, planned tracker)",
+            f"median {np.median(factors):.0f}x, min {np.min(factors):.0f}x",
+        )
+    )
 
     width = max(len(a) for a, _ in rows)
     print()

@@ -48,10 +48,29 @@ def corpus() -> dict[str, dict]:
         "refine 96 marks + 16 edges (NLP 128)": refine_request(96, 16),
         "refine 129 marks (NLP 129)": refine_request(129),
         # many NLP shapes within the limit: the solver cache evicts and rebuilds
-        **{f"refine {n} marks + {e} edges": refine_request(n, e) for n, e in (
-            (9, 0), (16, 0), (25, 0), (36, 0), (49, 0), (64, 0), (16, 8), (25, 16), (36, 20),
-            (49, 28), (64, 24), (81, 0), (100, 0), (121, 0), (30, 40), (20, 40), (10, 56),
-            (60, 32))},
+        **{
+            f"refine {n} marks + {e} edges": refine_request(n, e)
+            for n, e in (
+                (9, 0),
+                (16, 0),
+                (25, 0),
+                (36, 0),
+                (49, 0),
+                (64, 0),
+                (16, 8),
+                (25, 16),
+                (36, 20),
+                (49, 28),
+                (64, 24),
+                (81, 0),
+                (100, 0),
+                (121, 0),
+                (30, 40),
+                (20, 40),
+                (10, 56),
+                (60, 32),
+            )
+        },
     }
 
 
@@ -72,9 +91,16 @@ def main() -> int:
     exe = Path(sys.executable).with_name("vsplan")
     env = {k: v for k, v in os.environ.items() if not k.startswith("VSPLAN_")}
     env |= {"VSPLAN_LOG_LEVEL": "warning", "VSPLAN_TIMEOUT_S": str(args.timeout)}
-    proc = subprocess.Popen(["bash", "-c", f"ulimit -v {ULIMIT_KIB} && exec {exe} serve "
-                                           f"--port {port} --workers {args.workers}"],
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            "bash",
+            "-c",
+            f"ulimit -v {ULIMIT_KIB} && exec {exe} serve --port {port} --workers {args.workers}",
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     url = f"http://127.0.0.1:{port}"
     try:
         for _ in range(300):
@@ -132,21 +158,33 @@ def main() -> int:
     worst = max(t for *_, t, _ in rows)
     h = np.array([x for x in health if x == x])
     workers = sorted(v for v in peaks.values() if v == v)
-    result = {"health_p50_ms": float(np.median(h)), "health_p90_ms": float(np.percentile(h, 90)),
-              "health_max_ms": float(h.max()), "worst_round_trip_s": worst,
-              "worker_peak_mib": max(workers)}
-    print(f"slowest answer {worst:.2f} s (budget {args.timeout:g} s); 5xx other than 503: "
-          f"{sum(1 for _, s, *_ in rows if s >= 500 and s != 503)}")
-    print(f"/health while they ran ({len(h)} polls): p50 {result['health_p50_ms']:.1f} ms, "
-          f"p90 {result['health_p90_ms']:.1f} ms, max {result['health_max_ms']:.1f} ms")
-    print(f"processes below vsplan serve: {len(workers)} (its workers, replaced ones "
-          f"included, and multiprocessing's resource tracker); /health polls without an "
-          f"answer: {len(health) - len(h)}")
+    result = {
+        "health_p50_ms": float(np.median(h)),
+        "health_p90_ms": float(np.percentile(h, 90)),
+        "health_max_ms": float(h.max()),
+        "worst_round_trip_s": worst,
+        "worker_peak_mib": max(workers),
+    }
+    print(
+        f"slowest answer {worst:.2f} s (budget {args.timeout:g} s); 5xx other than 503: "
+        f"{sum(1 for _, s, *_ in rows if s >= 500 and s != 503)}"
+    )
+    print(
+        f"/health while they ran ({len(h)} polls): p50 {result['health_p50_ms']:.1f} ms, "
+        f"p90 {result['health_p90_ms']:.1f} ms, max {result['health_max_ms']:.1f} ms"
+    )
+    print(
+        f"processes below vsplan serve: {len(workers)} (its workers, replaced ones "
+        f"included, and multiprocessing's resource tracker); /health polls without an "
+        f"answer: {len(health) - len(h)}"
+    )
     print("peak memory (VmHWM) of each: " + ", ".join(f"{m:.0f} MiB" for m in workers))
     if BASELINE.exists():
         base = json.loads(BASELINE.read_text())
-        print("ratio to the baseline: " + ", ".join(
-            f"{k} {result[k] / base[k]:.2f}" for k in result if base.get(k)))
+        print(
+            "ratio to the baseline: "
+            + ", ".join(f"{k} {result[k] / base[k]:.2f}" for k in result if base.get(k))
+        )
     if args.save_baseline:
         BASELINE.parent.mkdir(exist_ok=True)
         BASELINE.write_text(json.dumps(result, indent=2) + "\n")

@@ -45,39 +45,55 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--scenes", nargs="*", default=None)
     args = ap.parse_args()
-    print(f"machine: {platform.machine()} cores={os.cpu_count()} "
-          f"python={platform.python_version()}")
+    print(
+        f"machine: {platform.machine()} cores={os.cpu_count()} python={platform.python_version()}"
+    )
     robot = load_ur5()
     scenes = args.scenes or names()
     results: dict[str, list[dict]] = {k: [] for k in CONTROLLERS}
-    print(f"{'scene':16s} {'controller':18s} {'outcome':9s} {'final px':>9s} {'track px':>9s} "
-          f"{'border px':>9s} {'occ-ζ px':>9s} {'ratio':>6s} {'speed':>6s}")
+    print(
+        f"{'scene':16s} {'controller':18s} {'outcome':9s} {'final px':>9s} {'track px':>9s} "
+        f"{'border px':>9s} {'occ-ζ px':>9s} {'ratio':>6s} {'speed':>6s}"
+    )
     for name in scenes:
         scene = load(name)
         zetas = np.array([o["min_distance"] for o in scene["occlusions"]])
         for label, spec in CONTROLLERS.items():
             noisy = spec.get("noisy", False)
-            pert = Perturbation(noise_px=0.5, calibration_error=0.05, seed=args.seed) \
-                if noisy else Perturbation(seed=args.seed)
-            run = simulate_scene(scene, controller=spec["controller"], robot=robot,
-                                 interaction=spec.get("interaction", "desired"),
-                                 perturbation=pert, closed_loop=spec.get("closed_loop", False),
-                                 settings=SimulationSettings(converge_px=1.5 if noisy else 0.5))
+            pert = (
+                Perturbation(noise_px=0.5, calibration_error=0.05, seed=args.seed)
+                if noisy
+                else Perturbation(seed=args.seed)
+            )
+            run = simulate_scene(
+                scene,
+                controller=spec["controller"],
+                robot=robot,
+                interaction=spec.get("interaction", "desired"),
+                perturbation=pert,
+                closed_loop=spec.get("closed_loop", False),
+                settings=SimulationSettings(converge_px=1.5 if noisy else 0.5),
+            )
             m = dict(run.episode.metrics)
             occ = np.array(m["min_occlusion_px"]) - zetas
             m["occlusion_margin_px"] = float(occ.min()) if len(occ) else float("inf")
             m["speed"] = m["duration_s"] / m["wall_s"]
             m["frame_us"] = 1e6 * m["wall_s"] / max(1, len(run.episode.times))
             results[label].append(m)
-            print(f"{name:16s} {label:18s} {m['outcome']:9s} {m['final_error_px']:9.2f} "
-                  f"{m['max_tracking_error_px'] or float('nan'):9.2f} "
-                  f"{m['min_border_px']:9.1f} "
-                  f"{m['occlusion_margin_px']:9.1f} {m['camera_path_ratio']:6.2f} "
-                  f"{m['speed']:5.0f}x", flush=True)
+            print(
+                f"{name:16s} {label:18s} {m['outcome']:9s} {m['final_error_px']:9.2f} "
+                f"{m['max_tracking_error_px'] or float('nan'):9.2f} "
+                f"{m['min_border_px']:9.1f} "
+                f"{m['occlusion_margin_px']:9.1f} {m['camera_path_ratio']:6.2f} "
+                f"{m['speed']:5.0f}x",
+                flush=True,
+            )
     print()
-    print("| controller | converged | marks kept in view | occlusions respected | "
-          "median camera path ratio | max tracking error px (median, max) | "
-          "simulation speed (median) | wall per vision frame (median) |")
+    print(
+        "| controller | converged | marks kept in view | occlusions respected | "
+        "median camera path ratio | max tracking error px (median, max) | "
+        "simulation speed (median) | wall per vision frame (median) |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     n = len(scenes)
     for label, ms in results.items():
@@ -88,10 +104,15 @@ def main() -> None:
         track = [m["max_tracking_error_px"] or np.nan for m in ms]
         speed = np.median([m["speed"] for m in ms])
         frame = np.median([m["frame_us"] for m in ms])
-        tr = (f"{np.median(track):.2f}, {np.max(track):.2f}" if not label.startswith("class")
-              else "n/a (no reference)")
-        print(f"| {label} | {conv}/{n} | {view}/{n} | {occ}/{n} | {ratio:.2f} | {tr} | "
-              f"{speed:.0f}x real time | {frame:.0f} µs |")
+        tr = (
+            f"{np.median(track):.2f}, {np.max(track):.2f}"
+            if not label.startswith("class")
+            else "n/a (no reference)"
+        )
+        print(
+            f"| {label} | {conv}/{n} | {view}/{n} | {occ}/{n} | {ratio:.2f} | {tr} | "
+            f"{speed:.0f}x real time | {frame:.0f} µs |"
+        )
     print("camera path ratio: over the converged episodes only")
 
 

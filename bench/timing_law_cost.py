@@ -36,12 +36,16 @@ def main() -> None:
     ap.add_argument("--scenes", type=Path, default=DEFAULT_SCENES)
     ap.add_argument("--save-baseline", action="store_true")
     args = ap.parse_args()
-    print(f"machine: {platform.machine()} cores={os.cpu_count()} "
-          f"python={platform.python_version()} numpy={np.__version__}")
+    print(
+        f"machine: {platform.machine()} cores={os.cpu_count()} "
+        f"python={platform.python_version()} numpy={np.__version__}"
+    )
     base = json.loads(BASELINE.read_text())["scenes"] if BASELINE.exists() else {}
     out: dict[str, dict[str, float]] = {}
-    print(f"{'scene':18s} {'rest ms':>8s} {'const ms':>8s} {'ratio':>6s} {'vs base':>7s} "
-          f"{'rest s':>7s} {'const s':>7s} {'stretch':>7s}")
+    print(
+        f"{'scene':18s} {'rest ms':>8s} {'const ms':>8s} {'ratio':>6s} {'vs base':>7s} "
+        f"{'rest s':>7s} {'const s':>7s} {'stretch':>7s}"
+    )
     for f in sorted(args.scenes.glob("*.json")):
         req = request_from_scene(json.loads(f.read_text()))
         const = dict(req, timing={"law": "constant_speed"})
@@ -57,14 +61,22 @@ def main() -> None:
         ref = base.get(f.stem, {}).get("ratio")
         vs = f"{ratio / ref:7.2f}" if ref else f"{'-':>7s}"
         out[f.stem] = {"rest_ms": rest, "constant_ms": cst, "ratio": ratio}
-        print(f"{f.stem:18s} {rest:8.1f} {cst:8.1f} {ratio:6.2f} {vs} {p.times[-1]:7.2f} "
-              f"{q.times[-1]:7.2f} {p.diagnostics.timing['stretch']:7.3f}")
+        print(
+            f"{f.stem:18s} {rest:8.1f} {cst:8.1f} {ratio:6.2f} {vs} {p.times[-1]:7.2f} "
+            f"{q.times[-1]:7.2f} {p.diagnostics.timing['stretch']:7.3f}"
+        )
     ratios = [v["ratio"] for v in out.values()]
-    print(f"ratio rest/constant: median {np.median(ratios):.2f}, max {max(ratios):.2f} "
-          f"({len(ratios)} scenes x {args.repeat} runs)")
+    print(
+        f"ratio rest/constant: median {np.median(ratios):.2f}, max {max(ratios):.2f} "
+        f"({len(ratios)} scenes x {args.repeat} runs)"
+    )
     if args.save_baseline:
-        BASELINE.write_text(json.dumps({"machine": platform.machine(), "repeat": args.repeat,
-                                        "scenes": out}, indent=1) + "\n")
+        BASELINE.write_text(
+            json.dumps(
+                {"machine": platform.machine(), "repeat": args.repeat, "scenes": out}, indent=1
+            )
+            + "\n"
+        )
         print(f"baseline written to {BASELINE}")
 
 

@@ -30,9 +30,12 @@ from vsplan.server import package_version
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``vsplan`` (one sub-command per job)."""
-    p = argparse.ArgumentParser(prog="vsplan", description="vsplan: image-space path "
-                                "planning for visual servoing, and its tracking on a "
-                                "simulated robot.")
+    p = argparse.ArgumentParser(
+        prog="vsplan",
+        description="vsplan: image-space path "
+        "planning for visual servoing, and its tracking on a "
+        "simulated robot.",
+    )
     p.add_argument("--version", action="version", version=f"vsplan {package_version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     server_cli.register(sub)
@@ -58,6 +61,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     except Exception as exc:  # a bug a command did not catch: one line, not a traceback
         text = " ".join(str(exc).split())[:300]
-        print(f"vsplan {args.command}: internal error: {type(exc).__name__}: {text}",
-              file=sys.stderr)
+        print(
+            f"vsplan {args.command}: internal error: {type(exc).__name__}: {text}", file=sys.stderr
+        )
         return 1

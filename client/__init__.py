@@ -21,6 +21,17 @@ from .plan import Plan, decode_array
 from .planner_client import AsyncPlannerClient, PlannerClient
 from .request import build_request, camera_from_matrix
 
-__all__ = ["AsyncPlannerClient", "MalformedResponse", "Plan", "PlanRejected", "PlanTimeout",
-           "PlannerClient", "PlannerError", "ResponseLost", "ServerUnavailable",
-           "build_request", "camera_from_matrix", "decode_array"]
+__all__ = [
+    "AsyncPlannerClient",
+    "MalformedResponse",
+    "Plan",
+    "PlanRejected",
+    "PlanTimeout",
+    "PlannerClient",
+    "PlannerError",
+    "ResponseLost",
+    "ServerUnavailable",
+    "build_request",
+    "camera_from_matrix",
+    "decode_array",
+]

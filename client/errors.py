@@ -48,8 +48,16 @@ class PlanRejected(PlannerError):
     ``value`` and ``maximum``.
     """
 
-    def __init__(self, status: int, code: str, message: str, details: Any, *,
-                 field: str | None = None, reason: str | None = None) -> None:
+    def __init__(
+        self,
+        status: int,
+        code: str,
+        message: str,
+        details: Any,
+        *,
+        field: str | None = None,
+        reason: str | None = None,
+    ) -> None:
         super().__init__(f"{code}: {message}")
         self.status, self.code, self.message, self.details = status, code, message, details
         body = details if isinstance(details, dict) else {}
@@ -74,11 +82,21 @@ class ServerUnavailable(PlannerError):
     ``detail.code`` of that answer (e.g. ``overloaded``), or None; retry_after: the seconds
     of its ``Retry-After`` header, or None."""
 
-    def __init__(self, message: str, *, status: int | None = None, code: str | None = None,
-                 retry_after: float | None = None) -> None:
+    def __init__(
+        self,
+        message: str,
+        *,
+        status: int | None = None,
+        code: str | None = None,
+        retry_after: float | None = None,
+    ) -> None:
         super().__init__(message)
-        self.message, self.status, self.code, self.retry_after = (message, status, code,
-                                                                  retry_after)
+        self.message, self.status, self.code, self.retry_after = (
+            message,
+            status,
+            code,
+            retry_after,
+        )
 
 
 class ResponseLost(ServerUnavailable):

@@ -77,8 +77,9 @@ def _malformed(what: str) -> MalformedResponse:
     return MalformedResponse(f"malformed plan from the server: {what}", status=200)
 
 
-def _array(doc: dict[str, Any], key: str, shape: tuple[int | None, ...],
-           name: str | None = None) -> np.ndarray:
+def _array(
+    doc: dict[str, Any], key: str, shape: tuple[int | None, ...], name: str | None = None
+) -> np.ndarray:
     """``doc[key]`` decoded, of ``shape`` (None: any length), every value finite."""
     name = name or key
     if key not in doc:
@@ -87,8 +88,9 @@ def _array(doc: dict[str, Any], key: str, shape: tuple[int | None, ...],
         a = decode_array(doc[key])
     except ValueError as exc:
         raise _malformed(f"{name}: {exc}") from None
-    if a.ndim != len(shape) or any(w is not None and w != k for w, k in zip(shape, a.shape,
-                                                                            strict=True)):
+    if a.ndim != len(shape) or any(
+        w is not None and w != k for w, k in zip(shape, a.shape, strict=True)
+    ):
         want = "(" + ", ".join("?" if w is None else str(w) for w in shape) + ")"
         raise _malformed(f"{name} has shape {a.shape}, expected {want}")
     if not np.isfinite(a).all():
@@ -138,8 +140,7 @@ class Plan:
         warnings = body.get("warnings", [])
         if not isinstance(warnings, list) or not all(isinstance(w, str) for w in warnings):
             raise _malformed("warnings must be a list of strings")
-        reconstruction, diagnostics = _object(body, "reconstruction"), _object(body,
-                                                                               "diagnostics")
+        reconstruction, diagnostics = _object(body, "reconstruction"), _object(body, "diagnostics")
         times = _array(body, "times", (None,))
         n_samples = len(times)
         if n_samples < 2:
@@ -157,12 +158,22 @@ class Plan:
         scale = max(1.0, float(np.abs(times).max()))
         if not (np.abs(breaks - times) <= 1e-12 * scale).all():
             raise _malformed("spline.breaks differ from times")
-        fc = _array(sp, "features_coefficients", (4, n_samples - 1, 2 * n),
-                    "spline.features_coefficients")
+        fc = _array(
+            sp, "features_coefficients", (4, n_samples - 1, 2 * n), "spline.features_coefficients"
+        )
         rc = _array(sp, "rho_coefficients", (4, n_samples - 1, n), "spline.rho_coefficients")
-        return cls(times=times, features=features, rho=rho, camera_path=camera_path,
-                   reconstruction=reconstruction, diagnostics=diagnostics, method=method,
-                   warnings=tuple(warnings), _s=PPoly(fc, times), _rho=PPoly(rc, times))
+        return cls(
+            times=times,
+            features=features,
+            rho=rho,
+            camera_path=camera_path,
+            reconstruction=reconstruction,
+            diagnostics=diagnostics,
+            method=method,
+            warnings=tuple(warnings),
+            _s=PPoly(fc, times),
+            _rho=PPoly(rc, times),
+        )
 
     @property
     def n_marks(self) -> int:

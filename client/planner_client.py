@@ -70,14 +70,23 @@ MAX_RETRY_AFTER_S = 5.0
 MSGPACK = "application/msgpack"
 _MSGPACK_TYPES = (MSGPACK, "application/x-msgpack", "application/vnd.msgpack")
 # the request surely never left: no connection was made
-_NOT_SENT = (httpx.ConnectError, httpx.ConnectTimeout, httpx.PoolTimeout,
-             ConnectionRefusedError, socket.gaierror)
+_NOT_SENT = (
+    httpx.ConnectError,
+    httpx.ConnectTimeout,
+    httpx.PoolTimeout,
+    ConnectionRefusedError,
+    socket.gaierror,
+)
 # what a client call may raise for a failed exchange (InvalidURL, StreamError and
 # CookieConflict are not httpx.HTTPError subclasses)
-_EXCHANGE_ERRORS = (httpx.HTTPError, httpx.InvalidURL, httpx.StreamError, httpx.CookieConflict,
-                    OSError)
-_DECODE_ERRORS = (ValueError, TypeError, OverflowError, RecursionError,
-                  msgpack.UnpackException)
+_EXCHANGE_ERRORS = (
+    httpx.HTTPError,
+    httpx.InvalidURL,
+    httpx.StreamError,
+    httpx.CookieConflict,
+    OSError,
+)
+_DECODE_ERRORS = (ValueError, TypeError, OverflowError, RecursionError, msgpack.UnpackException)
 _SECONDS = re.compile(r"[0-9]+(\.[0-9]+)?")
 _UNDECODABLE = object()
 # the pauses between attempts (module attributes, so that tests can replace them)
@@ -90,8 +99,10 @@ def _negotiation(arrays: str) -> tuple[dict[str, str], dict[str, str]]:
     if arrays == "binary":
         return {}, {"accept": MSGPACK, "content-type": "application/json"}
     if arrays in ("lists", "base64"):
-        return {"arrays": arrays}, {"accept": "application/json",
-                                    "content-type": "application/json"}
+        return {"arrays": arrays}, {
+            "accept": "application/json",
+            "content-type": "application/json",
+        }
     raise ValueError(f"arrays must be 'lists', 'base64' or 'binary', not {arrays!r}")
 
 
@@ -101,10 +112,18 @@ def _failure(exc: BaseException, base_url: object) -> tuple[ServerUnavailable, b
         return ServerUnavailable(f"no connection to {base_url}: {exc!r}"), True
     if isinstance(exc, httpx.DecodingError):
         return MalformedResponse(f"the answer of {base_url} could not be decoded: {exc}"), False
-    if isinstance(exc, httpx.TimeoutException | httpx.NetworkError | httpx.RemoteProtocolError
-                  | httpx.StreamError | OSError):
-        return ResponseLost(f"the request was sent to {base_url} but its answer was lost "
-                            f"(the plan may still run there): {exc!r}"), False
+    if isinstance(
+        exc,
+        httpx.TimeoutException
+        | httpx.NetworkError
+        | httpx.RemoteProtocolError
+        | httpx.StreamError
+        | OSError,
+    ):
+        return ResponseLost(
+            f"the request was sent to {base_url} but its answer was lost "
+            f"(the plan may still run there): {exc!r}"
+        ), False
     return ServerUnavailable(f"no usable answer from {base_url}: {exc!r}"), False
 
 
@@ -170,15 +189,17 @@ def _rejection(status: int, body: Any, response: httpx.Response) -> PlanRejected
         message = detail.get("message")
         if message is None:
             message = _snippet(response) if body is _UNDECODABLE else f"HTTP {status}"
-        return PlanRejected(status, code if isinstance(code, str) and code else "error",
-                            str(message), detail)
+        return PlanRejected(
+            status, code if isinstance(code, str) and code else "error", str(message), detail
+        )
     if isinstance(detail, list):  # FastAPI's list of validation errors
         first = next((e for e in detail if isinstance(e, dict)), {})
         loc = _location(first.get("loc"))
         msg = first.get("msg")
         msg = "invalid request" if msg is None else str(msg)
-        return PlanRejected(status, "schema_violation", f"{loc}: {msg}" if loc else msg,
-                            detail, field=loc or None)
+        return PlanRejected(
+            status, "schema_violation", f"{loc}: {msg}" if loc else msg, detail, field=loc or None
+        )
     if isinstance(detail, str):
         return PlanRejected(status, "error", detail[:500], detail)
     text = _snippet(response) or f"HTTP {status}"
@@ -193,10 +214,12 @@ def _outcome(response: httpx.Response) -> tuple[dict[str, Any] | PlannerError, b
     if status == 200:
         if isinstance(body, dict):
             return body, False
-        what = ("a body that is neither JSON nor MessagePack" if body is _UNDECODABLE
-                else f"a {type(body).__name__}, not an object")
-        return MalformedResponse(f"the server answered HTTP 200 with {what}",
-                                 status=200), False
+        what = (
+            "a body that is neither JSON nor MessagePack"
+            if body is _UNDECODABLE
+            else f"a {type(body).__name__}, not an object"
+        )
+        return MalformedResponse(f"the server answered HTTP 200 with {what}", status=200), False
     if 400 <= status < 500:
         return _rejection(status, body, response), False
     detail = _error_object(body)
@@ -205,17 +228,18 @@ def _outcome(response: httpx.Response) -> tuple[dict[str, Any] | PlannerError, b
     message = detail.get("message")
     message = message if isinstance(message, str) else _snippet(response, 120)
     if status == 503 and code == "timeout":
-        return PlanTimeout(message or "the plan exceeded the server's time budget",
-                           status=status, details=detail), False
+        return PlanTimeout(
+            message or "the plan exceeded the server's time budget", status=status, details=detail
+        ), False
     has_header, seconds = _retry_after(response)
     label = f"HTTP {status}" + (f" {code}" if code else "") + (f": {message}" if message else "")
     if 200 <= status < 300:
-        return MalformedResponse(f"the server answered {label}, not a plan",
-                                 status=status), False
+        return MalformedResponse(f"the server answered {label}, not a plan", status=status), False
     if 300 <= status < 400:
         label += f" (redirected to {response.headers.get('location')!r}: is base_url right?)"
-    error = ServerUnavailable(f"the server answered {label}", status=status, code=code,
-                              retry_after=seconds)
+    error = ServerUnavailable(
+        f"the server answered {label}", status=status, code=code, retry_after=seconds
+    )
     return error, status in _RETRY_STATUS and (has_header or code == "overloaded")
 
 
@@ -223,8 +247,7 @@ def _typed(body: dict[str, Any]) -> Plan:
     try:
         return Plan.from_json(body)
     except (KeyError, ValueError, TypeError, IndexError) as exc:  # a check missed
-        raise MalformedResponse(f"malformed plan from the server: {exc}",
-                                status=200) from exc
+        raise MalformedResponse(f"malformed plan from the server: {exc}", status=200) from exc
 
 
 def _health(response: httpx.Response) -> dict[str, Any]:
@@ -232,14 +255,20 @@ def _health(response: httpx.Response) -> dict[str, Any]:
     if status != 200:
         body = _error_object(_decode(response))
         code = body.get("code") if isinstance(body, dict) else None
-        raise ServerUnavailable(f"health check answered HTTP {status}", status=status,
-                                code=code if isinstance(code, str) else None,
-                                retry_after=_retry_after(response)[1])
+        raise ServerUnavailable(
+            f"health check answered HTTP {status}",
+            status=status,
+            code=code if isinstance(code, str) else None,
+            retry_after=_retry_after(response)[1],
+        )
     media = response.headers.get("content-type", "").split(";")[0].strip().lower()
     body = _UNDECODABLE if media in _MSGPACK_TYPES else _decode(response)
     if not isinstance(body, dict):
-        what = ("is not JSON" if body is _UNDECODABLE
-                else f"is a JSON {type(body).__name__}, not an object")
+        what = (
+            "is not JSON"
+            if body is _UNDECODABLE
+            else f"is a JSON {type(body).__name__}, not an object"
+        )
         raise MalformedResponse(f"the health answer {what}", status=200)
     return body
 
@@ -247,8 +276,9 @@ def _health(response: httpx.Response) -> dict[str, Any]:
 class _Settings:
     """The arguments both clients share, checked."""
 
-    def __init__(self, base_url: Any, timeout: Any, retries: Any, backoff: Any,
-                 max_retry_after: Any) -> None:
+    def __init__(
+        self, base_url: Any, timeout: Any, retries: Any, backoff: Any, max_retry_after: Any
+    ) -> None:
         self.base_url = _base_url(base_url)
         if timeout is not None and not isinstance(timeout, httpx.Timeout):
             timeout = _positive(timeout, "timeout", allow_zero=False)
@@ -273,15 +303,19 @@ def _base_url(base_url: Any) -> str:
     if isinstance(base_url, httpx.URL):
         base_url = str(base_url)
     if not isinstance(base_url, str):
-        raise TypeError(f"base_url must be a string such as 'http://127.0.0.1:8000', got "
-                        f"{type(base_url).__name__}")
+        raise TypeError(
+            f"base_url must be a string such as 'http://127.0.0.1:8000', got "
+            f"{type(base_url).__name__}"
+        )
     try:
         url = httpx.URL(base_url)
     except httpx.InvalidURL as exc:
         raise ValueError(f"base_url {base_url!r} is not a valid URL: {exc}") from None
     if url.scheme not in ("http", "https") or not url.host:
-        raise ValueError(f"base_url must start with http:// or https:// and name a host, "
-                         f"such as 'http://127.0.0.1:8000'; got {base_url!r}")
+        raise ValueError(
+            f"base_url must start with http:// or https:// and name a host, "
+            f"such as 'http://127.0.0.1:8000'; got {base_url!r}"
+        )
     return base_url
 
 
@@ -290,8 +324,7 @@ def _positive(value: Any, name: str, *, allow_zero: bool) -> float:
         raise TypeError(f"{name} must be a number of seconds, got {value!r}")
     v = float(value)
     if math.isnan(v) or v < 0.0 or (v == 0.0 and not allow_zero):
-        raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'} seconds, "
-                         f"got {value!r}")
+        raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'} seconds, got {value!r}")
     return v
 
 
@@ -303,13 +336,21 @@ class PlannerClient:
     max_retry_after: the longest pause a ``Retry-After`` header obtains; transport: an
     httpx transport (tests).  Raises ``ValueError`` / ``TypeError`` for a bad argument."""
 
-    def __init__(self, base_url: str, *, timeout: float | None = 30.0, retries: int = 2,
-                 backoff: float = 0.1, max_retry_after: float = MAX_RETRY_AFTER_S,
-                 transport: httpx.BaseTransport | None = None) -> None:
+    def __init__(
+        self,
+        base_url: str,
+        *,
+        timeout: float | None = 30.0,
+        retries: int = 2,
+        backoff: float = 0.1,
+        max_retry_after: float = MAX_RETRY_AFTER_S,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
         self._settings = _Settings(base_url, timeout, retries, backoff, max_retry_after)
         self.retries, self.backoff = self._settings.retries, self._settings.backoff
-        self._http = httpx.Client(base_url=self._settings.base_url,
-                                  timeout=self._settings.timeout, transport=transport)
+        self._http = httpx.Client(
+            base_url=self._settings.base_url, timeout=self._settings.timeout, transport=transport
+        )
 
     def __enter__(self) -> PlannerClient:
         return self
@@ -328,11 +369,19 @@ class PlannerClient:
             raise _failure(exc, self._http.base_url)[0] from exc
         return _health(r)
 
-    def plan(self, camera: Any, initial: Any, desired: Any, plane: Sequence[int] | None = None,
-             occlusions: Sequence[Mapping[str, Any]] | None = None, **options: Any) -> Plan:
+    def plan(
+        self,
+        camera: Any,
+        initial: Any,
+        desired: Any,
+        plane: Sequence[int] | None = None,
+        occlusions: Sequence[Mapping[str, Any]] | None = None,
+        **options: Any,
+    ) -> Plan:
         """Plan through the service; see :func:`build_request` for the arguments."""
-        return self.plan_request(build_request(camera, initial, desired, plane, occlusions,
-                                               **options))
+        return self.plan_request(
+            build_request(camera, initial, desired, plane, occlusions, **options)
+        )
 
     def plan_request(self, request: dict[str, Any]) -> Plan:
         """Send a ready JSON request (the plan comes back as MessagePack, its arrays as raw
@@ -350,8 +399,7 @@ class PlannerClient:
         for attempt in range(self.retries + 1):
             error: PlannerError
             try:
-                response = self._http.post("/plan", content=content, params=params,
-                                           headers=headers)
+                response = self._http.post("/plan", content=content, params=params, headers=headers)
             except _EXCHANGE_ERRORS as exc:
                 error, retry = _failure(exc, self._http.base_url)
                 error.__cause__ = exc
@@ -369,13 +417,21 @@ class PlannerClient:
 class AsyncPlannerClient:
     """The asynchronous twin of :class:`PlannerClient` (same arguments, awaitable methods)."""
 
-    def __init__(self, base_url: str, *, timeout: float | None = 30.0, retries: int = 2,
-                 backoff: float = 0.1, max_retry_after: float = MAX_RETRY_AFTER_S,
-                 transport: httpx.AsyncBaseTransport | None = None) -> None:
+    def __init__(
+        self,
+        base_url: str,
+        *,
+        timeout: float | None = 30.0,
+        retries: int = 2,
+        backoff: float = 0.1,
+        max_retry_after: float = MAX_RETRY_AFTER_S,
+        transport: httpx.AsyncBaseTransport | None = None,
+    ) -> None:
         self._settings = _Settings(base_url, timeout, retries, backoff, max_retry_after)
         self.retries, self.backoff = self._settings.retries, self._settings.backoff
-        self._http = httpx.AsyncClient(base_url=self._settings.base_url,
-                                       timeout=self._settings.timeout, transport=transport)
+        self._http = httpx.AsyncClient(
+            base_url=self._settings.base_url, timeout=self._settings.timeout, transport=transport
+        )
 
     async def __aenter__(self) -> AsyncPlannerClient:
         return self
@@ -393,25 +449,31 @@ class AsyncPlannerClient:
             raise _failure(exc, self._http.base_url)[0] from exc
         return _health(r)
 
-    async def plan(self, camera: Any, initial: Any, desired: Any,
-                   plane: Sequence[int] | None = None,
-                   occlusions: Sequence[Mapping[str, Any]] | None = None,
-                   **options: Any) -> Plan:
-        return await self.plan_request(build_request(camera, initial, desired, plane,
-                                                     occlusions, **options))
+    async def plan(
+        self,
+        camera: Any,
+        initial: Any,
+        desired: Any,
+        plane: Sequence[int] | None = None,
+        occlusions: Sequence[Mapping[str, Any]] | None = None,
+        **options: Any,
+    ) -> Plan:
+        return await self.plan_request(
+            build_request(camera, initial, desired, plane, occlusions, **options)
+        )
 
     async def plan_request(self, request: dict[str, Any]) -> Plan:
         return _typed(await self.plan_json(request, arrays="binary"))
 
-    async def plan_json(self, request: dict[str, Any], *,
-                        arrays: str = "lists") -> dict[str, Any]:
+    async def plan_json(self, request: dict[str, Any], *, arrays: str = "lists") -> dict[str, Any]:
         params, headers = _negotiation(arrays)
         content = encode_request(request)
         for attempt in range(self.retries + 1):
             error: PlannerError
             try:
-                response = await self._http.post("/plan", content=content, params=params,
-                                                 headers=headers)
+                response = await self._http.post(
+                    "/plan", content=content, params=params, headers=headers
+                )
             except _EXCHANGE_ERRORS as exc:
                 error, retry = _failure(exc, self._http.base_url)
                 error.__cause__ = exc

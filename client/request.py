@@ -21,8 +21,9 @@ import numpy as np
 _CAMERA_KEYS = "fx, fy, cx, cy, skew, width, height"
 
 
-def camera_from_matrix(K: Any, width: float, height: float,
-                       skew: float | None = None) -> dict[str, float]:
+def camera_from_matrix(
+    K: Any, width: float, height: float, skew: float | None = None
+) -> dict[str, float]:
     """The contract's camera dict from an OpenCV-style intrinsic matrix
 
         K = [[fx, s, cx],
@@ -43,21 +44,30 @@ def camera_from_matrix(K: Any, width: float, height: float,
     if not np.isfinite(k).all():
         raise ValueError("K must hold finite numbers")
     if not np.array_equal(k[2], [0.0, 0.0, 1.0]):
-        raise ValueError(f"the last row of K must be [0, 0, 1], got {k[2].tolist()} "
-                         "(divide K by K[2, 2] if it is a scaled intrinsic matrix)")
+        raise ValueError(
+            f"the last row of K must be [0, 0, 1], got {k[2].tolist()} "
+            "(divide K by K[2, 2] if it is a scaled intrinsic matrix)"
+        )
     if k[1, 0] != 0.0:
         raise ValueError(f"K[1, 0] must be 0 in an intrinsic matrix, got {k[1, 0]!r}")
     if not (k[0, 0] > 0.0 and k[1, 1] > 0.0):
-        raise ValueError(f"the focal lengths K[0, 0] and K[1, 1] must be positive, got "
-                         f"{k[0, 0]!r} and {k[1, 1]!r}")
+        raise ValueError(
+            f"the focal lengths K[0, 0] and K[1, 1] must be positive, got "
+            f"{k[0, 0]!r} and {k[1, 1]!r}"
+        )
     s = float(k[0, 1])
     if skew is not None:
         given = _finite(skew, "skew")
         if s != 0.0 and given != s:
             raise ValueError(f"skew={given!r} contradicts K[0, 1]={s!r}")
         s = given
-    out = {"fx": float(k[0, 0]), "fy": float(k[1, 1]), "cx": float(k[0, 2]),
-           "cy": float(k[1, 2]), "skew": s}
+    out = {
+        "fx": float(k[0, 0]),
+        "fy": float(k[1, 1]),
+        "cx": float(k[0, 2]),
+        "cy": float(k[1, 2]),
+        "skew": s,
+    }
     for name, value in (("width", width), ("height", height)):
         v = _finite(value, name)
         if v <= 0.0:
@@ -66,9 +76,14 @@ def camera_from_matrix(K: Any, width: float, height: float,
     return out
 
 
-def build_request(camera: Any, initial: Any, desired: Any, plane: Sequence[int] | None = None,
-                  occlusions: Sequence[Mapping[str, Any]] | None = None,
-                  **options: Any) -> dict[str, Any]:
+def build_request(
+    camera: Any,
+    initial: Any,
+    desired: Any,
+    plane: Sequence[int] | None = None,
+    occlusions: Sequence[Mapping[str, Any]] | None = None,
+    **options: Any,
+) -> dict[str, Any]:
     """The JSON request of ``POST /plan`` (``docs/api.md``), in plain Python types.
 
     camera: a dict (``fx, fy, cx, cy, skew, width, height``) or an object with ``to_dict()``
@@ -80,19 +95,26 @@ def build_request(camera: Any, initial: Any, desired: Any, plane: Sequence[int] 
     ``d_star``, ``max_speed``, ``max_acceleration``, ``max_image_speed``).  Raises
     ``ValueError`` / ``TypeError`` naming the argument that is malformed.
     """
-    body: dict[str, Any] = {"camera": _camera(camera), "initial": _pixels(initial, "initial"),
-                            "desired": _pixels(desired, "desired")}
+    body: dict[str, Any] = {
+        "camera": _camera(camera),
+        "initial": _pixels(initial, "initial"),
+        "desired": _pixels(desired, "desired"),
+    }
     if plane is not None:
         body["plane"] = _indices(plane, "plane")
     if occlusions is not None:
         if isinstance(occlusions, Mapping | str | bytes) or not _is_sequence(occlusions):
-            raise TypeError("occlusions must be a list of dicts (point, polygon, "
-                            f"min_distance, ...), got {type(occlusions).__name__}")
+            raise TypeError(
+                "occlusions must be a list of dicts (point, polygon, "
+                f"min_distance, ...), got {type(occlusions).__name__}"
+            )
         body["occlusions"] = []
         for k, o in enumerate(occlusions):
             if not isinstance(o, Mapping):
-                raise TypeError(f"occlusions[{k}] must be a dict (point, polygon, "
-                                f"min_distance, ...), got {type(o).__name__}")
+                raise TypeError(
+                    f"occlusions[{k}] must be a dict (point, polygon, "
+                    f"min_distance, ...), got {type(o).__name__}"
+                )
             body["occlusions"].append(plain(o, f"occlusions[{k}]"))
     for name, value in options.items():
         body[name] = plain(value, name)
@@ -103,14 +125,14 @@ def encode_request(request: Any) -> bytes:
     """The JSON body of ``request`` (a dict; numpy values become plain numbers).  Raises
     ``TypeError`` / ``ValueError`` for what JSON cannot carry (NaN, infinity, objects)."""
     if not isinstance(request, Mapping):
-        raise TypeError(f"request must be a dict (the JSON of docs/api.md), got "
-                        f"{type(request).__name__}")
+        raise TypeError(
+            f"request must be a dict (the JSON of docs/api.md), got {type(request).__name__}"
+        )
     try:
         doc = plain(request, "request")
     except RecursionError:
         raise ValueError("request is nested too deeply to be JSON") from None
-    return json.dumps(doc, ensure_ascii=False, separators=(",", ":"),
-                      allow_nan=False).encode()
+    return json.dumps(doc, ensure_ascii=False, separators=(",", ":"), allow_nan=False).encode()
 
 
 def plain(value: Any, path: str) -> Any:
@@ -138,8 +160,9 @@ def plain(value: Any, path: str) -> Any:
         return out
     if isinstance(value, list | tuple):
         return [plain(v, f"{path}[{i}]") for i, v in enumerate(value)]
-    raise TypeError(f"{path} must be a number, string, bool, list or dict, got "
-                    f"{type(value).__name__}")
+    raise TypeError(
+        f"{path} must be a number, string, bool, list or dict, got {type(value).__name__}"
+    )
 
 
 def _finite(value: Any, name: str) -> float:
@@ -169,11 +192,15 @@ def _camera(camera: Any) -> dict[str, Any]:
     except (ValueError, TypeError):
         pass
     if shape == (3, 3):
-        raise TypeError("camera must be the contract's camera dict (" + _CAMERA_KEYS + "), "
-                        "not a 3x3 intrinsic matrix: use camera_from_matrix(K, width, "
-                        "height) to make it")
-    raise TypeError(f"camera must be a dict ({_CAMERA_KEYS}) or an object with to_dict(), "
-                    f"got {type(camera).__name__}")
+        raise TypeError(
+            "camera must be the contract's camera dict (" + _CAMERA_KEYS + "), "
+            "not a 3x3 intrinsic matrix: use camera_from_matrix(K, width, "
+            "height) to make it"
+        )
+    raise TypeError(
+        f"camera must be a dict ({_CAMERA_KEYS}) or an object with to_dict(), "
+        f"got {type(camera).__name__}"
+    )
 
 
 def _pixels(points: Any, name: str) -> list[list[float]]:
@@ -187,19 +214,16 @@ def _pixels(points: Any, name: str) -> list[list[float]]:
         raise ValueError(f"{expected}: the rows have different lengths ({exc})") from None
     if a.dtype.kind not in "iuf":
         if a.dtype.kind == "O" and a.ndim >= 1:
-            raise ValueError(f"{expected}: the rows have different lengths or hold "
-                             "non-numbers")
+            raise ValueError(f"{expected}: the rows have different lengths or hold non-numbers")
         raise TypeError(f"{expected} (numbers), got elements of dtype {a.dtype}")
     if a.ndim != 2 or a.shape[1] != 2:
-        hint = ("; pixels are rows [u, v]: transpose it"
-                if a.ndim == 2 and a.shape[0] == 2 else "")
+        hint = "; pixels are rows [u, v]: transpose it" if a.ndim == 2 and a.shape[0] == 2 else ""
         raise ValueError(f"{expected}, got shape {a.shape}{hint}")
     a = a.astype(float)
     bad = ~np.isfinite(a)
     if bad.any():
         j, c = (int(i) for i in np.argwhere(bad)[0])
-        raise ValueError(f"{name}[{j}][{c}] is {float(a[j, c])!r}: pixels must be finite "
-                         "numbers")
+        raise ValueError(f"{name}[{j}][{c}] is {float(a[j, c])!r}: pixels must be finite numbers")
     return a.tolist()
 
 

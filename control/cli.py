@@ -14,10 +14,22 @@ from pathlib import Path
 from typing import Any
 
 #: The keys of ``vsplan simulate --json``, in order.
-JSON_KEYS = ("converged", "final_error_px", "max_tracking_error_px", "min_border_px",
-             "min_occlusion_px", "camera_path_ratio", "joint_limit_margin_rad", "duration_s",
-             "wall_s", "max_camera_speed", "max_camera_acceleration", "filter_active_frames",
-             "replans", "remeasured")
+JSON_KEYS = (
+    "converged",
+    "final_error_px",
+    "max_tracking_error_px",
+    "min_border_px",
+    "min_occlusion_px",
+    "camera_path_ratio",
+    "joint_limit_margin_rad",
+    "duration_s",
+    "wall_s",
+    "max_camera_speed",
+    "max_camera_acceleration",
+    "filter_active_frames",
+    "replans",
+    "remeasured",
+)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -36,23 +48,27 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.plot and (problem := _unwritable_figure(args.plot)) is not None:
         print(f"vsplan simulate: --plot: {problem}", file=sys.stderr)
         return 2
-    converge = (args.converge_px if args.converge_px is not None
-                else converge_threshold(args.noise))
+    converge = args.converge_px if args.converge_px is not None else converge_threshold(args.noise)
     try:
         SceneTruth.from_scene(scene)
-        perturbation = Perturbation(noise_px=args.noise, calibration_error=args.calibration_error,
-                                    depth_error=args.depth_error, seed=args.seed)
+        perturbation = Perturbation(
+            noise_px=args.noise,
+            calibration_error=args.calibration_error,
+            depth_error=args.depth_error,
+            seed=args.seed,
+        )
         acceleration = None if args.max_acceleration is None else tuple(args.max_acceleration)
-        settings = SimulationSettings(converge_px=converge, latency_frames=int(args.latency),
-                                      max_acceleration=acceleration)
+        settings = SimulationSettings(
+            converge_px=converge, latency_frames=int(args.latency), max_acceleration=acceleration
+        )
         gain = Gain(args.gain, adaptive=args.adaptive_gain)
         if args.integral is not None:
             if args.controller != "planned":
-                raise ValueError("--integral is a gain of the planned tracker; classical IBVS "
-                                 "has none")
+                raise ValueError(
+                    "--integral is a gain of the planned tracker; classical IBVS has none"
+                )
             if not (math.isfinite(args.integral) and args.integral >= 0):
-                raise ValueError(f"--integral must be a finite number >= 0, "
-                                 f"got {args.integral!r}")
+                raise ValueError(f"--integral must be a finite number >= 0, got {args.integral!r}")
     except SceneError as exc:
         print(f"vsplan simulate: {_one_line(args.scene)}: {_one_line(exc)}", file=sys.stderr)
         return 2
@@ -60,12 +76,21 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         print(f"vsplan simulate: {_one_line(exc)}", file=sys.stderr)
         return 2
     try:
-        options = {} if acceleration is None else {
-            "timing": {"max_acceleration": list(acceleration)}}
-        run = simulate_scene(scene, controller=args.controller, server=args.server,
-                             perturbation=perturbation, settings=settings, gain=gain,
-                             interaction=args.interaction, plan_options=options,
-                             closed_loop=not args.open_loop, integral=args.integral)
+        options = (
+            {} if acceleration is None else {"timing": {"max_acceleration": list(acceleration)}}
+        )
+        run = simulate_scene(
+            scene,
+            controller=args.controller,
+            server=args.server,
+            perturbation=perturbation,
+            settings=settings,
+            gain=gain,
+            interaction=args.interaction,
+            plan_options=options,
+            closed_loop=not args.open_loop,
+            integral=args.integral,
+        )
     except PlannerError as exc:
         print(f"vsplan simulate: no plan: {exc}", file=sys.stderr)
         return 1
@@ -76,8 +101,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         print(f"vsplan simulate: {_one_line(exc)}", file=sys.stderr)
         return 2
     except Exception as exc:  # a bug: one line that names it, not a traceback
-        print(f"vsplan simulate: internal error: {type(exc).__name__}: {_one_line(exc)}",
-              file=sys.stderr)
+        print(
+            f"vsplan simulate: internal error: {type(exc).__name__}: {_one_line(exc)}",
+            file=sys.stderr,
+        )
         return 1
     m = run.episode.metrics
     name = _one_line(scene.get("name", args.scene))
@@ -89,18 +116,29 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
         zetas = [float(o["min_distance"]) for o in scene.get("occlusions") or ()]
         try:
-            figures.episode_figure(args.plot, Camera.from_dict(scene["camera"]), run.episode,
-                                   None if run.plan is None else run.plan.features, zetas,
-                                   f"{name}: {args.controller}")
+            figures.episode_figure(
+                args.plot,
+                Camera.from_dict(scene["camera"]),
+                run.episode,
+                None if run.plan is None else run.plan.features,
+                zetas,
+                f"{name}: {args.controller}",
+            )
         except (OSError, ValueError) as exc:
-            print(f"vsplan simulate: cannot write the figure {_one_line(args.plot)}: "
-                  f"{_one_line(exc)}", file=sys.stderr)
+            print(
+                f"vsplan simulate: cannot write the figure {_one_line(args.plot)}: "
+                f"{_one_line(exc)}",
+                file=sys.stderr,
+            )
             status = 1
     if args.json:
         print(json.dumps({k: _strict(m[k]) for k in JSON_KEYS}, allow_nan=False))
     else:
-        label = args.controller if args.controller == "classical" or not args.open_loop \
+        label = (
+            args.controller
+            if args.controller == "classical" or not args.open_loop
             else f"{args.controller}, open loop"
+        )
         _print_human(name, label, m)
     return status
 
@@ -156,7 +194,7 @@ def _cannot_create(folder: Path) -> str | None:
 def _one_line(text: Any, limit: int = 300) -> str:
     """``str(text)`` on one printable line of at most ``limit`` characters."""
     line = "".join(c if c.isprintable() else "?" for c in " ".join(str(text).split()))
-    return line if len(line) <= limit else line[:limit - 3] + "..."
+    return line if len(line) <= limit else line[: limit - 3] + "..."
 
 
 def _strict(value: Any) -> Any:
@@ -173,27 +211,45 @@ def _strict(value: Any) -> Any:
 def _print_human(name: str, controller: str, m: dict[str, Any]) -> None:
     occ = ", ".join(f"{v:.1f}" for v in m["min_occlusion_px"]) or "-"
     track = m["max_tracking_error_px"]
-    print(f"{name} ({controller}): {m['outcome']}; final error {m['final_error_px']:.3f} px"
-          + (f", max tracking error {track:.2f} px" if track is not None else ""))
-    print(f"  min border {m['min_border_px']:.1f} px, min occlusion distance {occ} px, "
-          f"camera path ratio {m['camera_path_ratio']:.2f}")
-    print(f"  joint-limit margin {m['joint_limit_margin_rad']:.2f} rad, "
-          f"{m['duration_s']:.2f} s simulated in {m['wall_s']:.2f} s "
-          f"({m['duration_s'] / max(m['wall_s'], 1e-9):.0f}x real time)")
+    print(
+        f"{name} ({controller}): {m['outcome']}; final error {m['final_error_px']:.3f} px"
+        + (f", max tracking error {track:.2f} px" if track is not None else "")
+    )
+    print(
+        f"  min border {m['min_border_px']:.1f} px, min occlusion distance {occ} px, "
+        f"camera path ratio {m['camera_path_ratio']:.2f}"
+    )
+    print(
+        f"  joint-limit margin {m['joint_limit_margin_rad']:.2f} rad, "
+        f"{m['duration_s']:.2f} s simulated in {m['wall_s']:.2f} s "
+        f"({m['duration_s'] / max(m['wall_s'], 1e-9):.0f}x real time)"
+    )
     v, w = m["max_camera_speed"]
     a, b = m["max_camera_acceleration"]
-    print(f"  max camera speed {v:.3f} m/s, {w:.3f} rad/s; max acceleration {a:.2f} m/s², "
-          f"{b:.2f} rad/s²")
-    loop = [f"{m[k]} {label}" for k, label in (
-        ("filter_active_frames", "frames changed by the safety filter"),
-        ("remeasured", "new initial images at rest")) if m.get(k)]
+    print(
+        f"  max camera speed {v:.3f} m/s, {w:.3f} rad/s; max acceleration {a:.2f} m/s², "
+        f"{b:.2f} rad/s²"
+    )
+    loop = [
+        f"{m[k]} {label}"
+        for k, label in (
+            ("filter_active_frames", "frames changed by the safety filter"),
+            ("remeasured", "new initial images at rest"),
+        )
+        if m.get(k)
+    ]
     if loop:
         print("  closed loop: " + "; ".join(loop))
-    bound = [f"{m[k]} {label}" for k, label in (
-        ("speed_limited_frames", "frames at the Cartesian speed limit"),
-        ("acceleration_limited_frames", "frames at the acceleration limit"),
-        ("velocity_limit_steps", "steps at a joint velocity limit"),
-        ("position_limit_steps", "steps at a joint position limit")) if m[k]]
+    bound = [
+        f"{m[k]} {label}"
+        for k, label in (
+            ("speed_limited_frames", "frames at the Cartesian speed limit"),
+            ("acceleration_limited_frames", "frames at the acceleration limit"),
+            ("velocity_limit_steps", "steps at a joint velocity limit"),
+            ("position_limit_steps", "steps at a joint position limit"),
+        )
+        if m[k]
+    ]
     if bound:
         print("  limits bound: " + "; ".join(bound))
 
@@ -205,16 +261,20 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .servoing import Perturbation
 
     try:
-        perturbation = Perturbation(noise_px=args.noise, calibration_error=args.calibration_error,
-                                    seed=args.seed)
+        perturbation = Perturbation(
+            noise_px=args.noise, calibration_error=args.calibration_error, seed=args.seed
+        )
     except ValueError as exc:
         print(f"vsplan demo: {exc}", file=sys.stderr)
         return 2
     try:
         Path(args.out).mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        print(f"vsplan demo: cannot create the output folder {_one_line(args.out)}: "
-              f"{exc.strerror or exc}", file=sys.stderr)
+        print(
+            f"vsplan demo: cannot create the output folder {_one_line(args.out)}: "
+            f"{exc.strerror or exc}",
+            file=sys.stderr,
+        )
         return 2
     try:
         rows = run_demo(args.out, server=args.server, perturbation=perturbation)
@@ -222,12 +282,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         print(f"vsplan demo: no plan: {_one_line(exc)}", file=sys.stderr)
         return 1
     except OSError as exc:
-        print(f"vsplan demo: cannot write into {_one_line(args.out)}: {exc.strerror or exc}",
-              file=sys.stderr)
+        print(
+            f"vsplan demo: cannot write into {_one_line(args.out)}: {exc.strerror or exc}",
+            file=sys.stderr,
+        )
         return 1
     except Exception as exc:  # a bug: one line that names it, not a traceback
-        print(f"vsplan demo: internal error: {type(exc).__name__}: {_one_line(exc)}",
-              file=sys.stderr)
+        print(
+            f"vsplan demo: internal error: {type(exc).__name__}: {_one_line(exc)}", file=sys.stderr
+        )
         return 1
     print(summary_table(rows))
     print(f"figures and summary written to {Path(args.out).resolve()}")
@@ -248,27 +311,37 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     candidates = sorted(folder.glob("*.json")) if folder.is_dir() else []
     paths = [p for p in candidates if is_scene_file(p)]
     if len(paths) < len(candidates):
-        print(f"vsplan evaluate: skipping {len(candidates) - len(paths)} JSON files without "
-              "scene ground truth", file=sys.stderr)
+        print(
+            f"vsplan evaluate: skipping {len(candidates) - len(paths)} JSON files without "
+            "scene ground truth",
+            file=sys.stderr,
+        )
     if not paths:
         print(f"vsplan evaluate: no scene files (*.json) in {args.dir}", file=sys.stderr)
         return 2
     if Path(args.out).suffix.lower() == ".json":
-        print("vsplan evaluate: --out is the Markdown report (its JSON goes beside it)",
-              file=sys.stderr)
+        print(
+            "vsplan evaluate: --out is the Markdown report (its JSON goes beside it)",
+            file=sys.stderr,
+        )
         return 2
     methods = args.methods or list(METHODS)
     bad = [m for m in methods if m not in METHODS]
-    if (bad or args.jobs < 1 or not 0 <= args.noise < math.inf
-            or not 0 <= args.calibration_error < 0.5
-            or not 0 <= args.occlusion_margin < 1e3):
-        print(f"vsplan evaluate: bad options (methods: {', '.join(METHODS)}; --jobs >= 1; "
-              "--noise >= 0; 0 <= --calibration-error < 0.5; --occlusion-margin >= 0)",
-              file=sys.stderr)
+    if (
+        bad
+        or args.jobs < 1
+        or not 0 <= args.noise < math.inf
+        or not 0 <= args.calibration_error < 0.5
+        or not 0 <= args.occlusion_margin < 1e3
+    ):
+        print(
+            f"vsplan evaluate: bad options (methods: {', '.join(METHODS)}; --jobs >= 1; "
+            "--noise >= 0; 0 <= --calibration-error < 0.5; --occlusion-margin >= 0)",
+            file=sys.stderr,
+        )
         return 2
     out = Path(args.out)
-    problem = (f"{_one_line(args.out)} is a folder" if out.is_dir()
-               else _cannot_create(out.parent))
+    problem = f"{_one_line(args.out)} is a folder" if out.is_dir() else _cannot_create(out.parent)
     if problem is not None:
         print(f"vsplan evaluate: --out: {problem}", file=sys.stderr)
         return 2
@@ -279,33 +352,62 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             bad_files += 1
     t0 = time.perf_counter()
     try:
-        rows = evaluate(paths, methods, jobs=args.jobs, noise_px=args.noise,
-                        calibration_error=args.calibration_error, seed=args.seed,
-                        occlusion_margin_px=args.occlusion_margin,
-                        progress=None if args.quiet else progress_bar())
+        rows = evaluate(
+            paths,
+            methods,
+            jobs=args.jobs,
+            noise_px=args.noise,
+            calibration_error=args.calibration_error,
+            seed=args.seed,
+            occlusion_margin_px=args.occlusion_margin,
+            progress=None if args.quiet else progress_bar(),
+        )
     except Exception as exc:  # a bug or a dead worker: one line that names it
-        print(f"\nvsplan evaluate: internal error: {type(exc).__name__}: {_one_line(exc)}",
-              file=sys.stderr)
+        print(
+            f"\nvsplan evaluate: internal error: {type(exc).__name__}: {_one_line(exc)}",
+            file=sys.stderr,
+        )
         return 1
     wall = time.perf_counter() - t0
     summary = summarise(rows)
-    header = (f"# vsplan evaluate: {len(paths)} scenes of {folder}, noise {args.noise:g} px, "
-              f"calibration error {args.calibration_error:g}, occlusion margin "
-              f"{args.occlusion_margin:g} px, seed {args.seed}, {args.jobs} jobs, "
-              f"{wall:.0f} s\n")
+    header = (
+        f"# vsplan evaluate: {len(paths)} scenes of {folder}, noise {args.noise:g} px, "
+        f"calibration error {args.calibration_error:g}, occlusion margin "
+        f"{args.occlusion_margin:g} px, seed {args.seed}, {args.jobs} jobs, "
+        f"{wall:.0f} s\n"
+    )
     table = report_markdown(summary, header)
     print(table)
     try:
         out.write_text(table + "\n")
-        out.with_suffix(".json").write_text(json.dumps(_strict(
-            {"settings": {"dir": str(folder), "noise_px": args.noise,
-                          "calibration_error": args.calibration_error, "seed": args.seed,
-                          "occlusion_margin_px": args.occlusion_margin,
-                          "methods": methods, "jobs": args.jobs, "wall_s": wall},
-             "summary": summary, "runs": rows}), indent=1, allow_nan=False))
+        out.with_suffix(".json").write_text(
+            json.dumps(
+                _strict(
+                    {
+                        "settings": {
+                            "dir": str(folder),
+                            "noise_px": args.noise,
+                            "calibration_error": args.calibration_error,
+                            "seed": args.seed,
+                            "occlusion_margin_px": args.occlusion_margin,
+                            "methods": methods,
+                            "jobs": args.jobs,
+                            "wall_s": wall,
+                        },
+                        "summary": summary,
+                        "runs": rows,
+                    }
+                ),
+                indent=1,
+                allow_nan=False,
+            )
+        )
     except OSError as exc:
-        print(f"vsplan evaluate: cannot write the report {_one_line(args.out)}: "
-              f"{exc.strerror or exc}", file=sys.stderr)
+        print(
+            f"vsplan evaluate: cannot write the report {_one_line(args.out)}: "
+            f"{exc.strerror or exc}",
+            file=sys.stderr,
+        )
         return 1
     print(f"written {out} and {out.with_suffix('.json')}")
     if bad_files:  # the report is written, but an input was bad: say so in the exit status
@@ -316,79 +418,162 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``simulate`` and ``demo`` to the ``vsplan`` sub-commands."""
-    sp = sub.add_parser("simulate", help="servo a scene on the simulated UR5",
-                        description="Plan a scene (through --server, or in-process), track "
-                                    "the plan on the simulated UR5 and print the metrics. "
-                                    "Exit status 0 when the episode converged.")
+    sp = sub.add_parser(
+        "simulate",
+        help="servo a scene on the simulated UR5",
+        description="Plan a scene (through --server, or in-process), track "
+        "the plan on the simulated UR5 and print the metrics. "
+        "Exit status 0 when the episode converged.",
+    )
     sp.add_argument("scene", metavar="SCENE.json", help="a scene file with its ground truth")
     sp.add_argument("--server", metavar="URL", help="plan through a running service")
-    sp.add_argument("--controller", choices=("planned", "classical"), default="planned",
-                    help="the tracking law of the paper (default) or point-to-point IBVS")
-    sp.add_argument("--noise", type=float, default=0.0, metavar="PX",
-                    help="pixel noise σ, planner inputs and every frame (default 0)")
-    sp.add_argument("--calibration-error", type=float, default=0.0, metavar="REL",
-                    help="relative error of the focal length and the principal point "
-                         "(default 0)")
-    sp.add_argument("--depth-error", type=float, default=0.0, metavar="REL",
-                    help="relative error of the estimate of d* (default 0)")
+    sp.add_argument(
+        "--controller",
+        choices=("planned", "classical"),
+        default="planned",
+        help="the tracking law of the paper (default) or point-to-point IBVS",
+    )
+    sp.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        metavar="PX",
+        help="pixel noise σ, planner inputs and every frame (default 0)",
+    )
+    sp.add_argument(
+        "--calibration-error",
+        type=float,
+        default=0.0,
+        metavar="REL",
+        help="relative error of the focal length and the principal point (default 0)",
+    )
+    sp.add_argument(
+        "--depth-error",
+        type=float,
+        default=0.0,
+        metavar="REL",
+        help="relative error of the estimate of d* (default 0)",
+    )
     sp.add_argument("--latency", action="store_true", help="one frame of vision latency")
-    sp.add_argument("--open-loop", action="store_true",
-                    help="the paper's tracking law alone (default: closed loop, through the "
-                         "safety filter, with new initial images when the reconstruction "
-                         "fails)")
-    sp.add_argument("--max-acceleration", type=float, nargs=2, default=None,
-                    metavar=("LIN", "ANG"),
-                    help="camera acceleration limits, m/s² and rad/s²: the plan's timing "
-                         "law and the robot controller's limit on the twist's change")
-    sp.add_argument("--gain", type=float, default=4.0, metavar="LAMBDA",
-                    help="λ, 1/s (default 4; the adaptive gain's value at zero error)")
+    sp.add_argument(
+        "--open-loop",
+        action="store_true",
+        help="the paper's tracking law alone (default: closed loop, through the "
+        "safety filter, with new initial images when the reconstruction "
+        "fails)",
+    )
+    sp.add_argument(
+        "--max-acceleration",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("LIN", "ANG"),
+        help="camera acceleration limits, m/s² and rad/s²: the plan's timing "
+        "law and the robot controller's limit on the twist's change",
+    )
+    sp.add_argument(
+        "--gain",
+        type=float,
+        default=4.0,
+        metavar="LAMBDA",
+        help="λ, 1/s (default 4; the adaptive gain's value at zero error)",
+    )
     sp.add_argument("--adaptive-gain", action="store_true", help="adaptive λ (ViSP's law)")
-    sp.add_argument("--integral", type=float, default=None, metavar="KI",
-                    help="the planned tracker's integral gain k_i, 1/s² (default λ²/4 in "
-                         "closed loop, 0 with --open-loop: the paper's proportional law)")
-    sp.add_argument("--interaction", choices=("current", "desired", "mean"),
-                    default="desired",
-                    help="classical IBVS only: where L is taken (default desired)")
-    sp.add_argument("--converge-px", type=float, default=None, metavar="PX",
-                    help="final-error threshold (default 0.5 + 2 σ)")
-    sp.add_argument("--seed", type=int, default=0,
-                    help="seed (>= 0) of the noise and of the calibration error's signs")
+    sp.add_argument(
+        "--integral",
+        type=float,
+        default=None,
+        metavar="KI",
+        help="the planned tracker's integral gain k_i, 1/s² (default λ²/4 in "
+        "closed loop, 0 with --open-loop: the paper's proportional law)",
+    )
+    sp.add_argument(
+        "--interaction",
+        choices=("current", "desired", "mean"),
+        default="desired",
+        help="classical IBVS only: where L is taken (default desired)",
+    )
+    sp.add_argument(
+        "--converge-px",
+        type=float,
+        default=None,
+        metavar="PX",
+        help="final-error threshold (default 0.5 + 2 σ)",
+    )
+    sp.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed (>= 0) of the noise and of the calibration error's signs",
+    )
     sp.add_argument("--plot", metavar="OUT.png", help="write a figure of the episode")
-    sp.add_argument("--json", action="store_true",
-                    help="print exactly one JSON object with the metrics")
+    sp.add_argument(
+        "--json", action="store_true", help="print exactly one JSON object with the metrics"
+    )
     sp.set_defaults(func=_cmd_simulate)
-    dp = sub.add_parser("demo", help="reproduce the paper's experiment (Figs. 5-7)",
-                        description="Plan the paper-like scene (a) without repulsive "
-                                    "potential, (b) with the visibility barrier only, (c) "
-                                    "with both, track each on the simulated UR5, write "
-                                    "figures and a summary table into --out.")
-    dp.add_argument("--out", default="vsplan-demo", metavar="DIR",
-                    help="output folder (default ./vsplan-demo)")
+    dp = sub.add_parser(
+        "demo",
+        help="reproduce the paper's experiment (Figs. 5-7)",
+        description="Plan the paper-like scene (a) without repulsive "
+        "potential, (b) with the visibility barrier only, (c) "
+        "with both, track each on the simulated UR5, write "
+        "figures and a summary table into --out.",
+    )
+    dp.add_argument(
+        "--out", default="vsplan-demo", metavar="DIR", help="output folder (default ./vsplan-demo)"
+    )
     dp.add_argument("--server", metavar="URL", help="plan through a running service")
-    dp.add_argument("--noise", type=float, default=0.0, metavar="PX",
-                    help="pixel noise σ (default 0)")
-    dp.add_argument("--calibration-error", type=float, default=0.0, metavar="REL",
-                    help="relative error of the intrinsics (default 0)")
+    dp.add_argument(
+        "--noise", type=float, default=0.0, metavar="PX", help="pixel noise σ (default 0)"
+    )
+    dp.add_argument(
+        "--calibration-error",
+        type=float,
+        default=0.0,
+        metavar="REL",
+        help="relative error of the intrinsics (default 0)",
+    )
     dp.add_argument("--seed", type=int, default=0, help="seed of the noise and errors")
     dp.set_defaults(func=_cmd_demo)
-    ep = sub.add_parser("evaluate", help="success rates of the planner and the baselines",
-                        description="Servo every scene of DIR with each method (straight "
-                                    "line, classical IBVS, the planner with and without "
-                                    "rescue and refine, open loop; the planner in closed "
-                                    "loop) and write a Markdown table and JSON.")
+    ep = sub.add_parser(
+        "evaluate",
+        help="success rates of the planner and the baselines",
+        description="Servo every scene of DIR with each method (straight "
+        "line, classical IBVS, the planner with and without "
+        "rescue and refine, open loop; the planner in closed "
+        "loop) and write a Markdown table and JSON.",
+    )
     ep.add_argument("dir", metavar="DIR", help="a folder of scene files")
-    ep.add_argument("--out", default="evaluation.md", metavar="REPORT.md",
-                    help="the report (and REPORT.json beside it)")
+    ep.add_argument(
+        "--out",
+        default="evaluation.md",
+        metavar="REPORT.md",
+        help="the report (and REPORT.json beside it)",
+    )
     ep.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     ep.add_argument("--noise", type=float, default=0.0, metavar="PX", help="pixel noise σ")
-    ep.add_argument("--calibration-error", type=float, default=0.0, metavar="REL",
-                    help="relative error of the intrinsics")
+    ep.add_argument(
+        "--calibration-error",
+        type=float,
+        default=0.0,
+        metavar="REL",
+        help="relative error of the intrinsics",
+    )
     ep.add_argument("--seed", type=int, default=0, help="seed of the noise and errors")
-    ep.add_argument("--occlusion-margin", type=float, default=0.0, metavar="PX",
-                    help="the planner methods plan with every min_distance raised by PX "
-                         "(room for the tracking error); success is judged on the scene's")
-    ep.add_argument("--methods", nargs="+", metavar="METHOD",
-                    help="a subset of: straight_line ibvs_current ibvs_desired planner_pf "
-                         "planner_rescue planner_refine planner_closed_loop (default all)")
+    ep.add_argument(
+        "--occlusion-margin",
+        type=float,
+        default=0.0,
+        metavar="PX",
+        help="the planner methods plan with every min_distance raised by PX "
+        "(room for the tracking error); success is judged on the scene's",
+    )
+    ep.add_argument(
+        "--methods",
+        nargs="+",
+        metavar="METHOD",
+        help="a subset of: straight_line ibvs_current ibvs_desired planner_pf "
+        "planner_rescue planner_refine planner_closed_loop (default all)",
+    )
     ep.add_argument("--quiet", action="store_true", help="no progress bar")
     ep.set_defaults(func=_cmd_evaluate)

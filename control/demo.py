@@ -47,9 +47,14 @@ def _planned_occlusion(run: SceneRun, constraints: list[OcclusionConstraint]) ->
     return occlusion_distances(run.plan.features, constraints)
 
 
-def run_demo(out: str | Path, *, server: str | None = None, scene_name: str = "paper-like",
-             perturbation: Perturbation | None = None,
-             progress: TextIO = sys.stderr) -> list[dict[str, Any]]:
+def run_demo(
+    out: str | Path,
+    *,
+    server: str | None = None,
+    scene_name: str = "paper-like",
+    perturbation: Perturbation | None = None,
+    progress: TextIO = sys.stderr,
+) -> list[dict[str, Any]]:
     """Run the three cases, write the figures and the summary into ``out``; returns the
     summary rows.  perturbation: pixel noise and calibration errors (default none)."""
     import matplotlib.pyplot as plt
@@ -62,8 +67,12 @@ def run_demo(out: str | Path, *, server: str | None = None, scene_name: str = "p
     out.mkdir(parents=True, exist_ok=True)
     scene = load(scene_name)
     camera = Camera.from_dict(scene["camera"])
-    constraints = [OcclusionConstraint(int(o["point"]), tuple(int(i) for i in o["polygon"]),
-                                       float(o["min_distance"])) for o in scene["occlusions"]]
+    constraints = [
+        OcclusionConstraint(
+            int(o["point"]), tuple(int(i) for i in o["polygon"]), float(o["min_distance"])
+        )
+        for o in scene["occlusions"]
+    ]
     zetas = [c.min_distance for c in constraints]
     robot = load_ur5()
     noise = perturbation.noise_px if perturbation else 0.0
@@ -74,28 +83,49 @@ def run_demo(out: str | Path, *, server: str | None = None, scene_name: str = "p
         t0 = time.perf_counter()
         print(f"[{key}] {label}: planning and tracking ...", file=progress, flush=True)
         # the paper's experiment: its tracking law alone (no safety filter in the loop)
-        run = simulate_scene(scene, server=server, plan_options=options, robot=robot,
-                             perturbation=perturbation or Perturbation(),
-                             settings=settings, closed_loop=False)
+        run = simulate_scene(
+            scene,
+            server=server,
+            plan_options=options,
+            robot=robot,
+            perturbation=perturbation or Perturbation(),
+            settings=settings,
+            closed_loop=False,
+        )
         runs[key] = run
         m = run.episode.metrics
         planned_occ = _planned_occlusion(run, constraints)
         f = run.plan.features
-        row = {"case": key, "barriers": label,
-               "planned_min_border_px": float(border_clearances(
-                   f, camera.width, camera.height).min()),
-               "planned_min_occlusion_px": [float(v) for v in planned_occ.min(axis=0)],
-               "outcome": m["outcome"], "converged": m["converged"],
-               "final_error_px": m["final_error_px"],
-               "max_tracking_error_px": m["max_tracking_error_px"],
-               "min_border_px": m["min_border_px"], "min_occlusion_px": m["min_occlusion_px"],
-               "camera_path_ratio": m["camera_path_ratio"], "duration_s": m["duration_s"]}
+        row = {
+            "case": key,
+            "barriers": label,
+            "planned_min_border_px": float(border_clearances(f, camera.width, camera.height).min()),
+            "planned_min_occlusion_px": [float(v) for v in planned_occ.min(axis=0)],
+            "outcome": m["outcome"],
+            "converged": m["converged"],
+            "final_error_px": m["final_error_px"],
+            "max_tracking_error_px": m["max_tracking_error_px"],
+            "min_border_px": m["min_border_px"],
+            "min_occlusion_px": m["min_occlusion_px"],
+            "camera_path_ratio": m["camera_path_ratio"],
+            "duration_s": m["duration_s"],
+        }
         rows.append(row)
-        print(f"[{key}] done in {time.perf_counter() - t0:.1f} s: {m['outcome']}, planned "
-              f"min border {row['planned_min_border_px']:.1f} px, planned min occlusion "
-              f"{row['planned_min_occlusion_px']} px", file=progress, flush=True)
-        figures.episode_figure(out / f"episode-{key}.png", camera, run.episode,
-                               run.plan.features, zetas, f"({key}) {label}")
+        print(
+            f"[{key}] done in {time.perf_counter() - t0:.1f} s: {m['outcome']}, planned "
+            f"min border {row['planned_min_border_px']:.1f} px, planned min occlusion "
+            f"{row['planned_min_occlusion_px']} px",
+            file=progress,
+            flush=True,
+        )
+        figures.episode_figure(
+            out / f"episode-{key}.png",
+            camera,
+            run.episode,
+            run.plan.features,
+            zetas,
+            f"({key}) {label}",
+        )
 
     print("writing figures ...", file=progress, flush=True)
     a, b, c = runs["a"], runs["b"], runs["c"]
@@ -105,25 +135,36 @@ def run_demo(out: str | Path, *, server: str | None = None, scene_name: str = "p
     fig, ax = plt.subplots(1, 3, figsize=(16, 5))
     figures.plot_image(ax[0], camera, initial, "(a) initial image", faces)
     figures.plot_image(ax[1], camera, desired, "(b) desired image", faces)
-    figures.plot_trajectories(ax[2], camera, a.plan.features,
-                              "(c) planned trajectories, no repulsive potential")
+    figures.plot_trajectories(
+        ax[2], camera, a.plan.features, "(c) planned trajectories, no repulsive potential"
+    )
     fig.tight_layout()
     fig.savefig(out / "fig5.png", dpi=110)
     plt.close(fig)
     # Fig. 6: visibility barrier only: in view, but the occlusion constraint is broken
     j = constraints[0].point if constraints else 0
     fig, ax = plt.subplots(1, 3, figsize=(16, 5))
-    figures.plot_trajectories(ax[0], camera, b.plan.features,
-                              "(a) planned trajectories, visibility barrier only")
+    figures.plot_trajectories(
+        ax[0], camera, b.plan.features, "(a) planned trajectories, visibility barrier only"
+    )
     k = int(np.argmin(_planned_occlusion(b, constraints)[:, 0])) if constraints else 0
     poly = list(constraints[0].polygon) if constraints else []
-    figures.plot_image(ax[1], camera, b.plan.features[k],
-                       f"(b) planned image at t = {b.plan.times[k]:.2f} s: mark {j} "
-                       f"vs polygon {poly}", faces, highlight=[j] if constraints else [])
+    figures.plot_image(
+        ax[1],
+        camera,
+        b.plan.features[k],
+        f"(b) planned image at t = {b.plan.times[k]:.2f} s: mark {j} vs polygon {poly}",
+        faces,
+        highlight=[j] if constraints else [],
+    )
     if constraints:
-        figures.plot_occlusion_distance(ax[2], b.plan.times,
-                                        _planned_occlusion(b, constraints)[:, 0], zetas[0],
-                                        f"(c) distance of mark {j} to polygon {poly}")
+        figures.plot_occlusion_distance(
+            ax[2],
+            b.plan.times,
+            _planned_occlusion(b, constraints)[:, 0],
+            zetas[0],
+            f"(c) distance of mark {j} to polygon {poly}",
+        )
     fig.tight_layout()
     fig.savefig(out / "fig6.png", dpi=110)
     plt.close(fig)
@@ -131,17 +172,23 @@ def run_demo(out: str | Path, *, server: str | None = None, scene_name: str = "p
     e = c.episode
     fig, ax = plt.subplots(2, 3, figsize=(16, 9))
     figures.plot_trajectories(ax[0, 0], camera, c.plan.features, "(a) planned trajectories")
-    figures.plot_trajectories(ax[0, 1], camera, e.features, "(b) followed trajectories",
-                              desired=e.desired)
+    figures.plot_trajectories(
+        ax[0, 1], camera, e.features, "(b) followed trajectories", desired=e.desired
+    )
     if constraints:
-        figures.plot_occlusion_distance(ax[0, 2], c.plan.times,
-                                        _planned_occlusion(c, constraints)[:, 0], zetas[0],
-                                        f"(c) distance of mark {j} to polygon {poly}",
-                                        label="planned")
+        figures.plot_occlusion_distance(
+            ax[0, 2],
+            c.plan.times,
+            _planned_occlusion(c, constraints)[:, 0],
+            zetas[0],
+            f"(c) distance of mark {j} to polygon {poly}",
+            label="planned",
+        )
         ax[0, 2].plot(e.times, e.occlusion_px[:, 0], lw=1.0, ls=":", label="executed")
         ax[0, 2].legend(fontsize=7)
-    figures.plot_errors(ax[1, 0], e.times, e.features - e.desired,
-                        "(d) errors in image point coordinates")
+    figures.plot_errors(
+        ax[1, 0], e.times, e.features - e.desired, "(d) errors in image point coordinates"
+    )
     figures.plot_errors(ax[1, 1], e.times, e.features - e.reference, "(e) tracking errors")
     figures.plot_velocities(ax[1, 2], e.times, e.twists, "(f) camera velocities")
     fig.tight_layout()
@@ -156,9 +203,11 @@ def run_demo(out: str | Path, *, server: str | None = None, scene_name: str = "p
 
 def summary_table(rows: list[dict[str, Any]]) -> str:
     """The demo's summary as a Markdown table."""
-    head = ("| case | barriers | planned min border px | planned min occlusion px | "
-            "executed | final error px | max tracking px | min border px | "
-            "min occlusion px | path ratio |")
+    head = (
+        "| case | barriers | planned min border px | planned min occlusion px | "
+        "executed | final error px | max tracking px | min border px | "
+        "min occlusion px | path ratio |"
+    )
     lines = [head, "|" + "---|" * 10]
     for r in rows:
         lines.append(
@@ -167,5 +216,6 @@ def summary_table(rows: list[dict[str, Any]]) -> str:
             f"{r['outcome']} | {r['final_error_px']:.2f} | {r['max_tracking_error_px']:.2f} | "
             f"{r['min_border_px']:.1f} | "
             f"{', '.join(f'{v:.1f}' for v in r['min_occlusion_px'])} | "
-            f"{r['camera_path_ratio']:.2f} |")
+            f"{r['camera_path_ratio']:.2f} |"
+        )
     return "\n".join(lines)

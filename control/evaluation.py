@@ -48,11 +48,20 @@ from typing import Any
 
 import numpy as np
 
-METHODS = ("straight_line", "ibvs_current", "ibvs_desired", "planner_pf", "planner_rescue",
-           "planner_refine", "planner_closed_loop")
+METHODS = (
+    "straight_line",
+    "ibvs_current",
+    "ibvs_desired",
+    "planner_pf",
+    "planner_rescue",
+    "planner_refine",
+    "planner_closed_loop",
+)
 _SPEC: dict[str, dict[str, Any]] = {
-    "straight_line": {"controller": "planned",
-                      "plan_options": {"visibility": {"enabled": False}, "occlusions": []}},
+    "straight_line": {
+        "controller": "planned",
+        "plan_options": {"visibility": {"enabled": False}, "occlusions": []},
+    },
     "ibvs_current": {"controller": "classical", "interaction": "current"},
     "ibvs_desired": {"controller": "classical", "interaction": "desired"},
     "planner_pf": {"controller": "planned", "plan_options": {"rescue": False}},
@@ -78,9 +87,14 @@ def scene_seed(seed: int, name: str) -> int:
     return int(np.random.SeedSequence([seed, zlib.crc32(name.encode())]).generate_state(1)[0])
 
 
-def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
-                   calibration_error: float = 0.0, seed: int = 0,
-                   occlusion_margin_px: float = 0.0) -> dict[str, Any]:
+def evaluate_scene(
+    scene: dict[str, Any],
+    method: str,
+    noise_px: float = 0.0,
+    calibration_error: float = 0.0,
+    seed: int = 0,
+    occlusion_margin_px: float = 0.0,
+) -> dict[str, Any]:
     """One scene with one method: a JSON-ready row (``success``, ``outcome``, the episode's
     metrics, ``plan_ms``, ``plan_method``, ``error``).  The perturbation is seeded by
     :func:`scene_seed`.  occlusion_margin_px: the planner methods plan with every ζ raised
@@ -99,22 +113,36 @@ def evaluate_scene(scene: dict[str, Any], method: str, noise_px: float = 0.0,
     zetas = [float(o["min_distance"]) for o in scene.get("occlusions", ())]
     options = dict(spec.get("plan_options") or {})
     if occlusion_margin_px and spec["controller"] == "planned" and "occlusions" not in options:
-        options["occlusions"] = [dict(o, min_distance=float(o["min_distance"])
-                                      + occlusion_margin_px)
-                                 for o in scene.get("occlusions", ())]
-    row: dict[str, Any] = {"scene": scene.get("name", "?"), "method": method,
-                           "kind": _kind(scene), "success": False, "outcome": ERROR,
-                           "error": None, "plan_ms": None, "plan_method": None}
+        options["occlusions"] = [
+            dict(o, min_distance=float(o["min_distance"]) + occlusion_margin_px)
+            for o in scene.get("occlusions", ())
+        ]
+    row: dict[str, Any] = {
+        "scene": scene.get("name", "?"),
+        "method": method,
+        "kind": _kind(scene),
+        "success": False,
+        "outcome": ERROR,
+        "error": None,
+        "plan_ms": None,
+        "plan_method": None,
+    }
     t0 = time.perf_counter()
     try:
-        run = simulate_scene(scene, controller=spec["controller"], robot=_robot(),
-                             interaction=spec.get("interaction", "desired"),
-                             plan_options=options,
-                             closed_loop=bool(spec.get("closed_loop", False)),
-                             perturbation=Perturbation(
-                                 noise_px=noise_px, calibration_error=calibration_error,
-                                 seed=scene_seed(seed, str(row["scene"]))),
-                             settings=SimulationSettings(converge_px=converge_threshold(noise_px)))
+        run = simulate_scene(
+            scene,
+            controller=spec["controller"],
+            robot=_robot(),
+            interaction=spec.get("interaction", "desired"),
+            plan_options=options,
+            closed_loop=bool(spec.get("closed_loop", False)),
+            perturbation=Perturbation(
+                noise_px=noise_px,
+                calibration_error=calibration_error,
+                seed=scene_seed(seed, str(row["scene"])),
+            ),
+            settings=SimulationSettings(converge_px=converge_threshold(noise_px)),
+        )
     except PlannerError as exc:
         row["outcome"] = NO_PLAN
         row["error"] = f"no plan: {getattr(exc, 'code', 'error')}: {exc}"[:300]
@@ -158,9 +186,16 @@ def _task(args: tuple[str, str, float, float, int, float]) -> dict[str, Any]:
     try:
         scene = json.loads(Path(path).read_text())
     except (OSError, ValueError) as exc:
-        return {"scene": Path(path).stem, "method": method, "kind": "?", "success": False,
-                "outcome": ERROR, "error": f"unreadable: {exc}"[:300], "plan_ms": None,
-                "plan_method": None}
+        return {
+            "scene": Path(path).stem,
+            "method": method,
+            "kind": "?",
+            "success": False,
+            "outcome": ERROR,
+            "error": f"unreadable: {exc}"[:300],
+            "plan_ms": None,
+            "plan_method": None,
+        }
     return evaluate_scene(scene, method, noise, cal, seed, margin)
 
 
@@ -174,19 +209,28 @@ def is_scene_file(path: str | Path) -> bool:
     return isinstance(doc, dict) and "points" in doc and "initial_pose" in doc
 
 
-def evaluate(paths: Sequence[str | Path], methods: Sequence[str] = METHODS, *,
-             jobs: int = 2, noise_px: float = 0.0, calibration_error: float = 0.0,
-             seed: int = 0, occlusion_margin_px: float = 0.0,
-             progress: Callable[[int, int, dict[str, Any]], None] | None = None
-             ) -> list[dict[str, Any]]:
+def evaluate(
+    paths: Sequence[str | Path],
+    methods: Sequence[str] = METHODS,
+    *,
+    jobs: int = 2,
+    noise_px: float = 0.0,
+    calibration_error: float = 0.0,
+    seed: int = 0,
+    occlusion_margin_px: float = 0.0,
+    progress: Callable[[int, int, dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
     """Every scene file x every method, on ``jobs`` processes (1: in this process).
     Rows come back in the order of ``paths`` x ``methods`` whatever the completion order,
     so a report is reproducible."""
     for m in methods:
         if m not in _SPEC:
             raise ValueError(f"unknown method {m!r} (methods: {', '.join(METHODS)})")
-    tasks = [(str(p), m, noise_px, calibration_error, seed, occlusion_margin_px)
-             for p in paths for m in methods]
+    tasks = [
+        (str(p), m, noise_px, calibration_error, seed, occlusion_margin_px)
+        for p in paths
+        for m in methods
+    ]
     rows: list[dict[str, Any] | None] = [None] * len(tasks)
     if jobs <= 1:
         for i, t in enumerate(tasks):
@@ -211,8 +255,10 @@ def progress_bar(stream: Any = sys.stderr) -> Callable[[int, int, dict[str, Any]
         width = 30
         filled = int(width * done / total)
         eta = (time.perf_counter() - t0) / done * (total - done)
-        stream.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} "
-                     f"eta {eta:4.0f} s  {row['scene'][:22]:22s} {row['method']:15s}")
+        stream.write(
+            f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} "
+            f"eta {eta:4.0f} s  {row['scene'][:22]:22s} {row['method']:15s}"
+        )
         if done == total:
             stream.write("\n")
         stream.flush()
@@ -239,27 +285,38 @@ def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         groups.setdefault(("all", r["method"]), []).append(r)
     out = []
     order = {m: i for i, m in enumerate(METHODS)}
-    for (kind, method), rs in sorted(groups.items(), key=lambda kv: (
-            kv[0][0] == "all", kv[0][0], order.get(kv[0][1], 99))):
+    for (kind, method), rs in sorted(
+        groups.items(), key=lambda kv: (kv[0][0] == "all", kv[0][0], order.get(kv[0][1], 99))
+    ):
         ran = [r for r in rs if r["error"] is None]
         ok = [r for r in rs if r["success"]]
         ratio = [r["camera_path_ratio"] for r in ok]
-        track = [r["max_tracking_error_px"] for r in ran if r.get("max_tracking_error_px")
-                 is not None]
+        track = [
+            r["max_tracking_error_px"] for r in ran if r.get("max_tracking_error_px") is not None
+        ]
         plan_ms = [r["plan_ms"] for r in rs if r["plan_ms"] is not None]
         no_placement = sum(_no_placement(r) for r in rs)
-        out.append({
-            "kind": kind, "method": method, "scenes": len(rs), "success": len(ok),
-            "success_rate": len(ok) / len(rs),
-            "converged": sum(bool(r.get("converged")) for r in ran),
-            "in_view": sum(bool(r.get("in_view")) for r in ran),
-            "occlusion_free": sum(bool(r.get("occlusion_free")) for r in ran),
-            "no_plan": len(rs) - len(ran) - no_placement, "no_placement": no_placement,
-            "path_ratio_median": _pct(ratio, 50), "path_ratio_p90": _pct(ratio, 90),
-            "path_ratio_max": max(ratio) if ratio else float("nan"),
-            "tracking_median_px": _pct(track, 50), "tracking_max_px": _pct(track, 100),
-            "plan_ms_p50": _pct(plan_ms, 50), "plan_ms_p90": _pct(plan_ms, 90),
-        })
+        out.append(
+            {
+                "kind": kind,
+                "method": method,
+                "scenes": len(rs),
+                "success": len(ok),
+                "success_rate": len(ok) / len(rs),
+                "converged": sum(bool(r.get("converged")) for r in ran),
+                "in_view": sum(bool(r.get("in_view")) for r in ran),
+                "occlusion_free": sum(bool(r.get("occlusion_free")) for r in ran),
+                "no_plan": len(rs) - len(ran) - no_placement,
+                "no_placement": no_placement,
+                "path_ratio_median": _pct(ratio, 50),
+                "path_ratio_p90": _pct(ratio, 90),
+                "path_ratio_max": max(ratio) if ratio else float("nan"),
+                "tracking_median_px": _pct(track, 50),
+                "tracking_max_px": _pct(track, 100),
+                "plan_ms_p50": _pct(plan_ms, 50),
+                "plan_ms_p90": _pct(plan_ms, 90),
+            }
+        )
     return out
 
 
@@ -270,10 +327,12 @@ def report_markdown(summary: Sequence[dict[str, Any]], header: str = "") -> str:
         return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
 
     lines = [header] if header else []
-    lines += ["| scenes | method | success | converged | in view | occlusion-free | no plan | "
-              "no placement | path ratio median / p90 / max | max tracking px median / max | "
-              "planning ms p50 / p90 |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "| scenes | method | success | converged | in view | occlusion-free | no plan | "
+        "no placement | path ratio median / p90 / max | max tracking px median / max | "
+        "planning ms p50 / p90 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for s in summary:
         n = s["scenes"]
         lines.append(
@@ -283,9 +342,12 @@ def report_markdown(summary: Sequence[dict[str, Any]], header: str = "") -> str:
             f"{f(s['path_ratio_median'])} / "
             f"{f(s['path_ratio_p90'])} / {f(s['path_ratio_max'])} | "
             f"{f(s['tracking_median_px'])} / {f(s['tracking_max_px'])} | "
-            f"{f(s['plan_ms_p50'], '.1f')} / {f(s['plan_ms_p90'], '.1f')} |")
+            f"{f(s['plan_ms_p50'], '.1f')} / {f(s['plan_ms_p90'], '.1f')} |"
+        )
     lines.append("")
-    lines.append("success: converged, every mark in the image and every occlusion distance "
-                 ">= ζ along the executed motion; path ratio over the successful runs; "
-                 "tracking error for the planned methods.")
+    lines.append(
+        "success: converged, every mark in the image and every occlusion distance "
+        ">= ζ along the executed motion; path ratio over the successful runs; "
+        "tracking error for the planned methods."
+    )
     return "\n".join(lines)

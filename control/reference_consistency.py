@@ -41,6 +41,7 @@ def _minimax(marks, k: int, x0: np.ndarray) -> tuple[float, np.ndarray]:
     least squares for p = 4 ... 64, each from the previous optimum, then SLSQP on the
     epigraph form ``min ρ s.t. |r_j| <= ρ`` from the best pose; every candidate counts by
     the max it actually has."""
+
     def worst(x: np.ndarray) -> float:
         v = float(np.linalg.norm(marks(x, k), axis=1).max())
         return v if np.isfinite(v) else np.inf
@@ -48,21 +49,27 @@ def _minimax(marks, k: int, x0: np.ndarray) -> tuple[float, np.ndarray]:
     best_x, best = x0, worst(x0)
     x = x0
     for p in (4, 8, 16, 32, 64):
+
         def residual(x, p=p):
             # r_j with sum_j r_j^2 = |d|_p^2 exactly, computed scaled by m = max d (no
             # overflow): r_j = m u_j^(p/2) S^(1/p - 1/2), u = d/m, S = sum u^p
             d = np.linalg.norm(marks(x, k), axis=1)
             m = max(float(d.max()), 1e-300)
             u = d / m
-            return m * u ** (p / 2) * float(np.sum(u ** p)) ** (1 / p - 0.5)
+            return m * u ** (p / 2) * float(np.sum(u**p)) ** (1 / p - 0.5)
 
         x = least_squares(residual, x, xtol=1e-12, ftol=1e-12, gtol=1e-12).x
         if worst(x) < best:
             best_x, best = x, worst(x)
-    sol = minimize(lambda z: z[6], np.append(best_x, best), method="SLSQP",
-                   constraints=[{"type": "ineq", "fun": lambda z:
-                                 z[6] - np.linalg.norm(marks(z[:6], k), axis=1)}],
-                   options={"maxiter": 500, "ftol": 1e-12})
+    sol = minimize(
+        lambda z: z[6],
+        np.append(best_x, best),
+        method="SLSQP",
+        constraints=[
+            {"type": "ineq", "fun": lambda z: z[6] - np.linalg.norm(marks(z[:6], k), axis=1)}
+        ],
+        options={"maxiter": 500, "ftol": 1e-12},
+    )
     if worst(sol.x[:6]) < best:
         return worst(sol.x[:6]), sol.x[:6]
     return best, best_x
@@ -79,10 +86,16 @@ class ConsistencyBound:
     worst_sample: int
 
 
-def reference_consistency(camera: Camera, points: np.ndarray, features: np.ndarray,
-                          start_rotation: np.ndarray, start_translation: np.ndarray, *,
-                          every: int = 1, minimax_from_px: float = MINIMAX_FROM_PX
-                          ) -> ConsistencyBound:
+def reference_consistency(
+    camera: Camera,
+    points: np.ndarray,
+    features: np.ndarray,
+    start_rotation: np.ndarray,
+    start_translation: np.ndarray,
+    *,
+    every: int = 1,
+    minimax_from_px: float = MINIMAX_FROM_PX,
+) -> ConsistencyBound:
     """The distance of the planned images to the images of the true target.
 
     camera: the true intrinsics; points: (n, 3) metres in ``F*``; features: (N, n, 2)
@@ -92,10 +105,10 @@ def reference_consistency(camera: Camera, points: np.ndarray, features: np.ndarr
     """
     P = np.asarray(points, dtype=float)
     F = np.asarray(features, dtype=float)
-    if (P.ndim != 2 or P.shape[1] != 3 or F.ndim != 3 or F.shape[1:] != (len(P), 2)
-            or len(F) == 0):
-        raise ValueError(f"points (n, 3) and features (N >= 1, n, 2) expected, got "
-                         f"{P.shape} and {F.shape}")
+    if P.ndim != 2 or P.shape[1] != 3 or F.ndim != 3 or F.shape[1:] != (len(P), 2) or len(F) == 0:
+        raise ValueError(
+            f"points (n, 3) and features (N >= 1, n, 2) expected, got {P.shape} and {F.shape}"
+        )
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
 
@@ -104,12 +117,17 @@ def reference_consistency(camera: Camera, points: np.ndarray, features: np.ndarr
         px, _ = camera.project_pose(P, R, x[3:])
         return px - F[k]
 
-    x = np.concatenate([Rotation.from_matrix(start_rotation).as_rotvec(),
-                        np.asarray(start_translation, dtype=float)])
+    x = np.concatenate(
+        [
+            Rotation.from_matrix(start_rotation).as_rotvec(),
+            np.asarray(start_translation, dtype=float),
+        ]
+    )
     worst_lsq, worst_mm, worst_k = 0.0, 0.0, 0
     for k in sorted(set(range(0, len(F), every)) | {len(F) - 1}):
-        x = least_squares(lambda x, k=k: marks(x, k).ravel(), x, xtol=1e-12, ftol=1e-12,
-                          gtol=1e-12).x
+        x = least_squares(
+            lambda x, k=k: marks(x, k).ravel(), x, xtol=1e-12, ftol=1e-12, gtol=1e-12
+        ).x
         lsq = float(np.linalg.norm(marks(x, k), axis=1).max())
         mm = lsq
         if lsq > minimax_from_px:

@@ -36,8 +36,9 @@ def ur5_urdf_path() -> Path:
     try:
         dist = importlib.metadata.distribution("example-robot-data")
     except importlib.metadata.PackageNotFoundError as exc:
-        raise RobotError("example-robot-data is not installed "
-                         "(pip install example-robot-data)") from exc
+        raise RobotError(
+            "example-robot-data is not installed (pip install example-robot-data)"
+        ) from exc
     for f in dist.files or ():
         if str(f).replace("\\", "/").endswith("ur_description/urdf/ur5_robot.urdf"):
             path = Path(str(dist.locate_file(f)))
@@ -92,13 +93,16 @@ def load_ur5(hand_eye: pin.SE3 | None = None) -> Robot:
         raise RobotError("the UR5 model has no tool0 frame")
     parent = model.frames[tool]
     placement = parent.placement * (DEFAULT_HAND_EYE if hand_eye is None else hand_eye)
-    frame = pin.Frame(CAMERA_FRAME, parent.parentJoint, tool, placement,
-                      pin.FrameType.OP_FRAME)
+    frame = pin.Frame(CAMERA_FRAME, parent.parentJoint, tool, placement, pin.FrameType.OP_FRAME)
     cam = model.addFrame(frame)
-    return Robot(model=model, camera_frame=cam,
-                 q_min=np.array(model.lowerPositionLimit, dtype=float),
-                 q_max=np.array(model.upperPositionLimit, dtype=float),
-                 v_max=np.array(model.velocityLimit, dtype=float), name="ur5")
+    return Robot(
+        model=model,
+        camera_frame=cam,
+        q_min=np.array(model.lowerPositionLimit, dtype=float),
+        q_max=np.array(model.upperPositionLimit, dtype=float),
+        v_max=np.array(model.velocityLimit, dtype=float),
+        name="ur5",
+    )
 
 
 def damped_pinv_solve(J: np.ndarray, twist: np.ndarray, damping: float) -> np.ndarray:
@@ -111,9 +115,16 @@ def damped_pinv_solve(J: np.ndarray, twist: np.ndarray, damping: float) -> np.nd
     return J.T @ x
 
 
-def inverse_kinematics(robot: Robot, target: pin.SE3, q0: np.ndarray, *,
-                       data: pin.Data | None = None, tol: float = 1e-9, max_iter: int = 300,
-                       damping: float = 1e-3) -> tuple[np.ndarray, bool]:
+def inverse_kinematics(
+    robot: Robot,
+    target: pin.SE3,
+    q0: np.ndarray,
+    *,
+    data: pin.Data | None = None,
+    tol: float = 1e-9,
+    max_iter: int = 300,
+    damping: float = 1e-3,
+) -> tuple[np.ndarray, bool]:
     """Damped least-squares IK of the camera frame: ``q`` with ``oMc(q) = target``.
 
     target: ``oMc`` wanted; q0: (nq,) start, rad.  The error is ``log6(oMc(q)^-1 target)``

@@ -161,8 +161,13 @@ class FilterSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
-        for name in ("base_margin_px", "noise_factor", "speed_factor", "reference_fraction",
-                     "damping"):
+        for name in (
+            "base_margin_px",
+            "noise_factor",
+            "speed_factor",
+            "reference_fraction",
+            "damping",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a number >= 0, got {v!r}")
@@ -189,9 +194,15 @@ class BarrierRows:
     b: np.ndarray
 
 
-def solve_filter_qp(L: np.ndarray, A: np.ndarray, b: np.ndarray, twist_nominal: np.ndarray,
-                    slack_weight: float = 1e6, damping: float = 1e-3,
-                    d_star: float = 1.0) -> tuple[np.ndarray, float]:
+def solve_filter_qp(
+    L: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    twist_nominal: np.ndarray,
+    slack_weight: float = 1e6,
+    damping: float = 1e-3,
+    d_star: float = 1.0,
+) -> tuple[np.ndarray, float]:
     """``argmin |L (T - T_nom)|² + μ |D (T - T_nom)|²`` subject to ``A T >= b``, by quadprog.
 
     L: (2n, 6) pixel units; A: (m, 6); b: (m,) px/s; twist_nominal: (6,) m/s, rad/s;
@@ -249,10 +260,16 @@ class SafetyFilter:
     ``infeasible_frames`` (the rows were inconsistent: the QP needed its slack).
     """
 
-    def __init__(self, nominal: Controller, camera: Camera, d_star: float,
-                 rho_at: Callable[[float], np.ndarray],
-                 occlusions: Sequence[OcclusionConstraint] = (), noise_px: float = 0.0,
-                 settings: FilterSettings = FilterSettings()) -> None:
+    def __init__(
+        self,
+        nominal: Controller,
+        camera: Camera,
+        d_star: float,
+        rho_at: Callable[[float], np.ndarray],
+        occlusions: Sequence[OcclusionConstraint] = (),
+        noise_px: float = 0.0,
+        settings: FilterSettings = FilterSettings(),
+    ) -> None:
         if not (math.isfinite(d_star) and d_star > 0):
             raise ValueError(f"d_star must be a positive distance in metres, got {d_star}")
         if not (math.isfinite(noise_px) and noise_px >= 0):
@@ -331,9 +348,10 @@ class SafetyFilter:
         wanted += st.base_margin_px + st.noise_factor * self.noise_px
         np.maximum(h_ref, 0.0, out=h_ref)
         # the noise floor holds everywhere but near a goal that is closer to the limit
-        floor = np.minimum(st.base_margin_px + st.noise_factor * self.noise_px,
-                           st.reference_fraction * np.maximum(
-                               self._goal_clearance(ref.shape), 0.0))
+        floor = np.minimum(
+            st.base_margin_px + st.noise_factor * self.noise_px,
+            st.reference_fraction * np.maximum(self._goal_clearance(ref.shape), 0.0),
+        )
         margin = np.minimum(wanted, np.maximum(st.reference_fraction * h_ref, floor))
         A = gradient @ L
         b = -st.gamma * (clearance - margin)
@@ -350,14 +368,18 @@ class SafetyFilter:
                 goal = np.array(np.inf)
             else:
                 border = border_clearances(ref, self.camera.width, self.camera.height).ravel()
-                occ = (self._geometry.distances(ref) - self._zeta
-                       if self._geometry is not None else np.zeros(0))
+                occ = (
+                    self._geometry.distances(ref) - self._zeta
+                    if self._geometry is not None
+                    else np.zeros(0)
+                )
                 goal = np.concatenate([border, occ])
             self._goal = goal
         return goal
 
-    def _relative_speeds(self, grads: np.ndarray, sdot: np.ndarray,
-                         speed: np.ndarray) -> np.ndarray:
+    def _relative_speeds(
+        self, grads: np.ndarray, sdot: np.ndarray, speed: np.ndarray
+    ) -> np.ndarray:
         """(K,) px/s: per occlusion constraint, the image speed of its mark relative to the
         nearest point of its polygon's boundary under the nominal twist.
 
@@ -368,9 +390,9 @@ class SafetyFilter:
         no gradient (the mark on the boundary) the largest speed of the marks involved is
         used.
         """
-        nu = grads[self._rows, self._points]                          # (K, 2)
-        weights = np.matmul(grads, nu[:, :, None])[:, :, 0]           # (K, n)
-        rel = weights @ sdot                                          # (K, 2)
+        nu = grads[self._rows, self._points]  # (K, 2)
+        weights = np.matmul(grads, nu[:, :, None])[:, :, 0]  # (K, n)
+        rel = weights @ sdot  # (K, 2)
         out = np.hypot(rel[:, 0], rel[:, 1])
         flat = np.hypot(nu[:, 0], nu[:, 1]) < 0.5
         if flat.any():
@@ -392,8 +414,15 @@ class SafetyFilter:
         keep = np.any(A != 0.0, axis=1)
         if not keep.all():
             A, b = A[keep], b[keep]
-        T, slack = solve_filter_qp(rows.interaction, A, b, t_nom, self.settings.slack_weight,
-                                   self.settings.damping, self.d_star)
+        T, slack = solve_filter_qp(
+            rows.interaction,
+            A,
+            b,
+            t_nom,
+            self.settings.slack_weight,
+            self.settings.damping,
+            self.d_star,
+        )
         if slack > 0.0:
             self.infeasible_frames += 1
         scale = max(float(np.linalg.norm(t_nom)), float(np.linalg.norm(T)), 1e-300)

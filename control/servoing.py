@@ -60,7 +60,7 @@ REMEASURE_CODES = ("reconstruction_failed", "degenerate_configuration")
 def closed_loop_integral(gain: Gain) -> float:
     """``k_i`` (1/s²) of the closed loop's tracker: ``λ²/4`` (``λ = gain.lam0``), both poles
     of the tracking error at ``-λ/2`` (``tracking_law``'s integral action)."""
-    return 0.25 * gain.lam0 ** 2
+    return 0.25 * gain.lam0**2
 
 
 class SceneError(ValueError):
@@ -87,8 +87,9 @@ def _indices(value: Any, n: int, name: str) -> list[int]:
         idx = [int(i) for i in value]
     except (TypeError, ValueError) as exc:
         raise SceneError(f"{name} must be a list of mark indices") from exc
-    if any(not 0 <= i < n for i in idx) or any(float(i) != float(v) for i, v in
-                                                zip(idx, value, strict=True)):
+    if any(not 0 <= i < n for i in idx) or any(
+        float(i) != float(v) for i, v in zip(idx, value, strict=True)
+    ):
         raise SceneError(f"{name}: indices must be integers in [0, {n - 1}], got {list(value)}")
     return idx
 
@@ -108,8 +109,9 @@ class Perturbation:
         if not (math.isfinite(self.noise_px) and self.noise_px >= 0):
             raise ValueError(f"noise_px must be a finite number >= 0, got {self.noise_px!r}")
         if not (math.isfinite(self.calibration_error) and 0 <= self.calibration_error < 0.5):
-            raise ValueError(f"calibration_error must be in [0, 0.5), "
-                             f"got {self.calibration_error!r}")
+            raise ValueError(
+                f"calibration_error must be in [0, 0.5), got {self.calibration_error!r}"
+            )
         if not (math.isfinite(self.depth_error) and self.depth_error > -0.9):
             raise ValueError(f"depth_error must be > -0.9, got {self.depth_error!r}")
         if not (isinstance(self.seed, int) and self.seed >= 0):
@@ -139,8 +141,10 @@ class SceneTruth:
             raise SceneError("a scene must be a JSON object")
         for key in ("camera", "points", "initial_pose", "plane"):
             if key not in scene:
-                raise SceneError(f"the scene has no '{key}' (a scene file with ground truth "
-                                 "is needed: docs/scene-format.md)")
+                raise SceneError(
+                    f"the scene has no '{key}' (a scene file with ground truth "
+                    "is needed: docs/scene-format.md)"
+                )
         try:
             cam = Camera.from_dict(scene["camera"])
         except PlanningError as exc:
@@ -155,8 +159,9 @@ class SceneTruth:
         if R.shape != (3, 3) or t.shape != (3,):
             raise SceneError("initial_pose must be {'R': 3x3, 't': 3}")
         if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
-            raise SceneError("initial_pose.R is not a rotation matrix (orthonormal, det +1, "
-                             "to 1e-6)")
+            raise SceneError(
+                "initial_pose.R is not a rotation matrix (orthonormal, det +1, to 1e-6)"
+            )
         n = len(X)
         plane = _indices(scene["plane"], n, "plane")
         if len(plane) < 3:
@@ -168,11 +173,14 @@ class SceneTruth:
                 poly = _indices(o["polygon"], n, f"occlusions[{k}].polygon")
                 zeta = float(o["min_distance"])
             except (KeyError, TypeError) as exc:
-                raise SceneError(f"occlusions[{k}] must be {{'point', 'polygon', "
-                                 f"'min_distance'}}") from exc
+                raise SceneError(
+                    f"occlusions[{k}] must be {{'point', 'polygon', 'min_distance'}}"
+                ) from exc
             if len(poly) < 3 or not (np.isfinite(zeta) and zeta >= 0):
-                raise SceneError(f"occlusions[{k}]: a polygon of >= 3 marks and a finite "
-                                 "min_distance >= 0 are needed")
+                raise SceneError(
+                    f"occlusions[{k}]: a polygon of >= 3 marks and a finite "
+                    "min_distance >= 0 are needed"
+                )
             occ.append(OcclusionConstraint(j, tuple(poly), zeta))
         M = pin.SE3(R, t)
         initial_px, z_i = cam.project_pose(X, R, t)
@@ -211,13 +219,16 @@ def believed_camera(camera: Camera, rel: float, rng: np.random.Generator) -> Cam
     if rel == 0:
         return camera
     signs = rng.choice([-1.0, 1.0], size=3)
-    return replace(camera, fx=camera.fx * (1 + rel * signs[0]),
-                   fy=camera.fy * (1 + rel * signs[0]), cx=camera.cx * (1 + rel * signs[1]),
-                   cy=camera.cy * (1 + rel * signs[2]))
+    return replace(
+        camera,
+        fx=camera.fx * (1 + rel * signs[0]),
+        fy=camera.fy * (1 + rel * signs[0]),
+        cx=camera.cx * (1 + rel * signs[1]),
+        cy=camera.cy * (1 + rel * signs[2]),
+    )
 
 
-def fetch_plan(request: dict[str, Any], server: str | None = None,
-               timeout: float = 60.0) -> Plan:
+def fetch_plan(request: dict[str, Any], server: str | None = None, timeout: float = 60.0) -> Plan:
     """The plan of ``request`` through the SDK from ``server``, or in-process (same typed
     :class:`~vsplan.client.Plan`).  Raises :class:`~vsplan.client.PlanRejected` when no
     plan exists, in both cases."""
@@ -250,8 +261,9 @@ def _straight_poses(M: pin.SE3, k: int = 40) -> list[pin.SE3]:
 
 def scene_key(scene: dict[str, Any]) -> str:
     """The identity of a scene: the SHA-256 of its canonical JSON (sorted keys)."""
-    text = json.dumps(scene, sort_keys=True, separators=(",", ":"),
-                      default=lambda o: np.asarray(o).tolist())  # numpy arrays too
+    text = json.dumps(
+        scene, sort_keys=True, separators=(",", ":"), default=lambda o: np.asarray(o).tolist()
+    )  # numpy arrays too
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -259,8 +271,12 @@ def _robot_key(robot: Robot) -> str:
     """The identity of a robot set-up: its name, camera frame and joint limits."""
     frame = robot.model.frames[robot.camera_frame]
     h = hashlib.sha256(robot.name.encode())
-    for a in (frame.placement.homogeneous, robot.q_min, robot.q_max,
-              np.array([frame.parentJoint], dtype=float)):
+    for a in (
+        frame.placement.homogeneous,
+        robot.q_min,
+        robot.q_max,
+        np.array([frame.parentJoint], dtype=float),
+    ):
         h.update(np.ascontiguousarray(a, dtype=float).tobytes())
     return h.hexdigest()
 
@@ -274,9 +290,13 @@ _PLACEMENT_CACHE_SIZE = 1024
 def clean_request(truth: SceneTruth, scene: dict[str, Any]) -> dict[str, Any]:
     """The noise-free request of a scene: true intrinsics, exact images, the scene's plane
     and occlusions, every planner option at its default."""
-    return {"camera": truth.camera.to_dict(), "initial": truth.initial_px.tolist(),
-            "desired": truth.desired_px.tolist(), "plane": list(truth.plane),
-            "occlusions": [dict(o) for o in scene.get("occlusions", ())]}
+    return {
+        "camera": truth.camera.to_dict(),
+        "initial": truth.initial_px.tolist(),
+        "desired": truth.desired_px.tolist(),
+        "plane": list(truth.plane),
+        "occlusions": [dict(o) for o in scene.get("occlusions", ())],
+    }
 
 
 def placement_poses(truth: SceneTruth, scene: dict[str, Any]) -> list[pin.SE3]:
@@ -290,8 +310,9 @@ def placement_poses(truth: SceneTruth, scene: dict[str, Any]) -> list[pin.SE3]:
     return [truth.initial, *_path_poses(clean, truth.d_star(clean.reconstruction["plane"]))]
 
 
-def scene_placement(scene: dict[str, Any], robot: Robot,
-                    truth: SceneTruth | None = None) -> Placement:
+def scene_placement(
+    scene: dict[str, Any], robot: Robot, truth: SceneTruth | None = None
+) -> Placement:
     """The one placement of ``scene`` for ``robot``, whatever the controller and the
     perturbation: :func:`place_scene` on :func:`placement_poses`, cached per process (key:
     :func:`scene_key` and the robot set-up).  Raises :class:`PlacementFailed`."""
@@ -322,15 +343,22 @@ def _merged_request(base: dict[str, Any], options: dict[str, Any]) -> dict[str, 
     return out
 
 
-def simulate_scene(scene: dict[str, Any], *,
-                   controller: Literal["planned", "classical"] = "planned",
-                   server: str | None = None, perturbation: Perturbation = Perturbation(),
-                   settings: SimulationSettings | None = None, gain: Gain | None = None,
-                   interaction: Literal["current", "desired", "mean"] = "desired",
-                   feedforward: Literal["frame", "instant"] = "frame",
-                   plan_options: dict[str, Any] | None = None,
-                   robot: Robot | None = None, closed_loop: bool = True,
-                   filter_settings: Any = None, integral: float | None = None) -> SceneRun:
+def simulate_scene(
+    scene: dict[str, Any],
+    *,
+    controller: Literal["planned", "classical"] = "planned",
+    server: str | None = None,
+    perturbation: Perturbation = Perturbation(),
+    settings: SimulationSettings | None = None,
+    gain: Gain | None = None,
+    interaction: Literal["current", "desired", "mean"] = "desired",
+    feedforward: Literal["frame", "instant"] = "frame",
+    plan_options: dict[str, Any] | None = None,
+    robot: Robot | None = None,
+    closed_loop: bool = True,
+    filter_settings: Any = None,
+    integral: float | None = None,
+) -> SceneRun:
     """Plan (for ``controller="planned"``) and servo ``scene`` on the simulated UR5.
 
     plan_options: extra request fields (e.g. ``{"visibility": {"enabled": False},
@@ -367,14 +395,24 @@ def simulate_scene(scene: dict[str, Any], *,
 
     d_hat_plane = truth.d_star(truth.plane) * (1.0 + perturbation.depth_error)
     request = _merged_request(
-        {"camera": cam_hat.to_dict(), "initial": measure(truth.initial_px).tolist(),
-         "desired": measure(truth.desired_px).tolist(), "plane": list(truth.plane),
-         "occlusions": [dict(o) for o in scene.get("occlusions", ())],
-         "noise_px": noise, "timing": {"d_star": d_hat_plane}},
-        dict(plan_options or {}))
+        {
+            "camera": cam_hat.to_dict(),
+            "initial": measure(truth.initial_px).tolist(),
+            "desired": measure(truth.desired_px).tolist(),
+            "plane": list(truth.plane),
+            "occlusions": [dict(o) for o in scene.get("occlusions", ())],
+            "noise_px": noise,
+            "timing": {"d_star": d_hat_plane},
+        },
+        dict(plan_options or {}),
+    )
     frame_period = float(request.get("frame_period", FRAME_PERIOD))
-    settings = replace(settings or SimulationSettings(), noise_px=noise,
-                       frame_period=frame_period, seed=perturbation.seed + 1)
+    settings = replace(
+        settings or SimulationSettings(),
+        noise_px=noise,
+        frame_period=frame_period,
+        seed=perturbation.seed + 1,
+    )
     robot = robot or load_ur5()
     # the robot set-up comes first, and is the scene's (not this plan's): the same for
     # every controller and perturbation
@@ -387,35 +425,70 @@ def simulate_scene(scene: dict[str, Any], *,
                 break
             except PlanRejected as exc:
                 # the same image gives the same answer: only a noisy one is worth retaking
-                if (not closed_loop or noise <= 0 or remeasured >= MAX_REMEASURE
-                        or exc.code not in REMEASURE_CODES):
+                if (
+                    not closed_loop
+                    or noise <= 0
+                    or remeasured >= MAX_REMEASURE
+                    or exc.code not in REMEASURE_CODES
+                ):
                     raise
                 remeasured += 1  # a new frame, the camera still at rest at the initial pose
                 request = {**request, "initial": measure(truth.initial_px).tolist()}
         d_true = truth.d_star(plan.reconstruction["plane"])
         d_hat = d_true * (1.0 + perturbation.depth_error)
         g = gain or Gain()
-        law: Any = PlannedTracker(plan, cam_hat, d_hat, g, frame_period, feedforward,
-                                  integral=(integral if integral is not None
-                                            else closed_loop_integral(g) if closed_loop
-                                            else 0.0))
+        law: Any = PlannedTracker(
+            plan,
+            cam_hat,
+            d_hat,
+            g,
+            frame_period,
+            feedforward,
+            integral=(
+                integral
+                if integral is not None
+                else closed_loop_integral(g)
+                if closed_loop
+                else 0.0
+            ),
+        )
         if closed_loop:
             from .safety_filter import FilterSettings, SafetyFilter
 
-            law = SafetyFilter(law, cam_hat, d_hat, plan.rho_at, occlusions=truth.occlusions,
-                               noise_px=noise,
-                               settings=filter_settings if filter_settings is not None
-                               else FilterSettings())
+            law = SafetyFilter(
+                law,
+                cam_hat,
+                d_hat,
+                plan.rho_at,
+                occlusions=truth.occlusions,
+                noise_px=noise,
+                settings=filter_settings if filter_settings is not None else FilterSettings(),
+            )
         reference_end = plan.duration
     else:
         plan = None
         d_true = truth.d_star(truth.plane)
         d_hat = d_true * (1.0 + perturbation.depth_error)
-        law = ClassicalIBVS(np.asarray(request["desired"]), truth.depths_desired() / d_true,
-                            cam_hat, d_hat, gain or Gain(), interaction)
+        law = ClassicalIBVS(
+            np.asarray(request["desired"]),
+            truth.depths_desired() / d_true,
+            cam_hat,
+            d_hat,
+            gain or Gain(),
+            interaction,
+        )
         reference_end = 0.0
-    episode = run_episode(robot, placement, law, truth.camera, truth.points, truth.desired_px,
-                          list(truth.occlusions), settings, reference_end=reference_end,
-                          tracks_plan=controller == "planned")
+    episode = run_episode(
+        robot,
+        placement,
+        law,
+        truth.camera,
+        truth.points,
+        truth.desired_px,
+        list(truth.occlusions),
+        settings,
+        reference_end=reference_end,
+        tracks_plan=controller == "planned",
+    )
     episode.metrics["remeasured"] = remeasured
     return SceneRun(episode, plan, placement, cam_hat)

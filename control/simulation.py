@@ -96,8 +96,15 @@ class SimulationSettings:
     def __post_init__(self) -> None:
         if self.latency_frames not in (0, 1):
             raise ValueError("latency_frames must be 0 or 1")
-        for name in ("rate_hz", "frame_period", "converge_px", "hold_s", "max_time_s",
-                     "max_linear", "max_angular"):
+        for name in (
+            "rate_hz",
+            "frame_period",
+            "converge_px",
+            "hold_s",
+            "max_time_s",
+            "max_linear",
+            "max_angular",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive, got {v!r}")
@@ -109,13 +116,17 @@ class SimulationSettings:
             except (TypeError, ValueError):
                 acc = ()
             if len(acc) != 2 or not all(math.isfinite(a) and a > 0 for a in acc):
-                raise ValueError("max_acceleration must be None or two positive numbers "
-                                 f"(m/s², rad/s²), got {self.max_acceleration!r}")
+                raise ValueError(
+                    "max_acceleration must be None or two positive numbers "
+                    f"(m/s², rad/s²), got {self.max_acceleration!r}"
+                )
             object.__setattr__(self, "max_acceleration", acc)
         steps = self.frame_period * self.rate_hz
         if steps < 1 - 1e-9 or abs(steps - round(steps)) > 1e-6:
-            raise ValueError(f"frame_period ({self.frame_period:g} s) must be a whole number "
-                             f"of integration steps (1/rate_hz = {1 / self.rate_hz:g} s)")
+            raise ValueError(
+                f"frame_period ({self.frame_period:g} s) must be a whole number "
+                f"of integration steps (1/rate_hz = {1 / self.rate_hz:g} s)"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -145,8 +156,9 @@ class Episode:
     executed_twists: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
 
 
-def _true_pixels(camera: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def _true_pixels(
+    camera: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (..., n, 2) and depths (..., n) of ``points`` (n, 3) in F* seen from the
     camera poses ``*R_c`` (..., 3, 3), ``*t_c`` (..., 3)."""
     return camera.project_pose(points, R, t)
@@ -162,10 +174,18 @@ def _attribute(controller: Any, name: str) -> Any:
     return None
 
 
-def run_episode(robot: Robot, placement: Placement, controller: Controller,
-                camera: Camera, points: np.ndarray, desired: np.ndarray,
-                occlusions: list[OcclusionConstraint], settings: SimulationSettings,
-                reference_end: float = 0.0, tracks_plan: bool = True) -> Episode:
+def run_episode(
+    robot: Robot,
+    placement: Placement,
+    controller: Controller,
+    camera: Camera,
+    points: np.ndarray,
+    desired: np.ndarray,
+    occlusions: list[OcclusionConstraint],
+    settings: SimulationSettings,
+    reference_end: float = 0.0,
+    tracks_plan: bool = True,
+) -> Episode:
     """Run one episode from ``placement.q_initial``.
 
     camera: the true intrinsics; points: (n, 3) true marks in F*, metres; desired: (n, 2)
@@ -200,7 +220,7 @@ def run_episode(robot: Robot, placement: Placement, controller: Controller,
     outcome, twist, step, settled = "timeout", np.zeros(6), 0, 0
     settle_frames = max(1, round(0.2 / settings.frame_period))
     inv_vmax = 1.0 / v_max
-    dposv, damp = lapack.dposv, settings.damping ** 2 * np.eye(model.nv)
+    dposv, damp = lapack.dposv, settings.damping**2 * np.eye(model.nv)
     joint_jacobians, frame_placement = pin.computeJointJacobians, pin.updateFramePlacement
     frame_jacobian, LOCAL, fid = pin.getFrameJacobian, pin.LOCAL, robot.camera_frame
     q_mid, q_half = 0.5 * (q_max + q_min), 0.5 * (q_max - q_min)
@@ -218,8 +238,9 @@ def run_episode(robot: Robot, placement: Placement, controller: Controller,
             R = Rso @ M[:3, :3]
             p = Rso @ M[:3, 3] + tso
             px, depth = _true_pixels(camera, points, R, p)
-            noisy = px + rng.normal(0.0, settings.noise_px, px.shape) \
-                if settings.noise_px > 0 else px
+            noisy = (
+                px + rng.normal(0.0, settings.noise_px, px.shape) if settings.noise_px > 0 else px
+            )
             seen = previous if (settings.latency_frames and previous is not None) else noisy
             previous = noisy
             ref = controller.reference(t)
@@ -250,8 +271,10 @@ def run_episode(robot: Robot, placement: Placement, controller: Controller,
             near_limit = bool((np.abs(q - q_mid) > q_half - reach).any())
             t_image = max(0.0, t - settings.latency_frames * settings.frame_period)
             twist = controller.twist(t, seen, t_image)
-            scale = max(np.linalg.norm(twist[:3]) / settings.max_linear,
-                        np.linalg.norm(twist[3:]) / settings.max_angular)
+            scale = max(
+                np.linalg.norm(twist[:3]) / settings.max_linear,
+                np.linalg.norm(twist[3:]) / settings.max_angular,
+            )
             if scale > 1.0:
                 twist = twist / scale
                 twist_bound += 1
@@ -288,8 +311,9 @@ def run_episode(robot: Robot, placement: Placement, controller: Controller,
     px_all, _ = _true_pixels(camera, points, rot, pos)
     border = border_clearances(px_all, W, H).min(axis=(-1, -2))
     occ_all = occlusion_distances(px_all, occlusions) if occlusions else np.zeros((S, 0))
-    occ_frames = occlusion_distances(features, occlusions) if occlusions \
-        else np.zeros((len(times), 0))
+    occ_frames = (
+        occlusion_distances(features, occlusions) if occlusions else np.zeros((len(times), 0))
+    )
     # the camera centre's path length over the straight line between its two ends
     straight = float(np.linalg.norm(pos[-1] - pos[0]))
     length = float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)))
@@ -298,15 +322,19 @@ def run_episode(robot: Robot, placement: Placement, controller: Controller,
     margins = np.minimum(qs - q_min, q_max - qs).min()
     # the executed motion: S - 1 steps, per_frame in each frame but the last (where the
     # episode ends); the twist of a frame is its mean over the frame's steps
-    steps = done[:S - 1]
+    steps = done[: S - 1]
     frames_done = steps.reshape(-1, per_frame, 6).mean(axis=1)
     exec_tw = np.vstack([frames_done, np.zeros((1, 6))])
     # the change of the executed twist from frame to frame, from rest before the first
     accel = np.diff(np.vstack([np.zeros((1, 6)), frames_done]), axis=0) / settings.frame_period
-    speed = [float(np.linalg.norm(steps[:, p], axis=1).max(initial=0.0))
-             for p in (slice(0, 3), slice(3, 6))]
-    acceleration = [float(np.linalg.norm(accel[:, p], axis=1).max(initial=0.0))
-                    for p in (slice(0, 3), slice(3, 6))]
+    speed = [
+        float(np.linalg.norm(steps[:, p], axis=1).max(initial=0.0))
+        for p in (slice(0, 3), slice(3, 6))
+    ]
+    acceleration = [
+        float(np.linalg.norm(accel[:, p], axis=1).max(initial=0.0))
+        for p in (slice(0, 3), slice(3, 6))
+    ]
     if outcome == "converged":
         # between two vision frames a mark may have left the image or entered its polygon
         if float(border.min()) < 0.0:
@@ -329,18 +357,33 @@ def run_episode(robot: Robot, placement: Placement, controller: Controller,
         "remeasured": 0,  # new initial images before the plan: set by simulate_scene
         "wall_s": time.perf_counter() - wall0,
     }
-    extra = {"outcome": outcome, "speed_limited_frames": twist_bound,
-             "acceleration_limited_frames": acc_bound,
-             "velocity_limit_steps": vel_bound,
-             "position_limit_steps": pos_bound, "steps": S}
-    return Episode(times=times, features=features, measured=np.array(f_meas),
-                   reference=reference, twists=np.array(f_tw), occlusion_px=occ_frames,
-                   camera_positions=pos, q=qs, desired=np.asarray(desired, dtype=float),
-                   outcome=outcome, metrics={**metrics, **extra}, executed_twists=exec_tw)
+    extra = {
+        "outcome": outcome,
+        "speed_limited_frames": twist_bound,
+        "acceleration_limited_frames": acc_bound,
+        "velocity_limit_steps": vel_bound,
+        "position_limit_steps": pos_bound,
+        "steps": S,
+    }
+    return Episode(
+        times=times,
+        features=features,
+        measured=np.array(f_meas),
+        reference=reference,
+        twists=np.array(f_tw),
+        occlusion_px=occ_frames,
+        camera_positions=pos,
+        q=qs,
+        desired=np.asarray(desired, dtype=float),
+        outcome=outcome,
+        metrics={**metrics, **extra},
+        executed_twists=exec_tw,
+    )
 
 
-def _rate_limited(twist: np.ndarray, previous: np.ndarray, dv_max: float, dw_max: float
-                  ) -> tuple[np.ndarray, bool]:
+def _rate_limited(
+    twist: np.ndarray, previous: np.ndarray, dv_max: float, dw_max: float
+) -> tuple[np.ndarray, bool]:
     """``twist`` (6,) with its change from ``previous`` limited to ``dv_max`` (m/s, linear
     part) and ``dw_max`` (rad/s, angular part), each part scaled down on its own; and
     whether a part was limited."""

@@ -160,8 +160,7 @@ class PlannedTracker:
         if not (math.isfinite(self.frame_period) and self.frame_period > 0):
             raise ValueError(f"frame_period must be positive, got {self.frame_period}")
         if self.feedforward not in ("frame", "instant"):
-            raise ValueError(f"feedforward must be 'frame' or 'instant', "
-                             f"got {self.feedforward!r}")
+            raise ValueError(f"feedforward must be 'frame' or 'instant', got {self.feedforward!r}")
         for name in ("integral", "integral_band_px"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -252,8 +251,9 @@ class ClassicalIBVS:
 
     def __post_init__(self) -> None:
         if self.interaction not in ("current", "desired", "mean"):
-            raise ValueError(f"interaction must be current, desired or mean, "
-                             f"got {self.interaction!r}")
+            raise ValueError(
+                f"interaction must be current, desired or mean, got {self.interaction!r}"
+            )
         if not (math.isfinite(self.d_star) and self.d_star > 0):
             raise ValueError(f"d_star must be a positive distance in metres, got {self.d_star}")
         L = interaction_matrix(self.camera, self.desired, self.rho_desired, self.d_star)

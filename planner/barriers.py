@@ -45,8 +45,7 @@ class OcclusionConstraint:
     weight: float = 1.0
 
 
-def barrier_profile(delta: np.ndarray,
-                    width: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def barrier_profile(delta: np.ndarray, width: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``ψ_w(δ)`` and ``dψ/dδ`` elementwise; delta (...,) pixels, width > 0 pixels (a scalar or
     an array broadcasting against ``delta``).
 
@@ -76,10 +75,15 @@ def border_clearances(pixels: np.ndarray, width: float, height: float) -> np.nda
 ON_LIMIT_PX = 1e-6
 
 
-def endpoint_clearances(ends: np.ndarray, width: float, height: float,
-                        constraints: Sequence[OcclusionConstraint], *, visibility: bool = True,
-                        geometry: OcclusionGeometry | None = None
-                        ) -> tuple[np.ndarray, np.ndarray]:
+def endpoint_clearances(
+    ends: np.ndarray,
+    width: float,
+    height: float,
+    constraints: Sequence[OcclusionConstraint],
+    *,
+    visibility: bool = True,
+    geometry: OcclusionGeometry | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """The clearances of the path's two ends, refused where a barrier is infinite.
 
     ends: (2, n, 2) pixels of the initial and the desired image; visibility: whether the
@@ -99,7 +103,8 @@ def endpoint_clearances(ends: np.ndarray, width: float, height: float,
             raise PlanningFailed(
                 f"mark {j} lies on the image limit (within {ON_LIMIT_PX:g} px) in the "
                 f"{which[e]} image, where the visibility barrier is infinite",
-                reason="infeasible_endpoint")
+                reason="infeasible_endpoint",
+            )
     geo = geometry if geometry is not None else OcclusionGeometry(constraints)
     d = geo.distances(E) if len(constraints) else np.zeros((len(E), 0))
     for k, c in enumerate(constraints):
@@ -108,12 +113,15 @@ def endpoint_clearances(ends: np.ndarray, width: float, height: float,
             raise PlanningFailed(
                 f"mark {c.point} is {float(d[worst, k]):.3g} px from polygon "
                 f"{list(c.polygon)} in the {which[worst]} image, less than "
-                f"min_distance={c.min_distance:g} px", reason="infeasible_endpoint")
+                f"min_distance={c.min_distance:g} px",
+                reason="infeasible_endpoint",
+            )
     return clear, d
 
 
-def visibility_potential(pixels: np.ndarray, width: float, height: float,
-                         margin: float | np.ndarray) -> tuple[float, np.ndarray]:
+def visibility_potential(
+    pixels: np.ndarray, width: float, height: float, margin: float | np.ndarray
+) -> tuple[float, np.ndarray]:
     """V1 and its gradient (§3.5.1, eq. 18 as its text defines it).
 
     pixels: (n, 2); width, height: image size (pixels); margin: ``α`` (pixels), a scalar or
@@ -229,8 +237,7 @@ class OcclusionGeometry:
             out.append((-d if inside else d, best_e, best_tau, bdx, bdy))
         return out
 
-    def distance_gradients(self, pixels: np.ndarray
-                           ) -> tuple[np.ndarray, list[np.ndarray]]:
+    def distance_gradients(self, pixels: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         """Signed distances (K,) and, per constraint, ``∂d_k/∂s`` as an (n, 2) array.
 
         pixels: (n, 2), one image.  The gradient is that of the nearest edge (exact wherever
@@ -250,8 +257,9 @@ class OcclusionGeometry:
             grads.append(g)
         return ds, grads
 
-    def potential(self, pixels: np.ndarray, widths: Sequence[float],
-                  distances: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+    def potential(
+        self, pixels: np.ndarray, widths: Sequence[float], distances: np.ndarray | None = None
+    ) -> tuple[float, np.ndarray, np.ndarray]:
         """V2 = Σ_k χ_k ψ_{l_k}(d_k - ζ_k) and its gradient (§3.5.2, eq. 22 as its text says).
 
         pixels: (n, 2); widths: the influence ``l_k`` (pixels) of each constraint;
@@ -272,7 +280,7 @@ class OcclusionGeometry:
             total += c.weight * psi
             dk, e, tau, dx, dy = nearest[k]
             if math.isfinite(dpsi) and dk != 0.0:  # at or past ζ: V2 = +inf, no gradient
-                g = c.weight * dpsi / dk            # times the unit offset (sign of d included)
+                g = c.weight * dpsi / dk  # times the unit offset (sign of d included)
                 gx, gy = g * dx, g * dy
                 grad[self.pt[e]] += (gx, gy)
                 grad[self.ea[e]] -= ((1.0 - tau) * gx, (1.0 - tau) * gy)
@@ -291,8 +299,9 @@ def _profile(delta: float, width: float) -> tuple[float, float]:
     return (width - delta) ** 2 / delta, 1.0 - r * r
 
 
-def polygon_distance(point: np.ndarray,
-                     polygon: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+def polygon_distance(
+    point: np.ndarray, polygon: np.ndarray
+) -> tuple[float, np.ndarray, np.ndarray]:
     """Signed distance of a point to a polygon's boundary (``scene-format.md``; the
     ``||P_j - P_i||`` of eq. 21).
 
@@ -316,8 +325,9 @@ def signed_area(polygon: np.ndarray) -> float:
     return 0.5 * float(np.sum(u * np.roll(v, -1) - np.roll(u, -1) * v))
 
 
-def occlusion_distances(pixels: np.ndarray,
-                        constraints: Sequence[OcclusionConstraint]) -> np.ndarray:
+def occlusion_distances(
+    pixels: np.ndarray, constraints: Sequence[OcclusionConstraint]
+) -> np.ndarray:
     """Signed distance (pixels) of each constraint's mark to its polygon (eq. 21 with the
     distance of ``scene-format.md``).  pixels: (..., n, 2); returns (..., K)."""
     return OcclusionGeometry(constraints).distances(pixels)

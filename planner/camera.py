@@ -28,8 +28,9 @@ MAX_PIXELS = 1e6
 MIN_PIXELS = 1.0
 
 
-def to_camera_frame(points: np.ndarray, rotation: np.ndarray, translation: np.ndarray
-                    ) -> np.ndarray:
+def to_camera_frame(
+    points: np.ndarray, rotation: np.ndarray, translation: np.ndarray
+) -> np.ndarray:
     """Marks in the camera frame: ``X_c = *R_c^T (X* - *t_c)``, row-wise.
 
     points: (n, 3) in ``F*`` (any length unit: metres, or scaled by ``d*``); rotation
@@ -61,18 +62,24 @@ class Camera:
             object.__setattr__(self, name, finite_number(getattr(self, name), f"camera.{name}"))
         for name in ("fx", "fy", "width", "height"):
             if getattr(self, name) <= 0:
-                raise InvalidInput(f"camera.{name} must be positive, got {getattr(self, name)}",
-                                   field=f"camera.{name}")
+                raise InvalidInput(
+                    f"camera.{name} must be positive, got {getattr(self, name)}",
+                    field=f"camera.{name}",
+                )
             if getattr(self, name) < MIN_PIXELS:
                 raise InvalidInput(
                     f"camera.{name} = {getattr(self, name):g} is below {MIN_PIXELS:g} px: "
                     "the intrinsics and the image size are in pixels (normalized "
-                    "coordinates or metres are not accepted)", field=f"camera.{name}")
+                    "coordinates or metres are not accepted)",
+                    field=f"camera.{name}",
+                )
         for name in ("fx", "fy", "cx", "cy", "width", "height", "skew"):
             if abs(getattr(self, name)) > MAX_PIXELS:
-                raise InvalidInput(f"camera.{name} = {getattr(self, name):g} is beyond "
-                                   f"{MAX_PIXELS:g} px: not a camera this planner supports",
-                                   field=f"camera.{name}")
+                raise InvalidInput(
+                    f"camera.{name} = {getattr(self, name):g} is beyond "
+                    f"{MAX_PIXELS:g} px: not a camera this planner supports",
+                    field=f"camera.{name}",
+                )
 
     # -- matrices -------------------------------------------------------------------------
     @property
@@ -80,8 +87,7 @@ class Camera:
         """The intrinsic matrix ``A`` (3, 3) (a read-only array, built once)."""
         K = self.__dict__.get("_K")
         if K is None:
-            K = np.array([[self.fx, self.skew, self.cx], [0.0, self.fy, self.cy],
-                          [0.0, 0.0, 1.0]])
+            K = np.array([[self.fx, self.skew, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
             K.flags.writeable = False
             object.__setattr__(self, "_K", K)
         return K
@@ -89,12 +95,17 @@ class Camera:
     @property
     def K_inv(self) -> np.ndarray:
         """``A^-1`` (3, 3)."""
-        return np.array([
-            [1.0 / self.fx, -self.skew / (self.fx * self.fy),
-             (self.skew * self.cy - self.cx * self.fy) / (self.fx * self.fy)],
-            [0.0, 1.0 / self.fy, -self.cy / self.fy],
-            [0.0, 0.0, 1.0],
-        ])
+        return np.array(
+            [
+                [
+                    1.0 / self.fx,
+                    -self.skew / (self.fx * self.fy),
+                    (self.skew * self.cy - self.cx * self.fy) / (self.fx * self.fy),
+                ],
+                [0.0, 1.0 / self.fy, -self.cy / self.fy],
+                [0.0, 0.0, 1.0],
+            ]
+        )
 
     @property
     def a(self) -> np.ndarray:
@@ -126,15 +137,15 @@ class Camera:
         pixels, depth, _ = self.project_normalized(points)
         return pixels, depth
 
-    def project_pose(self, points: np.ndarray, rotation: np.ndarray, translation: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray]:
+    def project_pose(
+        self, points: np.ndarray, rotation: np.ndarray, translation: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`project` of marks ``points`` (n, 3) given in ``F*``, seen from the camera
         pose(s) ``*R_c`` (3, 3) or (N, 3, 3), ``*t_c`` (3,) or (N, 3)
         (:func:`to_camera_frame`): pixels (..., n, 2), depths (..., n)."""
         return self.project(to_camera_frame(points, rotation, translation))
 
-    def project_normalized(self, points: np.ndarray
-                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def project_normalized(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`project`, plus the normalised coordinates ``(X/Z, Y/Z)`` (..., 2)."""
         P = np.asarray(points, dtype=float)
         Z = P[..., 2]
@@ -149,19 +160,33 @@ class Camera:
     def from_dict(cls, data: Any) -> Camera:
         """Build from the contract's ``camera`` object (``skew`` optional, default 0)."""
         if not isinstance(data, dict):
-            raise InvalidInput("camera must be an object with fx, fy, cx, cy, width, height",
-                               field="camera")
+            raise InvalidInput(
+                "camera must be an object with fx, fy, cx, cy, width, height", field="camera"
+            )
         missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in data]
         if missing:
             raise InvalidInput(f"camera is missing {', '.join(missing)}", field="camera")
         unknown = sorted(set(data) - {"fx", "fy", "cx", "cy", "width", "height", "skew"}, key=str)
         if unknown:
-            raise InvalidInput(f"camera has unknown fields {show_names(unknown)}",
-                               field="camera")
-        return cls(fx=data["fx"], fy=data["fy"], cx=data["cx"], cy=data["cy"],
-                   width=data["width"], height=data["height"], skew=data.get("skew", 0.0))
+            raise InvalidInput(f"camera has unknown fields {show_names(unknown)}", field="camera")
+        return cls(
+            fx=data["fx"],
+            fy=data["fy"],
+            cx=data["cx"],
+            cy=data["cy"],
+            width=data["width"],
+            height=data["height"],
+            skew=data.get("skew", 0.0),
+        )
 
     def to_dict(self) -> dict[str, float]:
         """The contract's ``camera`` object."""
-        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "skew": self.skew,
-                "width": self.width, "height": self.height}
+        return {
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "skew": self.skew,
+            "width": self.width,
+            "height": self.height,
+        }

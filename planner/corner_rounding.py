@@ -38,6 +38,7 @@ def smooth_path(path: np.ndarray, width: float = ROUNDING_SAMPLES) -> np.ndarray
     k = np.arange(-r, r + 1)
     w = np.exp(-0.5 * (k / width) ** 2)
     w /= w.sum()
+
     # point reflections through both ends, repeated if the path is shorter than the kernel
     def reflected(j: int) -> np.ndarray:
         q, sign, base = j, 1.0, np.zeros(U.shape[1])
@@ -49,17 +50,25 @@ def smooth_path(path: np.ndarray, width: float = ROUNDING_SAMPLES) -> np.ndarray
             sign = -sign
         return base + sign * U[q]
 
-    padded = np.concatenate([np.array([reflected(j) for j in range(-r, 0)]), U,
-                             np.array([reflected(j) for j in range(n, n + r)])])
-    out = np.stack([np.convolve(padded[:, c], w, mode="valid") for c in range(U.shape[1])],
-                   axis=1)
+    padded = np.concatenate(
+        [
+            np.array([reflected(j) for j in range(-r, 0)]),
+            U,
+            np.array([reflected(j) for j in range(n, n + r)]),
+        ]
+    )
+    out = np.stack([np.convolve(padded[:, c], w, mode="valid") for c in range(U.shape[1])], axis=1)
     out[0], out[-1] = U[0], U[-1]
     return out
 
 
-def round_corners(camera: Camera, points: np.ndarray, path: np.ndarray,
-                  settings: FieldSettings, width: float = ROUNDING_SAMPLES
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def round_corners(
+    camera: Camera,
+    points: np.ndarray,
+    path: np.ndarray,
+    settings: FieldSettings,
+    width: float = ROUNDING_SAMPLES,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The path (N, 6) with its corners rounded, which samples moved (N,) bools, and which
     to keep (N,) bools: a sample that comes closer than ``1e-6 ε`` to the previous one is
     dropped (a smoothed back-and-forth); the ends are kept.

@@ -70,7 +70,10 @@ def check_samples(count: int, n: int, what: str, cap: int | None = None) -> None
             f"{what} needs {count} samples; with {n} marks a plan may have at most {cap} "
             f"(the response is capped at {MAX_RESPONSE_NUMBERS} numbers, "
             f"{numbers_per_sample(n)} a sample): use a larger step",
-            limit="samples", value=count, maximum=cap)
+            limit="samples",
+            value=count,
+            maximum=cap,
+        )
 
 
 def min_samples(path_length: float, step: float) -> int:
@@ -92,8 +95,11 @@ def check_nlp_size(n: int, occlusions: Any, kind: str) -> None:
     if size > MAX_NLP_SIZE:
         raise TooExpensive(
             f"the {kind} NLP of {n} marks and {edges} polygon edges has size n + 2E = "
-            f"{size}, above the limit {MAX_NLP_SIZE}", limit="nlp_size", value=size,
-            maximum=MAX_NLP_SIZE)
+            f"{size}, above the limit {MAX_NLP_SIZE}",
+            limit="nlp_size",
+            value=size,
+            maximum=MAX_NLP_SIZE,
+        )
 
 
 def chunk_rows(bytes_per_row: int) -> int:
@@ -112,8 +118,7 @@ class Budget:
 
     __slots__ = ("deadline", "cancel", "timeout")
 
-    def __init__(self, timeout: float | None = None,
-                 cancel: threading.Event | None = None) -> None:
+    def __init__(self, timeout: float | None = None, cancel: threading.Event | None = None) -> None:
         self.timeout = timeout
         self.deadline = None if timeout is None else time.perf_counter() + timeout
         self.cancel = cancel
@@ -136,11 +141,13 @@ class Budget:
         """Raise :class:`PlanningFailed` (``timeout`` / ``cancelled``) if the plan must stop;
         ``stage`` names the phase in the message."""
         if self.cancel is not None and self.cancel.is_set():
-            raise PlanningFailed(f"planning was cancelled ({stage})", reason="cancelled",
-                                 **details)
+            raise PlanningFailed(f"planning was cancelled ({stage})", reason="cancelled", **details)
         if self.deadline is not None and time.perf_counter() > self.deadline:
-            raise PlanningFailed(f"planning exceeded its time budget of {self.timeout:g} s "
-                                 f"({stage})", reason="timeout", **details)
+            raise PlanningFailed(
+                f"planning exceeded its time budget of {self.timeout:g} s ({stage})",
+                reason="timeout",
+                **details,
+            )
 
 
 #: A budget that never expires.

@@ -80,8 +80,9 @@ class TooExpensive(PlanningError):
 
     code = "too_expensive"
 
-    def __init__(self, message: str, limit: str, value: float, maximum: float,
-                 **details: Any) -> None:
+    def __init__(
+        self, message: str, limit: str, value: float, maximum: float, **details: Any
+    ) -> None:
         super().__init__(message, limit=limit, value=value, maximum=maximum, **details)
         self.limit = limit
 

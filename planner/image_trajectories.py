@@ -19,8 +19,9 @@ from .camera import Camera, to_camera_frame
 from .parameterization import rotation_from_utheta
 
 
-def camera_frame_points(points: np.ndarray, upsilon: np.ndarray,
-                        rotation: np.ndarray | None = None) -> np.ndarray:
+def camera_frame_points(
+    points: np.ndarray, upsilon: np.ndarray, rotation: np.ndarray | None = None
+) -> np.ndarray:
     """Scaled marks in the camera frame at ``Υ``.
 
     points: (n, 3) ``X*_j/d*`` in ``F*``; upsilon: (6,) ``[t/d*, uθ]``; rotation: ``*R_c``
@@ -32,8 +33,9 @@ def camera_frame_points(points: np.ndarray, upsilon: np.ndarray,
     return to_camera_frame(points, R, ups[:3])
 
 
-def image_features(camera: Camera, points: np.ndarray,
-                   upsilon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def image_features(
+    camera: Camera, points: np.ndarray, upsilon: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixels and depth ratios of every mark at one configuration (eqs. 13-15).
 
     camera: intrinsics; points: (n, 3) scaled marks ``X*_j/d*`` in ``F*``;
@@ -43,8 +45,9 @@ def image_features(camera: Camera, points: np.ndarray,
     return camera.project(camera_frame_points(points, upsilon))
 
 
-def image_trajectories(camera: Camera, points: np.ndarray,
-                       path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def image_trajectories(
+    camera: Camera, points: np.ndarray, path: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Image trajectories along a camera path (eqs. 13-15 at every sample).
 
     camera: intrinsics; points: (n, 3) scaled marks ``X*_j/d*``; path: (N, 6) ``Υ_k``.

@@ -14,8 +14,9 @@ from .camera import Camera
 from .parameterization import right_jacobian, rotation_from_utheta
 
 
-def interaction_blocks(camera: Camera, pixels: np.ndarray, rho: np.ndarray,
-                       normalized: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def interaction_blocks(
+    camera: Camera, pixels: np.ndarray, rho: np.ndarray, normalized: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The blocks ``S`` and ``Q`` of eq. 20, each (2n, 3), pixel units.
 
     pixels: (n, 2); rho: (n,) ``Z_j/d*``; normalized: ``A^-1 p`` (n, 2) if already known.
@@ -45,8 +46,9 @@ def interaction_blocks(camera: Camera, pixels: np.ndarray, rho: np.ndarray,
     return S.reshape(2 * n, 3), Q.reshape(2 * n, 3)
 
 
-def interaction_matrix(camera: Camera, pixels: np.ndarray, rho: np.ndarray,
-                       d_star: float = 1.0) -> np.ndarray:
+def interaction_matrix(
+    camera: Camera, pixels: np.ndarray, rho: np.ndarray, d_star: float = 1.0
+) -> np.ndarray:
     """``L`` (2n, 6) in pixel units (eqs. 9 and 20).
 
     pixels: (n, 2) pixels; rho: (n,) ``Z_j/d*``; d_star: metres (``Z_j = ρ_j d*``).
@@ -56,9 +58,14 @@ def interaction_matrix(camera: Camera, pixels: np.ndarray, rho: np.ndarray,
     return np.hstack([S / d_star, Q])
 
 
-def feature_jacobian(camera: Camera, pixels: np.ndarray, rho: np.ndarray,
-                     upsilon: np.ndarray, normalized: np.ndarray | None = None,
-                     rotation: np.ndarray | None = None) -> np.ndarray:
+def feature_jacobian(
+    camera: Camera,
+    pixels: np.ndarray,
+    rho: np.ndarray,
+    upsilon: np.ndarray,
+    normalized: np.ndarray | None = None,
+    rotation: np.ndarray | None = None,
+) -> np.ndarray:
     """``∂s/∂Υ = L M`` (2n, 6), pixels per unit ``Υ`` (eq. 8); independent of ``d*``.
 
     pixels: (n, 2) and rho: (n,) at ``Υ``; upsilon: (6,) ``[t/d*, uθ]``; normalized

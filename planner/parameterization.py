@@ -36,11 +36,13 @@ def rotation_from_utheta(utheta: np.ndarray) -> np.ndarray:
     else:
         a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / t2
     # I + a [w]x + b [w]x^2, written out
-    return np.array([
-        [1.0 - b * (wy * wy + wz * wz), -a * wz + b * wx * wy, a * wy + b * wx * wz],
-        [a * wz + b * wx * wy, 1.0 - b * (wx * wx + wz * wz), -a * wx + b * wy * wz],
-        [-a * wy + b * wx * wz, a * wx + b * wy * wz, 1.0 - b * (wx * wx + wy * wy)],
-    ])
+    return np.array(
+        [
+            [1.0 - b * (wy * wy + wz * wz), -a * wz + b * wx * wy, a * wy + b * wx * wz],
+            [a * wz + b * wx * wy, 1.0 - b * (wx * wx + wz * wz), -a * wx + b * wy * wz],
+            [-a * wy + b * wx * wz, a * wx + b * wy * wz, 1.0 - b * (wx * wx + wy * wy)],
+        ]
+    )
 
 
 def utheta_from_rotation(R: np.ndarray) -> np.ndarray:
@@ -157,15 +159,14 @@ def right_jacobians(utheta: np.ndarray) -> np.ndarray:
     return np.eye(3) - a[:, None, None] * W + b[:, None, None] * (W @ W)
 
 
-def camera_twists(upsilon: np.ndarray, upsilon_rate: np.ndarray,
-                  d_star: float = 1.0) -> np.ndarray:
+def camera_twists(upsilon: np.ndarray, upsilon_rate: np.ndarray, d_star: float = 1.0) -> np.ndarray:
     """``T_c = M(Υ) dΥ/dt`` (eq. 20) at many configurations: (N, 6) m/s and rad/s in the
     camera frame, for ``upsilon`` (N, 6), ``upsilon_rate`` (N, 6) 1/s and d* metres
     (:func:`velocity_jacobian` is the oracle)."""
     U = np.asarray(upsilon, dtype=float).reshape(-1, 6)
     Ud = np.asarray(upsilon_rate, dtype=float).reshape(-1, 6)
     R = rotations_from_utheta(U[:, 3:])
-    v = d_star * np.einsum("nji,nj->ni", R, Ud[:, :3])            # d* R^T d(t/d*)/dt
+    v = d_star * np.einsum("nji,nj->ni", R, Ud[:, :3])  # d* R^T d(t/d*)/dt
     w = np.einsum("nij,nj->ni", right_jacobians(U[:, 3:]), Ud[:, 3:])
     return np.concatenate([v, w], axis=1)
 

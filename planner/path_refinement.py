@@ -99,9 +99,15 @@ class Refinement:
     build_ms: float
 
     def to_dict(self) -> dict[str, Any]:
-        return {"status": self.status, "success": self.success, "iterations": self.iterations,
-                "cost_before": self.cost_before, "cost_after": self.cost_after,
-                "solve_ms": self.solve_ms, "build_ms": self.build_ms}
+        return {
+            "status": self.status,
+            "success": self.success,
+            "iterations": self.iterations,
+            "cost_before": self.cost_before,
+            "cost_after": self.cost_after,
+            "solve_ms": self.solve_ms,
+            "build_ms": self.build_ms,
+        }
 
 
 def resample(path: np.ndarray, count: int) -> np.ndarray:
@@ -120,7 +126,7 @@ def smoothness_cost(knots: np.ndarray, length_weight: float) -> float:
     """``J`` of the module docstring for knots (M+2, 6)."""
     k = np.asarray(knots, dtype=float)
     m1 = len(k) - 1
-    acc = np.sum(np.diff(k, n=2, axis=0) ** 2) * m1 ** 2
+    acc = np.sum(np.diff(k, n=2, axis=0) ** 2) * m1**2
     energy = np.sum(np.diff(k, axis=0) ** 2) * m1
     return float(acc + length_weight * energy)
 
@@ -140,8 +146,7 @@ def densify(knots: np.ndarray, step: float, max_samples: int | None = None) -> n
         # samples evenly spaced along the curve itself (it may bulge beyond the chord,
         # and its speed in the spline parameter varies)
         u = np.linspace(a, b, 33)
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve(u), axis=0),
-                                                              axis=1))])
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve(u), axis=0), axis=1))])
         pieces.append((u, arc, max(1, math.ceil(arc[-1] / step))))
     if max_samples is not None:
         count = 1 + sum(m for *_, m in pieces)
@@ -149,7 +154,10 @@ def densify(knots: np.ndarray, step: float, max_samples: int | None = None) -> n
             raise TooExpensive(
                 f"the NLP's path, densified to the step, needs {count} samples; the plan may "
                 f"have at most {max_samples} (the response-size cap): use a larger step",
-                limit="samples", value=count, maximum=max_samples)
+                limit="samples",
+                value=count,
+                maximum=max_samples,
+            )
     out = [knots[:1]]
     for u, arc, m in pieces:
         out.append(curve(np.interp(np.linspace(0.0, arc[-1], m + 1)[1:], arc, u)))
@@ -159,8 +167,9 @@ def densify(knots: np.ndarray, step: float, max_samples: int | None = None) -> n
 
 
 # -- the symbolic problem (cached per shape) ---------------------------------------------------
-def _soft_distance(ca: Any, pu: Any, pv: Any, us: Sequence[Any], vs: Sequence[Any],
-                   orient: Any) -> Any:
+def _soft_distance(
+    ca: Any, pu: Any, pv: Any, us: Sequence[Any], vs: Sequence[Any], orient: Any
+) -> Any:
     """The smooth lower bound of the point-polygon distance (module docstring): point
     ``(pu, pv)``, vertices ``(us[i], vs[i])``, orientation ``orient`` (+1/-1)."""
     m = len(us)
@@ -180,13 +189,15 @@ def _soft_distance_fn(m: int) -> Any:
     p = ca.SX.sym("p", 2)
     poly = ca.SX.sym("poly", m, 2)
     o = ca.SX.sym("o")
-    d = _soft_distance(ca, p[0], p[1], [poly[i, 0] for i in range(m)],
-                       [poly[i, 1] for i in range(m)], o)
+    d = _soft_distance(
+        ca, p[0], p[1], [poly[i, 0] for i in range(m)], [poly[i, 1] for i in range(m)], o
+    )
     return ca.Function("soft_distance", [p, poly, o], [d, ca.gradient(d, p)])
 
 
-def soft_polygon_distance(point: np.ndarray, polygon: np.ndarray,
-                          orientation: float | None = None) -> tuple[float, np.ndarray]:
+def soft_polygon_distance(
+    point: np.ndarray, polygon: np.ndarray, orientation: float | None = None
+) -> tuple[float, np.ndarray]:
     """The NLP's smooth occlusion distance (pixels) of ``point`` (2,) to ``polygon`` (m, 2)
     and its gradient (2,) in the point (CasADi's exact derivative).  orientation: +1 for a
     polygon clockwise in pixel axes (v down), -1 counter-clockwise; default from its area.
@@ -196,6 +207,8 @@ def soft_polygon_distance(point: np.ndarray, polygon: np.ndarray,
         orientation = -1.0 if signed_area(poly) > 0 else 1.0
     d, grad = _soft_distance_fn(len(poly))(np.asarray(point, dtype=float), poly, orientation)
     return float(d), np.asarray(grad).ravel()
+
+
 @cache
 def _budget_stop_class() -> type:
     """The class of :class:`_Solver`'s IPOPT iteration callback (built on first use, so that
@@ -227,8 +240,7 @@ def _budget_stop_class() -> type:
             name = ca.nlpsol_out(i)
             if name == "f":
                 return ca.Sparsity.scalar()
-            return ca.Sparsity.dense(self.sizes[name]) if name in self.sizes else \
-                ca.Sparsity(0, 0)
+            return ca.Sparsity.dense(self.sizes[name]) if name in self.sizes else ca.Sparsity(0, 0)
 
         def eval(self, arg: Any) -> list[int]:
             return [1 if self.budget.expired() else 0]
@@ -246,45 +258,51 @@ class _Solver:
     """IPOPT on the NLP of one shape: ``n`` marks, ``M`` knots and the occlusion structure
     ``((point, *polygon), ...)`` (compile-time indices).  Parameters: see :meth:`pack`."""
 
-    def __init__(self, n: int, M: int, structure: tuple[tuple[int, ...], ...],
-                 max_iter: int, tol: float) -> None:
+    def __init__(
+        self, n: int, M: int, structure: tuple[tuple[int, ...], ...], max_iter: int, tol: float
+    ) -> None:
         import casadi as ca
 
         t0 = time.perf_counter()
         self.n, self.M, self.structure = n, M, structure
         K = len(structure)
         x = ca.SX.sym("x", 6 * M)
-        P = ca.SX.sym("P", n, 3)                # scaled marks X*/d*
-        cam = ca.SX.sym("cam", 7)               # fx, fy, cx, cy, skew, W, H
-        margins = ca.SX.sym("margins", n, 4)    # u >= m0, W-u >= m1, v >= m2, H-v >= m3
-        ends = ca.SX.sym("ends", 6, 2)          # Υ_0, Υ_{M+1}
-        zeta = ca.SX.sym("zeta", K)             # thresholds of the smooth distances
-        orient = ca.SX.sym("orient", K, M)      # polygon orientation (+1/-1) per knot
-        weights = ca.SX.sym("w", 2)             # length weight, h_max
+        P = ca.SX.sym("P", n, 3)  # scaled marks X*/d*
+        cam = ca.SX.sym("cam", 7)  # fx, fy, cx, cy, skew, W, H
+        margins = ca.SX.sym("margins", n, 4)  # u >= m0, W-u >= m1, v >= m2, H-v >= m3
+        ends = ca.SX.sym("ends", 6, 2)  # Υ_0, Υ_{M+1}
+        zeta = ca.SX.sym("zeta", K)  # thresholds of the smooth distances
+        orient = ca.SX.sym("orient", K, M)  # polygon orientation (+1/-1) per knot
+        weights = ca.SX.sym("w", 2)  # length weight, h_max
         self._parts = (P, cam, margins, ends, zeta, orient, weights)
         p = ca.vertcat(*[ca.vec(a) for a in self._parts])
         fx, fy, cx, cy, sk, W, H = (cam[i] for i in range(7))
-        ks = [ends[:, 0]] + [x[6 * k:6 * k + 6] for k in range(M)] + [ends[:, 1]]
+        ks = [ends[:, 0]] + [x[6 * k : 6 * k + 6] for k in range(M)] + [ends[:, 1]]
         g = []
         for k in range(1, M + 1):
             t, w = ks[k][:3], ks[k][3:]
             th = ca.sqrt(ca.dot(w, w) + 1e-18)
             a = ca.sin(th) / th
             half = ca.sin(th / 2) / th
-            b = 2 * half * half                           # (1 - cos θ)/θ², no cancellation
+            b = 2 * half * half  # (1 - cos θ)/θ², no cancellation
             Wx = ca.skew(w)
             R = ca.SX.eye(3) + a * Wx + b * (Wx @ Wx)
-            Xc = (P - ca.repmat(t.T, n, 1)) @ R           # rows: R^T (P_j - t)
+            Xc = (P - ca.repmat(t.T, n, 1)) @ R  # rows: R^T (P_j - t)
             X, Y, Z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
             fu, fv = fx * X + sk * Y, fy * Y
-            g += [fu + (cx - margins[:, 0]) * Z, -fu + (W - cx - margins[:, 1]) * Z,
-                  fv + (cy - margins[:, 2]) * Z, -fv + (H - cy - margins[:, 3]) * Z,
-                  Z - MIN_DEPTH]
+            g += [
+                fu + (cx - margins[:, 0]) * Z,
+                -fu + (W - cx - margins[:, 1]) * Z,
+                fv + (cy - margins[:, 2]) * Z,
+                -fv + (H - cy - margins[:, 3]) * Z,
+                Z - MIN_DEPTH,
+            ]
             if K:
                 u, v = fu / Z + cx, fv / Z + cy
                 for q, (j, *poly) in enumerate(structure):
-                    soft = _soft_distance(ca, u[j], v[j], [u[i] for i in poly],
-                                          [v[i] for i in poly], orient[q, k - 1])
+                    soft = _soft_distance(
+                        ca, u[j], v[j], [u[i] for i in poly], [v[i] for i in poly], orient[q, k - 1]
+                    )
                     g.append(soft - zeta[q])
         steps = [ca.sumsqr(ks[k + 1] - ks[k]) - weights[1] ** 2 for k in range(M + 1)]
         acc = sum(ca.sumsqr(ks[k + 1] - 2 * ks[k] + ks[k - 1]) for k in range(1, M + 1))
@@ -296,31 +314,53 @@ class _Solver:
         self.f_fn = ca.Function("f", [x, p], [f])
         self.g_fn = ca.Function("g", [x, p], [g_all])
         self.rows_per_knot = 5 * n + K
-        opts: dict[str, Any] = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                "ipopt.max_iter": max_iter, "ipopt.tol": tol, "ipopt.acceptable_tol": 1e-4,
-                "ipopt.mu_strategy": "adaptive", "ipopt.max_wall_time": MAX_WALL_S}
+        opts: dict[str, Any] = {
+            "ipopt.print_level": 0,
+            "print_time": False,
+            "ipopt.sb": "yes",
+            "ipopt.max_iter": max_iter,
+            "ipopt.tol": tol,
+            "ipopt.acceptable_tol": 1e-4,
+            "ipopt.mu_strategy": "adaptive",
+            "ipopt.max_wall_time": MAX_WALL_S,
+        }
         self._stop = _budget_stop(6 * M, n_g, p.shape[0])
         opts["iteration_callback"] = self._stop
-        self.solver = ca.nlpsol("vsplan_refine", "ipopt", {"x": x, "p": p, "f": f, "g": g_all},
-                                opts)
+        self.solver = ca.nlpsol(
+            "vsplan_refine", "ipopt", {"x": x, "p": p, "f": f, "g": g_all}, opts
+        )
         self.lbg = np.concatenate([np.zeros(n_g - (M + 1)), np.full(M + 1, -np.inf)])
         self.ubg = np.concatenate([np.full(n_g - (M + 1), np.inf), np.zeros(M + 1)])
         self.lock = threading.Lock()  # a casadi Function is not re-entrant across threads
         self.build_ms = (time.perf_counter() - t0) * 1e3
 
-    def pack(self, camera: Camera, points: np.ndarray, margins: np.ndarray, ends: np.ndarray,
-             zeta: np.ndarray, orient: np.ndarray, length_weight: float,
-             h_max: float) -> np.ndarray:
+    def pack(
+        self,
+        camera: Camera,
+        points: np.ndarray,
+        margins: np.ndarray,
+        ends: np.ndarray,
+        zeta: np.ndarray,
+        orient: np.ndarray,
+        length_weight: float,
+        h_max: float,
+    ) -> np.ndarray:
         """The parameter vector (casadi's column-major ``vec`` of each part)."""
-        cam = [camera.fx, camera.fy, camera.cx, camera.cy, camera.skew, camera.width,
-               camera.height]
-        parts = [np.asarray(points, float), np.asarray(cam, float), np.asarray(margins, float),
-                 np.asarray(ends, float).T, np.asarray(zeta, float),
-                 np.asarray(orient, float), np.array([length_weight, h_max], float)]
+        cam = [camera.fx, camera.fy, camera.cx, camera.cy, camera.skew, camera.width, camera.height]
+        parts = [
+            np.asarray(points, float),
+            np.asarray(cam, float),
+            np.asarray(margins, float),
+            np.asarray(ends, float).T,
+            np.asarray(zeta, float),
+            np.asarray(orient, float),
+            np.array([length_weight, h_max], float),
+        ]
         return np.concatenate([a.ravel(order="F") for a in parts])
 
-    def solve(self, x0: np.ndarray, p: np.ndarray, visibility: bool = True,
-              budget: Budget = UNLIMITED) -> tuple[np.ndarray, str, int, float]:
+    def solve(
+        self, x0: np.ndarray, p: np.ndarray, visibility: bool = True, budget: Budget = UNLIMITED
+    ) -> tuple[np.ndarray, str, int, float]:
         """IPOPT from ``x0``: (x, return status, iterations, solve ms).  Without
         ``visibility`` the border rows are released (lower bound -inf).  IPOPT stops at the
         first iteration after ``budget`` runs out (status ``User_Requested_Stop``)."""
@@ -328,15 +368,19 @@ class _Solver:
         if not visibility:
             lbg = lbg.copy()
             for k in range(self.M):
-                lbg[k * self.rows_per_knot:k * self.rows_per_knot + 4 * self.n] = -np.inf
+                lbg[k * self.rows_per_knot : k * self.rows_per_knot + 4 * self.n] = -np.inf
         with self.lock:
             self._stop.budget = budget
             t0 = time.perf_counter()
             sol = self.solver(x0=x0, p=p, lbg=lbg, ubg=self.ubg)
             stats = self.solver.stats()
             ms = (time.perf_counter() - t0) * 1e3
-        return (np.asarray(sol["x"]).ravel(), str(stats.get("return_status", "unknown")),
-                int(stats.get("iter_count", -1)), ms)
+        return (
+            np.asarray(sol["x"]).ravel(),
+            str(stats.get("return_status", "unknown")),
+            int(stats.get("iter_count", -1)),
+            ms,
+        )
 
 
 #: Solvers by shape, least recently used last (at most ``_CACHE_SIZE``).
@@ -349,8 +393,9 @@ _CACHE_LOCK = threading.Lock()
 _BUILD_LOCKS: dict[tuple[Any, ...], threading.Lock] = {}
 
 
-def _solver(n: int, M: int, structure: tuple[tuple[int, ...], ...], max_iter: int,
-            tol: float) -> tuple[_Solver, float]:
+def _solver(
+    n: int, M: int, structure: tuple[tuple[int, ...], ...], max_iter: int, tol: float
+) -> tuple[_Solver, float]:
     """The cached solver of this shape and the time spent building it now (ms, 0 if it
     was cached).  Two threads asking for a new shape build it once."""
     key = (n, M, structure, max_iter, tol)
@@ -367,8 +412,9 @@ def _solver(n: int, M: int, structure: tuple[tuple[int, ...], ...], max_iter: in
         with _CACHE_LOCK:
             _CACHE[key] = solver
             evicted = 0
-            while len(_CACHE) > 1 and (len(_CACHE) > _CACHE_SIZE
-                                       or _cached_size() > _CACHE_NLP_SIZE):
+            while len(_CACHE) > 1 and (
+                len(_CACHE) > _CACHE_SIZE or _cached_size() > _CACHE_NLP_SIZE
+            ):
                 _CACHE.pop(next(iter(_CACHE)))
                 evicted += 1
             _BUILD_LOCKS.pop(key, None)
@@ -409,8 +455,13 @@ def _cached_size() -> int:
 _SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
 
-def _orientations(camera: Camera, points: np.ndarray, ends: np.ndarray,
-                  constraints: Sequence[OcclusionConstraint], knots: int) -> np.ndarray:
+def _orientations(
+    camera: Camera,
+    points: np.ndarray,
+    ends: np.ndarray,
+    constraints: Sequence[OcclusionConstraint],
+    knots: int,
+) -> np.ndarray:
     """(K, M) the sign that makes each ``s_e`` positive outside its polygon: -1 for a
     polygon of positive shoelace area in (u, v) (the interior is then on the left of each
     edge, ``cross > 0``), +1 otherwise.  Taken from the desired image (the initial one if
@@ -419,8 +470,10 @@ def _orientations(camera: Camera, points: np.ndarray, ends: np.ndarray,
     from .image_trajectories import image_features
 
     out = np.ones((len(constraints), knots))
-    images = [image_features(camera, points, ends[-1])[0],
-              image_features(camera, points, ends[0])[0]]
+    images = [
+        image_features(camera, points, ends[-1])[0],
+        image_features(camera, points, ends[0])[0],
+    ]
     for q, c in enumerate(constraints):
         for px in images:
             poly = px[list(c.polygon)]
@@ -431,11 +484,18 @@ def _orientations(camera: Camera, points: np.ndarray, ends: np.ndarray,
     return out
 
 
-def solve_path(camera: Camera, points: np.ndarray, start: np.ndarray, margins: np.ndarray,
-               constraints: Sequence[OcclusionConstraint], zeta: np.ndarray, *,
-               settings: RefinementSettings = RefinementSettings(),
-               visibility: bool = True,
-               budget: Budget = UNLIMITED) -> Refinement:
+def solve_path(
+    camera: Camera,
+    points: np.ndarray,
+    start: np.ndarray,
+    margins: np.ndarray,
+    constraints: Sequence[OcclusionConstraint],
+    zeta: np.ndarray,
+    *,
+    settings: RefinementSettings = RefinementSettings(),
+    visibility: bool = True,
+    budget: Budget = UNLIMITED,
+) -> Refinement:
     """Solve the NLP from the starting path ``start`` (N, 6) (its ends are the fixed ends).
 
     camera, points: (n, 3) scaled marks; margins: (n, 4) pixels asked inside each image
@@ -447,6 +507,7 @@ def solve_path(camera: Camera, points: np.ndarray, start: np.ndarray, margins: n
     Returns a :class:`Refinement`; ``success`` means IPOPT converged -- the exact
     constraints between and at the knots are the caller's to check.
     """
+
     def check_budget(stage: str) -> None:
         budget.check(f"{stage} the NLP")
 
@@ -459,17 +520,24 @@ def solve_path(camera: Camera, points: np.ndarray, start: np.ndarray, margins: n
     length = float(np.sum(np.linalg.norm(np.diff(x0_knots, axis=0), axis=1)))
     h_max = settings.step_ratio * max(length, 1e-6) / (M + 1)
     orient = _orientations(camera, points, x0_knots[[0, -1]], constraints, M)
-    p = solver.pack(camera, points, margins, x0_knots[[0, -1]], zeta, orient,
-                    settings.length_weight, h_max)
+    p = solver.pack(
+        camera, points, margins, x0_knots[[0, -1]], zeta, orient, settings.length_weight, h_max
+    )
     x, status, iters, solve_ms = solver.solve(x0_knots[1:-1].ravel(), p, visibility, budget)
     check_budget("after")
     before = smoothness_cost(x0_knots, settings.length_weight)
     ok = status in _SOLVED and bool(np.all(np.isfinite(x)))
     knots = np.vstack([x0_knots[:1], x.reshape(M, 6), x0_knots[-1:]]) if ok else x0_knots
-    return Refinement(path=knots, success=ok, status=status, iterations=iters,
-                      cost_before=before,
-                      cost_after=smoothness_cost(knots, settings.length_weight),
-                      solve_ms=solve_ms, build_ms=build_ms)
+    return Refinement(
+        path=knots,
+        success=ok,
+        status=status,
+        iterations=iters,
+        cost_before=before,
+        cost_after=smoothness_cost(knots, settings.length_weight),
+        solve_ms=solve_ms,
+        build_ms=build_ms,
+    )
 
 
 @dataclass(frozen=True)
@@ -483,14 +551,23 @@ class PathOutcome:
 
     def diagnostics(self, kind: str) -> dict[str, Any]:
         """The ``diagnostics.refinement`` object of the response."""
-        return {"kind": kind, "accepted": self.path is not None, "reason": self.reason,
-                **self.refinement.to_dict()}
+        return {
+            "kind": kind,
+            "accepted": self.path is not None,
+            "reason": self.reason,
+            **self.refinement.to_dict(),
+        }
 
 
-def optimise_camera_path(camera: Camera, points: np.ndarray, start: np.ndarray,
-                         field_settings: Any, *,
-                         settings: RefinementSettings = RefinementSettings(),
-                         require_lower_cost: bool = True) -> PathOutcome:
+def optimise_camera_path(
+    camera: Camera,
+    points: np.ndarray,
+    start: np.ndarray,
+    field_settings: Any,
+    *,
+    settings: RefinementSettings = RefinementSettings(),
+    require_lower_cost: bool = True,
+) -> PathOutcome:
     """Refine ``start`` (N, 6) -- the potential-field path, or the straight line to rescue
     a stuck field -- and check the result.
 
@@ -517,26 +594,45 @@ def optimise_camera_path(camera: Camera, points: np.ndarray, start: np.ndarray,
         margins = np.zeros((n, 4))  # the border rows are released (solve_path)
     zeta = np.zeros(len(occ))
     if occ:
-        ends = np.stack([image_features(camera, points, start[0])[0],
-                         image_features(camera, points, start[-1])[0]])
+        ends = np.stack(
+            [
+                image_features(camera, points, start[0])[0],
+                image_features(camera, points, start[-1])[0],
+            ]
+        )
         d_end = OcclusionGeometry(occ).distances(ends).min(axis=0)
         base = np.array([c.min_distance for c in occ])
         zeta = base + np.minimum(settings.occlusion_margin_px, 0.5 * (d_end - base))
-    ref = solve_path(camera, points, start, margins, occ, zeta, settings=settings,
-                     visibility=field_settings.visibility, budget=field_settings.budget)
+    ref = solve_path(
+        camera,
+        points,
+        start,
+        margins,
+        occ,
+        zeta,
+        settings=settings,
+        visibility=field_settings.visibility,
+        budget=field_settings.budget,
+    )
     if not ref.success:
         return PathOutcome(None, ref, f"the solver did not converge ({ref.status})")
     if require_lower_cost and not ref.cost_after < ref.cost_before * (1.0 - 1e-9):
-        return PathOutcome(None, ref, "the starting path is already as smooth (no barrier "
-                                      "bends it)" if ref.cost_after <= ref.cost_before * (
-                                          1.0 + 1e-6) else "no lower smoothness cost than "
-                                      "the starting path")
+        return PathOutcome(
+            None,
+            ref,
+            "the starting path is already as smooth (no barrier bends it)"
+            if ref.cost_after <= ref.cost_before * (1.0 + 1e-6)
+            else "no lower smoothness cost than the starting path",
+        )
     try:
         dense = densify(ref.path, field_settings.step, field_settings.max_samples)
     except TooExpensive as exc:
         return PathOutcome(None, ref, exc.message)
     ok = feasible_configurations(camera, points, start[0], field_settings, dense)
     if not ok.all():
-        return PathOutcome(None, ref, f"{int((~ok).sum())} of {len(dense)} samples between "
-                                      "the knots break a constraint")
+        return PathOutcome(
+            None,
+            ref,
+            f"{int((~ok).sum())} of {len(dense)} samples between the knots break a constraint",
+        )
     return PathOutcome(dense, ref)

@@ -208,8 +208,12 @@ class Plan:
         }
 
 
-def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None,
-         budget: Budget | None = None) -> Plan:
+def plan(
+    request: PlanRequest | dict[str, Any],
+    *,
+    timeout: float | None = None,
+    budget: Budget | None = None,
+) -> Plan:
     """Plan image trajectories from ``request.initial`` to ``request.desired``.
 
     Accepts a :class:`PlanRequest` or its JSON form.  Returns a :class:`Plan` whose every
@@ -254,9 +258,12 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None,
         rounded = 0
         settings = field_settings(req, budget=budget)
         ups0 = upsilon_from_pose(rec.rotation, rec.translation)
-        check_samples(min_samples(float(np.linalg.norm(ups0)), req.step), len(req.initial),
-                      f"the shortest path from the initial configuration (|Υ_i| = "
-                      f"{float(np.linalg.norm(ups0)):.3g}) at step {req.step:g}")
+        check_samples(
+            min_samples(float(np.linalg.norm(ups0)), req.step),
+            len(req.initial),
+            f"the shortest path from the initial configuration (|Υ_i| = "
+            f"{float(np.linalg.norm(ups0)):.3g}) at step {req.step:g}",
+        )
         try:
             try:
                 cp = plan_camera_path(cam, rec.points, ups0, settings)
@@ -269,7 +276,8 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None,
                 warnings.append(
                     f"no path keeps the clearance {settings.safety_px:.3g} px of noise_px = "
                     f"{req.noise_px:g} (the potential field: {exc.reason}); planned with "
-                    f"the base clearance {SAFETY_PX:g} px")
+                    f"the base clearance {SAFETY_PX:g} px"
+                )
                 settings = replace(settings, safety_px=SAFETY_PX)
                 cp = plan_camera_path(cam, rec.points, ups0, settings)
         except PlanningFailed as exc:
@@ -299,76 +307,117 @@ def plan(request: PlanRequest | dict[str, Any], *, timeout: float | None = None,
                 r_feats, r_rho = image_trajectories(cam, rec.points, got.path)
                 r_feats[0], r_feats[-1] = req.initial, req.desired
                 try:
-                    splines = _feasible_splines(req, rec.points, got.path, r_feats, r_rho,
-                                                settings)
+                    splines = _feasible_splines(req, rec.points, got.path, r_feats, r_rho, settings)
                     method = "refined"
                 except PlanningFailed as exc:
                     if exc.reason != "spline_violation":
                         raise
-                    refinement = {**refinement, "accepted": False,
-                                  "reason": "its splines break a constraint between samples"}
+                    refinement = {
+                        **refinement,
+                        "accepted": False,
+                        "reason": "its splines break a constraint between samples",
+                    }
             if method != "refined":
                 warnings.append(f"refinement not used: {refinement['reason']}")
     if method != "refined":
         splines = _feasible_splines(req, rec.points, path, feats, rho, settings)
     path, feats, rho, law, check = splines
-    diag = Diagnostics(iterations=iterations,
-                       planning_ms=(time.perf_counter() - t0) * 1e3,
-                       min_border_px=check.min_border, min_occlusion_px=check.min_occlusion,
-                       escapes=escapes, margin_px=margin, influence_px=tuple(influences),
-                       inserted_samples=check.inserted, refinement=refinement,
-                       timing=check.timing, rounded_samples=rounded)
-    return Plan(times=law.times, features=feats, rho=rho, camera_path=path, timing=law,
-                reconstruction=rec, diagnostics=diag, method=method,
-                warnings=tuple(warnings))
+    diag = Diagnostics(
+        iterations=iterations,
+        planning_ms=(time.perf_counter() - t0) * 1e3,
+        min_border_px=check.min_border,
+        min_occlusion_px=check.min_occlusion,
+        escapes=escapes,
+        margin_px=margin,
+        influence_px=tuple(influences),
+        inserted_samples=check.inserted,
+        refinement=refinement,
+        timing=check.timing,
+        rounded_samples=rounded,
+    )
+    return Plan(
+        times=law.times,
+        features=feats,
+        rho=rho,
+        camera_path=path,
+        timing=law,
+        reconstruction=rec,
+        diagnostics=diag,
+        method=method,
+        warnings=tuple(warnings),
+    )
 
 
 def field_settings(req: PlanRequest, budget: Budget = UNLIMITED) -> FieldSettings:
     """The potential field's settings of a request, with the time ``budget`` and the
     response-size cap on the samples (:mod:`.cost_model`)."""
-    return FieldSettings(step=req.step, max_iterations=req.max_iterations,
-                         visibility=req.visibility.enabled, margin=req.visibility.margin,
-                         visibility_weight=req.visibility.weight, occlusions=req.occlusions,
-                         seed=req.seed, budget=budget, safety_px=req.safety_px,
-                         max_samples=max_samples(len(req.initial)))
+    return FieldSettings(
+        step=req.step,
+        max_iterations=req.max_iterations,
+        visibility=req.visibility.enabled,
+        margin=req.visibility.margin,
+        visibility_weight=req.visibility.weight,
+        occlusions=req.occlusions,
+        seed=req.seed,
+        budget=budget,
+        safety_px=req.safety_px,
+        max_samples=max_samples(len(req.initial)),
+    )
 
 
 def timing_limits(req: PlanRequest) -> TimingLimits:
     """The limits of the rest-to-rest law of a request (the path speed: one full step per
     frame period, the paper's speed)."""
     tm = req.timing
-    return TimingLimits(d_star=tm.d_star, max_speed=tm.max_speed,
-                        max_acceleration=tm.max_acceleration,
-                        max_image_speed=tm.max_image_speed,
-                        max_path_speed=req.step / req.frame_period)
+    return TimingLimits(
+        d_star=tm.d_star,
+        max_speed=tm.max_speed,
+        max_acceleration=tm.max_acceleration,
+        max_image_speed=tm.max_image_speed,
+        max_path_speed=req.step / req.frame_period,
+    )
 
 
-def _rescue(req: PlanRequest, points: np.ndarray, ups0: np.ndarray, settings: FieldSettings,
-            failure: PlanningFailed) -> tuple[CameraPath, dict[str, Any]]:
+def _rescue(
+    req: PlanRequest,
+    points: np.ndarray,
+    ups0: np.ndarray,
+    settings: FieldSettings,
+    failure: PlanningFailed,
+) -> tuple[CameraPath, dict[str, Any]]:
     """The camera path from the NLP started on the straight line, where the potential field
     failed (``failure``); re-raises ``failure`` (with the rescue's outcome) if it fails."""
     try:
         check_nlp_size(len(points), req.occlusions, "rescue")
     except TooExpensive as exc:
-        raise PlanningFailed(f"{failure.message} -- the rescue NLP was not tried: "
-                             f"{exc.message}", **failure.details) from None
+        raise PlanningFailed(
+            f"{failure.message} -- the rescue NLP was not tried: {exc.message}", **failure.details
+        ) from None
     straight = np.stack([ups0, np.zeros(6)])
-    got = optimise_camera_path(req.camera, points, straight, settings,
-                               require_lower_cost=False)
+    got = optimise_camera_path(req.camera, points, straight, settings, require_lower_cost=False)
     info = got.diagnostics("rescue")
     if got.path is None:
-        raise PlanningFailed(f"{failure.message} -- and the rescue NLP failed too: {got.reason}",
-                             reason=failure.reason, rescue=info,
-                             **{k: v for k, v in failure.details.items() if k != "reason"})
+        raise PlanningFailed(
+            f"{failure.message} -- and the rescue NLP failed too: {got.reason}",
+            reason=failure.reason,
+            rescue=info,
+            **{k: v for k, v in failure.details.items() if k != "reason"},
+        )
     feats, rho = image_trajectories(req.camera, points, got.path)
     fld = _field_of(req.camera, points, ups0, settings)
-    cp = CameraPath(path=got.path, features=feats, rho=rho,
-                    iterations=int(failure.details.get("iterations", 0)),
-                    escapes=int(failure.details.get("escapes", 0)),
-                    margin=float(fld.margins.min()) if settings.visibility else 0.0,
-                    influences=tuple(fld.influences),
-                    warnings=(*fld.warnings, f"the potential field failed ({failure.reason}); "
-                              "the path is the rescue NLP's"))
+    cp = CameraPath(
+        path=got.path,
+        features=feats,
+        rho=rho,
+        iterations=int(failure.details.get("iterations", 0)),
+        escapes=int(failure.details.get("escapes", 0)),
+        margin=float(fld.margins.min()) if settings.visibility else 0.0,
+        influences=tuple(fld.influences),
+        warnings=(
+            *fld.warnings,
+            f"the potential field failed ({failure.reason}); the path is the rescue NLP's",
+        ),
+    )
     return cp, info
 
 
@@ -393,15 +442,18 @@ def _reconstruction(req: PlanRequest, budget: Budget = UNLIMITED) -> Reconstruct
             f"the two images are not consistent with a rigid motion of a static target: the "
             f"best scaled reconstruction leaves an RMS reprojection residual of "
             f"{rec.residual_px:.3g} px (max_residual_px = {req.max_residual_px:g}); check the "
-            "mark correspondences", residual_px=float(rec.residual_px))
+            "mark correspondences",
+            residual_px=float(rec.residual_px),
+        )
     notes = _check_plane_is_coplanar(req, rec, budget) + _check_face_orientations(req)
     if notes:
         rec = replace(rec, warnings=(*rec.warnings, *notes))
     return rec
 
 
-def _check_plane_is_coplanar(req: PlanRequest, rec: Reconstruction | None,
-                             budget: Budget = UNLIMITED) -> list[str]:
+def _check_plane_is_coplanar(
+    req: PlanRequest, rec: Reconstruction | None, budget: Budget = UNLIMITED
+) -> list[str]:
     """Check, on every request, that the ``plane`` marks (>= 4) are coplanar.
 
     Four marks always fit a homography, so the homography route cannot see that they are not
@@ -411,8 +463,16 @@ def _check_plane_is_coplanar(req: PlanRequest, rec: Reconstruction | None,
     mark, beyond ``PLANE_WARN_TOL`` it returns a warning -- when the images resolve it.
     ``rec``: the reconstruction with every plane mark on the plane, ``None`` when it failed.
     """
-    return plane_claim(req.camera, req.initial, req.desired, req.plane, rec,
-                       req.max_residual_px, COPLANAR_TOL, budget=budget)
+    return plane_claim(
+        req.camera,
+        req.initial,
+        req.desired,
+        req.plane,
+        rec,
+        req.max_residual_px,
+        COPLANAR_TOL,
+        budget=budget,
+    )
 
 
 def _check_face_orientations(req: PlanRequest) -> list[str]:
@@ -423,15 +483,16 @@ def _check_face_orientations(req: PlanRequest) -> list[str]:
 
 @dataclass(frozen=True)
 class _SplineCheck:
-    bad: np.ndarray              # (N-1,) intervals whose spline may break a constraint
+    bad: np.ndarray  # (N-1,) intervals whose spline may break a constraint
     min_border: float
     min_occlusion: tuple[float, ...]
     inserted: int = 0
     timing: dict[str, Any] | None = None
 
 
-def _check_splines(req: PlanRequest, law: TimingLaw, feats: np.ndarray,
-                   budget: Budget = UNLIMITED) -> _SplineCheck:
+def _check_splines(
+    req: PlanRequest, law: TimingLaw, feats: np.ndarray, budget: Budget = UNLIMITED
+) -> _SplineCheck:
     """Which spline intervals may leave the image or break an occlusion constraint.
 
     Image limits: the Bernstein hull of each cubic piece must lie in the image (a proof);
@@ -443,8 +504,10 @@ def _check_splines(req: PlanRequest, law: TimingLaw, feats: np.ndarray,
     t = law.times
     coef = law.features.c
     if not (np.all(np.isfinite(coef)) and np.all(np.isfinite(law.rho.c))):
-        raise PlanningFailed("the splines have non-finite coefficients (step or frame_period "
-                             "out of a usable range)", reason="numerical_error")
+        raise PlanningFailed(
+            "the splines have non-finite coefficients (step or frame_period out of a usable range)",
+            reason="numerical_error",
+        )
     sub = np.linspace(0.0, 1.0, OCCLUSION_CHECK_POINTS + 1)[1:-1]
     bad = np.zeros(len(t) - 1, dtype=bool)
     if req.visibility.enabled:
@@ -463,19 +526,24 @@ def _check_splines(req: PlanRequest, law: TimingLaw, feats: np.ndarray,
     for a in range(0, len(t) - 1, rows):
         budget.check("checking the splines")
         b = min(a + rows, len(t) - 1)
-        tt = t[a:b, None] + sub[None, :] * np.diff(t[a:b + 1])[:, None]     # (k, m)
+        tt = t[a:b, None] + sub[None, :] * np.diff(t[a : b + 1])[:, None]  # (k, m)
         dense = law.features(tt.ravel()).reshape(tt.shape + feats.shape[1:])
-        min_border = min(min_border,
-                         float(border_clearances(dense, cam.width, cam.height).min()))
+        min_border = min(min_border, float(border_clearances(dense, cam.width, cam.height).min()))
         if geo is not None:
-            d = geo.distances(dense)                                        # (k, m, K)
+            d = geo.distances(dense)  # (k, m, K)
             bad[a:b] |= (d < zeta).any(axis=(1, 2))
             min_occ = np.minimum(min_occ, d.min(axis=(0, 1)))
     return _SplineCheck(bad, min_border, tuple(float(v) for v in min_occ))
 
 
-def _feasible_splines(req: PlanRequest, points: np.ndarray, path: np.ndarray,
-                      feats: np.ndarray, rho: np.ndarray, settings: FieldSettings | None):
+def _feasible_splines(
+    req: PlanRequest,
+    points: np.ndarray,
+    path: np.ndarray,
+    feats: np.ndarray,
+    rho: np.ndarray,
+    settings: FieldSettings | None,
+):
     """Fit the timing law; where a spline interval may break a constraint, insert the exact
     sample of the midpoint configuration (a point of the same piecewise-linear camera path;
     with the constant-speed law the times of the other samples do not change, the
@@ -513,14 +581,21 @@ def _feasible_splines(req: PlanRequest, points: np.ndarray, path: np.ndarray,
                         law, peaks = stretched(law, k), stretched_peaks(peaks, k)
                         timing["stretch"] = k
                     timing["peaks"] = peaks
-            return path, feats, rho, law, _SplineCheck(check.bad, check.min_border,
-                                                       check.min_occlusion, inserted,
-                                                       timing)
+            return (
+                path,
+                feats,
+                rho,
+                law,
+                _SplineCheck(check.bad, check.min_border, check.min_occlusion, inserted, timing),
+            )
         if settings is None or refinement == MAX_SPLINE_REFINEMENTS:
             break
         idx = np.flatnonzero(check.bad)
-        check_samples(len(path) + len(idx), len(req.initial),
-                      "the path with the samples inserted to keep the splines feasible")
+        check_samples(
+            len(path) + len(idx),
+            len(req.initial),
+            "the path with the samples inserted to keep the splines feasible",
+        )
         mids = 0.5 * (path[idx] + path[idx + 1])
         if not feasible_configurations(req.camera, points, path[0], settings, mids).all():
             break
@@ -532,7 +607,8 @@ def _feasible_splines(req: PlanRequest, points: np.ndarray, path: np.ndarray,
     raise PlanningFailed(
         "the interpolating spline leaves the image or breaks an occlusion constraint between "
         "samples and inserting samples did not repair it; try a smaller step",
-        reason="spline_violation")
+        reason="spline_violation",
+    )
 
 
 def _rest_to_rest_times(req: PlanRequest, path: np.ndarray, feats: np.ndarray) -> np.ndarray:
@@ -541,5 +617,6 @@ def _rest_to_rest_times(req: PlanRequest, path: np.ndarray, feats: np.ndarray) -
     try:
         return rest_to_rest_times(path, feats, timing_limits(req))
     except ValueError as exc:
-        raise PlanningFailed(f"the rest-to-rest timing law failed: {exc}",
-                             reason="numerical_error") from None
+        raise PlanningFailed(
+            f"the rest-to-rest timing law failed: {exc}", reason="numerical_error"
+        ) from None

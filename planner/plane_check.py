@@ -30,8 +30,13 @@ from .camera import Camera
 from .errors import DegenerateConfiguration
 from .scaled_reconstruction import PlaneOffset, Reconstruction, measure_plane_offset
 
-__all__ = ["PLANE_WARN_TOL", "FAILED_FALSE_ALARM", "plane_claim", "face_orientation_warnings",
-           "signed_area"]
+__all__ = [
+    "PLANE_WARN_TOL",
+    "FAILED_FALSE_ALARM",
+    "plane_claim",
+    "face_orientation_warnings",
+    "signed_area",
+]
 
 #: Distance of a plane mark off the plane of the others (fraction of d*) above which a
 #: resolved offset is reported by a warning.  On the shipped scenes 0.2 % of d* biases the
@@ -45,10 +50,17 @@ PLANE_WARN_TOL = 0.002
 FAILED_FALSE_ALARM = 0.01
 
 
-def plane_claim(camera: Camera, initial: np.ndarray, desired: np.ndarray,
-                plane: Sequence[int] | None, coplanar: Reconstruction | None,
-                max_residual_px: float, refuse_at: float,
-                warn_at: float = PLANE_WARN_TOL, budget: Any = None) -> list[str]:
+def plane_claim(
+    camera: Camera,
+    initial: np.ndarray,
+    desired: np.ndarray,
+    plane: Sequence[int] | None,
+    coplanar: Reconstruction | None,
+    max_residual_px: float,
+    refuse_at: float,
+    warn_at: float = PLANE_WARN_TOL,
+    budget: Any = None,
+) -> list[str]:
     """Check that the marks given as ``plane`` are coplanar; returns the warnings.
 
     camera, initial (n, 2), desired (n, 2) pixels, plane: as for ``reconstruct``.
@@ -75,30 +87,36 @@ def plane_claim(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     # a request that fails anyway only needs the likelier explanation of its failure
     resolved = check.resolved_at(FAILED_FALSE_ALARM) if failed else check.significant
     # a coplanar fit with no physically valid solution: only if the other one fits
-    resolved = resolved and (math.isfinite(check.coplanar_px)
-                             or check.residual_px <= max_residual_px)
+    resolved = resolved and (
+        math.isfinite(check.coplanar_px) or check.residual_px <= max_residual_px
+    )
     off = abs(check.offset)
     if not resolved or off <= warn_at:
         return []
-    where = (f"mark {check.mark} lies {100 * off:.1f} % of the plane's distance d* away from "
-             f"the plane through marks {list(check.others)}")
+    where = (
+        f"mark {check.mark} lies {100 * off:.1f} % of the plane's distance d* away from "
+        f"the plane through marks {list(check.others)}"
+    )
     evidence = _evidence(check)
     if off > refuse_at:
         raise DegenerateConfiguration(
             f"the marks given as the plane {list(plane or ())} are not coplanar: {where} "
-            f"(tolerance {100 * refuse_at:g} %); {evidence}", field="plane")
+            f"(tolerance {100 * refuse_at:g} %); {evidence}",
+            field="plane",
+        )
     if failed:
         return []
-    return [f"the marks given as the plane {list(plane or ())} may not be coplanar: mark "
-            f"{check.mark} lies {100 * off:.2f} % of d* off the plane through marks "
-            f"{list(check.others)} (warned above {100 * warn_at:g} %, refused above "
-            f"{100 * refuse_at:g} %); the reconstruction puts it on the plane; {evidence}"]
+    return [
+        f"the marks given as the plane {list(plane or ())} may not be coplanar: mark "
+        f"{check.mark} lies {100 * off:.2f} % of d* off the plane through marks "
+        f"{list(check.others)} (warned above {100 * warn_at:g} %, refused above "
+        f"{100 * refuse_at:g} %); the reconstruction puts it on the plane; {evidence}"
+    ]
 
 
 def _evidence(check: PlaneOffset) -> str:
     """What the images say, for a message."""
-    text = (f"with it off the plane the images are explained within {check.residual_px:.2g} "
-            f"px RMS")
+    text = f"with it off the plane the images are explained within {check.residual_px:.2g} px RMS"
     if math.isfinite(check.coplanar_px):
         text += f", against {check.coplanar_px:.2g} px with it on the plane"
     else:
@@ -108,8 +126,9 @@ def _evidence(check: PlaneOffset) -> str:
     return text
 
 
-def face_orientation_warnings(initial: np.ndarray, desired: np.ndarray,
-                              occlusions: Sequence[OcclusionConstraint]) -> list[str]:
+def face_orientation_warnings(
+    initial: np.ndarray, desired: np.ndarray, occlusions: Sequence[OcclusionConstraint]
+) -> list[str]:
     """Warnings for the occlusion polygons seen from opposite sides in the two images.
 
     initial, desired: (n, 2) pixels; occlusions: the constraints, whose polygons are opaque
@@ -130,5 +149,6 @@ def face_orientation_warnings(initial: np.ndarray, desired: np.ndarray,
                 f"occlusion {k}: polygon {idx} is seen from opposite sides of its plane in the "
                 f"initial and desired images (signed image areas {a_i:.4g} and {a_d:.4g} "
                 f"px^2): an opaque face would hide its marks from one of the two cameras; "
-                f"check the polygon and the mark correspondences")
+                f"check the polygon and the mark correspondences"
+            )
     return out

@@ -114,15 +114,21 @@ class _State:
     rho: np.ndarray
     border: float
     occ_d: np.ndarray
-    R: np.ndarray        # *R_c (3, 3)
-    xn: np.ndarray       # normalised image coordinates (n, 2)
+    R: np.ndarray  # *R_c (3, 3)
+    xn: np.ndarray  # normalised image coordinates (n, 2)
 
 
 class _Field:
     """The potentials of one request (built once per plan)."""
 
-    def __init__(self, camera: Camera, points: np.ndarray, settings: FieldSettings,
-                 initial_px: np.ndarray, goal_px: np.ndarray) -> None:
+    def __init__(
+        self,
+        camera: Camera,
+        points: np.ndarray,
+        settings: FieldSettings,
+        initial_px: np.ndarray,
+        goal_px: np.ndarray,
+    ) -> None:
         self.cam = camera
         self.P = np.asarray(points, dtype=float)
         self.s = settings
@@ -147,19 +153,27 @@ class _Field:
         s = self.s
         self.margins = np.zeros((ends.shape[1], 4))
         self.safety = s.safety_px
-        clear, d = endpoint_clearances(ends, self.cam.width, self.cam.height, self.occ,
-                                       visibility=s.visibility, geometry=self.geo)
+        clear, d = endpoint_clearances(
+            ends,
+            self.cam.width,
+            self.cam.height,
+            self.occ,
+            visibility=s.visibility,
+            geometry=self.geo,
+        )
         if s.visibility:
             clear_end = clear.min(axis=0)
             self.margins = np.minimum(s.margin, 0.5 * clear_end)
             self.safety = min(s.safety_px, 0.5 * float(clear_end.min()))
-            narrowed = sorted({int(j) for j in np.flatnonzero(
-                (self.margins < s.margin).any(axis=1))})
+            narrowed = sorted(
+                {int(j) for j in np.flatnonzero((self.margins < s.margin).any(axis=1))}
+            )
             if narrowed:
                 self.warnings.append(
                     f"marks {narrowed} are closer than the margin {s.margin:g} px to an image "
                     "limit in the initial or desired image: their visibility margin was narrowed "
-                    f"to half that clearance (smallest {float(self.margins.min()):.3g} px)")
+                    f"to half that clearance (smallest {float(self.margins.min()):.3g} px)"
+                )
         self.margin_max = float(self.margins.max())
         d_end = d.min(axis=0) if len(self.occ) else np.zeros(0)  # d: (2, K)
         influences, safety = [], []
@@ -171,7 +185,8 @@ class _Field:
                 self.warnings.append(
                     f"occlusion {k}: mark {c.point} is within min_distance + influence of its "
                     f"polygon in the initial or desired image; influence narrowed to "
-                    f"{influences[-1]:.3g} px")
+                    f"{influences[-1]:.3g} px"
+                )
         self.influences = tuple(influences)
         self.influences_arr = np.array(influences)
         self.zeta_safe = self.geo.zeta + np.array(safety)
@@ -196,8 +211,9 @@ class _Field:
             return False
         return not (self.occ and bool((st.occ_d < self.zeta_safe).any()))
 
-    def segment_free(self, a: np.ndarray, b: np.ndarray, samples: int = 16,
-                     clear: bool = False) -> bool:
+    def segment_free(
+        self, a: np.ndarray, b: np.ndarray, samples: int = 16, clear: bool = False
+    ) -> bool:
         """Is the straight segment from ``a`` to ``b`` (Υ) feasible at ``samples`` points --
         and, with ``clear``, outside every barrier's zone of influence there too?"""
         # coarse to fine, so that a blocked segment is rejected after few evaluations
@@ -251,15 +267,21 @@ class _Field:
         return -np.linalg.solve(Lf @ velocity_jacobian(ups), e)
 
 
-def _field_of(camera: Camera, points: np.ndarray, upsilon_initial: np.ndarray,
-              settings: FieldSettings) -> _Field:
+def _field_of(
+    camera: Camera, points: np.ndarray, upsilon_initial: np.ndarray, settings: FieldSettings
+) -> _Field:
     px0, _ = camera.project(camera_frame_points(points, upsilon_initial))
     pxg, _ = camera.project(camera_frame_points(points, np.zeros(6)))
     return _Field(camera, points, settings, px0, pxg)
 
 
-def feasible_configurations(camera: Camera, points: np.ndarray, upsilon_initial: np.ndarray,
-                            settings: FieldSettings, configurations: np.ndarray) -> np.ndarray:
+def feasible_configurations(
+    camera: Camera,
+    points: np.ndarray,
+    upsilon_initial: np.ndarray,
+    settings: FieldSettings,
+    configurations: np.ndarray,
+) -> np.ndarray:
     """Which configurations pass the test every sample of :func:`plan_camera_path` passes.
 
     configurations: (M, 6) ``Υ``; the other arguments as for :func:`plan_camera_path` (the
@@ -276,8 +298,9 @@ def feasible_configurations(camera: Camera, points: np.ndarray, upsilon_initial:
     return out
 
 
-def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.ndarray,
-                     settings: FieldSettings) -> CameraPath:
+def plan_camera_path(
+    camera: Camera, points: np.ndarray, upsilon_initial: np.ndarray, settings: FieldSettings
+) -> CameraPath:
     """Plan the discrete camera path from ``Υ_i`` to ``Υ* = 0`` (§3.2-3.5).
 
     camera: intrinsics and image size; points: (n, 3) scaled marks ``X*/d*`` in ``F*``;
@@ -290,8 +313,10 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
     fld = _field_of(camera, points, ups, settings)
     st = fld.evaluate(ups)
     if not fld.feasible(st):  # only a mark behind the camera can get here
-        raise PlanningFailed("the reconstructed initial configuration puts a mark behind the "
-                             "camera", reason="infeasible_endpoint")
+        raise PlanningFailed(
+            "the reconstructed initial configuration puts a mark behind the camera",
+            reason="infeasible_endpoint",
+        )
 
     rng = np.random.default_rng(settings.seed)
     eps = settings.step
@@ -308,10 +333,16 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
         return math.sqrt(float(st.ups @ st.ups))
 
     def result(it: int) -> CameraPath:
-        return CameraPath(np.array([s.ups for s in states]), np.array([s.px for s in states]),
-                          np.array([s.rho for s in states]), it, escapes,
-                          float(fld.margins.min()) if settings.visibility else 0.0,
-                          fld.influences, tuple(fld.warnings))
+        return CameraPath(
+            np.array([s.ups for s in states]),
+            np.array([s.px for s in states]),
+            np.array([s.rho for s in states]),
+            it,
+            escapes,
+            float(fld.margins.min()) if settings.visibility else 0.0,
+            fld.influences,
+            tuple(fld.warnings),
+        )
 
     best, best_it = progress_metric(), 0
     it = 0
@@ -321,8 +352,9 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
             settings.budget.check("potential field", iterations=it, escapes=escapes)
         if settings.max_samples is not None and len(states) >= settings.max_samples:
             # this step adds a sample (a sample or the goal): one more than the cap allows
-            check_samples(len(states) + 1, len(points), "the potential field's path",
-                          settings.max_samples)
+            check_samples(
+                len(states) + 1, len(points), "the potential field's path", settings.max_samples
+            )
         ups = st.ups
         dist = math.sqrt(float(ups @ ups))
         if dist <= eps and fld.segment_free(ups, zero, 4):
@@ -375,8 +407,11 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
             if not settings.escape or escapes >= settings.max_escapes:
                 raise PlanningFailed(
                     f"the potential field is stuck in a local minimum at |Υ| = {dist:.3f} after "
-                    f"{it} steps and {escapes} escapes", reason="local_minimum",
-                    iterations=it, escapes=escapes)
+                    f"{it} steps and {escapes} escapes",
+                    reason="local_minimum",
+                    iterations=it,
+                    escapes=escapes,
+                )
             escapes += 1
             if mode == CARTESIAN:
                 mode = CENTRED
@@ -386,5 +421,9 @@ def plan_camera_path(camera: Camera, points: np.ndarray, upsilon_initial: np.nda
                 r = rng.normal(size=6)
                 repulse_dir = 0.5 * r / np.linalg.norm(r)
             best, best_it = progress_metric(), it
-    raise PlanningFailed(f"no convergence within max_iterations={settings.max_iterations}",
-                         reason="max_iterations", iterations=it, escapes=escapes)
+    raise PlanningFailed(
+        f"no convergence within max_iterations={settings.max_iterations}",
+        reason="max_iterations",
+        iterations=it,
+        escapes=escapes,
+    )

@@ -36,8 +36,13 @@ DEFAULTS: dict[str, Any] = {
     "refine": False,
     "rescue": True,
     "noise_px": 0.0,
-    "timing": {"law": "rest_to_rest", "d_star": 1.0, "max_speed": [0.25, 1.0],
-               "max_acceleration": [0.5, 2.0], "max_image_speed": 300.0},
+    "timing": {
+        "law": "rest_to_rest",
+        "d_star": 1.0,
+        "max_speed": [0.25, 1.0],
+        "max_acceleration": [0.5, 2.0],
+        "max_image_speed": 300.0,
+    },
 }
 MAX_MARKS = 256
 #: Most occlusion constraints a request may hold.
@@ -67,8 +72,7 @@ class Timing:
     law: str = DEFAULTS["timing"]["law"]
     d_star: float = DEFAULTS["timing"]["d_star"]
     max_speed: tuple[float, float] = tuple(DEFAULTS["timing"]["max_speed"])
-    max_acceleration: tuple[float, float] = tuple(
-        DEFAULTS["timing"]["max_acceleration"])
+    max_acceleration: tuple[float, float] = tuple(DEFAULTS["timing"]["max_acceleration"])
     max_image_speed: float = DEFAULTS["timing"]["max_image_speed"]
 
 
@@ -128,13 +132,29 @@ class PlanRequest:
         """Parse and validate the JSON request; raises :class:`InvalidInput` naming the field."""
         if not isinstance(data, dict):
             raise InvalidInput("the request must be a JSON object", field="")
-        known = {"camera", "initial", "desired", "plane", "visibility", "occlusions", "step",
-                 "frame_period", "boundary", "max_iterations", "seed", "max_residual_px",
-                 "refine", "rescue", "noise_px", "timing"}
+        known = {
+            "camera",
+            "initial",
+            "desired",
+            "plane",
+            "visibility",
+            "occlusions",
+            "step",
+            "frame_period",
+            "boundary",
+            "max_iterations",
+            "seed",
+            "max_residual_px",
+            "refine",
+            "rescue",
+            "noise_px",
+            "timing",
+        }
         unknown = sorted((k for k in data if k not in known), key=str)
         if unknown:
-            raise InvalidInput(f"unknown request fields {show_names(unknown)}",
-                               field=str(unknown[0])[:40])
+            raise InvalidInput(
+                f"unknown request fields {show_names(unknown)}", field=str(unknown[0])[:40]
+            )
         for key in ("camera", "initial", "desired"):
             if key not in data:
                 raise InvalidInput(f"the request needs '{key}'", field=key)
@@ -149,41 +169,51 @@ class PlanRequest:
             raise InvalidInput("visibility must be an object", field="visibility")
         bad = sorted((k for k in vis if k not in ("enabled", "margin", "weight")), key=str)
         if bad:
-            raise InvalidInput(f"unknown visibility fields {show_names(bad)}",
-                               field="visibility")
+            raise InvalidInput(f"unknown visibility fields {show_names(bad)}", field="visibility")
         d_vis = DEFAULTS["visibility"]
         enabled = vis.get("enabled", d_vis["enabled"])
         if not isinstance(enabled, bool):
-            raise InvalidInput("visibility.enabled must be true or false",
-                               field="visibility.enabled")
+            raise InvalidInput(
+                "visibility.enabled must be true or false", field="visibility.enabled"
+            )
         visibility = Visibility(
             enabled=enabled,
             margin=_number(vis.get("margin", d_vis["margin"]), "visibility.margin"),
-            weight=_number(vis.get("weight", d_vis["weight"]), "visibility.weight"))
+            weight=_number(vis.get("weight", d_vis["weight"]), "visibility.weight"),
+        )
         occlusions = []
         occlusion_list = _list(data.get("occlusions", []), "occlusions")
         if len(occlusion_list) > MAX_OCCLUSIONS:
-            raise InvalidInput(f"at most {MAX_OCCLUSIONS} occlusion constraints are accepted, "
-                               f"got {len(occlusion_list)}", field="occlusions")
+            raise InvalidInput(
+                f"at most {MAX_OCCLUSIONS} occlusion constraints are accepted, "
+                f"got {len(occlusion_list)}",
+                field="occlusions",
+            )
         for k, o in enumerate(occlusion_list):
             name = f"occlusions[{k}]"
             if not isinstance(o, dict):
                 raise InvalidInput(f"{name} must be an object", field=name)
-            bad = sorted(set(o) - {"point", "polygon", "min_distance", "influence", "weight"},
-                         key=str)
+            bad = sorted(
+                set(o) - {"point", "polygon", "min_distance", "influence", "weight"}, key=str
+            )
             if bad:
                 raise InvalidInput(f"unknown {name} fields {show_names(bad)}", field=name)
             for req in ("point", "polygon", "min_distance"):
                 if req not in o:
                     raise InvalidInput(f"{name} needs '{req}'", field=f"{name}.{req}")
             d_occ = DEFAULTS["occlusion"]
-            occlusions.append(OcclusionConstraint(
-                point=_index(o["point"], f"{name}.point"),
-                polygon=tuple(_index(i, f"{name}.polygon[{j}]")
-                              for j, i in enumerate(_list(o["polygon"], f"{name}.polygon"))),
-                min_distance=_number(o["min_distance"], f"{name}.min_distance"),
-                influence=_number(o.get("influence", d_occ["influence"]), f"{name}.influence"),
-                weight=_number(o.get("weight", d_occ["weight"]), f"{name}.weight")))
+            occlusions.append(
+                OcclusionConstraint(
+                    point=_index(o["point"], f"{name}.point"),
+                    polygon=tuple(
+                        _index(i, f"{name}.polygon[{j}]")
+                        for j, i in enumerate(_list(o["polygon"], f"{name}.polygon"))
+                    ),
+                    min_distance=_number(o["min_distance"], f"{name}.min_distance"),
+                    influence=_number(o.get("influence", d_occ["influence"]), f"{name}.influence"),
+                    weight=_number(o.get("weight", d_occ["weight"]), f"{name}.weight"),
+                )
+            )
         max_it = data.get("max_iterations", DEFAULTS["max_iterations"])
         seed = data.get("seed", DEFAULTS["seed"])
         for key, val in (("max_iterations", max_it), ("seed", seed)):
@@ -198,27 +228,44 @@ class PlanRequest:
         for key in ("refine", "rescue"):
             flags[key] = data.get(key, DEFAULTS[key])
             if not isinstance(flags[key], bool):
-                raise InvalidInput(f"{key} must be true or false, got {show(flags[key])}",
-                                   field=key)
+                raise InvalidInput(
+                    f"{key} must be true or false, got {show(flags[key])}", field=key
+                )
         noise = _number(data.get("noise_px", DEFAULTS["noise_px"]), "noise_px")
         timing = _timing(data.get("timing", {}))
         if explicit and boundary == "natural" and timing.law == "rest_to_rest":
-            raise InvalidInput("boundary \"natural\" applies to the constant_speed timing law "
-                               "only (the rest_to_rest law starts and ends at rest: clamped); "
-                               "set timing.law = \"constant_speed\" or leave boundary out",
-                               field="boundary")
+            raise InvalidInput(
+                'boundary "natural" applies to the constant_speed timing law '
+                "only (the rest_to_rest law starts and ends at rest: clamped); "
+                'set timing.law = "constant_speed" or leave boundary out',
+                field="boundary",
+            )
         if "max_residual_px" in data:
             residual = _number(data["max_residual_px"], "max_residual_px")
         else:
-            residual = max(DEFAULTS["max_residual_px"],
-                           RESIDUAL_SIGMAS * noise if 0 <= noise <= MAX_NOISE_PX else 0.0)
-        return cls(camera=camera, initial=initial, desired=desired, plane=plane,
-                   visibility=visibility, occlusions=tuple(occlusions),
-                   step=_number(data.get("step", DEFAULTS["step"]), "step"),
-                   frame_period=_number(data.get("frame_period", DEFAULTS["frame_period"]),
-                                        "frame_period"),
-                   boundary=boundary, max_iterations=max_it, seed=seed,
-                   max_residual_px=residual, noise_px=noise, timing=timing, **flags)
+            residual = max(
+                DEFAULTS["max_residual_px"],
+                RESIDUAL_SIGMAS * noise if 0 <= noise <= MAX_NOISE_PX else 0.0,
+            )
+        return cls(
+            camera=camera,
+            initial=initial,
+            desired=desired,
+            plane=plane,
+            visibility=visibility,
+            occlusions=tuple(occlusions),
+            step=_number(data.get("step", DEFAULTS["step"]), "step"),
+            frame_period=_number(
+                data.get("frame_period", DEFAULTS["frame_period"]), "frame_period"
+            ),
+            boundary=boundary,
+            max_iterations=max_it,
+            seed=seed,
+            max_residual_px=residual,
+            noise_px=noise,
+            timing=timing,
+            **flags,
+        )
 
 
 def _timing(value: Any) -> Timing:
@@ -232,20 +279,27 @@ def _timing(value: Any) -> Timing:
     d = DEFAULTS["timing"]
     law = value.get("law", d["law"])
     if not isinstance(law, str):
-        raise InvalidInput(f"timing.law must be one of {list(LAWS)}, got {show(law)}",
-                           field="timing.law")
+        raise InvalidInput(
+            f"timing.law must be one of {list(LAWS)}, got {show(law)}", field="timing.law"
+        )
     pairs = {}
     for key in ("max_speed", "max_acceleration"):
         items = _list(value.get(key, d[key]), f"timing.{key}")
         if len(items) != 2:
-            raise InvalidInput(f"timing.{key} must be [linear, angular], got {len(items)} "
-                               "numbers", field=f"timing.{key}")
-        pairs[key] = (_number(items[0], f"timing.{key}[0]"),
-                      _number(items[1], f"timing.{key}[1]"))
-    return Timing(law=law, d_star=_number(value.get("d_star", d["d_star"]), "timing.d_star"),
-                  max_speed=pairs["max_speed"], max_acceleration=pairs["max_acceleration"],
-                  max_image_speed=_number(value.get("max_image_speed", d["max_image_speed"]),
-                                          "timing.max_image_speed"))
+            raise InvalidInput(
+                f"timing.{key} must be [linear, angular], got {len(items)} numbers",
+                field=f"timing.{key}",
+            )
+        pairs[key] = (_number(items[0], f"timing.{key}[0]"), _number(items[1], f"timing.{key}[1]"))
+    return Timing(
+        law=law,
+        d_star=_number(value.get("d_star", d["d_star"]), "timing.d_star"),
+        max_speed=pairs["max_speed"],
+        max_acceleration=pairs["max_acceleration"],
+        max_image_speed=_number(
+            value.get("max_image_speed", d["max_image_speed"]), "timing.max_image_speed"
+        ),
+    )
 
 
 def parse_json(data: bytes | bytearray | memoryview | str) -> Any:
@@ -261,8 +315,9 @@ def parse_json(data: bytes | bytearray | memoryview | str) -> Any:
         try:
             data = data.encode("utf-8")
         except UnicodeEncodeError:  # a str holding a lone surrogate
-            raise InvalidJSON("the document holds a lone UTF-16 surrogate, which is not "
-                              "valid Unicode") from None
+            raise InvalidJSON(
+                "the document holds a lone UTF-16 surrogate, which is not valid Unicode"
+            ) from None
     raw = bytes(data)
     if raw.startswith(b"\xef\xbb\xbf"):
         raw = raw[3:]
@@ -314,15 +369,19 @@ def _validate(req: PlanRequest) -> None:
         outside = np.flatnonzero(border_clearances(p, cam.width, cam.height).min(axis=1) < 0)
         if outside.size:
             j = int(outside[0])
-            raise InvalidInput(f"{name}[{j}] = {p[j].tolist()} lies outside the "
-                               f"{cam.width:g}x{cam.height:g} image", field=f"{name}[{j}]")
+            raise InvalidInput(
+                f"{name}[{j}] = {p[j].tolist()} lies outside the "
+                f"{cam.width:g}x{cam.height:g} image",
+                field=f"{name}[{j}]",
+            )
         p = p.copy()
         p.flags.writeable = False
         object.__setattr__(req, name, p)
     n = len(req.initial)
     if len(req.desired) != n:
-        raise InvalidInput(f"initial has {n} marks but desired has {len(req.desired)}",
-                           field="desired")
+        raise InvalidInput(
+            f"initial has {n} marks but desired has {len(req.desired)}", field="desired"
+        )
     if n > MAX_MARKS:
         raise InvalidInput(f"at most {MAX_MARKS} marks are accepted, got {n}", field="initial")
     if req.plane is not None:
@@ -330,15 +389,21 @@ def _validate(req: PlanRequest) -> None:
     v = req.visibility
     if v.enabled:  # margin and weight matter only when V1 acts
         if v.margin <= 0 or v.weight <= 0:
-            raise InvalidInput("visibility.margin and visibility.weight must be positive",
-                               field="visibility.margin" if v.margin <= 0
-                               else "visibility.weight")
+            raise InvalidInput(
+                "visibility.margin and visibility.weight must be positive",
+                field="visibility.margin" if v.margin <= 0 else "visibility.weight",
+            )
         if 2 * v.margin >= min(cam.width, cam.height):
-            raise InvalidInput(f"visibility.margin={v.margin} leaves no acceptable image region",
-                               field="visibility.margin")
+            raise InvalidInput(
+                f"visibility.margin={v.margin} leaves no acceptable image region",
+                field="visibility.margin",
+            )
     if len(req.occlusions) > MAX_OCCLUSIONS:
-        raise InvalidInput(f"at most {MAX_OCCLUSIONS} occlusion constraints are accepted, got "
-                           f"{len(req.occlusions)}", field="occlusions")
+        raise InvalidInput(
+            f"at most {MAX_OCCLUSIONS} occlusion constraints are accepted, got "
+            f"{len(req.occlusions)}",
+            field="occlusions",
+        )
     for k, c in enumerate(req.occlusions):
         name = f"occlusions[{k}]"
         _check_indices((c.point,), n, f"{name}.point")
@@ -346,8 +411,9 @@ def _validate(req: PlanRequest) -> None:
         if len(c.polygon) < 3:
             raise InvalidInput(f"{name}.polygon needs at least 3 marks", field=f"{name}.polygon")
         if c.point in c.polygon:
-            raise InvalidInput(f"{name}.point {c.point} is a vertex of its own polygon",
-                               field=f"{name}.point")
+            raise InvalidInput(
+                f"{name}.point {c.point} is a vertex of its own polygon", field=f"{name}.point"
+            )
         if c.min_distance < 0:
             raise InvalidInput(f"{name}.min_distance must be >= 0", field=f"{name}.min_distance")
         for attr in ("influence", "weight"):
@@ -365,26 +431,37 @@ def _validate(req: PlanRequest) -> None:
     if not req.max_residual_px > 0:
         raise InvalidInput("max_residual_px must be positive", field="max_residual_px")
     if req.boundary not in BOUNDARIES:
-        raise InvalidInput(f"boundary must be one of {list(BOUNDARIES)}, got {show(req.boundary)}",
-                           field="boundary")
+        raise InvalidInput(
+            f"boundary must be one of {list(BOUNDARIES)}, got {show(req.boundary)}",
+            field="boundary",
+        )
     if not 0 <= req.noise_px <= MAX_NOISE_PX:
-        raise InvalidInput(f"noise_px must be in [0, {MAX_NOISE_PX:g}] pixels, got "
-                           f"{req.noise_px}", field="noise_px")
+        raise InvalidInput(
+            f"noise_px must be in [0, {MAX_NOISE_PX:g}] pixels, got {req.noise_px}",
+            field="noise_px",
+        )
     tm = req.timing
     if tm.law not in LAWS:
-        raise InvalidInput(f"timing.law must be one of {list(LAWS)}, got {show(tm.law)}",
-                           field="timing.law")
-    for name, value in (("d_star", tm.d_star), ("max_speed[0]", tm.max_speed[0]),
-                        ("max_speed[1]", tm.max_speed[1]),
-                        ("max_acceleration[0]", tm.max_acceleration[0]),
-                        ("max_acceleration[1]", tm.max_acceleration[1]),
-                        ("max_image_speed", tm.max_image_speed)):
+        raise InvalidInput(
+            f"timing.law must be one of {list(LAWS)}, got {show(tm.law)}", field="timing.law"
+        )
+    for name, value in (
+        ("d_star", tm.d_star),
+        ("max_speed[0]", tm.max_speed[0]),
+        ("max_speed[1]", tm.max_speed[1]),
+        ("max_acceleration[0]", tm.max_acceleration[0]),
+        ("max_acceleration[1]", tm.max_acceleration[1]),
+        ("max_image_speed", tm.max_image_speed),
+    ):
         if not 0 < value <= MAX_LIMIT:
-            raise InvalidInput(f"timing.{name} must be positive and at most {MAX_LIMIT:g}, "
-                               f"got {value}", field=f"timing.{name}")
+            raise InvalidInput(
+                f"timing.{name} must be positive and at most {MAX_LIMIT:g}, got {value}",
+                field=f"timing.{name}",
+            )
     if not 1 <= req.max_iterations <= MAX_ITERATIONS:
-        raise InvalidInput(f"max_iterations must be in [1, {MAX_ITERATIONS}]",
-                           field="max_iterations")
+        raise InvalidInput(
+            f"max_iterations must be in [1, {MAX_ITERATIONS}]", field="max_iterations"
+        )
 
 
 def _check_indices(idx: Sequence[int], n: int, name: str) -> None:

@@ -208,15 +208,22 @@ def _angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
-def _project_initial(camera: Camera, R: np.ndarray, t_d: np.ndarray, P: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def _project_initial(
+    camera: Camera, R: np.ndarray, t_d: np.ndarray, P: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (n, 2) and scaled depths (n,) of scaled marks ``P`` (n, 3, F*) in the initial
     camera: ``X_c / d* = R^T (P - t_d)``."""
     return camera.project_pose(P, R, t_d)
 
 
-def _residual_px(camera: Camera, R: np.ndarray, t_d: np.ndarray, P: np.ndarray,
-                 initial: np.ndarray, desired: np.ndarray) -> float:
+def _residual_px(
+    camera: Camera,
+    R: np.ndarray,
+    t_d: np.ndarray,
+    P: np.ndarray,
+    initial: np.ndarray,
+    desired: np.ndarray,
+) -> float:
     """RMS (pixels) of the 2-D reprojection distances of ``P`` in both images."""
     pi, _ = _project_initial(camera, R, t_d, P)
     ps, _ = camera.project(P)
@@ -256,7 +263,8 @@ def estimate_homography(desired: np.ndarray, initial: np.ndarray) -> tuple[np.nd
     if s[7] < 1e-9 * s[0]:
         raise DegenerateConfiguration(
             "the plane marks do not determine a homography: they are (nearly) collinear, or "
-            "three of four of them are collinear")
+            "three of four of them are collinear"
+        )
     Gn = Vt[-1].reshape(3, 3)
     G = np.linalg.solve(Ti, Gn @ Ts)
     G /= np.linalg.norm(G)
@@ -264,15 +272,15 @@ def estimate_homography(desired: np.ndarray, initial: np.ndarray) -> tuple[np.nd
         fwd = _dehomog(_homog(desired) @ G.T) - initial
         bwd = _dehomog(_homog(initial) @ np.linalg.inv(G).T) - desired
         with np.errstate(all="ignore"):
-            rms = math.sqrt(float(np.mean(np.concatenate([np.sum(fwd**2, 1),
-                                                          np.sum(bwd**2, 1)]))))
+            rms = math.sqrt(float(np.mean(np.concatenate([np.sum(fwd**2, 1), np.sum(bwd**2, 1)]))))
     except np.linalg.LinAlgError:
         rms = math.inf
     return G, rms if math.isfinite(rms) else math.inf
 
 
-def compose_homography(rotation: np.ndarray, translation: np.ndarray,
-                       normal: np.ndarray) -> np.ndarray:
+def compose_homography(
+    rotation: np.ndarray, translation: np.ndarray, normal: np.ndarray
+) -> np.ndarray:
     """Euclidean homography ``H = R^T - R^T t_d n*^T`` (eq. 12), (3, 3), normalised coordinates.
 
     rotation: (3, 3) ``*R_i``; translation: (3,) ``t_d = *t_i / d*``; normal: (3,) unit ``n*``
@@ -335,8 +343,9 @@ def decompose_homography(H: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np
     return out
 
 
-def _parallax(H: np.ndarray, R: np.ndarray, t_d: np.ndarray, ms: np.ndarray, mi: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
+def _parallax(
+    H: np.ndarray, R: np.ndarray, t_d: np.ndarray, ms: np.ndarray, mi: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares ``kappa_j`` of ``mu m_i = H m* + kappa R^T t_d`` (eq. 15 normalised).
 
     ms, mi: (n, 3) homogeneous normalised coordinates.  Returns ``(kappa (n,), ok (n,))``;
@@ -363,7 +372,8 @@ def _essential(ms: np.ndarray, mi: np.ndarray) -> np.ndarray:
     if len(s) < 8 or s[7] < 1e-10 * s[0]:
         raise DegenerateConfiguration(
             "the marks do not determine the epipolar geometry (coplanar target, pure rotation "
-            "or too few marks in general position)")
+            "or too few marks in general position)"
+        )
     E = Ti.T @ Vt[-1].reshape(3, 3) @ Ts
     U, _, Wt = np.linalg.svd(E)
     return U @ np.diag([1.0, 1.0, 0.0]) @ Wt
@@ -410,8 +420,9 @@ def _triangulate(R: np.ndarray, t: np.ndarray, ms: np.ndarray, mi: np.ndarray) -
     return out
 
 
-def _choose_triple(Xs: np.ndarray, Xi: np.ndarray, initial: np.ndarray, desired: np.ndarray
-                   ) -> tuple[int, int, int]:
+def _choose_triple(
+    Xs: np.ndarray, Xi: np.ndarray, initial: np.ndarray, desired: np.ndarray
+) -> tuple[int, int, int]:
     """Best-conditioned triple of marks to define ``Pi``.
 
     Xs, Xi: (n, 3) the marks in ``F*`` and in the initial camera frame (any common scale).
@@ -450,8 +461,8 @@ def _choose_triple(Xs: np.ndarray, Xi: np.ndarray, initial: np.ndarray, desired:
         break
     if best is None or not np.isfinite(best_cost):
         raise DegenerateConfiguration(
-            "no three marks define a usable reference plane: every triple is collinear in an "
-            "image")
+            "no three marks define a usable reference plane: every triple is collinear in an image"
+        )
     return best  # type: ignore[return-value]
 
 
@@ -463,8 +474,8 @@ class _State:
     R: np.ndarray
     t: np.ndarray
     n: np.ndarray
-    ms: np.ndarray       # (n, 2) normalised desired coordinates of the marks
-    kappa: np.ndarray    # (n,)
+    ms: np.ndarray  # (n, 2) normalised desired coordinates of the marks
+    kappa: np.ndarray  # (n,)
 
     def points(self) -> np.ndarray:
         mh = _homog(self.ms)
@@ -480,16 +491,18 @@ def _valid(state: _State) -> bool:
         return bool(np.all(np.isfinite(P)) and np.all(Zs > 0) and np.all(Zc > 0))
 
 
-def _refine(camera: Camera, initial: np.ndarray, desired: np.ndarray, state: _State,
-            on_plane: np.ndarray) -> _State:
+def _refine(
+    camera: Camera, initial: np.ndarray, desired: np.ndarray, state: _State, on_plane: np.ndarray
+) -> _State:
     """Bundle adjustment (see ``_bundle_adjust``), floating-point warnings silenced: trial
     steps may send a mark to infinity; such states are rejected, not reported."""
     with np.errstate(all="ignore"):
         return _bundle_adjust(camera, initial, desired, state, on_plane)
 
 
-def _bundle_adjust(camera: Camera, initial: np.ndarray, desired: np.ndarray, state: _State,
-                   on_plane: np.ndarray) -> _State:
+def _bundle_adjust(
+    camera: Camera, initial: np.ndarray, desired: np.ndarray, state: _State, on_plane: np.ndarray
+) -> _State:
     """Minimise the pixel reprojection error in both images (Gaussian ML), analytic Jacobian.
 
     Parameters: rotation increment ``w`` (``R = R0 exp([w]x)``, 3), ``t_d`` (3), normal
@@ -501,11 +514,12 @@ def _bundle_adjust(camera: Camera, initial: np.ndarray, desired: np.ndarray, sta
     """
     from scipy.optimize import least_squares
     from scipy.sparse import coo_matrix
+
     n = len(initial)
     free = np.flatnonzero(~on_plane)
     nf = len(free)
     R0, n0 = state.R, state.n
-    basis = np.linalg.svd(n0[None, :])[2][1:]          # (2, 3) orthonormal, ⊥ n0
+    basis = np.linalg.svd(n0[None, :])[2][1:]  # (2, 3) orthonormal, ⊥ n0
     w0 = _homog(state.ms[free]) @ n0 - state.kappa[free]
     if np.any(w0 <= 0):
         return state
@@ -515,18 +529,18 @@ def _bundle_adjust(camera: Camera, initial: np.ndarray, desired: np.ndarray, sta
     dense = npar <= _DENSE_MAX
     # sparsity pattern (rows, cols) of the Jacobian, fixed
     j_idx = np.arange(n)
-    rs = 2 * j_idx[:, None, None] + np.arange(2)[None, :, None]          # (n, 2, 1)
+    rs = 2 * j_idx[:, None, None] + np.arange(2)[None, :, None]  # (n, 2, 1)
     ri = 2 * n + rs
-    cm = 8 + 2 * j_idx[:, None, None] + np.arange(2)[None, None, :]      # (n, 1, 2)
+    cm = 8 + 2 * j_idx[:, None, None] + np.arange(2)[None, None, :]  # (n, 1, 2)
     ck = 8 + 2 * n + np.arange(nf)
 
     def unpack(x: np.ndarray) -> _State:
         R = R0 @ rotation_from_utheta(x[:3])
         nn = n0 + x[6:8] @ basis
         nn = nn / np.linalg.norm(nn)
-        ms = x[8:8 + 2 * n].reshape(n, 2)
+        ms = x[8 : 8 + 2 * n].reshape(n, 2)
         kappa = np.zeros(n)
-        kappa[free] = _homog(ms[free]) @ nn - np.exp(x[8 + 2 * n:])
+        kappa[free] = _homog(ms[free]) @ nn - np.exp(x[8 + 2 * n :])
         return _State(R, x[3:6].copy(), nn, ms, kappa)
 
     def fun(x: np.ndarray) -> np.ndarray:
@@ -548,39 +562,44 @@ def _bundle_adjust(camera: Camera, initial: np.ndarray, desired: np.ndarray, sta
         Jp[:, 0, 0] = 1.0 / Z
         Jp[:, 1, 1] = 1.0 / Z
         Jp[:, :, 2] = -Xc[:, :2] / Z[:, None] ** 2
-        Jp = np.einsum("ab,nbc->nac", a, Jp)                             # d pixel / d Xc
-        JpRt = Jp @ s.R.T                                                # d pixel / d P
+        Jp = np.einsum("ab,nbc->nac", a, Jp)  # d pixel / d Xc
+        JpRt = Jp @ s.R.T  # d pixel / d P
         Jr = right_jacobian(x[:3])
         skX = np.zeros((n, 3, 3))
         skX[:, 0, 1], skX[:, 0, 2] = -Xc[:, 2], Xc[:, 1]
         skX[:, 1, 0], skX[:, 1, 2] = Xc[:, 2], -Xc[:, 0]
         skX[:, 2, 0], skX[:, 2, 1] = -Xc[:, 1], Xc[:, 0]
-        d_w = Jp @ skX @ Jr                                              # (n, 2, 3)
-        d_t = -JpRt                                                      # (n, 2, 3)
+        d_w = Jp @ skX @ Jr  # (n, 2, 3)
+        d_t = -JpRt  # (n, 2, 3)
         v = n0 + x[6:8] @ basis
-        dn_da = (np.eye(3) - np.outer(s.n, s.n)) / np.linalg.norm(v) @ basis.T   # (3, 2)
+        dn_da = (np.eye(3) - np.outer(s.n, s.n)) / np.linalg.norm(v) @ basis.T  # (3, 2)
         # plane marks: P = m / (n^T m); off-plane marks: P = m / exp(lambda)
-        dP_dn = -P[:, :, None] * mh[:, None, :] / w[:, None, None]      # (n, 3, 3)
+        dP_dn = -P[:, :, None] * mh[:, None, :] / w[:, None, None]  # (n, 3, 3)
         dP_dn[free] = 0.0
-        d_a = JpRt @ dP_dn @ dn_da                                       # (n, 2, 2)
+        d_a = JpRt @ dP_dn @ dn_da  # (n, 2, 2)
         Pn = P[:, :, None] * s.n[None, None, :2]
         Pn[free] = 0.0
         dP_dm = (np.eye(3)[None, :, :2] - Pn) / w[:, None, None]
-        d_m = JpRt @ dP_dm                                               # (n, 2, 2)
-        d_k = -np.einsum("nab,nb->na", JpRt, P)                          # (n, 2) d / d lambda
-        glob = np.concatenate([d_w, d_t, d_a], axis=2)                   # (n, 2, 8)
-        vals = [np.broadcast_to(a, (n, 2, 2)).ravel(), glob.ravel(), d_m.ravel(),
-                d_k[free].ravel()]
-        rows = [np.broadcast_to(rs, (n, 2, 2)).ravel(),
-                np.broadcast_to(ri, (n, 2, 8)).ravel(),
-                np.broadcast_to(ri, (n, 2, 2)).ravel(),
-                ri[free, :, 0].ravel()]
-        cols = [np.broadcast_to(cm, (n, 2, 2)).ravel(),
-                np.broadcast_to(np.arange(8)[None, None, :], (n, 2, 8)).ravel(),
-                np.broadcast_to(cm, (n, 2, 2)).ravel(),
-                np.broadcast_to(ck[:, None], (nf, 2)).ravel()]
-        J = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                       shape=(4 * n, npar))
+        d_m = JpRt @ dP_dm  # (n, 2, 2)
+        d_k = -np.einsum("nab,nb->na", JpRt, P)  # (n, 2) d / d lambda
+        glob = np.concatenate([d_w, d_t, d_a], axis=2)  # (n, 2, 8)
+        vals = [np.broadcast_to(a, (n, 2, 2)).ravel(), glob.ravel(), d_m.ravel(), d_k[free].ravel()]
+        rows = [
+            np.broadcast_to(rs, (n, 2, 2)).ravel(),
+            np.broadcast_to(ri, (n, 2, 8)).ravel(),
+            np.broadcast_to(ri, (n, 2, 2)).ravel(),
+            ri[free, :, 0].ravel(),
+        ]
+        cols = [
+            np.broadcast_to(cm, (n, 2, 2)).ravel(),
+            np.broadcast_to(np.arange(8)[None, None, :], (n, 2, 8)).ravel(),
+            np.broadcast_to(cm, (n, 2, 2)).ravel(),
+            np.broadcast_to(ck[:, None], (nf, 2)).ravel(),
+        ]
+        J = coo_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(4 * n, npar),
+        )
         if dense:
             J = J.toarray()
             J[~np.isfinite(J)] = 0.0
@@ -593,8 +612,17 @@ def _bundle_adjust(camera: Camera, initial: np.ndarray, desired: np.ndarray, sta
     cost0 = 0.5 * float(r0 @ r0)
     if math.sqrt(2.0 * cost0 / (2 * n)) < _EXACT_RMS_PX:
         return state
-    sol = least_squares(fun, x0, jac=jac, method="lm" if dense else "trf", x_scale="jac",
-                        ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=_MAX_NFEV)
+    sol = least_squares(
+        fun,
+        x0,
+        jac=jac,
+        method="lm" if dense else "trf",
+        x_scale="jac",
+        ftol=1e-12,
+        xtol=1e-12,
+        gtol=1e-12,
+        max_nfev=_MAX_NFEV,
+    )
     refined = unpack(sol.x)
     if sol.cost < cost0 and _valid(refined):
         return refined
@@ -605,15 +633,20 @@ def _as_pixels(value: object, field: str) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
-        raise InvalidInput(f"{field} must be an (n, 2) array of pixel coordinates: {exc}",
-                           field=field) from None
+        raise InvalidInput(
+            f"{field} must be an (n, 2) array of pixel coordinates: {exc}", field=field
+        ) from None
     if arr.ndim != 2 or arr.shape[1] != 2:
-        raise InvalidInput(f"{field} must have shape (n, 2) (pixel u, v per mark), got shape "
-                           f"{arr.shape}", field=field)
+        raise InvalidInput(
+            f"{field} must have shape (n, 2) (pixel u, v per mark), got shape {arr.shape}",
+            field=field,
+        )
     bad = np.flatnonzero(~np.all(np.isfinite(arr), axis=1))
     if bad.size:
-        raise InvalidInput(f"{field} has non-finite pixel coordinates (nan or inf) at marks "
-                           f"{bad.tolist()}", field=field)
+        raise InvalidInput(
+            f"{field} has non-finite pixel coordinates (nan or inf) at marks {bad.tolist()}",
+            field=field,
+        )
     return arr
 
 
@@ -629,8 +662,11 @@ def _as_plane(plane: Sequence[int] | None, n: int) -> tuple[int, ...] | None:
         if isinstance(v, bool | np.bool_) or not isinstance(v, int | np.integer):
             raise InvalidInput(f"plane indices must be integers, got {v!r}", field="plane")
         if not 0 <= int(v) < n:
-            raise InvalidInput(f"plane index {int(v)} is out of range: there are {n} marks "
-                               f"(valid indices 0..{n - 1})", field="plane")
+            raise InvalidInput(
+                f"plane index {int(v)} is out of range: there are {n} marks "
+                f"(valid indices 0..{n - 1})",
+                field="plane",
+            )
         out.append(int(v))
     if len(set(out)) != len(out):
         dup = sorted({v for v in out if out.count(v) > 1})
@@ -640,16 +676,19 @@ def _as_plane(plane: Sequence[int] | None, n: int) -> tuple[int, ...] | None:
 
 def _check_duplicates(pts: np.ndarray, tol: float, image: str) -> None:
     from scipy.spatial import cKDTree
+
     pairs = cKDTree(pts).query_pairs(tol)
     if pairs:
         a, b = min(pairs)
         raise DegenerateConfiguration(
             f"duplicate marks: marks {a} and {b} are at the same pixel in the {image} image "
-            f"(closer than {tol:.3g} px); every mark must be distinct")
+            f"(closer than {tol:.3g} px); every mark must be distinct"
+        )
 
 
-def _check_plane_shape(plane: tuple[int, ...], initial: np.ndarray, desired: np.ndarray,
-                       tolerate: bool = False) -> str | None:
+def _check_plane_shape(
+    plane: tuple[int, ...], initial: np.ndarray, desired: np.ndarray, tolerate: bool = False
+) -> str | None:
     """Refuse plane marks collinear in an image, and 4 plane marks of which 3 are.
 
     tolerate (with >= 4 plane marks): marks only *nearly* collinear (collinearity measure
@@ -666,25 +705,39 @@ def _check_plane_shape(plane: tuple[int, ...], initial: np.ndarray, desired: np.
             return
         if not tolerate or c < COLLINEAR_EXACT_TOL:
             raise DegenerateConfiguration(f"{what} are collinear in the {image} image: {why}")
-        near.append(f"{what} are nearly collinear in the {image} image (collinearity {c:.2g} "
-                    f"< {COLLINEAR_TOL:g}): the plane homography is ill-conditioned")
+        near.append(
+            f"{what} are nearly collinear in the {image} image (collinearity {c:.2g} "
+            f"< {COLLINEAR_TOL:g}): the plane homography is ill-conditioned"
+        )
 
     for pts, image in ((initial, "initial"), (desired, "desired")):
-        check(pts, image, list(plane), f"the plane marks {list(plane)}",
-              "they do not define a plane")
+        check(
+            pts, image, list(plane), f"the plane marks {list(plane)}", "they do not define a plane"
+        )
         if len(plane) == 4:
             for tri in itertools.combinations(plane, 3):
-                check(pts, image, list(tri), f"three of the four plane marks, {list(tri)},",
-                      "the homography of the plane is undetermined")
+                check(
+                    pts,
+                    image,
+                    list(tri),
+                    f"three of the four plane marks, {list(tri)},",
+                    "the homography of the plane is undetermined",
+                )
     return near[0] if near else None
 
 
 # ------------------------------------------------------------------------------------------
 # the two routes
 # ------------------------------------------------------------------------------------------
-def _homography_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
-                      plane: tuple[int, ...], warnings: list[str], refine: bool,
-                      check_coplanar: bool = True) -> tuple[_State, bool]:
+def _homography_route(
+    camera: Camera,
+    initial: np.ndarray,
+    desired: np.ndarray,
+    plane: tuple[int, ...],
+    warnings: list[str],
+    refine: bool,
+    check_coplanar: bool = True,
+) -> tuple[_State, bool]:
     """Homography route (eqs. 9-12, 15-16).  Returns ``(state, already_refined)``."""
     K, Kinv = camera.K, camera.K_inv
     on = np.zeros(len(initial), dtype=bool)
@@ -694,7 +747,8 @@ def _homography_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
         raise DegenerateConfiguration(
             f"the marks given as the plane {list(plane)} are not coplanar: the best homography "
             f"leaves an RMS transfer error of {rms:.3g} px (tolerance {COPLANAR_TOL_PX} px)",
-            field="plane")
+            field="plane",
+        )
     ms = _homog(camera.normalize(desired))
     mi = _homog(camera.normalize(initial))
     H = Kinv @ G @ K
@@ -705,13 +759,14 @@ def _homography_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     elif not np.all(z > 0):
         raise ReconstructionFailed(
             "no physically valid reconstruction: the plane homography puts some plane marks "
-            "behind the initial camera")
+            "behind the initial camera"
+        )
     off = ~on
     cands: list[tuple[float, float, int, _State]] = []
     for R, t_d, nrm in decompose_homography(H):
         if np.linalg.det(R) < 0.5:
             continue
-        if not np.all(ms[on] @ nrm > 0):         # plane marks in front of F* (d* > 0)
+        if not np.all(ms[on] @ nrm > 0):  # plane marks in front of F* (d* > 0)
             continue
         kappa = np.zeros(len(ms))
         pure = float(np.linalg.norm(t_d)) == 0.0
@@ -719,8 +774,10 @@ def _homography_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
             k_off, ok = _parallax(H, R, t_d, ms[off], mi[off])
             kappa[off] = k_off
             if not ok.all():
-                warnings.append("some marks are imaged at the epipole: their parallax is "
-                                "undetermined and was set to 0")
+                warnings.append(
+                    "some marks are imaged at the epipole: their parallax is "
+                    "undetermined and was set to 0"
+                )
         st = _State(R, t_d, nrm, ms[:, :2].copy(), kappa)
         if not _valid(st):
             continue
@@ -729,11 +786,14 @@ def _homography_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     if not cands:
         raise ReconstructionFailed(
             "no physically valid reconstruction: every decomposition of the plane homography "
-            "puts some mark behind a camera")
+            "puts some mark behind a camera"
+        )
     if np.linalg.norm(cands[0][3].t) == 0.0:
-        warnings.append("pure rotation between the images: the scaled translation is 0, the "
-                        "plane normal (set to (0, 0, 1)) and the parallax of off-plane marks "
-                        "(set to 0) are undetermined")
+        warnings.append(
+            "pure rotation between the images: the scaled translation is 0, the "
+            "plane normal (set to (0, 0, 1)) and the parallax of off-plane marks "
+            "(set to 0) are undetermined"
+        )
         return cands[0][3], False
     if not off.any():
         cands.sort(key=lambda c: (c[1], c[2]))
@@ -741,12 +801,14 @@ def _homography_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
             warnings.append(
                 "the homography decomposition is ambiguous for a planar-only target: two "
                 "physically valid solutions; kept the one whose plane normal is most aligned "
-                "with the desired optical axis")
+                "with the desired optical axis"
+            )
         return cands[0][3], False
     cands.sort(key=lambda c: (c[0], c[2]))
     best = cands[0]
-    decisive = len(cands) == 1 or cands[1][0] >= max(DECISIVE_RATIO * best[0],
-                                                      best[0] + DECISIVE_PX)
+    decisive = len(cands) == 1 or cands[1][0] >= max(
+        DECISIVE_RATIO * best[0], best[0] + DECISIVE_PX
+    )
     if decisive and best[0] < FAST_PX:
         return best[3], True
     if not refine or best[0] < _EXACT_RMS_PX:
@@ -754,7 +816,8 @@ def _homography_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
             warnings.append(
                 f"the homography decomposition is ambiguous: the parallax of the off-plane "
                 f"marks fits two solutions almost equally ({best[0]:.3g} px vs "
-                f"{cands[1][0]:.3g} px); kept the better one")
+                f"{cands[1][0]:.3g} px); kept the better one"
+            )
         return best[3], False
     # bundle-adjust from every valid decomposition and, with >= 8 marks, from the
     # essential-matrix solution too; keep the lowest optimum
@@ -774,18 +837,22 @@ def _homography_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     for e1, _, s1 in refined[1:]:
         if e1 >= AMBIGUOUS_RATIO * e0:
             break
-        if (_angle_deg(s0.R, s1.R) > 0.5
-                or math.degrees(math.acos(min(1.0, abs(float(s0.n @ s1.n))))) > 0.5):
+        if (
+            _angle_deg(s0.R, s1.R) > 0.5
+            or math.degrees(math.acos(min(1.0, abs(float(s0.n @ s1.n))))) > 0.5
+        ):
             warnings.append(
                 f"the reconstruction is ambiguous: two distinct solutions fit the images almost "
                 f"equally ({e0:.3g} px vs {e1:.3g} px RMS, rotations "
-                f"{_angle_deg(s0.R, s1.R):.1f} deg apart); kept the better one")
+                f"{_angle_deg(s0.R, s1.R):.1f} deg apart); kept the better one"
+            )
             break
     return s0, True
 
 
-def _essential_points(camera: Camera, initial: np.ndarray, desired: np.ndarray,
-                      refine: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _essential_points(
+    camera: Camera, initial: np.ndarray, desired: np.ndarray, refine: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """8-point ``E``, cheirality, (Sampson refinement), triangulation.
 
     Returns ``(R, t (|t| = 1), X (n, 3) in F*)``.
@@ -807,7 +874,8 @@ def _essential_points(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     if count < n:
         raise ReconstructionFailed(
             f"no physically valid reconstruction: with the best epipolar solution {n - count} "
-            f"of {n} marks would lie behind a camera")
+            f"of {n} marks would lie behind a camera"
+        )
     if refine:
         R2, t2 = _refine_epipolar(camera, initial, desired, R, t)
         X2 = _triangulate(R2, t2, ms, mi)
@@ -817,10 +885,11 @@ def _essential_points(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     return R, t, X
 
 
-def _sampson_px(camera: Camera, R: np.ndarray, t: np.ndarray, initial: np.ndarray,
-                desired: np.ndarray) -> np.ndarray:
+def _sampson_px(
+    camera: Camera, R: np.ndarray, t: np.ndarray, initial: np.ndarray, desired: np.ndarray
+) -> np.ndarray:
     """Sampson distances (pixels, (n,)) of the marks to the epipolar geometry of ``(R, t)``."""
-    E = skew(-R.T @ t) @ R.T                       # m_i^T E m* = 0
+    E = skew(-R.T @ t) @ R.T  # m_i^T E m* = 0
     F = camera.K_inv.T @ E @ camera.K_inv
     pi, ps = _homog(initial), _homog(desired)
     Fx = ps @ F.T
@@ -830,8 +899,9 @@ def _sampson_px(camera: Camera, R: np.ndarray, t: np.ndarray, initial: np.ndarra
     return num / np.maximum(den, 1e-300)
 
 
-def _refine_epipolar(camera: Camera, initial: np.ndarray, desired: np.ndarray, R: np.ndarray,
-                     t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _refine_epipolar(
+    camera: Camera, initial: np.ndarray, desired: np.ndarray, R: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Refine ``(R, t/|t|)`` (5 DOF) by least squares on the Sampson distances (pixels).
 
     A structure-free first step before the bundle adjustment: it needs no depths, so it
@@ -839,6 +909,7 @@ def _refine_epipolar(camera: Camera, initial: np.ndarray, desired: np.ndarray, R
     that a bundle adjustment started from a poor 8-point estimate sometimes reaches.
     """
     from scipy.optimize import least_squares
+
     t0 = t / np.linalg.norm(t)
     basis = np.linalg.svd(t0[None, :])[2][1:]
 
@@ -853,16 +924,18 @@ def _refine_epipolar(camera: Camera, initial: np.ndarray, desired: np.ndarray, R
     r0 = fun(x0)
     if math.sqrt(float(np.mean(r0**2))) < _EXACT_RMS_PX:
         return R, t
-    sol = least_squares(fun, x0, method="lm", x_scale="jac", ftol=1e-12, xtol=1e-12,
-                        gtol=1e-12, max_nfev=200)
+    sol = least_squares(
+        fun, x0, method="lm", x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=200
+    )
     if sol.cost < 0.5 * float(r0 @ r0):
         R2, t2 = unpack(sol.x)
         return R2, t2 * np.linalg.norm(t)
     return R, t
 
 
-def _state_from_points(R: np.ndarray, t: np.ndarray, X: np.ndarray, plane: tuple[int, ...]
-                       ) -> _State:
+def _state_from_points(
+    R: np.ndarray, t: np.ndarray, X: np.ndarray, plane: tuple[int, ...]
+) -> _State:
     """Fit ``Pi`` through the marks ``plane`` of the triangulated ``X`` (exact for 3, least
     squares for more), divide by ``d*``, put the plane marks on ``Pi`` along their rays."""
     Q = X[list(plane)]
@@ -881,7 +954,8 @@ def _state_from_points(R: np.ndarray, t: np.ndarray, X: np.ndarray, plane: tuple
         nrm, d = -nrm, -d
     if d <= 1e-9 * float(np.max(np.linalg.norm(Q, axis=1))):
         raise DegenerateConfiguration(
-            f"the plane through marks {list(plane)} passes through the desired camera centre")
+            f"the plane through marks {list(plane)} passes through the desired camera centre"
+        )
     P = X / d
     ms_hat = P[:, :2] / P[:, 2:3]
     kappa = (P @ nrm - 1.0) / P[:, 2]
@@ -889,8 +963,9 @@ def _state_from_points(R: np.ndarray, t: np.ndarray, X: np.ndarray, plane: tuple
     return _State(R, t / d, nrm, ms_hat, kappa)
 
 
-def _homography_motions(camera: Camera, initial: np.ndarray, desired: np.ndarray,
-                        plane: tuple[int, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
+def _homography_motions(
+    camera: Camera, initial: np.ndarray, desired: np.ndarray, plane: tuple[int, ...]
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """The motions ``(R, t_d)`` of the decompositions of the plane homography, unchecked.
 
     As the homography route (eqs. 9-12) but without its physical checks: the sign of ``H``
@@ -906,14 +981,18 @@ def _homography_motions(camera: Camera, initial: np.ndarray, desired: np.ndarray
     H /= np.linalg.svd(H, compute_uv=False)[1]
     if float(np.sum(np.sign((ms @ H.T)[:, 2]))) < 0:
         H = -H
-    return [(R, t_d) for R, t_d, nrm in decompose_homography(H)
-            if np.linalg.det(R) > 0.5 and float(np.linalg.norm(t_d)) > 0.0
-            and float(np.sum(np.sign(ms @ nrm))) > 0]
+    return [
+        (R, t_d)
+        for R, t_d, nrm in decompose_homography(H)
+        if np.linalg.det(R) > 0.5
+        and float(np.linalg.norm(t_d)) > 0.0
+        and float(np.sum(np.sign(ms @ nrm))) > 0
+    ]
 
 
-def _homography_fallback(camera: Camera, initial: np.ndarray, desired: np.ndarray,
-                         plane: tuple[int, ...], refine: bool
-                         ) -> tuple[float, str, _State] | None:
+def _homography_fallback(
+    camera: Camera, initial: np.ndarray, desired: np.ndarray, plane: tuple[int, ...], refine: bool
+) -> tuple[float, str, _State] | None:
     """A reconstruction with the ``plane`` marks on ``Pi`` when the homography route cannot
     give one: ``(residual_px, method, state)``, or ``None``.
 
@@ -981,21 +1060,31 @@ def _homography_fallback(camera: Camera, initial: np.ndarray, desired: np.ndarra
     return res, method, state
 
 
-def _fallback_warning(failure: str, method: str, plane: tuple[int, ...], n: int,
-                      residual: float) -> str:
+def _fallback_warning(
+    failure: str, method: str, plane: tuple[int, ...], n: int, residual: float
+) -> str:
     """The warning of a reconstruction made by :func:`_homography_fallback`."""
-    how = ("the essential-matrix method over all" if method == "essential" else
-           "the motion of a decomposition of the plane homography refined on the epipolar "
-           "geometry of all")
-    return (f"fallback from the homography method: {failure} (pixel noise does this to a plane "
-            f"seen nearly edge-on); used {how} {n} marks, the plane fitted through the plane "
-            f"marks {list(plane)}, and a bundle adjustment with the plane marks on the plane, "
-            f"which explains the images within {residual:.3g} px RMS")
+    how = (
+        "the essential-matrix method over all"
+        if method == "essential"
+        else "the motion of a decomposition of the plane homography refined on the epipolar "
+        "geometry of all"
+    )
+    return (
+        f"fallback from the homography method: {failure} (pixel noise does this to a plane "
+        f"seen nearly edge-on); used {how} {n} marks, the plane fitted through the plane "
+        f"marks {list(plane)}, and a bundle adjustment with the plane marks on the plane, "
+        f"which explains the images within {residual:.3g} px RMS"
+    )
 
 
-def _essential_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
-                     plane: tuple[int, ...] | None, refine: bool
-                     ) -> tuple[_State, tuple[int, ...]]:
+def _essential_route(
+    camera: Camera,
+    initial: np.ndarray,
+    desired: np.ndarray,
+    plane: tuple[int, ...] | None,
+    refine: bool,
+) -> tuple[_State, tuple[int, ...]]:
     """General route: ``E``, triangulation, ``Pi`` through 3 marks (chosen if ``None``)."""
     R, t, X = _essential_points(camera, initial, desired, refine)
     if plane is None:
@@ -1006,8 +1095,9 @@ def _essential_route(camera: Camera, initial: np.ndarray, desired: np.ndarray,
 # ------------------------------------------------------------------------------------------
 # public entry point
 # ------------------------------------------------------------------------------------------
-def reconstruct(camera: Camera, initial: np.ndarray, desired: np.ndarray,
-                plane: Sequence[int] | None = None) -> Reconstruction:
+def reconstruct(
+    camera: Camera, initial: np.ndarray, desired: np.ndarray, plane: Sequence[int] | None = None
+) -> Reconstruction:
     """Scaled Euclidean reconstruction of the initial camera and the marks (paper §3.1-3.2).
 
     camera:  intrinsics ``K`` (the paper's ``A``).
@@ -1030,8 +1120,13 @@ def reconstruct(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     return _reconstruct(camera, initial, desired, plane, refine=True)
 
 
-def _reconstruct(camera: Camera, initial: np.ndarray, desired: np.ndarray,
-                 plane: Sequence[int] | None, refine: bool) -> Reconstruction:
+def _reconstruct(
+    camera: Camera,
+    initial: np.ndarray,
+    desired: np.ndarray,
+    plane: Sequence[int] | None,
+    refine: bool,
+) -> Reconstruction:
     """``reconstruct`` with the final bundle adjustment optional (for measurements)."""
     if not isinstance(camera, Camera):
         raise InvalidInput("camera must be a Camera", field="camera")
@@ -1039,22 +1134,27 @@ def _reconstruct(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     desired = _as_pixels(desired, "desired")
     n = len(initial)
     if len(desired) != n:
-        raise InvalidInput(f"initial and desired must list the same marks: initial has {n} "
-                           f"marks, desired has {len(desired)}", field="desired")
+        raise InvalidInput(
+            f"initial and desired must list the same marks: initial has {n} "
+            f"marks, desired has {len(desired)}",
+            field="desired",
+        )
     plane_t = _as_plane(plane, n)
     if n < _MIN_MARKS:
         raise DegenerateConfiguration(f"at least {_MIN_MARKS} marks are needed, got {n}")
     if plane_t is not None and len(plane_t) < 3:
         raise DegenerateConfiguration(
             f"the plane needs at least 3 marks (4 or more for the homography method), got "
-            f"{len(plane_t)}")
+            f"{len(plane_t)}"
+        )
     tol = DUPLICATE_TOL * math.hypot(camera.width, camera.height)
     _check_duplicates(initial, tol, "initial")
     _check_duplicates(desired, tol, "desired")
     near_collinear = None
     if plane_t is not None:
-        near_collinear = _check_plane_shape(plane_t, initial, desired,
-                                            tolerate=n >= _MIN_MARKS_GENERAL)
+        near_collinear = _check_plane_shape(
+            plane_t, initial, desired, tolerate=n >= _MIN_MARKS_GENERAL
+        )
 
     warnings: list[str] = []
     K, Kinv = camera.K, camera.K_inv
@@ -1063,12 +1163,22 @@ def _reconstruct(camera: Camera, initial: np.ndarray, desired: np.ndarray,
         if plane_t is None:
             X = _homog(ms)
             plane_t = _choose_triple(X, X, initial, desired)
-        warnings.append("initial and desired images coincide: R = I, t_d = 0; the plane normal "
-                        "is undetermined and set to (0, 0, 1), marks placed at unit depth")
+        warnings.append(
+            "initial and desired images coincide: R = I, t_d = 0; the plane normal "
+            "is undetermined and set to (0, 0, 1), marks placed at unit depth"
+        )
         return Reconstruction(
-            rotation=np.eye(3), translation=np.zeros(3), normal=np.array([0.0, 0.0, 1.0]),
-            homography=np.eye(3), parallax=np.zeros(n), points=_homog(ms), plane=plane_t,
-            residual_px=0.0, method="homography", warnings=tuple(warnings))
+            rotation=np.eye(3),
+            translation=np.zeros(3),
+            normal=np.array([0.0, 0.0, 1.0]),
+            homography=np.eye(3),
+            parallax=np.zeros(n),
+            points=_homog(ms),
+            plane=plane_t,
+            residual_px=0.0,
+            method="homography",
+            warnings=tuple(warnings),
+        )
 
     if plane_t is not None and len(plane_t) >= 4:
         method = "homography"
@@ -1078,20 +1188,22 @@ def _reconstruct(camera: Camera, initial: np.ndarray, desired: np.ndarray,
             failure = DegenerateConfiguration(near_collinear)
         else:
             try:
-                state, done = _homography_route(camera, initial, desired, plane_t,
-                                                route_notes, refine)
+                state, done = _homography_route(
+                    camera, initial, desired, plane_t, route_notes, refine
+                )
             except ReconstructionFailed as exc:
                 failure = exc
         if failure is not None:
             fallback = _homography_fallback(camera, initial, desired, plane_t, refine)
             if fallback is None:
                 if n < _MIN_MARKS_GENERAL:
-                    raise failure          # no fallback with fewer than 8 marks
+                    raise failure  # no fallback with fewer than 8 marks
                 raise type(failure)(
                     f"{failure.message}; no fallback (the essential-matrix method over all "
                     f"marks, the motions of the plane homography refined on the epipolar "
                     f"geometry) explains the images within {FALLBACK_MAX_PX:g} px RMS either",
-                    **failure.details) from None
+                    **failure.details,
+                ) from None
             res, method, state = fallback
             done = True
             route_notes = [_fallback_warning(failure.message, method, plane_t, n, res)]
@@ -1102,7 +1214,8 @@ def _reconstruct(camera: Camera, initial: np.ndarray, desired: np.ndarray,
             raise DegenerateConfiguration(
                 f"with {'3 plane marks' if plane_t else 'no plane marks given'} the general "
                 f"(essential-matrix) method needs at least {_MIN_MARKS_GENERAL} marks, got {n}; "
-                f"give 4 or more coplanar marks as the plane instead")
+                f"give 4 or more coplanar marks as the plane instead"
+            )
         try:
             _, rms_all = estimate_homography(desired, initial)
         except DegenerateConfiguration:
@@ -1111,10 +1224,12 @@ def _reconstruct(camera: Camera, initial: np.ndarray, desired: np.ndarray,
             method = "homography"
             warnings.append(
                 f"all marks fit one homography within {rms_all:.3g} px (coplanar target or "
-                f"pure rotation): used the homography method with every mark on the plane")
+                f"pure rotation): used the homography method with every mark on the plane"
+            )
             all_idx = tuple(range(n))
-            state, done = _homography_route(camera, initial, desired, all_idx, warnings,
-                                            refine, check_coplanar=False)
+            state, done = _homography_route(
+                camera, initial, desired, all_idx, warnings, refine, check_coplanar=False
+            )
             on_plane_idx = all_idx
             if plane_t is None:
                 plane_t = all_idx
@@ -1132,10 +1247,17 @@ def _reconstruct(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     P = state.points()
     H = compose_homography(state.R, state.t, state.n)
     return Reconstruction(
-        rotation=state.R, translation=state.t, normal=state.n, homography=K @ H @ Kinv,
-        parallax=state.kappa, points=P, plane=tuple(plane_t),
+        rotation=state.R,
+        translation=state.t,
+        normal=state.n,
+        homography=K @ H @ Kinv,
+        parallax=state.kappa,
+        points=P,
+        plane=tuple(plane_t),
         residual_px=_residual_px(camera, state.R, state.t, P, initial, desired),
-        method=method, warnings=tuple(dict.fromkeys(warnings)))
+        method=method,
+        warnings=tuple(dict.fromkeys(warnings)),
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -1193,10 +1315,14 @@ class PlaneOffset:
 PLANE_FALSE_ALARM = 1e-4
 
 
-def measure_plane_offset(camera: Camera, initial: np.ndarray, desired: np.ndarray,
-                         plane: Sequence[int] | None,
-                         coplanar: Reconstruction | None = None,
-                         budget: Any = None) -> PlaneOffset | None:
+def measure_plane_offset(
+    camera: Camera,
+    initial: np.ndarray,
+    desired: np.ndarray,
+    plane: Sequence[int] | None,
+    coplanar: Reconstruction | None = None,
+    budget: Any = None,
+) -> PlaneOffset | None:
     """Distance of a ``plane`` mark to the plane of the other ``plane`` marks, in units of d*.
 
     camera: intrinsics; initial, desired: (n, 2) pixels; plane: >= 4 mark indices (valid,
@@ -1254,12 +1380,11 @@ def measure_plane_offset(camera: Camera, initial: np.ndarray, desired: np.ndarra
                 res = _residual_px(camera, state.R, state.t, state.points(), initial, desired)
                 if res > FAST_PX:
                     state = _refine(camera, initial, desired, state, on)
-                    res = _residual_px(camera, state.R, state.t, state.points(), initial,
-                                       desired)
+                    res = _residual_px(camera, state.R, state.t, state.points(), initial, desired)
         except (DegenerateConfiguration, ReconstructionFailed, np.linalg.LinAlgError):
             return None
         P = state.points()
-        offset = float(P[mark] @ state.n - 1.0)           # (n*'^T X*_j - d*') / d*'
+        offset = float(P[mark] @ state.n - 1.0)  # (n*'^T X*_j - d*') / d*'
     if not (math.isfinite(offset) and math.isfinite(res)):
         return None
     dof = n + len(others) - 8
@@ -1276,20 +1401,30 @@ def measure_plane_offset(camera: Camera, initial: np.ndarray, desired: np.ndarra
         # residuals below _EXACT_RMS_PX are floating-point round-off, not evidence
         floor = max(res, _EXACT_RMS_PX)
         f_ratio = dof * (r0 * r0 - res * res) / (floor * floor)
-    check = PlaneOffset(mark=mark, others=others, offset=offset, residual_px=res,
-                        coplanar_px=r0, dof=dof, f_ratio=f_ratio, significant=False,
-                        candidates=1 if len(plane_t) == 4 else len(plane_t))
+    check = PlaneOffset(
+        mark=mark,
+        others=others,
+        offset=offset,
+        residual_px=res,
+        coplanar_px=r0,
+        dof=dof,
+        f_ratio=f_ratio,
+        significant=False,
+        candidates=1 if len(plane_t) == 4 else len(plane_t),
+    )
     return replace(check, significant=check.resolved_at(PLANE_FALSE_ALARM))
 
 
-def _coplanar_residual_px(camera: Camera, initial: np.ndarray, desired: np.ndarray,
-                          plane: tuple[int, ...]) -> float:
+def _coplanar_residual_px(
+    camera: Camera, initial: np.ndarray, desired: np.ndarray, plane: tuple[int, ...]
+) -> float:
     """RMS reprojection residual (pixels) of the reconstruction with every ``plane`` mark on
     the plane (homography route and bundle adjustment, without the transfer-error check);
     ``inf`` when it has no physically valid solution."""
     try:
-        state, done = _homography_route(camera, initial, desired, plane, [], refine=True,
-                                        check_coplanar=False)
+        state, done = _homography_route(
+            camera, initial, desired, plane, [], refine=True, check_coplanar=False
+        )
     except (DegenerateConfiguration, ReconstructionFailed):
         return math.inf
     if not done and float(np.linalg.norm(state.t)) > 0.0:
@@ -1302,12 +1437,17 @@ def _coplanar_residual_px(camera: Camera, initial: np.ndarray, desired: np.ndarr
 def _f_quantile(dof: int, q: float) -> float:
     """Quantile ``q`` of Fisher's F(1, dof) distribution."""
     from scipy.special import fdtri
+
     return float(fdtri(1.0, float(dof), q))
 
 
-def _off_plane_general(camera: Camera, initial: np.ndarray, desired: np.ndarray,
-                       plane: tuple[int, ...], coplanar: Reconstruction | None
-                       ) -> tuple[int, tuple[int, ...], _State, float] | None:
+def _off_plane_general(
+    camera: Camera,
+    initial: np.ndarray,
+    desired: np.ndarray,
+    plane: tuple[int, ...],
+    coplanar: Reconstruction | None,
+) -> tuple[int, tuple[int, ...], _State, float] | None:
     """Four plane marks: the general reconstruction with ``Pi'`` through ``plane[:3]``.
 
     The motion minimizes the Sampson distances (pixels) of all marks, refined from the start
@@ -1322,8 +1462,7 @@ def _off_plane_general(camera: Camera, initial: np.ndarray, desired: np.ndarray,
     mi = camera.normalize(initial)
 
     def rms_of(R: np.ndarray, t: np.ndarray) -> float:
-        return math.sqrt(float(np.sum(_sampson_px(camera, R, t, initial, desired) ** 2))
-                         / (2 * n))
+        return math.sqrt(float(np.sum(_sampson_px(camera, R, t, initial, desired) ** 2)) / (2 * n))
 
     starts = []
     if coplanar is not None:
@@ -1348,8 +1487,11 @@ def _off_plane_general(camera: Camera, initial: np.ndarray, desired: np.ndarray,
             R, t = _refine_epipolar(camera, initial, desired, R, t)
             rms = rms_of(R, t)
         X = _triangulate(R, t, ms, mi)
-        if (np.all(np.isfinite(X)) and np.all(X[:, 2] > 0)
-                and np.all(to_camera_frame(X, R, t)[:, 2] > 0)):
+        if (
+            np.all(np.isfinite(X))
+            and np.all(X[:, 2] > 0)
+            and np.all(to_camera_frame(X, R, t)[:, 2] > 0)
+        ):
             return plane[3], plane[:3], _state_from_points(R, t, X, plane[:3]), rms
     return None
 
@@ -1360,8 +1502,9 @@ def _off_plane_general(camera: Camera, initial: np.ndarray, desired: np.ndarray,
 LEAVE_ONE_OUT_CANDIDATES = 8
 
 
-def _leave_one_out_candidates(initial: np.ndarray, desired: np.ndarray,
-                              plane: tuple[int, ...]) -> tuple[int, ...]:
+def _leave_one_out_candidates(
+    initial: np.ndarray, desired: np.ndarray, plane: tuple[int, ...]
+) -> tuple[int, ...]:
     """At most ``LEAVE_ONE_OUT_CANDIDATES`` plane marks, largest transfer error first."""
     if len(plane) <= LEAVE_ONE_OUT_CANDIDATES:
         return plane
@@ -1375,9 +1518,13 @@ def _leave_one_out_candidates(initial: np.ndarray, desired: np.ndarray,
     return tuple(idx[k] for k in order[:LEAVE_ONE_OUT_CANDIDATES])
 
 
-def _off_plane_leave_one_out(camera: Camera, initial: np.ndarray, desired: np.ndarray,
-                             plane: tuple[int, ...], budget: Any = None
-                             ) -> tuple[int, tuple[int, ...], _State] | None:
+def _off_plane_leave_one_out(
+    camera: Camera,
+    initial: np.ndarray,
+    desired: np.ndarray,
+    plane: tuple[int, ...],
+    budget: Any = None,
+) -> tuple[int, tuple[int, ...], _State] | None:
     """Five or more plane marks: each candidate (:func:`_leave_one_out_candidates`) left out
     in turn, the linear homography route over the others.  Returns ``(j, others, state)``
     for the mark ``j`` whose removal best explains the images (least reprojection residual;
@@ -1389,8 +1536,9 @@ def _off_plane_leave_one_out(camera: Camera, initial: np.ndarray, desired: np.nd
             budget.check("checking the plane claim")
         others = tuple(k for k in plane if k != j)
         try:
-            state, _ = _homography_route(camera, initial, desired, others, [], refine=False,
-                                         check_coplanar=False)
+            state, _ = _homography_route(
+                camera, initial, desired, others, [], refine=False, check_coplanar=False
+            )
         except (DegenerateConfiguration, ReconstructionFailed):
             continue
         res = _residual_px(camera, state.R, state.t, state.points(), initial, desired)

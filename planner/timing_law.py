@@ -69,8 +69,13 @@ class TimingLaw:
         return float(self.times[-1])
 
 
-def timing_law(times: np.ndarray, features: np.ndarray, rho: np.ndarray,
-               boundary: str = "natural", path: np.ndarray | None = None) -> TimingLaw:
+def timing_law(
+    times: np.ndarray,
+    features: np.ndarray,
+    rho: np.ndarray,
+    boundary: str = "natural",
+    path: np.ndarray | None = None,
+) -> TimingLaw:
     """Fit the C2 splines of eq. 23 through the samples.
 
     times: (N,) strictly increasing seconds; features: (N, n, 2) pixels; rho: (N, n);
@@ -84,8 +89,12 @@ def timing_law(times: np.ndarray, features: np.ndarray, rho: np.ndarray,
     s = F.reshape(len(F), -1)
     bc = "natural" if boundary == "natural" else "clamped"
     cam = None if path is None else CubicSpline(t, np.asarray(path, dtype=float), bc_type=bc)
-    return TimingLaw(times=t, features=CubicSpline(t, s, bc_type=bc),
-                     rho=CubicSpline(t, np.asarray(rho, dtype=float), bc_type=bc), camera=cam)
+    return TimingLaw(
+        times=t,
+        features=CubicSpline(t, s, bc_type=bc),
+        rho=CubicSpline(t, np.asarray(rho, dtype=float), bc_type=bc),
+        camera=cam,
+    )
 
 
 def bernstein_bounds(spline: PPoly) -> tuple[np.ndarray, np.ndarray]:
@@ -120,10 +129,13 @@ class TimingLimits:
     max_path_speed: float
 
     def to_dict(self) -> dict[str, Any]:
-        return {"d_star": self.d_star, "max_speed": list(self.max_speed),
-                "max_acceleration": list(self.max_acceleration),
-                "max_image_speed": self.max_image_speed,
-                "max_path_speed": self.max_path_speed}
+        return {
+            "d_star": self.d_star,
+            "max_speed": list(self.max_speed),
+            "max_acceleration": list(self.max_acceleration),
+            "max_image_speed": self.max_image_speed,
+            "max_path_speed": self.max_path_speed,
+        }
 
 
 @functools.cache
@@ -163,8 +175,7 @@ def path_parameter(path: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(dU)])
 
 
-def rest_to_rest_times(path: np.ndarray, features: np.ndarray,
-                       limits: TimingLimits) -> np.ndarray:
+def rest_to_rest_times(path: np.ndarray, features: np.ndarray, limits: TimingLimits) -> np.ndarray:
     """Times (N,) seconds of the samples: the time-optimal motion along the path that
     starts and ends at rest within ``limits``.
 
@@ -189,8 +200,10 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray,
     # the grid of the parameterization: the samples, each interval subdivided when the path
     # has few of them (a path of one interval cannot start and end at rest on its own grid)
     sub = max(1, -(-MIN_GRID_INTERVALS // (len(U) - 1)))
-    grid = np.append((sigma[:-1, None] + np.diff(sigma)[:, None]
-                      * (np.arange(sub) / sub)[None, :]).ravel(), sigma[-1])
+    grid = np.append(
+        (sigma[:-1, None] + np.diff(sigma)[:, None] * (np.arange(sub) / sub)[None, :]).ravel(),
+        sigma[-1],
+    )
 
     def a_of(s: np.ndarray) -> np.ndarray:
         return camera_twists(geo(s), geo(s, 1), d)
@@ -205,23 +218,34 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray,
     chord /= np.diff(sigma)
     g_idx = np.arange(len(grid))
     before = np.clip((g_idx - 1) // sub, 0, len(chord) - 1)  # the interval ending at it
-    after = np.minimum(g_idx // sub, len(chord) - 1)         # the one starting at it
+    after = np.minimum(g_idx // sub, len(chord) - 1)  # the one starting at it
     speed = np.maximum(chord[before], chord[after])
     tiny = 1e-24
     v_lin, v_ang = limits.max_speed
-    x_max = np.minimum.reduce([
-        v_lin**2 / np.maximum(np.einsum("ij,ij->i", a[:, :3], a[:, :3]), tiny),
-        v_ang**2 / np.maximum(np.einsum("ij,ij->i", a[:, 3:], a[:, 3:]), tiny),
-        limits.max_image_speed**2 / np.maximum(speed**2, tiny),
-        np.full(len(grid), limits.max_path_speed**2)])
+    x_max = np.minimum.reduce(
+        [
+            v_lin**2 / np.maximum(np.einsum("ij,ij->i", a[:, :3], a[:, :3]), tiny),
+            v_ang**2 / np.maximum(np.einsum("ij,ij->i", a[:, 3:], a[:, 3:]), tiny),
+            limits.max_image_speed**2 / np.maximum(speed**2, tiny),
+            np.full(len(grid), limits.max_path_speed**2),
+        ]
+    )
     x_max = np.minimum(x_max, 1e30)
     dirs, cover = acceleration_polytope()
     k = len(dirs)
     Fm = np.zeros((4 * k, 6))
-    Fm[:k, :3], Fm[k:2 * k, :3], Fm[2 * k:3 * k, 3:], Fm[3 * k:, 3:] = (dirs, -dirs,
-                                                                        dirs, -dirs)
-    g = np.concatenate([np.full(2 * k, limits.max_acceleration[0] * cover),
-                        np.full(2 * k, limits.max_acceleration[1] * cover)])
+    Fm[:k, :3], Fm[k : 2 * k, :3], Fm[2 * k : 3 * k, 3:], Fm[3 * k :, 3:] = (
+        dirs,
+        -dirs,
+        dirs,
+        -dirs,
+    )
+    g = np.concatenate(
+        [
+            np.full(2 * k, limits.max_acceleration[0] * cover),
+            np.full(2 * k, limits.max_acceleration[1] * cover),
+        ]
+    )
     xbound = np.stack([np.zeros(len(grid)), x_max], axis=1)
 
     class _Limits(toppra.constraint.LinearConstraint):
@@ -229,15 +253,15 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray,
             super().__init__()
             self.identical = True
 
-        def compute_constraint_params(self, path: Any, gridpoints: np.ndarray,
-                                      *args: Any, **kwargs: Any) -> tuple:
+        def compute_constraint_params(
+            self, path: Any, gridpoints: np.ndarray, *args: Any, **kwargs: Any
+        ) -> tuple:
             return a, b, np.zeros_like(a), Fm, g, None, xbound
 
     class _Grid:  # the algorithm reads only the interval of the path parameter
         path_interval = np.array([grid[0], grid[-1]])
 
-    algo = toppra.algorithm.TOPPRA([_Limits()], _Grid(), gridpoints=grid,
-                                   solver_wrapper="seidel")
+    algo = toppra.algorithm.TOPPRA([_Limits()], _Grid(), gridpoints=grid, solver_wrapper="seidel")
     _, sd, _ = algo.compute_parameterization(0.0, 0.0)
     if sd is None or not np.all(np.isfinite(sd)):
         raise ValueError("no parameterization of the path within the limits")
@@ -258,12 +282,15 @@ def stretched(law: TimingLaw, k: float) -> TimingLaw:
         powers = k ** (3.0 - np.arange(4)).reshape((4,) + (1,) * (sp.c.ndim - 1))
         return PPoly.construct_fast(sp.c / powers, sp.x * k, sp.extrapolate, sp.axis)
 
-    return TimingLaw(times=law.times * k, features=scale(law.features), rho=scale(law.rho),
-                     camera=scale(law.camera))
+    return TimingLaw(
+        times=law.times * k,
+        features=scale(law.features),
+        rho=scale(law.rho),
+        camera=scale(law.camera),
+    )
 
 
-def peak_rates(law: TimingLaw, d_star: float,
-               points: int = LIMIT_CHECK_POINTS) -> dict[str, Any]:
+def peak_rates(law: TimingLaw, d_star: float, points: int = LIMIT_CHECK_POINTS) -> dict[str, Any]:
     """The largest rates of ``law`` measured at ``points`` per spline interval.
 
     Returns ``speed`` [m/s, rad/s] and ``acceleration`` [m/s², rad/s²] of the camera twist
@@ -279,17 +306,25 @@ def peak_rates(law: TimingLaw, d_star: float,
     twist = camera_twists(U, Ud, d_star)
     # d/dt (M(Υ) Υ̇) = M Ϋ + (dM/dt) Υ̇; the second term by a central difference along Υ̇
     eps = 1e-6 / np.maximum(np.linalg.norm(Ud, axis=1), 1e-12)
-    dM = (camera_twists(U + eps[:, None] * Ud, Ud, d_star)
-          - camera_twists(U - eps[:, None] * Ud, Ud, d_star)) / (2.0 * eps[:, None])
+    dM = (
+        camera_twists(U + eps[:, None] * Ud, Ud, d_star)
+        - camera_twists(U - eps[:, None] * Ud, Ud, d_star)
+    ) / (2.0 * eps[:, None])
     acc = camera_twists(U, Udd, d_star) + dM
     img = law.features(tt, 1)
     img = np.linalg.norm(img.reshape(len(tt), -1, 2), axis=2)
-    return {"speed": [float(np.linalg.norm(twist[:, :3], axis=1).max()),
-                      float(np.linalg.norm(twist[:, 3:], axis=1).max())],
-            "acceleration": [float(np.linalg.norm(acc[:, :3], axis=1).max()),
-                             float(np.linalg.norm(acc[:, 3:], axis=1).max())],
-            "image_speed": float(img.max()),
-            "path_speed": float(np.linalg.norm(Ud, axis=1).max())}
+    return {
+        "speed": [
+            float(np.linalg.norm(twist[:, :3], axis=1).max()),
+            float(np.linalg.norm(twist[:, 3:], axis=1).max()),
+        ],
+        "acceleration": [
+            float(np.linalg.norm(acc[:, :3], axis=1).max()),
+            float(np.linalg.norm(acc[:, 3:], axis=1).max()),
+        ],
+        "image_speed": float(img.max()),
+        "path_speed": float(np.linalg.norm(Ud, axis=1).max()),
+    }
 
 
 def stretched_peaks(peaks: dict[str, Any], k: float) -> dict[str, Any]:
@@ -305,9 +340,12 @@ def stretched_peaks(peaks: dict[str, Any], k: float) -> dict[str, Any]:
 def limit_ratio(peaks: dict[str, Any], limits: TimingLimits) -> float:
     """The uniform slow-down factor ``k >= 1`` that brings ``peaks`` within ``limits``:
     stretching time by ``k`` divides speeds by ``k`` and accelerations by ``k²``."""
-    r = [peaks["speed"][0] / limits.max_speed[0], peaks["speed"][1] / limits.max_speed[1],
-         peaks["image_speed"] / limits.max_image_speed,
-         peaks["path_speed"] / limits.max_path_speed,
-         math.sqrt(peaks["acceleration"][0] / limits.max_acceleration[0]),
-         math.sqrt(peaks["acceleration"][1] / limits.max_acceleration[1])]
+    r = [
+        peaks["speed"][0] / limits.max_speed[0],
+        peaks["speed"][1] / limits.max_speed[1],
+        peaks["image_speed"] / limits.max_image_speed,
+        peaks["path_speed"] / limits.max_path_speed,
+        math.sqrt(peaks["acceleration"][0] / limits.max_acceleration[0]),
+        math.sqrt(peaks["acceleration"][1] / limits.max_acceleration[1]),
+    ]
     return max(1.0, *r)

@@ -47,26 +47,36 @@ KINDS = GENERATOR_KINDS
 MIN_CLEARANCE_PX = 15.0
 #: Poses of the straight-line check (the geodesic from the initial to the desired pose).
 LINE_SAMPLES = 60
-DEFAULT_CAMERA = {"fx": 800.0, "fy": 800.0, "cx": 320.0, "cy": 240.0, "skew": 0.0,
-                  "width": 640, "height": 480}
+DEFAULT_CAMERA = {
+    "fx": 800.0,
+    "fy": 800.0,
+    "cx": 320.0,
+    "cy": 240.0,
+    "skew": 0.0,
+    "width": 640,
+    "height": 480,
+}
 
 
 @dataclass(frozen=True)
 class _Ranges:
-    rotation_deg: tuple[float, float]   # angle of *R_i
-    roll_deg: tuple[float, float]       # roll of the initial camera about its optical axis
-    cone_deg: float                     # initial viewing direction within this of the desired
-    distance_m: tuple[float, float]     # initial camera to the target's centre
+    rotation_deg: tuple[float, float]  # angle of *R_i
+    roll_deg: tuple[float, float]  # roll of the initial camera about its optical axis
+    cone_deg: float  # initial viewing direction within this of the desired
+    distance_m: tuple[float, float]  # initial camera to the target's centre
     needs_broken_line: bool
 
 
-_KIND = {"mixed": _Ranges((10.0, 90.0), (-60.0, 60.0), 55.0, (0.35, 0.8), False),
-         "hard": _Ranges((100.0, 170.0), (90.0, 180.0), 60.0, (0.35, 0.8), False),
-         "occlusion": _Ranges((15.0, 120.0), (-60.0, 60.0), 75.0, (0.35, 0.8), True)}
+_KIND = {
+    "mixed": _Ranges((10.0, 90.0), (-60.0, 60.0), 55.0, (0.35, 0.8), False),
+    "hard": _Ranges((100.0, 170.0), (90.0, 180.0), 60.0, (0.35, 0.8), False),
+    "occlusion": _Ranges((15.0, 120.0), (-60.0, 60.0), 75.0, (0.35, 0.8), True),
+}
 
 
-def _face(rng: np.random.Generator, centre: np.ndarray, size: float, corners: int,
-          tilt_deg: float) -> np.ndarray:
+def _face(
+    rng: np.random.Generator, centre: np.ndarray, size: float, corners: int, tilt_deg: float
+) -> np.ndarray:
     """Marks of a planar face: a square (4) or a triangle (3) of side ``size`` around
     ``centre``, tilted by up to ``tilt_deg`` about a random in-plane axis."""
     if corners == 4:
@@ -84,14 +94,31 @@ def _face(rng: np.random.Generator, centre: np.ndarray, size: float, corners: in
 def _target(rng: np.random.Generator) -> tuple[np.ndarray, dict[str, list[int]]]:
     depth = rng.uniform(0.45, 0.7)
     side = rng.choice([-1.0, 1.0])
-    p1 = _face(rng, np.array([rng.normal(0, 0.01), rng.normal(0, 0.01), depth]),
-               rng.uniform(0.11, 0.15), 4, 20.0)
-    p2 = _face(rng, np.array([side * rng.uniform(0.10, 0.12), rng.normal(0, 0.015),
-                              depth - rng.uniform(0.04, 0.08)]), rng.uniform(0.06, 0.08), 4,
-               25.0)
-    p3 = _face(rng, np.array([-side * rng.uniform(0.08, 0.1), rng.normal(0, 0.015),
-                              depth + rng.uniform(-0.03, 0.03)]), rng.uniform(0.07, 0.09), 3,
-               25.0)
+    p1 = _face(
+        rng,
+        np.array([rng.normal(0, 0.01), rng.normal(0, 0.01), depth]),
+        rng.uniform(0.11, 0.15),
+        4,
+        20.0,
+    )
+    p2 = _face(
+        rng,
+        np.array(
+            [side * rng.uniform(0.10, 0.12), rng.normal(0, 0.015), depth - rng.uniform(0.04, 0.08)]
+        ),
+        rng.uniform(0.06, 0.08),
+        4,
+        25.0,
+    )
+    p3 = _face(
+        rng,
+        np.array(
+            [-side * rng.uniform(0.08, 0.1), rng.normal(0, 0.015), depth + rng.uniform(-0.03, 0.03)]
+        ),
+        rng.uniform(0.07, 0.09),
+        3,
+        25.0,
+    )
     points = np.vstack([p1, p2, p3])
     return points, {"P1": [0, 1, 2, 3], "P2": [4, 5, 6, 7], "P3": [8, 9, 10]}
 
@@ -110,8 +137,12 @@ def _look_at(centre: np.ndarray, position: np.ndarray, roll: float) -> np.ndarra
     return R @ Rotation.from_rotvec([0.0, 0.0, roll]).as_matrix()
 
 
-def _behind(points: np.ndarray, face: tuple[int, ...], candidates: tuple[int, ...],
-            cameras: tuple[np.ndarray, ...]) -> list[int]:
+def _behind(
+    points: np.ndarray,
+    face: tuple[int, ...],
+    candidates: tuple[int, ...],
+    cameras: tuple[np.ndarray, ...],
+) -> list[int]:
     """The candidate marks on the far side of the plane of ``face`` from every camera
     centre (those the face can hide)."""
     P = points[list(face)]
@@ -123,8 +154,9 @@ def _behind(points: np.ndarray, face: tuple[int, ...], candidates: tuple[int, ..
     return [j for j in candidates if np.sign(n @ (points[j] - c)) == -sides[0]]
 
 
-def _straight_line(cam: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarray,
-                   occ: list[OcclusionConstraint]) -> tuple[float, list[float]]:
+def _straight_line(
+    cam: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarray, occ: list[OcclusionConstraint]
+) -> tuple[float, list[float]]:
     """Smallest border clearance and occlusion distances along the straight-line camera
     path (translation linear, rotation slerp) from ``(R, t)`` to the identity."""
     s = np.linspace(0.0, 1.0, LINE_SAMPLES)
@@ -140,9 +172,13 @@ def _straight_line(cam: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarray
     return border, [float(v) for v in dmin]
 
 
-def generate_scene(rng: np.random.Generator, kind: str, name: str,
-                   camera: dict[str, float] | None = None,
-                   max_tries: int = 5000) -> dict[str, Any]:
+def generate_scene(
+    rng: np.random.Generator,
+    kind: str,
+    name: str,
+    camera: dict[str, float] | None = None,
+    max_tries: int = 5000,
+) -> dict[str, Any]:
     """One scene of ``kind`` (``KINDS``); raises ``RuntimeError`` after ``max_tries``
     rejected draws."""
     if kind not in _KIND:
@@ -153,8 +189,10 @@ def generate_scene(rng: np.random.Generator, kind: str, name: str,
     for _ in range(max_tries):
         points, faces = _target(rng)
         desired, zd = cam.project_pose(points, np.eye(3), np.zeros(3))
-        if zd.min() <= 0.1 or border_clearances(desired, cam.width, cam.height).min() \
-                < MIN_CLEARANCE_PX:
+        if (
+            zd.min() <= 0.1
+            or border_clearances(desired, cam.width, cam.height).min() < MIN_CLEARANCE_PX
+        ):
             continue
         centre = points.mean(axis=0)
         # the initial camera: a viewing direction within the cone of the desired one
@@ -169,20 +207,23 @@ def generate_scene(rng: np.random.Generator, kind: str, name: str,
         if not ranges.rotation_deg[0] <= angle <= ranges.rotation_deg[1]:
             continue
         initial, zi = cam.project_pose(points, R, position)
-        if zi.min() <= 0.1 or border_clearances(initial, cam.width, cam.height).min() \
-                < MIN_CLEARANCE_PX:
+        if (
+            zi.min() <= 0.1
+            or border_clearances(initial, cam.width, cam.height).min() < MIN_CLEARANCE_PX
+        ):
             continue
         # the occlusion constraint: the face P2 (in front) may hide a mark of P1 or P3 that
         # lies behind its plane as seen from both cameras
-        behind = _behind(points, (4, 5, 6, 7), (0, 1, 2, 3, 8, 9, 10),
-                         (np.zeros(3), position))
+        behind = _behind(points, (4, 5, 6, 7), (0, 1, 2, 3, 8, 9, 10), (np.zeros(3), position))
         if not behind:
             continue
         j = int(rng.choice(behind))
         polygon = (4, 5, 6, 7)
         probe = [OcclusionConstraint(j, polygon, 0.0)]
-        d_ends = min(float(occlusion_distances(desired, probe)[0]),
-                     float(occlusion_distances(initial, probe)[0]))
+        d_ends = min(
+            float(occlusion_distances(desired, probe)[0]),
+            float(occlusion_distances(initial, probe)[0]),
+        )
         zeta = round(0.6 * d_ends, 2)
         if zeta < 5.0:
             continue
@@ -201,15 +242,16 @@ def generate_scene(rng: np.random.Generator, kind: str, name: str,
             "occlusions": [{"point": j, "polygon": list(polygon), "min_distance": zeta}],
             "initial": initial.tolist(),
             "desired": desired.tolist(),
-            "truth": {"rotation_deg": float(angle),
-                      "translation_m": float(np.linalg.norm(position)),
-                      # None (null) when a mark passes behind the camera on the line
-                      "straight_line_min_border_px": border if np.isfinite(border) else None,
-                      "straight_line_min_occlusion_px": d_line[0] if np.isfinite(d_line[0])
-                      else None,
-                      "straight_line_leaves_image": bool(border < 0),
-                      "straight_line_breaks_occlusion": bool(breaks),
-                      "generator": {"kind": kind}},
+            "truth": {
+                "rotation_deg": float(angle),
+                "translation_m": float(np.linalg.norm(position)),
+                # None (null) when a mark passes behind the camera on the line
+                "straight_line_min_border_px": border if np.isfinite(border) else None,
+                "straight_line_min_occlusion_px": d_line[0] if np.isfinite(d_line[0]) else None,
+                "straight_line_leaves_image": bool(border < 0),
+                "straight_line_breaks_occlusion": bool(breaks),
+                "generator": {"kind": kind},
+            },
         }
     raise RuntimeError(f"no {kind} scene found in {max_tries} draws")
 

@@ -34,8 +34,9 @@ def _rot_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def circle_request(step: float, n_circle: int = 200, n_other: int = 56,
-                   occlusions: int = 64) -> dict[str, Any]:
+def circle_request(
+    step: float, n_circle: int = 200, n_other: int = 56, occlusions: int = 64
+) -> dict[str, Any]:
     """256 marks: ``n_circle`` on a circle of radius 0.12 m at z = 1 m and ``n_other`` just
     outside it (z 0.95-1.05 m); ``occlusions`` constraints whose polygon is the whole
     circle (ζ = 1 px); a 0.12 rad rotation about the optical axis and a small translation
@@ -46,20 +47,29 @@ def circle_request(step: float, n_circle: int = 200, n_other: int = 56,
     ang, rad = rng.uniform(0, 2 * np.pi, n_other), rng.uniform(0.15, 0.18, n_other)
     others = np.c_[rad * np.cos(ang), rad * np.sin(ang), rng.uniform(0.95, 1.05, n_other)]
     X = np.vstack([circle, others])
-    occ = [{"point": n_circle + k % n_other, "polygon": list(range(n_circle)),
-            "min_distance": 1.0} for k in range(occlusions)]
-    return {"camera": _camera(), "initial": _image(X, _rot_z(0.12), np.array([0.02, 0.01,
-                                                                              -0.05])),
-            "desired": _image(X, np.eye(3), np.zeros(3)), "occlusions": occ, "step": step,
-            "max_iterations": 100_000}
+    occ = [
+        {"point": n_circle + k % n_other, "polygon": list(range(n_circle)), "min_distance": 1.0}
+        for k in range(occlusions)
+    ]
+    return {
+        "camera": _camera(),
+        "initial": _image(X, _rot_z(0.12), np.array([0.02, 0.01, -0.05])),
+        "desired": _image(X, np.eye(3), np.zeros(3)),
+        "occlusions": occ,
+        "step": step,
+        "max_iterations": 100_000,
+    }
 
 
 def repeated_occlusions(name: str, step: float, copies: int = 64) -> dict[str, Any]:
     """The shipped scene ``name`` with its occlusion constraints repeated to ``copies``."""
     scene = planner_view(load(name))
     occ = scene["occlusions"]
-    return scene | {"occlusions": (occ * (copies // max(1, len(occ))))[:copies],
-                    "step": step, "max_iterations": 100_000}
+    return scene | {
+        "occlusions": (occ * (copies // max(1, len(occ))))[:copies],
+        "step": step,
+        "max_iterations": 100_000,
+    }
 
 
 def refine_request(n: int, edges: int = 0) -> dict[str, Any]:
@@ -74,9 +84,18 @@ def refine_request(n: int, edges: int = 0) -> dict[str, Any]:
         base = (k * 2) % max(1, side - 1)
         sq = [base, base + 1, base + 1 + side, base + side]
         if max(sq) < n:
-            occ.append({"point": (sq[2] + 3) % n if (sq[2] + 3) % n not in sq else 0,
-                        "polygon": sq, "min_distance": 0.0})
-    return {"camera": _camera(), "initial": _image(X, _rot_z(0.3), np.array([0.03, 0.02,
-                                                                             -0.1])),
-            "desired": _image(X, np.eye(3), np.zeros(3)), "plane": list(range(n)),
-            "occlusions": occ, "refine": True}
+            occ.append(
+                {
+                    "point": (sq[2] + 3) % n if (sq[2] + 3) % n not in sq else 0,
+                    "polygon": sq,
+                    "min_distance": 0.0,
+                }
+            )
+    return {
+        "camera": _camera(),
+        "initial": _image(X, _rot_z(0.3), np.array([0.03, 0.02, -0.1])),
+        "desired": _image(X, np.eye(3), np.zeros(3)),
+        "plane": list(range(n)),
+        "occlusions": occ,
+        "refine": True,
+    }

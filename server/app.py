@@ -87,8 +87,9 @@ access_log = logging.getLogger("vsplan.access")
 ASGIApp = Callable[..., Awaitable[None]]
 
 
-def error_body(code: str, message: str, field: str | None = None, reason: str | None = None,
-               **extra: Any) -> dict[str, Any]:
+def error_body(
+    code: str, message: str, field: str | None = None, reason: str | None = None, **extra: Any
+) -> dict[str, Any]:
     """The one error body of the service: ``{"detail": {"code", "message", "field",
     "reason", **extra}}`` (non-finite floats as strings, the message cut to
     ``MAX_MESSAGE_CHARS``)."""
@@ -99,8 +100,9 @@ def error_body(code: str, message: str, field: str | None = None, reason: str | 
     return {"detail": _finite(detail)}
 
 
-def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None,
-                   **fields: Any) -> Response:
+def error_response(
+    status: int, code: str, message: str, headers: dict[str, str] | None = None, **fields: Any
+) -> Response:
     """An error response with :func:`error_body`."""
     body = orjson.dumps(error_body(code, message, **fields))
     return Response(body, status_code=status, media_type="application/json", headers=headers)
@@ -110,9 +112,11 @@ def _defect(what: str, exc: BaseException) -> Response:
     """A defect, never an expected outcome: its traceback in the log, and a 500
     ``internal_error`` in the one shape that names only the exception's type."""
     log.error("%s failed unexpectedly", what, exc_info=exc)
-    return error_response(500, "internal_error", f"{what} failed unexpectedly "
-                                                 f"({type(exc).__name__}); please report "
-                                                 "this request")
+    return error_response(
+        500,
+        "internal_error",
+        f"{what} failed unexpectedly ({type(exc).__name__}); please report this request",
+    )
 
 
 def _planning_error(exc: PlanningError, timeout_s: float) -> Response:
@@ -121,8 +125,12 @@ def _planning_error(exc: PlanningError, timeout_s: float) -> Response:
     if isinstance(exc, InvalidJSON):
         return error_response(400, code, message, **d)
     if isinstance(exc, PlanningFailed) and exc.reason in ("timeout", "cancelled"):
-        return error_response(503, "timeout", f"planning exceeded the server's time budget "
-                                              f"of {timeout_s:g} s", reason="timeout")
+        return error_response(
+            503,
+            "timeout",
+            f"planning exceeded the server's time budget of {timeout_s:g} s",
+            reason="timeout",
+        )
     return error_response(422, code, message, **d)
 
 
@@ -156,8 +164,9 @@ class BodyLimit:
             chunks.append(chunk)
             if not message.get("more_body", False):
                 break
-        replay: list[dict] = [{"type": "http.request", "body": b"".join(chunks),
-                               "more_body": False}]
+        replay: list[dict] = [
+            {"type": "http.request", "body": b"".join(chunks), "more_body": False}
+        ]
 
         async def replayed_receive() -> dict:
             return replay.pop() if replay else await receive()
@@ -165,12 +174,20 @@ class BodyLimit:
         await self.app(scope, replayed_receive, send)
 
     async def _reject(self, send) -> None:
-        body = orjson.dumps(error_body("payload_too_large",
-                                       f"the request body exceeds {self.limit} bytes"))
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"),
-                                (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})
+        body = orjson.dumps(
+            error_body("payload_too_large", f"the request body exceeds {self.limit} bytes")
+        )
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
 
@@ -202,11 +219,17 @@ class AccessLog:
             await self.app(scope, receive, watching_send)
         finally:
             if access_log.isEnabledFor(logging.INFO):
-                access_log.info(json.dumps({
-                    "method": scope.get("method"), "path": scope.get("path"),
-                    "status": seen["status"],
-                    "duration_ms": round((time.perf_counter() - t0) * 1e3, 3),
-                    "planning_ms": seen["planning_ms"]}))
+                access_log.info(
+                    json.dumps(
+                        {
+                            "method": scope.get("method"),
+                            "path": scope.get("path"),
+                            "status": seen["status"],
+                            "duration_ms": round((time.perf_counter() - t0) * 1e3, 3),
+                            "planning_ms": seen["planning_ms"],
+                        }
+                    )
+                )
 
 
 def _json_media(content_type: str | None) -> bool:
@@ -214,8 +237,9 @@ def _json_media(content_type: str | None) -> bool:
     if not content_type:
         return True
     media = content_type.split(";")[0].strip().lower()
-    return media == "application/json" or (media.startswith("application/")
-                                            and media.endswith("+json"))
+    return media == "application/json" or (
+        media.startswith("application/") and media.endswith("+json")
+    )
 
 
 def _validated(body: bytes) -> PlanRequest:
@@ -226,8 +250,9 @@ def _validated(body: bytes) -> PlanRequest:
     return request
 
 
-def _plan_document(request: PlanRequest, budget: Budget, msgpack_wanted: bool,
-                   arrays: str) -> tuple[bytes, str, float]:
+def _plan_document(
+    request: PlanRequest, budget: Budget, msgpack_wanted: bool, arrays: str
+) -> tuple[bytes, str, float]:
     """In a worker thread: plan and encode.  Returns (payload, media type, planning_ms);
     raises the planner's errors."""
     budget.check("before planning")
@@ -260,8 +285,11 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         configure_logging(settings.log_level)  # in each worker process
-        log.info("vsplan %s serving with settings %s", package_version(),
-                 json.dumps(settings.__dict__, sort_keys=True))
+        log.info(
+            "vsplan %s serving with settings %s",
+            package_version(),
+            json.dumps(settings.__dict__, sort_keys=True),
+        )
         from vsplan.planner.timing_law import warm_up
 
         await run_in_threadpool(warm_up)  # the first plan does not pay the solver's import
@@ -272,8 +300,8 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
         title="vsplan",
         version=package_version(),
         description="Image-space path planning for visual servoing: camera paths that keep "
-                    "every mark in view and avoid self-occlusions, with C2 image "
-                    "trajectories to track (docs/api.md).",
+        "every mark in view and avoid self-occlusions, with C2 image "
+        "trajectories to track (docs/api.md).",
         lifespan=lifespan,
     )
     app.state.settings = settings
@@ -285,15 +313,19 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
         first = errors[0] if errors else {}
         loc = [str(x) for x in first.get("loc", ())]
         name = ".".join(loc[1:]) or None
-        return error_response(422, "invalid_input",
-                              f"{name or 'request'}: {first.get('msg', 'invalid')}",
-                              field=name)
+        return error_response(
+            422, "invalid_input", f"{name or 'request'}: {first.get('msg', 'invalid')}", field=name
+        )
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request, exc: StarletteHTTPException) -> Response:
         codes = {404: "not_found", 405: "method_not_allowed"}
-        return error_response(exc.status_code, codes.get(exc.status_code, "http_error"),
-                              str(exc.detail), headers=getattr(exc, "headers", None))
+        return error_response(
+            exc.status_code,
+            codes.get(exc.status_code, "http_error"),
+            str(exc.detail),
+            headers=getattr(exc, "headers", None),
+        )
 
     @app.exception_handler(Exception)
     async def defect(request, exc: Exception) -> Response:
@@ -308,34 +340,69 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
         400: {"model": ErrorModel, "description": "the body is not JSON (invalid_json)"},
         413: {"model": ErrorModel, "description": "request body too large"},
         415: {"model": ErrorModel, "description": "Content-Type is not application/json"},
-        422: {"model": ErrorModel, "description": "invalid request, too expensive, or no "
-                                                  "plan (docs/api.md)"},
-        503: {"model": ErrorModel, "description": "time budget exceeded (timeout), or no "
-                                                  "planning slot (overloaded)"},
+        422: {
+            "model": ErrorModel,
+            "description": "invalid request, too expensive, or no plan (docs/api.md)",
+        },
+        503: {
+            "model": ErrorModel,
+            "description": "time budget exceeded (timeout), or no planning slot (overloaded)",
+        },
     }
 
-    @app.post("/plan", response_model=PlanResponseModel, summary="Plan image trajectories",
-              responses={**errors_doc, 200: {"content": {MSGPACK: {"schema": {
-                  "type": "string", "format": "binary",
-                  "description": "with Accept: application/msgpack -- the same document as "
-                                 "MessagePack, each numeric array {dtype: '<f8', shape, "
-                                 "data: raw C-order bytes (bin)} (docs/api.md)"}}}}},
-              openapi_extra={"requestBody": {"required": True, "content": {
-                  "application/json": {"schema": {
-                      "$ref": "#/components/schemas/PlanRequestModel"}}}}})
-    async def post_plan(http: Request,
-                        arrays: Literal["lists", "base64"] = Query(
-            "lists", description="encoding of the plan's numeric arrays in a JSON response: "
-                                 "nested lists (the contract) or base64 EncodedArrays -- "
-                                 "the same float64 values, ~2.5x smaller and ~10x cheaper "
-                                 "to parse; ignored when the Accept header asks for "
-                                 "MessagePack (raw bytes)")) -> Response:
+    @app.post(
+        "/plan",
+        response_model=PlanResponseModel,
+        summary="Plan image trajectories",
+        responses={
+            **errors_doc,
+            200: {
+                "content": {
+                    MSGPACK: {
+                        "schema": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": (
+                                "with Accept: application/msgpack -- the same document as "
+                                "MessagePack, each numeric array {dtype: '<f8', shape, "
+                                "data: raw C-order bytes (bin)} (docs/api.md)"
+                            ),
+                        }
+                    }
+                }
+            },
+        },
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {
+                    "application/json": {
+                        "schema": {"$ref": "#/components/schemas/PlanRequestModel"}
+                    }
+                },
+            }
+        },
+    )
+    async def post_plan(
+        http: Request,
+        arrays: Literal["lists", "base64"] = Query(
+            "lists",
+            description="encoding of the plan's numeric arrays in a JSON response: "
+            "nested lists (the contract) or base64 EncodedArrays -- "
+            "the same float64 values, ~2.5x smaller and ~10x cheaper "
+            "to parse; ignored when the Accept header asks for "
+            "MessagePack (raw bytes)",
+        ),
+    ) -> Response:
         t0 = time.perf_counter()
         if not _json_media(http.headers.get("content-type")):
-            return error_response(415, "unsupported_media_type",
-                                  f"the request body must be JSON (Content-Type: "
-                                  f"application/json), not "
-                                  f"{http.headers.get('content-type', '')[:100]!r}")
+            return error_response(
+                415,
+                "unsupported_media_type",
+                f"the request body must be JSON (Content-Type: "
+                f"application/json), not "
+                f"{http.headers.get('content-type', '')[:100]!r}",
+            )
         body = await http.body()
         # decided before queueing for a planning slot: what is not JSON, invalid or beyond
         # a static limit is answered at once (large bodies are parsed off the event loop)
@@ -351,45 +418,70 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
         watcher = asyncio.ensure_future(_disconnected(http))  # the client may leave anytime
         cancel = threading.Event()
         try:
-            return await _plan_in_slot(request, slot, watcher, cancel, t0,
-                                       wants_msgpack(http.headers.get("accept", "")), arrays)
+            return await _plan_in_slot(
+                request,
+                slot,
+                watcher,
+                cancel,
+                t0,
+                wants_msgpack(http.headers.get("accept", "")),
+                arrays,
+            )
         except asyncio.CancelledError:
             cancel.set()  # the handler itself was cancelled (server shutdown): so is the plan
             raise
         finally:
             watcher.cancel()
 
-    async def _plan_in_slot(request: PlanRequest, slot: asyncio.Semaphore,
-                            watcher: asyncio.Future, cancel: threading.Event, t0: float,
-                            msgpack_wanted: bool, arrays: str) -> Response:
+    async def _plan_in_slot(
+        request: PlanRequest,
+        slot: asyncio.Semaphore,
+        watcher: asyncio.Future,
+        cancel: threading.Event,
+        t0: float,
+        msgpack_wanted: bool,
+        arrays: str,
+    ) -> Response:
         acquire = asyncio.ensure_future(slot.acquire())
-        await asyncio.wait({acquire, watcher}, timeout=settings.timeout_s,
-                           return_when=asyncio.FIRST_COMPLETED)
+        await asyncio.wait(
+            {acquire, watcher}, timeout=settings.timeout_s, return_when=asyncio.FIRST_COMPLETED
+        )
         if not acquire.done() or acquire.cancelled():
             acquire.cancel()
             if watcher.done():
                 return Response(status_code=499)  # the client left while queued
-            return error_response(503, "overloaded",
-                                  f"no planning slot became free within the time budget "
-                                  f"of {settings.timeout_s:g} s", reason="overloaded",
-                                  headers={"retry-after": "1"})
+            return error_response(
+                503,
+                "overloaded",
+                f"no planning slot became free within the time budget of {settings.timeout_s:g} s",
+                reason="overloaded",
+                headers={"retry-after": "1"},
+            )
         left = settings.timeout_s - (time.perf_counter() - t0)
         if left < MIN_BUDGET_FRACTION * settings.timeout_s:  # queued nearly all its budget
             slot.release()
-            return error_response(503, "overloaded",
-                                  f"a planning slot became free only {left:.2g} s before the "
-                                  f"time budget of {settings.timeout_s:g} s ran out",
-                                  reason="overloaded", headers={"retry-after": "1"})
+            return error_response(
+                503,
+                "overloaded",
+                f"a planning slot became free only {left:.2g} s before the "
+                f"time budget of {settings.timeout_s:g} s ran out",
+                reason="overloaded",
+                headers={"retry-after": "1"},
+            )
         budget = Budget(left, cancel)
-        work = asyncio.ensure_future(run_in_threadpool(
-            _plan_document, request, budget, msgpack_wanted, arrays))
+        work = asyncio.ensure_future(
+            run_in_threadpool(_plan_document, request, budget, msgpack_wanted, arrays)
+        )
         # the slot is the thread's until the thread ends, not the response's
         work.add_done_callback(lambda _: slot.release())
         if recycle:
             work.add_done_callback(lambda _: _recycle_if_large(settings.recycle_mib))
         if not watcher.done():
-            await asyncio.wait({work, watcher}, timeout=budget.remaining() + GRACE_S,
-                               return_when=asyncio.FIRST_COMPLETED)
+            await asyncio.wait(
+                {work, watcher},
+                timeout=budget.remaining() + GRACE_S,
+                return_when=asyncio.FIRST_COMPLETED,
+            )
         if not work.done():
             cancel.set()  # the planner stops at its next budget check
             started = time.perf_counter()
@@ -397,25 +489,31 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
             work.add_done_callback(lambda task: _consume(task, started, gone))
             if gone:
                 return Response(status_code=499)  # nobody is listening
-            return error_response(503, "timeout", f"planning exceeded the server's time "
-                                                  f"budget of {settings.timeout_s:g} s",
-                                  reason="timeout")
+            return error_response(
+                503,
+                "timeout",
+                f"planning exceeded the server's time budget of {settings.timeout_s:g} s",
+                reason="timeout",
+            )
         try:
             payload, media, planning_ms = work.result()
         except PlanningError as exc:
             return _planning_error(exc, settings.timeout_s)
         except Exception as exc:  # a defect of the planner: say so, in the one shape
             return _defect("the planner", exc)
-        return Response(payload, media_type=media, headers={
-            "x-planning-ms": f"{planning_ms:.3f}", "vary": "accept"})
+        return Response(
+            payload,
+            media_type=media,
+            headers={"x-planning-ms": f"{planning_ms:.3f}", "vary": "accept"},
+        )
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
-            doc = get_openapi(title=app.title, version=app.version,
-                              description=app.description, routes=app.routes)
+            doc = get_openapi(
+                title=app.title, version=app.version, description=app.description, routes=app.routes
+            )
             schemas = doc.setdefault("components", {}).setdefault("schemas", {})
-            req = PlanRequestModel.model_json_schema(
-                ref_template="#/components/schemas/{model}")
+            req = PlanRequestModel.model_json_schema(ref_template="#/components/schemas/{model}")
             schemas.update(req.pop("$defs", {}))
             schemas["PlanRequestModel"] = req
             app.openapi_schema = doc
@@ -455,9 +553,13 @@ def _recycle_if_large(limit_mib: float) -> None:
     if now - _RECYCLE_ASKED[0] < RECYCLE_RETRY_S:
         return
     _RECYCLE_ASKED[0] = now
-    log.warning("worker %d holds %.0f MiB (VSPLAN_RECYCLE_MIB %g): asking for fresh workers "
-                "(each starts before the one it replaces retires)", os.getpid(), rss,
-                limit_mib)
+    log.warning(
+        "worker %d holds %.0f MiB (VSPLAN_RECYCLE_MIB %g): asking for fresh workers "
+        "(each starts before the one it replaces retires)",
+        os.getpid(),
+        rss,
+        limit_mib,
+    )
     os.kill(os.getppid(), signal.SIGHUP)
 
 
@@ -469,13 +571,16 @@ def _consume(task: asyncio.Future, abandoned_at: float, client_gone: bool) -> No
     late = time.perf_counter() - abandoned_at
     exc = None if task.cancelled() else task.exception()
     if isinstance(exc, PlanningFailed) and exc.reason in ("cancelled", "timeout"):
-        log.warning("an abandoned plan (%s) stopped: %s, %.3f s after it was abandoned", why,
-                    exc.reason, late)
+        log.warning(
+            "an abandoned plan (%s) stopped: %s, %.3f s after it was abandoned",
+            why,
+            exc.reason,
+            late,
+        )
     elif exc is None or isinstance(exc, PlanningError):
         log.warning("an abandoned plan (%s) ended %.3f s after it was abandoned", why, late)
     else:
         log.error("an abandoned plan failed: %r", exc)
-
 
 
 def _encoded_arrays(value: Any, data: Callable[[np.ndarray], Any]) -> Any:

@@ -49,8 +49,9 @@ def _plan_one(request: Any, server: str | None = None) -> tuple[bool, dict[str, 
         except PlanningError as exc:
             return False, {"status": "error", **exc.to_dict()}
     except Exception as exc:  # reported as an error object, never hidden
-        return False, _error("internal_error", f"{type(exc).__name__}: {exc}",
-                             exception=type(exc).__name__)
+        return False, _error(
+            "internal_error", f"{type(exc).__name__}: {exc}", exception=type(exc).__name__
+        )
 
 
 def _plan_remote(request: Any, server: str) -> tuple[bool, dict[str, Any]]:
@@ -93,8 +94,7 @@ def _read_json(path: str) -> tuple[Any, dict[str, Any] | None]:
     try:
         return parse_json(data), None
     except InvalidJSON as exc:
-        return None, {"status": "error", **exc.to_dict(),
-                      "message": f"{shown}: {exc.message}"}
+        return None, {"status": "error", **exc.to_dict(), "message": f"{shown}: {exc.message}"}
 
 
 #: The longest output file stem of ``vsplan plan --scene`` (characters; and at most
@@ -149,7 +149,7 @@ def _output_name(scene: Any, path: str, taken: set[str]) -> str:
 def _one_line(text: Any, limit: int = 300) -> str:
     """``text`` on one printable line of at most ``limit`` characters."""
     line = _printable(" ".join(str(text).split()))
-    return line if len(line) <= limit else line[:limit - 3] + "..."
+    return line if len(line) <= limit else line[: limit - 3] + "..."
 
 
 def _plan_scene_file(path: str, server: str | None) -> tuple[Any, bool, dict[str, Any]]:
@@ -158,13 +158,22 @@ def _plan_scene_file(path: str, server: str | None) -> tuple[Any, bool, dict[str
     if err is not None:
         return None, False, err
     if not isinstance(scene, dict):
-        return None, False, _error("invalid_input",
-                                   f"{_printable(path)} is not a scene (a JSON object)")
+        return (
+            None,
+            False,
+            _error("invalid_input", f"{_printable(path)} is not a scene (a JSON object)"),
+        )
     missing = [k for k in ("camera", "initial", "desired") if k not in scene]
     if missing:
-        return scene, False, _error("invalid_input",
-                                    f"{_printable(path)}: the scene has no '{missing[0]}' "
-                                    "(docs/scene-format.md)", field=missing[0])
+        return (
+            scene,
+            False,
+            _error(
+                "invalid_input",
+                f"{_printable(path)}: the scene has no '{missing[0]}' (docs/scene-format.md)",
+                field=missing[0],
+            ),
+        )
     ok, body = _plan_one(request_from_scene(scene), server)
     return scene, ok, body
 
@@ -189,8 +198,10 @@ def _plan_scenes(paths: Sequence[str], out: Path, server: str | None) -> int:
             print(f"{shown}: ok  {_summary(body)}")
         else:
             reason = f" {body['reason']}" if body.get("reason") else ""
-            print(f"{shown}: {body.get('code', 'error')}{reason}: "
-                  f"{_one_line(body.get('message', ''))}")
+            print(
+                f"{shown}: {body.get('code', 'error')}{reason}: "
+                f"{_one_line(body.get('message', ''))}"
+            )
     return 0 if all_ok else 1
 
 
@@ -198,16 +209,21 @@ def _summary(body: dict[str, Any]) -> str:
     """The figures of a planned response, for its line of ``vsplan plan --scene``."""
     try:
         d = body["diagnostics"]
-        return (f"N={len(body['times'])}  {d['planning_ms']:.1f} ms  "
-                f"min_border={d['min_border_px']:.1f} px  escapes={d['escapes']}")
+        return (
+            f"N={len(body['times'])}  {d['planning_ms']:.1f} ms  "
+            f"min_border={d['min_border_px']:.1f} px  escapes={d['escapes']}"
+        )
     except (KeyError, TypeError, ValueError):  # a service's body without the figures
         return "(no diagnostics)"
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
     if args.server is not None and not args.server.startswith(("http://", "https://")):
-        print(f"vsplan plan: --server must be an http:// or https:// URL, got "
-              f"{_one_line(args.server)}", file=sys.stderr)
+        print(
+            f"vsplan plan: --server must be an http:// or https:// URL, got "
+            f"{_one_line(args.server)}",
+            file=sys.stderr,
+        )
         return 2
     if args.scene:
         if args.request is not None:
@@ -220,8 +236,11 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            print(f"vsplan plan: cannot create the output folder {_printable(str(out))}: "
-                  f"{exc.strerror or exc}", file=sys.stderr)
+            print(
+                f"vsplan plan: cannot create the output folder {_printable(str(out))}: "
+                f"{exc.strerror or exc}",
+                file=sys.stderr,
+            )
             return 2
         return _plan_scenes(args.scene, out, args.server)
     if args.request is None:
@@ -241,9 +260,16 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     try:
         base = Settings.from_env()
-        overrides = {k: v for k, v in (("host", args.host), ("port", args.port),
-                                       ("workers", args.workers), ("timeout_s", args.timeout))
-                     if v is not None}
+        overrides = {
+            k: v
+            for k, v in (
+                ("host", args.host),
+                ("port", args.port),
+                ("workers", args.workers),
+                ("timeout_s", args.timeout),
+            )
+            if v is not None
+        }
         settings = Settings(**{**base.__dict__, **overrides})
         settings.check()
     except SettingsError as exc:
@@ -258,11 +284,17 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     os.environ["VSPLAN_SUPERVISED"] = "1"  # workers may retire (server/app.py)
     # the protocol adds header and body read timeouts to uvicorn's keep-alive timeout
     # (server/protocol.py); all three are in the settings
-    config = uvicorn.Config("vsplan.server.app:create_app", factory=True, host=settings.host,
-                            port=settings.port, workers=settings.workers, access_log=False,
-                            log_level=settings.log_level,
-                            http="vsplan.server.protocol:TimedHttpToolsProtocol",
-                            timeout_keep_alive=max(1, math.ceil(settings.keepalive_s)))
+    config = uvicorn.Config(
+        "vsplan.server.app:create_app",
+        factory=True,
+        host=settings.host,
+        port=settings.port,
+        workers=settings.workers,
+        access_log=False,
+        log_level=settings.log_level,
+        http="vsplan.server.protocol:TimedHttpToolsProtocol",
+        timeout_keep_alive=max(1, math.ceil(settings.keepalive_s)),
+    )
     # uvicorn's supervisor even for one worker: it replaces a worker that has exited (one
     # that recycles itself above VSPLAN_RECYCLE_MIB, or one that died)
     try:
@@ -275,26 +307,43 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``plan`` and ``serve`` to the ``vsplan`` sub-commands (``vsplan.cli``)."""
-    pp = sub.add_parser("plan", help="plan image trajectories from a request or scene files",
-                        description="Plan from a JSON request (printed response) or from "
-                                    "scene files (one response file each in --out).")
+    pp = sub.add_parser(
+        "plan",
+        help="plan image trajectories from a request or scene files",
+        description="Plan from a JSON request (printed response) or from "
+        "scene files (one response file each in --out).",
+    )
     pp.add_argument("request", nargs="?", help="request JSON file ('-' for stdin)")
-    pp.add_argument("--scene", nargs="+", metavar="SCENE.json",
-                    help="scene files; the request is built from their camera, initial, "
-                         "desired, plane and occlusions")
+    pp.add_argument(
+        "--scene",
+        nargs="+",
+        metavar="SCENE.json",
+        help="scene files; the request is built from their camera, initial, "
+        "desired, plane and occlusions",
+    )
     pp.add_argument("--out", metavar="DIR", help="output folder for --scene")
     pp.add_argument("--indent", type=int, default=None, help="indent the printed JSON")
-    pp.add_argument("--server", metavar="URL",
-                    help="plan through a running service (e.g. http://127.0.0.1:8000) "
-                         "instead of in-process")
+    pp.add_argument(
+        "--server",
+        metavar="URL",
+        help="plan through a running service (e.g. http://127.0.0.1:8000) instead of in-process",
+    )
     pp.set_defaults(func=_cmd_plan)
-    sp = sub.add_parser("serve", help="run the HTTP service (POST /plan, GET /health)",
-                        description="Run the HTTP service with uvicorn.  Options override "
-                                    "the VSPLAN_* environment variables (server/settings.py).")
+    sp = sub.add_parser(
+        "serve",
+        help="run the HTTP service (POST /plan, GET /health)",
+        description="Run the HTTP service with uvicorn.  Options override "
+        "the VSPLAN_* environment variables (server/settings.py).",
+    )
     sp.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
     sp.add_argument("--port", type=int, default=None, help="port (default 8000)")
-    sp.add_argument("--workers", type=int, default=None,
-                    help="worker processes (default 1; planning is CPU-bound)")
-    sp.add_argument("--timeout", type=float, default=None,
-                    help="time budget of one plan, seconds (default 10)")
+    sp.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes (default 1; planning is CPU-bound)",
+    )
+    sp.add_argument(
+        "--timeout", type=float, default=None, help="time budget of one plan, seconds (default 10)"
+    )
     sp.set_defaults(func=_cmd_serve)

@@ -105,25 +105,33 @@ class TimedHttpToolsProtocol(HttpToolsProtocol):
             self.cycle.keep_alive = False
             self.flow.pause_reading()
             return
-        self._write_error(400, b"Bad Request", "bad_request",
-                          f"the request is not valid HTTP/1.1 ({msg.rstrip('.')})")
+        self._write_error(
+            400,
+            b"Bad Request",
+            "bad_request",
+            f"the request is not valid HTTP/1.1 ({msg.rstrip('.')})",
+        )
 
     def _write_error(self, status: int, phrase: bytes, code: str, message: str) -> None:
         body = orjson.dumps(error_body(code, message))
-        self.transport.write(b"HTTP/1.1 " + str(status).encode() + b" " + phrase + b"\r\n"
-                             b"content-type: application/json\r\n"
-                             b"connection: close\r\n"
-                             b"content-length: " + str(len(body)).encode() + b"\r\n\r\n"
-                             + body)
+        self.transport.write(
+            b"HTTP/1.1 " + str(status).encode() + b" " + phrase + b"\r\n"
+            b"content-type: application/json\r\n"
+            b"connection: close\r\n"
+            b"content-length: " + str(len(body)).encode() + b"\r\n\r\n" + body
+        )
         self.transport.close()
 
     def _headers_too_slow(self) -> None:
         self._read_timer = None
         if self.transport.is_closing() or self._answering():
             return
-        self._write_error(408, b"Request Timeout", "request_timeout",
-                          f"the request's headers did not arrive within "
-                          f"{self._header_timeout:g} s")
+        self._write_error(
+            408,
+            b"Request Timeout",
+            "request_timeout",
+            f"the request's headers did not arrive within {self._header_timeout:g} s",
+        )
 
     def _body_too_slow(self) -> None:
         self._read_timer = None

@@ -27,8 +27,7 @@ from vsplan.planner.request import (
 )
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
-Pixel = Annotated[list[Finite], Field(min_length=2, max_length=2,
-                                      description="[u, v] pixels")]
+Pixel = Annotated[list[Finite], Field(min_length=2, max_length=2, description="[u, v] pixels")]
 Index = Annotated[int, Field(ge=0, lt=MAX_MARKS)]
 
 
@@ -45,16 +44,18 @@ class CameraModel(_Strict):
     cy: Finite = Field(description="principal point v, pixels")
     skew: Finite = Field(0.0, description="skew, pixels")
     width: Finite = Field(ge=MIN_PIXELS, description="image width, pixels (0 <= u <= width)")
-    height: Finite = Field(ge=MIN_PIXELS,
-                           description="image height, pixels (0 <= v <= height)")
+    height: Finite = Field(ge=MIN_PIXELS, description="image height, pixels (0 <= v <= height)")
 
 
 class VisibilityModel(_Strict):
     """The visibility barrier V1 (paper §3.5.1)."""
 
     enabled: bool = Field(DEFAULTS["visibility"]["enabled"], description="V1 on/off")
-    margin: Finite = Field(DEFAULTS["visibility"]["margin"], gt=0,
-                           description="alpha, pixels: V1 acts closer than this to a limit")
+    margin: Finite = Field(
+        DEFAULTS["visibility"]["margin"],
+        gt=0,
+        description="alpha, pixels: V1 acts closer than this to a limit",
+    )
     weight: Finite = Field(DEFAULTS["visibility"]["weight"], gt=0, description="gamma")
 
 
@@ -62,11 +63,13 @@ class OcclusionModel(_Strict):
     """A self-occlusion constraint (paper §3.5.2, eq. 21)."""
 
     point: Index = Field(description="the mark that must stay out of the polygon")
-    polygon: list[Index] = Field(min_length=3, max_length=MAX_MARKS,
-                                 description="marks forming the polygon, in order")
+    polygon: list[Index] = Field(
+        min_length=3, max_length=MAX_MARKS, description="marks forming the polygon, in order"
+    )
     min_distance: Finite = Field(ge=0, description="zeta, pixels: signed distance >= this")
-    influence: Finite = Field(DEFAULTS["occlusion"]["influence"], gt=0,
-                              description="l, pixels: V2 acts below zeta + l")
+    influence: Finite = Field(
+        DEFAULTS["occlusion"]["influence"], gt=0, description="l, pixels: V2 acts below zeta + l"
+    )
     weight: Finite = Field(DEFAULTS["occlusion"]["weight"], gt=0, description="chi")
 
 
@@ -79,65 +82,111 @@ class TimingModel(_Strict):
     law: Literal["rest_to_rest", "constant_speed"] = Field(
         DEFAULTS["timing"]["law"],
         description="rest_to_rest: time-optimal under the limits, starting and ending at "
-                    "rest; constant_speed: the paper's law (one full step per frame period)")
-    d_star: Limit = Field(DEFAULTS["timing"]["d_star"],
-                          description="estimate of d*, metres (converts the linear limits)")
-    max_speed: list[Limit] = Field(DEFAULTS["timing"]["max_speed"], min_length=2,
-                                   max_length=2,
-                                   description="[m/s, rad/s] of the camera twist")
-    max_acceleration: list[Limit] = Field(DEFAULTS["timing"]["max_acceleration"],
-                                          min_length=2, max_length=2,
-                                          description="[m/s^2, rad/s^2] of the camera twist")
-    max_image_speed: Limit = Field(DEFAULTS["timing"]["max_image_speed"],
-                                   description="px/s of any mark")
+        "rest; constant_speed: the paper's law (one full step per frame period)",
+    )
+    d_star: Limit = Field(
+        DEFAULTS["timing"]["d_star"],
+        description="estimate of d*, metres (converts the linear limits)",
+    )
+    max_speed: list[Limit] = Field(
+        DEFAULTS["timing"]["max_speed"],
+        min_length=2,
+        max_length=2,
+        description="[m/s, rad/s] of the camera twist",
+    )
+    max_acceleration: list[Limit] = Field(
+        DEFAULTS["timing"]["max_acceleration"],
+        min_length=2,
+        max_length=2,
+        description="[m/s^2, rad/s^2] of the camera twist",
+    )
+    max_image_speed: Limit = Field(
+        DEFAULTS["timing"]["max_image_speed"], description="px/s of any mark"
+    )
 
 
 class PlanRequestModel(_Strict):
     """A planning request (``docs/api.md``)."""
 
     camera: CameraModel = Field(description="intrinsics and image size, pixels")
-    initial: list[Pixel] = Field(min_length=1, max_length=MAX_MARKS,
-                                 description="the n marks in the initial image, pixels")
-    desired: list[Pixel] = Field(min_length=1, max_length=MAX_MARKS,
-                                 description="the same marks in the desired image, pixels")
+    initial: list[Pixel] = Field(
+        min_length=1, max_length=MAX_MARKS, description="the n marks in the initial image, pixels"
+    )
+    desired: list[Pixel] = Field(
+        min_length=1,
+        max_length=MAX_MARKS,
+        description="the same marks in the desired image, pixels",
+    )
     plane: list[Index] | None = Field(
-        None, max_length=MAX_MARKS,
+        None,
+        max_length=MAX_MARKS,
         description=">= 4 marks on the reference plane (homography route), exactly 3 "
-                    "(general target, n >= 8), or null (general target, triple chosen)")
-    visibility: VisibilityModel = Field(default_factory=lambda: VisibilityModel.model_validate({}),
-                                        description="the visibility barrier V1")
-    occlusions: list[OcclusionModel] = Field(default_factory=list, max_length=MAX_OCCLUSIONS,
-                                             description="self-occlusion constraints (V2)")
-    step: Finite = Field(DEFAULTS["step"], ge=STEP_RANGE[0], le=STEP_RANGE[1],
-                         description="epsilon, the length of a full step, in Upsilon units")
-    frame_period: Finite = Field(DEFAULTS["frame_period"], ge=FRAME_PERIOD_RANGE[0],
-                                 le=FRAME_PERIOD_RANGE[1],
-                                 description="T, seconds per full step")
+        "(general target, n >= 8), or null (general target, triple chosen)",
+    )
+    visibility: VisibilityModel = Field(
+        default_factory=lambda: VisibilityModel.model_validate({}),
+        description="the visibility barrier V1",
+    )
+    occlusions: list[OcclusionModel] = Field(
+        default_factory=list,
+        max_length=MAX_OCCLUSIONS,
+        description="self-occlusion constraints (V2)",
+    )
+    step: Finite = Field(
+        DEFAULTS["step"],
+        ge=STEP_RANGE[0],
+        le=STEP_RANGE[1],
+        description="epsilon, the length of a full step, in Upsilon units",
+    )
+    frame_period: Finite = Field(
+        DEFAULTS["frame_period"],
+        ge=FRAME_PERIOD_RANGE[0],
+        le=FRAME_PERIOD_RANGE[1],
+        description="T, seconds per full step",
+    )
     boundary: Literal["natural", "clamped"] | None = Field(
-        None, description="spline end conditions of the constant_speed law (null: natural); "
-                          "the rest_to_rest law is clamped ('natural' is refused with it)")
-    max_iterations: int = Field(DEFAULTS["max_iterations"], ge=1, le=MAX_ITERATIONS,
-                                description="bound on potential-field steps")
-    seed: int = Field(DEFAULTS["seed"], ge=0, lt=2**63,
-                      description="seed of the escape's random component")
-    max_residual_px: Finite = Field(DEFAULTS["max_residual_px"], gt=0,
-                                    description="largest accepted RMS reconstruction "
-                                                "residual, pixels")
-    refine: StrictBool = Field(DEFAULTS["refine"],
-                         description="smooth the potential-field path with the CasADi NLP "
-                                     "(barriers as hard constraints); method 'refined' if "
-                                     "that lowers the smoothness cost")
-    noise_px: Finite = Field(DEFAULTS["noise_px"], ge=0, le=MAX_NOISE_PX,
-                             description="declared sigma of the pixel measurements; the "
-                                         "safety clearances are 0.5 + 3 sigma px and, when "
-                                         "max_residual_px is not given, it is max(1, 2.5 "
-                                         "sigma)")
-    timing: TimingModel = Field(default_factory=lambda: TimingModel.model_validate({}),
-                                description="the timing law")
-    rescue: StrictBool = Field(DEFAULTS["rescue"],
-                         description="when the potential field ends in a local minimum or "
-                                     "runs out of iterations, solve the NLP from the "
-                                     "straight line instead (method 'rescued')")
+        None,
+        description="spline end conditions of the constant_speed law (null: natural); "
+        "the rest_to_rest law is clamped ('natural' is refused with it)",
+    )
+    max_iterations: int = Field(
+        DEFAULTS["max_iterations"],
+        ge=1,
+        le=MAX_ITERATIONS,
+        description="bound on potential-field steps",
+    )
+    seed: int = Field(
+        DEFAULTS["seed"], ge=0, lt=2**63, description="seed of the escape's random component"
+    )
+    max_residual_px: Finite = Field(
+        DEFAULTS["max_residual_px"],
+        gt=0,
+        description="largest accepted RMS reconstruction residual, pixels",
+    )
+    refine: StrictBool = Field(
+        DEFAULTS["refine"],
+        description="smooth the potential-field path with the CasADi NLP "
+        "(barriers as hard constraints); method 'refined' if "
+        "that lowers the smoothness cost",
+    )
+    noise_px: Finite = Field(
+        DEFAULTS["noise_px"],
+        ge=0,
+        le=MAX_NOISE_PX,
+        description="declared sigma of the pixel measurements; the "
+        "safety clearances are 0.5 + 3 sigma px and, when "
+        "max_residual_px is not given, it is max(1, 2.5 "
+        "sigma)",
+    )
+    timing: TimingModel = Field(
+        default_factory=lambda: TimingModel.model_validate({}), description="the timing law"
+    )
+    rescue: StrictBool = Field(
+        DEFAULTS["rescue"],
+        description="when the potential field ends in a local minimum or "
+        "runs out of iterations, solve the NLP from the "
+        "straight line instead (method 'rescued')",
+    )
 
 
 class EncodedArrayModel(BaseModel):
@@ -147,8 +196,10 @@ class EncodedArrayModel(BaseModel):
 
     dtype: Literal["<f8"] = Field(description="always little-endian float64")
     shape: list[int] = Field(description="the array's shape")
-    data: str = Field(description="base64 (RFC 4648) of the C-order bytes (in MessagePack: "
-                                  "the bytes themselves, a bin)")
+    data: str = Field(
+        description="base64 (RFC 4648) of the C-order bytes (in MessagePack: "
+        "the bytes themselves, a bin)"
+    )
 
 
 def _array(description: str) -> Any:
@@ -164,7 +215,8 @@ class SplineModel(BaseModel):
     breaks: Floats1 = _array("sample times, seconds")
     features_coefficients: Floats3 = _array(
         "scipy PPoly c (4, N-1, 2n): c[m, i] multiplies (t - breaks[i])**(3-m); "
-        "columns u1, v1, u2, v2, ...")
+        "columns u1, v1, u2, v2, ..."
+    )
     rho_coefficients: Floats3 = _array("PPoly c (4, N-1, n)")
 
 
@@ -204,12 +256,15 @@ class DiagnosticsModel(BaseModel):
     influence_px: list[float] = Field(description="l used per occlusion, pixels")
     inserted_samples: int = Field(description="samples inserted to keep the splines feasible")
     refinement: RefinementModel | None = Field(
-        None, description="the NLP solve (refine or rescue), null when none ran")
+        None, description="the NLP solve (refine or rescue), null when none ran"
+    )
     timing: dict[str, Any] | None = Field(
-        None, description="the timing law: law, boundary, and for rest_to_rest its limits, "
-                          "the peaks measured on the splines (speed [m/s, rad/s], "
-                          "acceleration [m/s^2, rad/s^2], image_speed px/s, path_speed) and "
-                          "the uniform stretch applied")
+        None,
+        description="the timing law: law, boundary, and for rest_to_rest its limits, "
+        "the peaks measured on the splines (speed [m/s, rad/s], "
+        "acceleration [m/s^2, rad/s^2], image_speed px/s, path_speed) and "
+        "the uniform stretch applied",
+    )
     rounded_samples: int = Field(0, description="samples moved by the corner rounding")
 
 
@@ -234,21 +289,36 @@ class ErrorDetailModel(BaseModel):
     some codes add keys (``too_expensive``: ``limit``, ``value``, ``maximum``)."""
 
     model_config = ConfigDict(extra="allow")
-    code: Literal["invalid_json", "payload_too_large", "unsupported_media_type",
-                  "invalid_input", "degenerate_configuration", "reconstruction_failed",
-                  "planning_failed", "too_expensive", "timeout", "overloaded",
-                  "request_timeout", "not_found", "method_not_allowed", "http_error",
-                  "bad_request", "internal_error"] = Field(
+    code: Literal[
+        "invalid_json",
+        "payload_too_large",
+        "unsupported_media_type",
+        "invalid_input",
+        "degenerate_configuration",
+        "reconstruction_failed",
+        "planning_failed",
+        "too_expensive",
+        "timeout",
+        "overloaded",
+        "request_timeout",
+        "not_found",
+        "method_not_allowed",
+        "http_error",
+        "bad_request",
+        "internal_error",
+    ] = Field(
         description="400 invalid_json; 413 payload_too_large; 415 unsupported_media_type; "
-                    "422 invalid_input, degenerate_configuration, reconstruction_failed, "
-                    "planning_failed, too_expensive; 503 timeout, overloaded; 408 "
-                    "request_timeout; 404 not_found; 405 method_not_allowed")
+        "422 invalid_input, degenerate_configuration, reconstruction_failed, "
+        "planning_failed, too_expensive; 503 timeout, overloaded; 408 "
+        "request_timeout; 404 not_found; 405 method_not_allowed"
+    )
     message: str = Field(description="for a person; at most ~2000 characters")
     field: str | None = Field(description="the request field at fault, e.g. 'initial[3]'")
     reason: str | None = Field(
         description="planning_failed: local_minimum | max_iterations | infeasible_endpoint | "
-                    "spline_violation | numerical_error; timeout: timeout; overloaded: "
-                    "overloaded")
+        "spline_violation | numerical_error; timeout: timeout; overloaded: "
+        "overloaded"
+    )
 
 
 class ErrorModel(BaseModel):

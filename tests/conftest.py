@@ -36,11 +36,11 @@ class Truth:
 
     scene: dict
     K: np.ndarray
-    X: np.ndarray          # (n, 3) marks in F*, metres
-    R: np.ndarray          # *R_i
-    t: np.ndarray          # *t_i, metres
-    normal: np.ndarray     # n*
-    d_star: float          # metres
+    X: np.ndarray  # (n, 3) marks in F*, metres
+    R: np.ndarray  # *R_i
+    t: np.ndarray  # *t_i, metres
+    normal: np.ndarray  # n*
+    d_star: float  # metres
 
     @property
     def t_scaled(self) -> np.ndarray:
@@ -74,8 +74,9 @@ def truth_of(scene: dict, plane: list[int] | None = None) -> Truth:
     if d < 0:
         n, d = -n, -d
     pose = scene["initial_pose"]
-    return Truth(scene, K, X, np.array(pose["R"], dtype=float), np.array(pose["t"], dtype=float),
-                 n, d)
+    return Truth(
+        scene, K, X, np.array(pose["R"], dtype=float), np.array(pose["t"], dtype=float), n, d
+    )
 
 
 def request_of(scene: dict, **overrides) -> dict:
@@ -125,8 +126,7 @@ def exact_scene(scene: dict) -> dict:
     return ex
 
 
-def boundary_distance_brute(point: np.ndarray, polygon: np.ndarray,
-                            samples: int = 20000) -> float:
+def boundary_distance_brute(point: np.ndarray, polygon: np.ndarray, samples: int = 20000) -> float:
     """Unsigned distance of a point to a polygon's boundary by dense sampling of its edges
     (independent of the planner's geometry)."""
     s = np.linspace(0, 1, samples)[:, None]
@@ -150,9 +150,12 @@ def assert_constraints_hold(p, scene: dict, factor: int) -> None:
     from vsplan.planner.barriers import OcclusionConstraint, OcclusionGeometry
 
     W, H = scene["camera"]["width"], scene["camera"]["height"]
-    geo = OcclusionGeometry([OcclusionConstraint(o["point"], tuple(o["polygon"]),
-                                                 o["min_distance"])
-                             for o in scene["occlusions"]])
+    geo = OcclusionGeometry(
+        [
+            OcclusionConstraint(o["point"], tuple(o["polygon"]), o["min_distance"])
+            for o in scene["occlusions"]
+        ]
+    )
     zeta = np.array([o["min_distance"] for o in scene["occlusions"]])
     for frames in (p.features, spline_at(p, factor)):
         assert frames[..., 0].min() >= 0 and frames[..., 0].max() <= W
@@ -168,8 +171,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_serve(args: list[str], env: dict[str, str], stderr=subprocess.PIPE,
-                ulimit_kib: int | None = None) -> tuple[subprocess.Popen, str]:
+def start_serve(
+    args: list[str], env: dict[str, str], stderr=subprocess.PIPE, ulimit_kib: int | None = None
+) -> tuple[subprocess.Popen, str]:
     """``vsplan serve --port P *args`` on a free loopback port (under ``ulimit -v
     ulimit_kib`` when given), once ``/health`` answers; returns the process and its URL."""
     import httpx

@@ -34,7 +34,7 @@ def test_profile_is_zero_outside_c1_at_the_edge_and_infinite_at_the_constraint()
     # derivative by finite differences
     for x in (0.5, 5.0, 20.0, 39.0):
         h = 1e-6
-        fd = (barrier_profile(np.array([x + h]), w)[0] - barrier_profile(np.array([x - h]), w)[0])
+        fd = barrier_profile(np.array([x + h]), w)[0] - barrier_profile(np.array([x - h]), w)[0]
         assert barrier_profile(np.array([x]), w)[1][0] == pytest.approx(fd[0] / (2 * h), rel=1e-5)
 
 
@@ -62,14 +62,23 @@ def _check_visibility_gradient(px, margin):
         for k in range(2):
             e = np.zeros_like(px)
             e[j, k] = h
-            fd = (visibility_potential(px + e, W, HGT, margin)[0]
-                  - visibility_potential(px - e, W, HGT, margin)[0]) / (2 * h)
+            fd = (
+                visibility_potential(px + e, W, HGT, margin)[0]
+                - visibility_potential(px - e, W, HGT, margin)[0]
+            ) / (2 * h)
             assert g[j, k] == pytest.approx(fd, rel=1e-5, abs=1e-6)
 
 
-@pytest.mark.parametrize("p, inside", [([50.0, 50.0], True), ([150.0, 40.0], False),
-                                       ([-30.0, -30.0], False), ([99.0, 10.0], True),
-                                       ([60.0, 140.0], False)])
+@pytest.mark.parametrize(
+    "p, inside",
+    [
+        ([50.0, 50.0], True),
+        ([150.0, 40.0], False),
+        ([-30.0, -30.0], False),
+        ([99.0, 10.0], True),
+        ([60.0, 140.0], False),
+    ],
+)
 def test_polygon_distance_value_and_sign(p, inside):
     poly = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [20.0, 120.0]])
     d, _, _ = polygon_distance(np.array(p), poly)
@@ -94,16 +103,18 @@ def test_polygon_distance_gradient_matches_finite_differences():
             for k in range(2):
                 e = np.zeros_like(poly)
                 e[i, k] = h
-                fd = (polygon_distance(p, poly + e)[0]
-                      - polygon_distance(p, poly - e)[0]) / (2 * h)
+                fd = (polygon_distance(p, poly + e)[0] - polygon_distance(p, poly - e)[0]) / (2 * h)
                 assert gpoly[i, k] == pytest.approx(fd, abs=1e-5)
 
 
 def test_occlusion_potential_gradient_and_zone():
-    px = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0], [125.0, 50.0],
-                   [50.0, 160.0]])
-    cons = [OcclusionConstraint(4, (0, 1, 2, 3), 10.0, influence=20.0, weight=2.0),
-            OcclusionConstraint(5, (0, 1, 2, 3), 30.0, influence=40.0, weight=1.0)]
+    px = np.array(
+        [[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0], [125.0, 50.0], [50.0, 160.0]]
+    )
+    cons = [
+        OcclusionConstraint(4, (0, 1, 2, 3), 10.0, influence=20.0, weight=2.0),
+        OcclusionConstraint(5, (0, 1, 2, 3), 30.0, influence=40.0, weight=1.0),
+    ]
     geo = OcclusionGeometry(cons)
     V, g, d = geo.potential(px, [c.influence for c in cons])
     np.testing.assert_allclose(d, [25.0, 60.0])
@@ -113,8 +124,9 @@ def test_occlusion_potential_gradient_and_zone():
         for k in range(2):
             e = np.zeros_like(px)
             e[j, k] = h
-            fd = (geo.potential(px + e, [20.0, 40.0])[0]
-                  - geo.potential(px - e, [20.0, 40.0])[0]) / (2 * h)
+            fd = (
+                geo.potential(px + e, [20.0, 40.0])[0] - geo.potential(px - e, [20.0, 40.0])[0]
+            ) / (2 * h)
             assert g[j, k] == pytest.approx(fd, rel=1e-5, abs=1e-7)
     # outside every zone: V2 = 0
     V, g, _ = geo.potential(px, [10.0, 20.0])

@@ -63,8 +63,13 @@ def test_a_failing_scene_gives_a_non_zero_exit_and_an_error_file(tmp_path):
 def test_console_script_version_and_help():
     exe = Path(sys.executable).with_name("vsplan")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.cli"]
-    out = subprocess.run([*cmd, "--version"], capture_output=True, text=True, check=True,
-                         env=os.environ | {"PYTHONWARNINGS": "ignore"})
+    out = subprocess.run(
+        [*cmd, "--version"],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=os.environ | {"PYTHONWARNINGS": "ignore"},
+    )
     assert out.stdout.startswith("vsplan ")
     out = subprocess.run([*cmd, "plan", "--help"], capture_output=True, text=True, check=True)
     assert "--scene" in out.stdout
@@ -103,8 +108,10 @@ def test_duplicate_scene_names_do_not_overwrite(tmp_path):
     f = tmp_path / "s.json"
     f.write_text(json.dumps(load_scene("mixed-1-007")))
     assert main(["plan", "--scene", str(f), str(f), "--out", str(tmp_path / "o")]) == 0
-    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["mixed-1-007-2.json",
-                                                                  "mixed-1-007.json"]
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == [
+        "mixed-1-007-2.json",
+        "mixed-1-007.json",
+    ]
 
 
 def test_unreadable_scene_does_not_abandon_the_batch(tmp_path):
@@ -113,8 +120,17 @@ def test_unreadable_scene_does_not_abandon_the_batch(tmp_path):
     broken = tmp_path / "broken.json"
     broken.write_text("[1, 2")
     out = tmp_path / "o"
-    code = main(["plan", "--scene", str(tmp_path / "missing.json"), str(broken), str(good),
-                 "--out", str(out)])
+    code = main(
+        [
+            "plan",
+            "--scene",
+            str(tmp_path / "missing.json"),
+            str(broken),
+            str(good),
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 1
     assert json.loads((out / "missing.json").read_text())["code"] == "invalid_input"
     assert json.loads((out / "broken.json").read_text())["code"] == "invalid_json"
@@ -130,6 +146,7 @@ def test_out_is_a_file(tmp_path, capsys):
 
 # Bad files and names: one error (line or object) each, never a traceback, and a batch
 # goes on past them.
+
 
 def _scene_file(tmp_path, stem, **changes):
     f = tmp_path / f"{stem}.json"
@@ -149,9 +166,11 @@ def test_non_utf8_request_file_is_invalid_json(tmp_path, capsys):
     assert json.loads(out.out)["code"] == "invalid_json" and out.err == ""
 
 
-@pytest.mark.parametrize("text", ['{"camera": NaN}', '{"camera": {"fx": Infinity}}',
-                                  '{"camera": "\\ud800"}'], ids=["nan", "infinity",
-                                                                 "lone-surrogate"])
+@pytest.mark.parametrize(
+    "text",
+    ['{"camera": NaN}', '{"camera": {"fx": Infinity}}', '{"camera": "\\ud800"}'],
+    ids=["nan", "infinity", "lone-surrogate"],
+)
 def test_non_strict_json_request_is_invalid_json(tmp_path, capsys, text):
     f = tmp_path / "req.json"
     f.write_text(text)
@@ -183,8 +202,10 @@ def test_non_utf8_scene_does_not_stop_the_batch(tmp_path, capsys):
 
 
 def test_scene_named_with_300_characters_gets_a_capped_file_name(tmp_path, capsys):
-    files = [_scene_file(tmp_path, "long", name="x" * 300),
-             _scene_file(tmp_path, "long2", name="x" * 300)]
+    files = [
+        _scene_file(tmp_path, "long", name="x" * 300),
+        _scene_file(tmp_path, "long2", name="x" * 300),
+    ]
     out = tmp_path / "o"
     assert main(["plan", "--scene", *map(str, files), "--out", str(out)]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["x" * 100 + "-2.json", "x" * 100 + ".json"]
@@ -200,9 +221,11 @@ def test_scene_name_of_multibyte_characters_fits_a_file_name(tmp_path):
 
 
 def test_scene_named_with_a_nul_and_control_characters(tmp_path, capsys):
-    files = [_scene_file(tmp_path, "nul", name="a\x00b"),
-             _scene_file(tmp_path, "ctl", name="c\nd\x1b[31m\u202e"),
-             _scene_file(tmp_path, "only", name="\x00\x01/..")]
+    files = [
+        _scene_file(tmp_path, "nul", name="a\x00b"),
+        _scene_file(tmp_path, "ctl", name="c\nd\x1b[31m\u202e"),
+        _scene_file(tmp_path, "only", name="\x00\x01/.."),
+    ]
     out = tmp_path / "o"
     assert main(["plan", "--scene", *map(str, files), "--out", str(out)]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["ab.json", "cd[31m.json", "only.json"]
@@ -225,8 +248,7 @@ def test_scene_without_a_camera_does_not_stop_the_batch(tmp_path, capsys):
     not_object.write_text("[1, 2]")
     good = _scene_file(tmp_path, "good")
     out = tmp_path / "o"
-    assert main(["plan", "--scene", str(bad), str(not_object), str(good),
-                 "--out", str(out)]) == 1
+    assert main(["plan", "--scene", str(bad), str(not_object), str(good), "--out", str(out)]) == 1
     lines = _lines(capsys.readouterr().out)
     assert lines[0].startswith("nocam: invalid_input: ") and "camera" in lines[0]
     assert lines[1].startswith("list: invalid_input: ")
@@ -249,7 +271,8 @@ def test_scene_with_a_subnormal_focal_length_does_not_stop_the_batch(tmp_path, c
 
 
 def test_unexpected_planner_exception_is_an_internal_error_and_the_batch_goes_on(
-        tmp_path, capsys, monkeypatch):
+    tmp_path, capsys, monkeypatch
+):
     import vsplan.planner.pipeline as pipeline
 
     real_plan, calls = pipeline.plan, []
@@ -293,8 +316,11 @@ def test_simulate_non_utf8_scene_is_one_line_and_exit_2(tmp_path, capsys):
     assert out.out == "" and len(_lines(out.err)) == 1 and "not valid JSON" in out.err
 
 
-@pytest.mark.parametrize("content", [None, b"[1, 2]", b'{"camera": NaN}', b"{}"],
-                         ids=["folder", "not-an-object", "nan", "no-fields"])
+@pytest.mark.parametrize(
+    "content",
+    [None, b"[1, 2]", b'{"camera": NaN}', b"{}"],
+    ids=["folder", "not-an-object", "nan", "no-fields"],
+)
 def test_simulate_bad_scene_file_is_one_line_and_exit_2(tmp_path, capsys, content):
     f = tmp_path / "scene.json"
     if content is None:
@@ -306,8 +332,7 @@ def test_simulate_bad_scene_file_is_one_line_and_exit_2(tmp_path, capsys, conten
     assert out.out == "" and len(_lines(out.err)) == 1
 
 
-def test_simulate_plot_into_a_folder_or_a_missing_one_is_refused_before_running(
-        tmp_path, capsys):
+def test_simulate_plot_into_a_folder_or_a_missing_one_is_refused_before_running(tmp_path, capsys):
     scene = str(SCENE_FILES[0])
     for plot in (tmp_path, tmp_path / "missing" / "ep.png", tmp_path / "ep.unknown"):
         assert main(["simulate", scene, "--plot", str(plot)]) == 2
@@ -341,9 +366,11 @@ def test_bad_files_never_print_a_traceback(tmp_path):
     files = [str(tmp_path / f"{k}.json") for k in ("latin1", "nul", "nan", "folder", "gone")]
     exe = Path(sys.executable).with_name("vsplan")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "vsplan.cli"]
-    runs = [([*cmd, "plan", "--scene", *files, "--out", str(tmp_path / "o")], 1),
-            ([*cmd, "plan", files[0]], 1),
-            ([*cmd, "simulate", files[0]], 2)]
+    runs = [
+        ([*cmd, "plan", "--scene", *files, "--out", str(tmp_path / "o")], 1),
+        ([*cmd, "plan", files[0]], 1),
+        ([*cmd, "simulate", files[0]], 2),
+    ]
     for args, code in runs:
         out = subprocess.run(args, capture_output=True, text=True, timeout=120)
         assert out.returncode == code and "Traceback" not in out.stderr, out.stderr
@@ -370,8 +397,10 @@ def test_simulate_max_acceleration_plans_and_tracks_with_the_limit(capsys, monke
 
     sent = _sent_plans(monkeypatch)
     scene = str(SCENE_FILES[0].parent / "paper-like.json")
-    assert main(["simulate", scene, "--max-acceleration", "0.2", "0.5", "--noise", "0.3",
-                 "--json"]) == 0
+    assert (
+        main(["simulate", scene, "--max-acceleration", "0.2", "0.5", "--noise", "0.3", "--json"])
+        == 0
+    )
     body = json.loads(capsys.readouterr().out)
     assert tuple(body) == JSON_KEYS
     (req,) = sent
@@ -384,8 +413,10 @@ def test_simulate_max_acceleration_plans_and_tracks_with_the_limit(capsys, monke
     assert main(["simulate", scene, "--json"]) == 0
     free = json.loads(capsys.readouterr().out)
     assert "max_acceleration" not in sent[0]["timing"]  # the planner's default
-    assert free["max_camera_acceleration"][0] > 0.2 * 1.5 or \
-        free["max_camera_acceleration"][1] > 0.5 * 1.5
+    assert (
+        free["max_camera_acceleration"][0] > 0.2 * 1.5
+        or free["max_camera_acceleration"][1] > 0.5 * 1.5
+    )
     for bad in (["0.2", "0"], ["nan", "1"]):
         assert main(["simulate", scene, "--max-acceleration", *bad]) == 2
         assert len(_lines(capsys.readouterr().err)) == 1
@@ -411,8 +442,17 @@ def test_simulate_integral_option(capsys):
     from vsplan.control.evaluation import scene_seed
 
     scene = str(SCENE_FILES[0].parent / "occlusion-3-013.json")
-    noisy = ["--noise", "0.5", "--calibration-error", "0.05", "--converge-px", "1.5",
-             "--seed", str(scene_seed(3, "occlusion-3-013")), "--json"]
+    noisy = [
+        "--noise",
+        "0.5",
+        "--calibration-error",
+        "0.05",
+        "--converge-px",
+        "1.5",
+        "--seed",
+        str(scene_seed(3, "occlusion-3-013")),
+        "--json",
+    ]
     assert main(["simulate", scene, *noisy]) == 0
     pi = json.loads(capsys.readouterr().out)["max_tracking_error_px"]
     assert main(["simulate", scene, *noisy, "--integral", "0"]) == 0
@@ -426,15 +466,42 @@ def test_evaluate_planner_closed_loop_writes_the_report(tmp_path, capsys):
     scenes = tmp_path / "s"
     scenes.mkdir()
     (scenes / "occlusion-3-000.json").write_text(
-        (SCENE_FILES[0].parent / "occlusion-3-000.json").read_text())
+        (SCENE_FILES[0].parent / "occlusion-3-000.json").read_text()
+    )
     out = tmp_path / "r.md"
-    assert main(["evaluate", str(scenes), "--methods", "planner_closed_loop", "--jobs", "1",
-                 "--noise", "0.5", "--calibration-error", "0.05", "--seed", "1", "--quiet",
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                str(scenes),
+                "--methods",
+                "planner_closed_loop",
+                "--jobs",
+                "1",
+                "--noise",
+                "0.5",
+                "--calibration-error",
+                "0.05",
+                "--seed",
+                "1",
+                "--quiet",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     body = json.loads(out.with_suffix(".json").read_text())
     (row,) = body["runs"]
-    assert {"scene", "method", "success", "outcome", "error", "final_error_px",
-            "max_tracking_error_px"} <= set(row)
+    assert {
+        "scene",
+        "method",
+        "success",
+        "outcome",
+        "error",
+        "final_error_px",
+        "max_tracking_error_px",
+    } <= set(row)
     assert row["method"] == "planner_closed_loop" and row["outcome"] == "converged"
     assert row["success"] and row["filter_active_frames"] > 0
     (total,) = [s for s in body["summary"] if s["kind"] == "all"]

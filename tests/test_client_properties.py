@@ -33,23 +33,36 @@ from vsplan.client import (
 from vsplan.client import planner_client as sdk
 from vsplan.client.plan import METHODS
 
-FAST = settings(max_examples=100, derandomize=True, deadline=None,
-                suppress_health_check=[HealthCheck.too_slow])
+FAST = settings(
+    max_examples=100, derandomize=True, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
 FEWER = settings(FAST, max_examples=60)
 
-ARRAY_KEYS = (("times",), ("features",), ("rho",), ("camera_path",), ("spline", "breaks"),
-              ("spline", "features_coefficients"), ("spline", "rho_coefficients"))
+ARRAY_KEYS = (
+    ("times",),
+    ("features",),
+    ("rho",),
+    ("camera_path",),
+    ("spline", "breaks"),
+    ("spline", "features_coefficients"),
+    ("spline", "rho_coefficients"),
+)
 
 
 def _encoded(a: np.ndarray, data: str) -> dict:
     raw = np.ascontiguousarray(a, dtype="<f8").tobytes()
-    return {"dtype": "<f8", "shape": list(a.shape),
-            "data": raw if data == "bytes" else base64.b64encode(raw).decode()}
+    return {
+        "dtype": "<f8",
+        "shape": list(a.shape),
+        "data": raw if data == "bytes" else base64.b64encode(raw).decode(),
+    }
 
 
 float64_arrays = hnp.arrays(
-    np.float64, hnp.array_shapes(min_dims=0, max_dims=4, min_side=0, max_side=5),
-    elements=st.floats(allow_nan=True, allow_infinity=True, width=64))
+    np.float64,
+    hnp.array_shapes(min_dims=0, max_dims=4, min_side=0, max_side=5),
+    elements=st.floats(allow_nan=True, allow_infinity=True, width=64),
+)
 
 
 @FAST
@@ -68,10 +81,12 @@ def test_decode_array_round_trips_every_float64_array_in_the_three_encodings(a):
 
 
 json_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats() | st.text(max_size=5),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=4), inner,
-                                                                max_size=3),
-    max_leaves=12)
+    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats() | st.text(max_size=5),
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=4), inner, max_size=3)
+    ),
+    max_leaves=12,
+)
 junk = json_values | st.binary(max_size=24)
 
 
@@ -90,15 +105,39 @@ def mutated_encoded_arrays(draw):
         elif key == "dtype":
             enc[key] = draw(st.sampled_from(["<f4", ">f8", "<i8", "f8", "<F8", "<f8 "]))
         elif key == "shape":
-            enc[key] = draw(st.sampled_from([
-                list(a.shape)[::-1], [*a.shape, 1], [*a.shape, 0], [-1] * len(a.shape),
-                [float(k) for k in a.shape], [True] * len(a.shape), [2**63, 0],
-                [0, 2**64], [1] * 40, str(list(a.shape)), {"0": 1}]))
+            enc[key] = draw(
+                st.sampled_from(
+                    [
+                        list(a.shape)[::-1],
+                        [*a.shape, 1],
+                        [*a.shape, 0],
+                        [-1] * len(a.shape),
+                        [float(k) for k in a.shape],
+                        [True] * len(a.shape),
+                        [2**63, 0],
+                        [0, 2**64],
+                        [1] * 40,
+                        str(list(a.shape)),
+                        {"0": 1},
+                    ]
+                )
+            )
         elif key == "data":
-            enc[key] = draw(st.sampled_from([
-                raw[:-1], raw + b"\0", raw[::-1], bytearray(raw),
-                base64.b64encode(raw).decode() + "!", base64.b64encode(raw).decode()[:-1],
-                "é" * 8, base64.b64encode(raw + b"\0" * 8).decode(), memoryview(raw)]))
+            enc[key] = draw(
+                st.sampled_from(
+                    [
+                        raw[:-1],
+                        raw + b"\0",
+                        raw[::-1],
+                        bytearray(raw),
+                        base64.b64encode(raw).decode() + "!",
+                        base64.b64encode(raw).decode()[:-1],
+                        "é" * 8,
+                        base64.b64encode(raw + b"\0" * 8).decode(),
+                        memoryview(raw),
+                    ]
+                )
+            )
         else:
             enc[key] = draw(junk)
     return enc
@@ -114,8 +153,9 @@ def test_decode_array_fails_only_with_value_errors(value):
     assert isinstance(out, np.ndarray) and out.dtype == np.float64
     if isinstance(value, dict):
         assert list(out.shape) == list(value["shape"])
-        assert 8 * out.size == len(value["data"] if not isinstance(value["data"], str)
-                                   else base64.b64decode(value["data"]))
+        assert 8 * out.size == len(
+            value["data"] if not isinstance(value["data"], str) else base64.b64decode(value["data"])
+        )
 
 
 # -- mutated plan documents -------------------------------------------------------------
@@ -162,8 +202,22 @@ def _mutate_array(a: np.ndarray, how: str, draw) -> object:
     return a
 
 
-ARRAY_MUTATIONS = ["reverse", "flatten", "truncate", "drop_axis_item", "expand", "transpose",
-                   "nan", "inf", "-inf", "negate", "nudge", "repeat", "drop", "junk"]
+ARRAY_MUTATIONS = [
+    "reverse",
+    "flatten",
+    "truncate",
+    "drop_axis_item",
+    "expand",
+    "transpose",
+    "nan",
+    "inf",
+    "-inf",
+    "negate",
+    "nudge",
+    "repeat",
+    "drop",
+    "junk",
+]
 
 
 @st.composite
@@ -186,13 +240,19 @@ def mutated_plans(draw):
             elif isinstance(current, np.ndarray):
                 _put(doc, path, _mutate_array(current, how, draw))
         else:
-            key = draw(st.sampled_from(["method", "warnings", "reconstruction", "diagnostics",
-                                        "status", "spline"]))
+            key = draw(
+                st.sampled_from(
+                    ["method", "warnings", "reconstruction", "diagnostics", "status", "spline"]
+                )
+            )
             if draw(st.booleans()):
                 doc.pop(key, None)
             else:
-                doc[key] = draw(st.one_of(json_values, st.sampled_from(
-                    [*METHODS, "ok", "error", ["w"], [], {}])))
+                doc[key] = draw(
+                    st.one_of(
+                        json_values, st.sampled_from([*METHODS, "ok", "error", ["w"], [], {}])
+                    )
+                )
     arrays = draw(st.sampled_from(["lists", "base64", "binary"]))
     return _encode_all(doc, arrays), arrays
 
@@ -240,11 +300,13 @@ def test_a_mutated_plan_document_is_a_valid_plan_or_a_planner_error(case):
 def test_the_client_answers_a_mutated_plan_with_a_plan_or_a_planner_error(case):
     doc, arrays = case
     if arrays == "binary":
-        answer = httpx.Response(200, content=msgpack.packb(doc),
-                                headers={"content-type": "application/msgpack"})
+        answer = httpx.Response(
+            200, content=msgpack.packb(doc), headers={"content-type": "application/msgpack"}
+        )
     else:  # json.dumps writes NaN / Infinity literals: not JSON, which the SDK must refuse
-        answer = httpx.Response(200, content=json.dumps(doc).encode(),
-                                headers={"content-type": "application/json"})
+        answer = httpx.Response(
+            200, content=json.dumps(doc).encode(), headers={"content-type": "application/json"}
+        )
     with PlannerClient("http://x", transport=httpx.MockTransport(lambda r: answer)) as c:
         try:
             p = c.plan_request({})
@@ -266,20 +328,33 @@ CODES = ["timeout", "overloaded", "invalid_input", "too_expensive", "planning_fa
 
 @st.composite
 def answers(draw):
-    status = draw(st.sampled_from([200, 201, 204, 301, 400, 404, 413, 415, 422, 429, 500, 502,
-                                   503, 504]))
+    status = draw(
+        st.sampled_from([200, 201, 204, 301, 400, 404, 413, 415, 422, 429, 500, 502, 503, 504])
+    )
     shape = draw(st.sampled_from(["detail_object", "detail_any", "any", "bytes"]))
     if shape == "detail_object":
-        detail = {"code": draw(st.sampled_from(CODES) | json_values),
-                  "message": draw(json_values), "field": draw(json_values),
-                  "reason": draw(json_values)}
+        detail = {
+            "code": draw(st.sampled_from(CODES) | json_values),
+            "message": draw(json_values),
+            "field": draw(json_values),
+            "reason": draw(json_values),
+        }
         body = {"detail": detail}
     elif shape == "detail_any":
         body = {"detail": draw(json_values)}
     else:
         body = draw(json_values)
-    media = draw(st.sampled_from(["application/json", "application/msgpack", "text/html",
-                                  "", "application/json; charset=latin-9"]))
+    media = draw(
+        st.sampled_from(
+            [
+                "application/json",
+                "application/msgpack",
+                "text/html",
+                "",
+                "application/json; charset=latin-9",
+            ]
+        )
+    )
     if shape == "bytes":
         content = draw(st.binary(max_size=40))
     elif "msgpack" in media:
@@ -287,8 +362,22 @@ def answers(draw):
     else:
         content = json.dumps(body).encode()
     headers = {"content-type": media} if media else {}
-    retry_after = draw(st.sampled_from([None, "0", "1", "7", "-1", "abc", "1.5", "1e3",
-                                        "Wed, 21 Oct 2015 07:28:00 GMT", "9" * 400]))
+    retry_after = draw(
+        st.sampled_from(
+            [
+                None,
+                "0",
+                "1",
+                "7",
+                "-1",
+                "abc",
+                "1.5",
+                "1e3",
+                "Wed, 21 Oct 2015 07:28:00 GMT",
+                "9" * 400,
+            ]
+        )
+    )
     if retry_after is not None:
         headers["retry-after"] = retry_after
     return status, content, headers
@@ -299,12 +388,18 @@ def answers(draw):
 def test_no_answer_makes_the_client_raise_anything_but_planner_errors(answer):
     status, content, headers = answer
     pauses: list[float] = []
-    transport = httpx.MockTransport(lambda r: httpx.Response(status, content=content,
-                                                             headers=headers))
-    with mock.patch.object(sdk, "_sleep", pauses.append), \
-            PlannerClient("http://x", transport=transport, retries=1, backoff=0.01) as c:
-        for name, call in (("plan_request", c.plan_request), ("plan_json", c.plan_json),
-                           ("health", lambda _: c.health())):
+    transport = httpx.MockTransport(
+        lambda r: httpx.Response(status, content=content, headers=headers)
+    )
+    with (
+        mock.patch.object(sdk, "_sleep", pauses.append),
+        PlannerClient("http://x", transport=transport, retries=1, backoff=0.01) as c,
+    ):
+        for name, call in (
+            ("plan_request", c.plan_request),
+            ("plan_json", c.plan_json),
+            ("health", lambda _: c.health()),
+        ):
             try:
                 out = call({})
             except PlanRejected as exc:

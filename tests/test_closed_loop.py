@@ -37,11 +37,14 @@ def scenes():
 @pytest.mark.parametrize("index", BROKEN_OPEN_LOOP)
 def test_the_closed_loop_keeps_the_occlusion_the_open_loop_breaks(scenes, index):
     scene = scenes[index]
-    pert = Perturbation(noise_px=1.0, calibration_error=0.1,
-                        seed=scene_seed(0, scene["name"]))
+    pert = Perturbation(noise_px=1.0, calibration_error=0.1, seed=scene_seed(0, scene["name"]))
     settings = SimulationSettings(converge_px=2.5)
-    runs = {cl: simulate_scene(scene, robot=_robot(), perturbation=pert, settings=settings,
-                               closed_loop=cl) for cl in (False, True)}
+    runs = {
+        cl: simulate_scene(
+            scene, robot=_robot(), perturbation=pert, settings=settings, closed_loop=cl
+        )
+        for cl in (False, True)
+    }
     # the brute-force distance is unsigned: it is the clearance while the mark is outside
     # its polygon, which the 'converged' outcomes guarantee (the simulator stops a hidden
     # mark as 'occluded')
@@ -52,5 +55,7 @@ def test_the_closed_loop_keeps_the_occlusion_the_open_loop_breaks(scenes, index)
     assert runs[True].episode.outcome == "converged"
     for key in ("oMstar", "q_initial"):  # the same robot set-up for both
         a, b = getattr(runs[False].placement, key), getattr(runs[True].placement, key)
-        np.testing.assert_array_equal(a.homogeneous if hasattr(a, "homogeneous") else a,
-                                      b.homogeneous if hasattr(b, "homogeneous") else b)
+        np.testing.assert_array_equal(
+            a.homogeneous if hasattr(a, "homogeneous") else a,
+            b.homogeneous if hasattr(b, "homogeneous") else b,
+        )

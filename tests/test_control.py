@@ -65,8 +65,9 @@ def test_camera_kinematics_agree_with_forward_kinematics_and_finite_differences(
 
 
 def test_hand_eye_placement_puts_the_camera_where_asked():
-    offset = pin.SE3(Rotation.from_euler("z", 30, degrees=True).as_matrix(),
-                     np.array([0.01, -0.02, 0.1]))
+    offset = pin.SE3(
+        Rotation.from_euler("z", 30, degrees=True).as_matrix(), np.array([0.01, -0.02, 0.1])
+    )
     r0, r1 = load_ur5(), load_ur5(offset)
     q = np.array([0.2, -1.3, 1.4, -1.6, -1.5, 0.3])
     c0 = r0.camera_placement(r0.create_data(), q)
@@ -90,8 +91,9 @@ def test_damped_solve_is_the_pseudo_inverse_away_from_singularities():
     rng = np.random.default_rng(2)
     J = rng.normal(size=(6, 6))
     T = rng.normal(size=6)
-    np.testing.assert_allclose(damped_pinv_solve(J, T, 1e-8), np.linalg.pinv(J) @ T,
-                               rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(
+        damped_pinv_solve(J, T, 1e-8), np.linalg.pinv(J) @ T, rtol=1e-6, atol=1e-9
+    )
     # damping shortens the step, never lengthens it
     assert np.linalg.norm(damped_pinv_solve(J, T, 0.5)) < np.linalg.norm(np.linalg.pinv(J) @ T)
 
@@ -111,8 +113,9 @@ def test_adaptive_gain_limits():
 def _near_goal_scene(scene: dict, angle_deg: float, shift: np.ndarray) -> dict:
     """``scene`` with the initial pose a small motion away from the goal."""
     near = json.loads(json.dumps(scene))
-    R = Rotation.from_rotvec(np.radians(angle_deg) * np.array([0.3, -0.5, 0.8])
-                             / np.linalg.norm([0.3, -0.5, 0.8])).as_matrix()
+    R = Rotation.from_rotvec(
+        np.radians(angle_deg) * np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    ).as_matrix()
     near["initial_pose"] = {"R": R.tolist(), "t": shift.tolist()}
     return near
 
@@ -122,8 +125,13 @@ def test_classical_ibvs_decays_exponentially_near_the_goal(robot):
     IBVS decays as exp(-λ t) (the task-function design of §5)."""
     scene = _near_goal_scene(load_scene("mixed-1-007"), 2.0, np.array([0.01, -0.008, 0.01]))
     lam = 2.0
-    run = simulate_scene(scene, controller="classical", gain=Gain(lam), robot=robot,
-                         settings=SimulationSettings(converge_px=0.01))
+    run = simulate_scene(
+        scene,
+        controller="classical",
+        gain=Gain(lam),
+        robot=robot,
+        settings=SimulationSettings(converge_px=0.01),
+    )
     ep = run.episode
     err = np.linalg.norm((ep.features - ep.desired).reshape(len(ep.times), -1), axis=1)
     i0, i1 = np.searchsorted(ep.times, [0.4, 1.2])
@@ -136,8 +144,9 @@ def test_classical_ibvs_decays_exponentially_near_the_goal(robot):
 @pytest.mark.parametrize("interaction", ["current", "mean"])
 def test_classical_variants_converge_on_a_small_motion(robot, interaction):
     scene = _near_goal_scene(load_scene("mixed-1-007"), 10.0, np.array([0.03, -0.02, 0.03]))
-    m = simulate_scene(scene, controller="classical", interaction=interaction,
-                       robot=robot).episode.metrics
+    m = simulate_scene(
+        scene, controller="classical", interaction=interaction, robot=robot
+    ).episode.metrics
     assert m["converged"] and m["final_error_px"] < 0.5
 
 
@@ -149,10 +158,12 @@ def test_feed_forward_is_the_plans_own_camera_velocity():
     law = PlannedTracker(plan, cam, tr.d_star, Gain(2.0), feedforward="instant")
     k = len(plan.times) // 2
     t0, t1 = plan.times[k], plan.times[k + 1]
+
     # the camera twist between two consecutive planned configurations (scipy rotations)
     def pose(i):
         ups = plan.camera_path[i]
         return pin.SE3(Rotation.from_rotvec(ups[3:]).as_matrix(), ups[:3] * tr.d_star)
+
     fd = pin.log6(pose(k).actInv(pose(k + 1))).vector / (t1 - t0)
     twist = law.twist(0.5 * (t0 + t1), plan.s(0.5 * (t0 + t1)))  # no error: pure feed-forward
     np.testing.assert_allclose(twist, fd, rtol=0.02, atol=2e-3 * np.abs(fd).max())
@@ -173,8 +184,17 @@ def test_a_constant_twist_moves_the_camera_by_its_exponential(robot):
             return truth.desired_px
 
     settings = SimulationSettings(hold_s=1.0, max_time_s=1.0, frame_period=0.04)
-    ep = run_episode(robot, placement, Constant(), truth.camera, truth.points,
-                     truth.desired_px, [], settings, reference_end=0.0)
+    ep = run_episode(
+        robot,
+        placement,
+        Constant(),
+        truth.camera,
+        truth.points,
+        truth.desired_px,
+        [],
+        settings,
+        reference_end=0.0,
+    )
     start = placement.oMstar * truth.initial
     expected = start * pin.exp6(pin.Motion(twist * ep.metrics["duration_s"]))
     data = robot.create_data()
@@ -224,9 +244,15 @@ def test_episode_images_are_the_true_projections(noise_free_runs, name):
 def perturbed_runs(robot):
     """0.5 px noise and 5 % calibration error (focal length and principal point)."""
     pert = Perturbation(noise_px=0.5, calibration_error=0.05, seed=1)
-    return {name: simulate_scene(load_scene(name), robot=robot, perturbation=pert,
-                                 settings=SimulationSettings(converge_px=1.5))
-            for name in SCENE_NAMES}
+    return {
+        name: simulate_scene(
+            load_scene(name),
+            robot=robot,
+            perturbation=pert,
+            settings=SimulationSettings(converge_px=1.5),
+        )
+        for name in SCENE_NAMES
+    }
 
 
 @pytest.mark.parametrize("name", SCENE_NAMES)
@@ -244,26 +270,40 @@ def test_noise_and_calibration_error_still_converge(perturbed_runs, name):
 _INCONSISTENT = {"occlusion-3-013"}
 
 
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="reference not achievable "
-                                            "within 5 px with the calibration error"))
-    if n in _INCONSISTENT else n for n in SCENE_NAMES])
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param(
+            n,
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="reference not achievable within 5 px with the calibration error",
+            ),
+        )
+        if n in _INCONSISTENT
+        else n
+        for n in SCENE_NAMES
+    ],
+)
 def test_noise_and_calibration_error_track_within_5_px(perturbed_runs, name):
     assert perturbed_runs[name].episode.metrics["max_tracking_error_px"] < 5.0
 
 
-def test_the_exception_is_a_reference_no_rigid_motion_reproduces_within_5_px(
-        perturbed_runs):
+def test_the_exception_is_a_reference_no_rigid_motion_reproduces_within_5_px(perturbed_runs):
     """The xfail above comes from the plan, not from the tracker's tuning: the
     least-squares fit of the true target to some planned sample leaves a mark >= 5 px
     away (the pose a pseudo-inverse law approaches; docs/control.md)."""
     assert _INCONSISTENT <= set(SCENE_NAMES)
     for name in _INCONSISTENT:
         truth = SceneTruth.from_scene(load_scene(name))
-        bound = reference_consistency(truth.camera, truth.points,
-                                      perturbed_runs[name].plan.features,
-                                      truth.initial.rotation, truth.initial.translation,
-                                      minimax_from_px=np.inf)
+        bound = reference_consistency(
+            truth.camera,
+            truth.points,
+            perturbed_runs[name].plan.features,
+            truth.initial.rotation,
+            truth.initial.translation,
+            minimax_from_px=np.inf,
+        )
         assert bound.lsq_px >= 5.0
         assert perturbed_runs[name].episode.metrics["max_tracking_error_px"] >= bound.lsq_px
 
@@ -299,10 +339,15 @@ def test_an_exact_plan_is_reproducible_by_the_true_target(noise_free_runs):
     name = "paper-like"
     scene = load_scene(name)
     truth = SceneTruth.from_scene(scene)
-    bound = reference_consistency(truth.camera, truth.points,
-                                  noise_free_runs[name].plan.features,
-                                  truth.initial.rotation, truth.initial.translation, every=7,
-                                  minimax_from_px=0.0)  # the minimax search everywhere
+    bound = reference_consistency(
+        truth.camera,
+        truth.points,
+        noise_free_runs[name].plan.features,
+        truth.initial.rotation,
+        truth.initial.translation,
+        every=7,
+        minimax_from_px=0.0,
+    )  # the minimax search everywhere
     assert bound.lsq_px < 3 * scene_precision_px(scene)
     assert bound.minimax_px <= bound.lsq_px + 1e-12
 
@@ -311,8 +356,9 @@ def test_reference_consistency_refuses_mismatched_shapes():
     truth = SceneTruth.from_scene(load_scene("paper-like"))
     for bad in (np.zeros((3, 2, 2)), np.zeros((0, len(truth.points), 2))):
         with pytest.raises(ValueError, match="features"):
-            reference_consistency(truth.camera, truth.points, bad,
-                                  truth.initial.rotation, truth.initial.translation)
+            reference_consistency(
+                truth.camera, truth.points, bad, truth.initial.rotation, truth.initial.translation
+            )
 
 
 def test_the_exception_stays_within_8_px(perturbed_runs):
@@ -322,8 +368,9 @@ def test_the_exception_stays_within_8_px(perturbed_runs):
 
 
 def test_one_frame_latency_is_modelled_and_still_tracks(robot):
-    run = simulate_scene(load_scene("paper-like"), robot=robot,
-                         settings=SimulationSettings(latency_frames=1))
+    run = simulate_scene(
+        load_scene("paper-like"), robot=robot, settings=SimulationSettings(latency_frames=1)
+    )
     ep = run.episode
     # the controller got the previous frame's image (the first: the camera at rest)
     np.testing.assert_array_equal(ep.measured[1:], ep.features[:-1])
@@ -335,8 +382,9 @@ def test_one_frame_latency_is_modelled_and_still_tracks(robot):
 def test_depth_error_reaches_the_controller(robot):
     scene = load_scene("paper-like")
     exact = simulate_scene(scene, robot=robot).episode.metrics
-    off = simulate_scene(scene, robot=robot,
-                         perturbation=Perturbation(depth_error=0.3)).episode.metrics
+    off = simulate_scene(
+        scene, robot=robot, perturbation=Perturbation(depth_error=0.3)
+    ).episode.metrics
     assert off["converged"]
     assert off["max_tracking_error_px"] > 2 * exact["max_tracking_error_px"]
 
@@ -367,8 +415,7 @@ def test_image_velocity_is_the_interaction_matrix_times_the_twist(robot, noise_f
         sm, zm = tr.project(*_pose(starMo * robot.camera_placement(data, qm)))
         twist = robot.camera_jacobian(data, qm) @ ((q1 - q0) * 1000.0)
         L = interaction_matrix(cam, sm, zm, 1.0)  # rho = Z with d* = 1 m
-        np.testing.assert_allclose(L @ twist, ((s1 - s0) * 1000.0).ravel(),
-                                   rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(L @ twist, ((s1 - s0) * 1000.0).ravel(), rtol=1e-5, atol=1e-5)
 
 
 def _pose(M):
@@ -389,8 +436,17 @@ def test_joint_limits_bind_and_are_reported(robot):
     narrow = dataclasses.replace(robot, q_min=lo, q_max=hi)
     truth = SceneTruth.from_scene(scene)
     law = PlannedTracker(run.plan, truth.camera, truth.d_star(run.plan.reconstruction["plane"]))
-    ep = run_episode(narrow, run.placement, law, truth.camera, truth.points, truth.desired_px,
-                     list(truth.occlusions), SimulationSettings(), run.plan.duration)
+    ep = run_episode(
+        narrow,
+        run.placement,
+        law,
+        truth.camera,
+        truth.points,
+        truth.desired_px,
+        list(truth.occlusions),
+        SimulationSettings(),
+        run.plan.duration,
+    )
     assert ep.metrics["position_limit_steps"] > 0
     assert abs(ep.metrics["joint_limit_margin_rad"]) < 1e-9
     assert np.all(ep.q[:, 5] <= hi[5] + 1e-12) and np.all(ep.q[:, 5] >= lo[5] - 1e-12)
@@ -399,8 +455,9 @@ def test_joint_limits_bind_and_are_reported(robot):
 def test_classical_ibvs_loses_the_marks_on_the_paper_like_scene(robot):
     """The paper's motivation: with a 128 deg rotation, point-to-point IBVS takes the marks
     out of the image."""
-    m = simulate_scene(load_scene("paper-like"), controller="classical",
-                       robot=robot).episode.metrics
+    m = simulate_scene(
+        load_scene("paper-like"), controller="classical", robot=robot
+    ).episode.metrics
     assert not m["converged"] and m["min_border_px"] < 0
 
 
@@ -416,22 +473,39 @@ def test_bad_settings_are_clear_errors():
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "vsplan.cli", *args], capture_output=True,
-                          text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "vsplan.cli", *args], capture_output=True, text=True, timeout=300
+    )
 
 
 def test_cli_simulate_json_prints_exactly_one_object(tmp_path):
     from conftest import SCENE_DIR
 
-    out = _cli("simulate", str(SCENE_DIR / "mixed-1-007.json"), "--json",
-               "--plot", str(tmp_path / "ep.png"))
+    out = _cli(
+        "simulate",
+        str(SCENE_DIR / "mixed-1-007.json"),
+        "--json",
+        "--plot",
+        str(tmp_path / "ep.png"),
+    )
     assert out.returncode == 0, out.stderr
     body = json.loads(out.stdout)
-    assert list(body) == ["converged", "final_error_px", "max_tracking_error_px",
-                          "min_border_px", "min_occlusion_px", "camera_path_ratio",
-                          "joint_limit_margin_rad", "duration_s", "wall_s",
-                          "max_camera_speed", "max_camera_acceleration",
-                          "filter_active_frames", "replans", "remeasured"]
+    assert list(body) == [
+        "converged",
+        "final_error_px",
+        "max_tracking_error_px",
+        "min_border_px",
+        "min_occlusion_px",
+        "camera_path_ratio",
+        "joint_limit_margin_rad",
+        "duration_s",
+        "wall_s",
+        "max_camera_speed",
+        "max_camera_acceleration",
+        "filter_active_frames",
+        "replans",
+        "remeasured",
+    ]
     assert body["converged"] is True and body["final_error_px"] < 0.5
     assert body["replans"] == 0 and body["remeasured"] == 0  # no noise: nothing to retake
     assert len(body["max_camera_speed"]) == len(body["max_camera_acceleration"]) == 2
@@ -447,13 +521,20 @@ def test_cli_simulate_errors(tmp_path):
     assert out.returncode == 2 and "cannot read" in out.stderr
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda s: s["initial_pose"].update(R=(1.03 * np.array(s["initial_pose"]["R"])).tolist()),
-     "not a rotation"),
-    (lambda s: s["occlusions"][0].update(point=99), "occlusions[0].point"),
-    (lambda s: s["camera"].update(fx=-5), "camera"),
-    (lambda s: s.update(points=[[0, 0, 1]] * 3), "points"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (
+            lambda s: s["initial_pose"].update(
+                R=(1.03 * np.array(s["initial_pose"]["R"])).tolist()
+            ),
+            "not a rotation",
+        ),
+        (lambda s: s["occlusions"][0].update(point=99), "occlusions[0].point"),
+        (lambda s: s["camera"].update(fx=-5), "camera"),
+        (lambda s: s.update(points=[[0, 0, 1]] * 3), "points"),
+    ],
+)
 def test_cli_simulate_rejects_a_bad_scene_naming_the_field(tmp_path, edit, message):
     scene = load_scene("mixed-1-007")
     edit(scene)
@@ -473,8 +554,9 @@ def test_cli_simulate_rejects_bad_options():
 def test_cli_classical_json_has_no_tracking_error():
     from conftest import SCENE_DIR
 
-    out = _cli("simulate", str(SCENE_DIR / "paper-like.json"), "--controller", "classical",
-               "--json")
+    out = _cli(
+        "simulate", str(SCENE_DIR / "paper-like.json"), "--controller", "classical", "--json"
+    )
     assert out.returncode == 1  # it does not converge
 
     def no_constants(name):
@@ -485,10 +567,11 @@ def test_cli_classical_json_has_no_tracking_error():
 
 
 def test_importing_the_cli_loads_no_heavy_module():
-    code = ("import sys, vsplan.cli; print([m for m in ('casadi', 'pinocchio', 'matplotlib', "
-            "'fastapi', 'uvicorn', 'vsplan.planner.pipeline') if m in sys.modules])")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True)
+    code = (
+        "import sys, vsplan.cli; print([m for m in ('casadi', 'pinocchio', 'matplotlib', "
+        "'fastapi', 'uvicorn', 'vsplan.planner.pipeline') if m in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 
 
@@ -507,8 +590,16 @@ def test_demo_reproduces_the_papers_three_cases(tmp_path):
     assert rows["c"]["planned_min_border_px"] >= 0
     assert rows["c"]["planned_min_occlusion_px"][0] >= zeta
     assert rows["c"]["converged"] and rows["c"]["min_occlusion_px"][0] >= zeta
-    for name in ("fig5.png", "fig6.png", "fig7.png", "summary.md", "summary.json",
-                 "episode-a.png", "episode-b.png", "episode-c.png"):
+    for name in (
+        "fig5.png",
+        "fig6.png",
+        "fig7.png",
+        "summary.md",
+        "summary.json",
+        "episode-a.png",
+        "episode-b.png",
+        "episode-c.png",
+    ):
         assert (tmp_path / name).stat().st_size > 100, name
 
 
@@ -530,37 +621,54 @@ def test_placement_is_the_scenes_for_every_controller_and_perturbation(robot):
     scene = load_scene("occlusion-3-006")
     servoing._PLACEMENTS.clear()
     noisy = Perturbation(noise_px=0.8, calibration_error=0.08, depth_error=0.2, seed=3)
-    runs = [simulate_scene(scene, robot=robot),
-            simulate_scene(scene, robot=robot, closed_loop=False),
-            simulate_scene(scene, robot=robot, perturbation=noisy),
-            simulate_scene(scene, robot=robot, perturbation=noisy, closed_loop=False,
-                           plan_options={"refine": True}),
-            simulate_scene(scene, robot=robot, controller="classical"),
-            simulate_scene(scene, robot=robot, controller="classical", perturbation=noisy,
-                           interaction="current")]
+    runs = [
+        simulate_scene(scene, robot=robot),
+        simulate_scene(scene, robot=robot, closed_loop=False),
+        simulate_scene(scene, robot=robot, perturbation=noisy),
+        simulate_scene(
+            scene, robot=robot, perturbation=noisy, closed_loop=False, plan_options={"refine": True}
+        ),
+        simulate_scene(scene, robot=robot, controller="classical"),
+        simulate_scene(
+            scene, robot=robot, controller="classical", perturbation=noisy, interaction="current"
+        ),
+    ]
     assert len(servoing._PLACEMENTS) == 1  # placed once, then taken from the cache
     # the independent answer: the noise-free plan of the exact images, true intrinsics
     tr = truth_of(scene)
     px_i, _ = tr.project(tr.R, tr.t)
     px_d, _ = tr.project(np.eye(3), np.zeros(3))
-    clean = fetch_plan({"camera": scene["camera"], "initial": px_i.tolist(),
-                        "desired": px_d.tolist(), "plane": scene["plane"],
-                        "occlusions": scene["occlusions"]})
+    clean = fetch_plan(
+        {
+            "camera": scene["camera"],
+            "initial": px_i.tolist(),
+            "desired": px_d.tolist(),
+            "plane": scene["plane"],
+            "occlusions": scene["occlusions"],
+        }
+    )
     d = truth_of(scene, clean.reconstruction["plane"]).d_star
     ups = clean.camera_path
     idx = sorted(set(range(0, len(ups), 3)) | {len(ups) - 1})
-    expected = place_scene(robot, tr.X, [pin.SE3(tr.R, tr.t),
-                                         *[_scipy_pose(ups[k], d) for k in idx]])
+    expected = place_scene(
+        robot, tr.X, [pin.SE3(tr.R, tr.t), *[_scipy_pose(ups[k], d) for k in idx]]
+    )
     for run in runs:
-        np.testing.assert_allclose(run.placement.oMstar.homogeneous,
-                                   expected.oMstar.homogeneous, atol=1e-12)
+        np.testing.assert_allclose(
+            run.placement.oMstar.homogeneous, expected.oMstar.homogeneous, atol=1e-12
+        )
         np.testing.assert_allclose(run.placement.q_initial, expected.q_initial, atol=1e-6)
         np.testing.assert_array_equal(run.episode.q[0], runs[0].episode.q[0])
     # what each would get from its own path: the screw motion for classical IBVS, the
     # perturbed plan's camera path (a distorted reconstruction) -- other set-ups
-    own = [place_scene(robot, tr.X, _straight_poses(pin.SE3(tr.R, tr.t))),
-           place_scene(robot, tr.X, [pin.SE3(tr.R, tr.t), *[
-               _scipy_pose(u, d) for u in runs[3].plan.camera_path[::3]]])]
+    own = [
+        place_scene(robot, tr.X, _straight_poses(pin.SE3(tr.R, tr.t))),
+        place_scene(
+            robot,
+            tr.X,
+            [pin.SE3(tr.R, tr.t), *[_scipy_pose(u, d) for u in runs[3].plan.camera_path[::3]]],
+        ),
+    ]
     for other in own:
         assert not np.allclose(other.q_initial, expected.q_initial, atol=1e-3)
 
@@ -571,20 +679,28 @@ def test_executed_speed_and_acceleration_are_those_of_the_camera_poses(robot):
     poses, forward kinematics of ``q``): the twist of each step, its mean over each 40 ms
     frame, the change from frame to frame (from rest) over 40 ms.  ``J_c(q_k) q̇_k`` and
     ``log6(M_k⁻¹ M_{k+1}) / dt`` differ by about ``dt/2 J̇ q̇`` (1e-4 of the speeds here)."""
-    run = simulate_scene(load_scene("occlusion-3-013"), robot=robot,
-                         perturbation=Perturbation(noise_px=0.5, calibration_error=0.05,
-                                                   seed=2))
+    run = simulate_scene(
+        load_scene("occlusion-3-013"),
+        robot=robot,
+        perturbation=Perturbation(noise_px=0.5, calibration_error=0.05, seed=2),
+    )
     ep, m = run.episode, run.episode.metrics
     data = robot.create_data()
     poses = [robot.camera_placement(data, q).copy() for q in ep.q]
-    step_twist = np.array([pin.log6(a.actInv(b)).vector
-                           for a, b in zip(poses[:-1], poses[1:], strict=True)]) * 1000.0
-    speed = [np.linalg.norm(step_twist[:, :3], axis=1).max(),
-             np.linalg.norm(step_twist[:, 3:], axis=1).max()]
+    step_twist = (
+        np.array([pin.log6(a.actInv(b)).vector for a, b in zip(poses[:-1], poses[1:], strict=True)])
+        * 1000.0
+    )
+    speed = [
+        np.linalg.norm(step_twist[:, :3], axis=1).max(),
+        np.linalg.norm(step_twist[:, 3:], axis=1).max(),
+    ]
     frames = step_twist.reshape(len(ep.times) - 1, 40, 6).mean(axis=1)
     acc = np.diff(np.vstack([np.zeros(6), frames]), axis=0) / 0.04
-    acceleration = [np.linalg.norm(acc[:, :3], axis=1).max(),
-                    np.linalg.norm(acc[:, 3:], axis=1).max()]
+    acceleration = [
+        np.linalg.norm(acc[:, :3], axis=1).max(),
+        np.linalg.norm(acc[:, 3:], axis=1).max(),
+    ]
     np.testing.assert_allclose(m["max_camera_speed"], speed, rtol=1e-3)
     np.testing.assert_allclose(m["max_camera_acceleration"], acceleration, rtol=1e-3)
     np.testing.assert_allclose(ep.executed_twists[:-1], frames, atol=2e-3)
@@ -619,22 +735,40 @@ def test_the_acceleration_limit_ramps_a_step_of_the_twist(robot):
     v, w = np.linalg.norm(target[:3]), np.linalg.norm(target[3:])  # 0.03 m/s, 0.1187 rad/s
     a, alpha, T = 0.1, 0.3, 0.04
     common = dict(hold_s=1.0, max_time_s=1.0, frame_period=T)
-    ep = run_episode(robot, placement, _Step(target, truth.desired_px), truth.camera,
-                     truth.points, truth.desired_px, [],
-                     SimulationSettings(max_acceleration=(a, alpha), **common))
+    ep = run_episode(
+        robot,
+        placement,
+        _Step(target, truth.desired_px),
+        truth.camera,
+        truth.points,
+        truth.desired_px,
+        [],
+        SimulationSettings(max_acceleration=(a, alpha), **common),
+    )
     k = np.arange(len(ep.times) - 1)[:, None]  # the last frame ends the episode
-    expected = np.hstack([np.minimum((k + 1) * a * T, v) * target[:3] / v,
-                          np.minimum((k + 1) * alpha * T, w) * target[3:] / w])
+    expected = np.hstack(
+        [
+            np.minimum((k + 1) * a * T, v) * target[:3] / v,
+            np.minimum((k + 1) * alpha * T, w) * target[3:] / w,
+        ]
+    )
     np.testing.assert_allclose(ep.twists[:-1], expected, atol=1e-12)
     # limited while a part is still ramping: frames 0-6 (linear), 0-8 (angular)
     assert ep.metrics["acceleration_limited_frames"] == 9
     np.testing.assert_allclose(ep.metrics["max_camera_acceleration"], [a, alpha], rtol=1e-4)
     np.testing.assert_allclose(ep.metrics["max_camera_speed"], [v, w], rtol=1e-4)
-    free = run_episode(robot, placement, _Step(target, truth.desired_px), truth.camera,
-                       truth.points, truth.desired_px, [], SimulationSettings(**common))
+    free = run_episode(
+        robot,
+        placement,
+        _Step(target, truth.desired_px),
+        truth.camera,
+        truth.points,
+        truth.desired_px,
+        [],
+        SimulationSettings(**common),
+    )
     assert free.metrics["acceleration_limited_frames"] == 0
-    np.testing.assert_allclose(free.metrics["max_camera_acceleration"], [v / T, w / T],
-                               rtol=1e-4)
+    np.testing.assert_allclose(free.metrics["max_camera_acceleration"], [v / T, w / T], rtol=1e-4)
 
 
 def test_the_acceleration_limit_bounds_every_twist_change_of_an_episode(robot):
@@ -643,8 +777,12 @@ def test_the_acceleration_limit_bounds_every_twist_change_of_an_episode(robot):
     part, and the limit binds (the same episode without it changes faster)."""
     scene = load_scene("paper-like")
     lin, ang = 0.2, 0.5
-    limited = simulate_scene(scene, robot=robot, closed_loop=False,
-                             settings=SimulationSettings(max_acceleration=(lin, ang)))
+    limited = simulate_scene(
+        scene,
+        robot=robot,
+        closed_loop=False,
+        settings=SimulationSettings(max_acceleration=(lin, ang)),
+    )
     free = simulate_scene(scene, robot=robot, closed_loop=False)
 
     def changes(ep):
@@ -686,13 +824,14 @@ def test_the_closed_loop_filters_the_planned_law_only(robot, monkeypatch):
     closed = simulate_scene(scene, robot=robot, perturbation=pert).episode
     n_closed = len(calls)
     opened = simulate_scene(scene, robot=robot, perturbation=pert, closed_loop=False).episode
-    classical = simulate_scene(scene, robot=robot, controller="classical",
-                               perturbation=pert).episode
+    classical = simulate_scene(
+        scene, robot=robot, controller="classical", perturbation=pert
+    ).episode
     assert n_closed == len(closed.times) - 1 == len(calls)  # every frame but the last
     assert closed.metrics["filter_active_frames"] > 0
     assert opened.metrics["filter_active_frames"] == 0
     assert classical.metrics["filter_active_frames"] == 0
-    changed = np.abs(closed.twists[:len(opened.twists)] - opened.twists[:len(closed.twists)])
+    changed = np.abs(closed.twists[: len(opened.twists)] - opened.twists[: len(closed.twists)])
     assert changed.max() > 1e-6
 
 
@@ -721,8 +860,12 @@ def test_the_request_declares_the_noise_and_the_believed_distance(robot, monkeyp
     scene = load_scene("mixed-1-004")
     sent = _recording_fetch(monkeypatch)
     pert = Perturbation(noise_px=0.4, depth_error=0.25, seed=2)
-    simulate_scene(scene, robot=robot, perturbation=pert,
-                   plan_options={"timing": {"max_acceleration": [0.3, 0.9]}, "step": 0.02})
+    simulate_scene(
+        scene,
+        robot=robot,
+        perturbation=pert,
+        plan_options={"timing": {"max_acceleration": [0.3, 0.9]}, "step": 0.02},
+    )
     (req,) = sent
     assert req["noise_px"] == 0.4 and req["step"] == 0.02
     d_hat = truth_of(scene).d_star * 1.25
@@ -730,8 +873,7 @@ def test_the_request_declares_the_noise_and_the_believed_distance(robot, monkeyp
     assert req["timing"]["max_acceleration"] == [0.3, 0.9]
 
 
-def test_a_refused_reconstruction_is_planned_again_from_a_new_image_at_rest(
-        robot, monkeypatch):
+def test_a_refused_reconstruction_is_planned_again_from_a_new_image_at_rest(robot, monkeypatch):
     """Closed loop: the initial image is taken again (a new noise draw, the camera at
     rest) up to 3 times; the desired image is not; open loop, or without noise, or for
     another refusal, the first refusal is final."""
@@ -742,8 +884,7 @@ def test_a_refused_reconstruction_is_planned_again_from_a_new_image_at_rest(
     n = len(scene["points"])
     sigma, seed = 0.7, 4
     sent = _recording_fetch(monkeypatch, reject=2)
-    run = simulate_scene(scene, robot=robot, perturbation=Perturbation(noise_px=sigma,
-                                                                        seed=seed))
+    run = simulate_scene(scene, robot=robot, perturbation=Perturbation(noise_px=sigma, seed=seed))
     assert run.episode.metrics["remeasured"] == 2 and len(sent) == 3
     # the noise draws in order: initial, desired, then each new initial image
     rng = np.random.default_rng(seed)
@@ -751,8 +892,7 @@ def test_a_refused_reconstruction_is_planned_again_from_a_new_image_at_rest(
     px_i, _ = tr.project(tr.R, tr.t)
     px_d, _ = tr.project(np.eye(3), np.zeros(3))
     for k, req in enumerate(sent):
-        np.testing.assert_allclose(req["initial"], px_i + draws[0 if k == 0 else k + 1],
-                                   atol=1e-6)
+        np.testing.assert_allclose(req["initial"], px_i + draws[0 if k == 0 else k + 1], atol=1e-6)
         np.testing.assert_allclose(req["desired"], px_d + draws[1], atol=1e-6)
     assert run.episode.metrics["converged"]
     # three new frames at most
@@ -760,11 +900,12 @@ def test_a_refused_reconstruction_is_planned_again_from_a_new_image_at_rest(
     with pytest.raises(PlanRejected):
         simulate_scene(scene, robot=robot, perturbation=Perturbation(noise_px=sigma))
     assert len(sent) == 4
-    for kwargs, pert, code in (({"closed_loop": False}, Perturbation(noise_px=sigma), None),
-                               ({}, Perturbation(), None),
-                               ({}, Perturbation(noise_px=sigma), "planning_failed")):
-        sent = _recording_fetch(monkeypatch, reject=10,
-                                code=code or "degenerate_configuration")
+    for kwargs, pert, code in (
+        ({"closed_loop": False}, Perturbation(noise_px=sigma), None),
+        ({}, Perturbation(), None),
+        ({}, Perturbation(noise_px=sigma), "planning_failed"),
+    ):
+        sent = _recording_fetch(monkeypatch, reject=10, code=code or "degenerate_configuration")
         with pytest.raises(PlanRejected):
             simulate_scene(scene, robot=robot, perturbation=pert, **kwargs)
         assert len(sent) == 1

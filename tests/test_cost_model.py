@@ -41,8 +41,9 @@ class ScriptedBudget(Budget):
         if self.stop_at is not None and len(self.stages) >= self.stop_at:
             self.out = True
         if self.out:
-            raise PlanningFailed(f"planning exceeded its time budget ({stage})",
-                                 reason="timeout", **details)
+            raise PlanningFailed(
+                f"planning exceeded its time budget ({stage})", reason="timeout", **details
+            )
 
     def expired(self) -> bool:
         if self.stop_in_solver:
@@ -55,8 +56,9 @@ def test_the_plane_check_of_a_large_plane_checks_the_budget():
     from vsplan.scenes.stress import refine_request
 
     r = refine_request(256) | {"refine": False}
-    r["initial"] = (np.array(r["initial"])
-                    + np.random.default_rng(0).normal(0, 0.1, (256, 2))).tolist()
+    r["initial"] = (
+        np.array(r["initial"]) + np.random.default_rng(0).normal(0, 0.1, (256, 2))
+    ).tolist()
     b = ScriptedBudget()
     plan(r, budget=b)
     assert "checking the plane claim" in b.stages
@@ -71,8 +73,12 @@ def test_every_phase_checks_the_budget():
     full = ScriptedBudget()
     plan(req, budget=full)
     phases = " | ".join(dict.fromkeys(full.stages))
-    for phase in ("reconstruction", "potential field", "fitting the splines",
-                  "checking the splines"):
+    for phase in (
+        "reconstruction",
+        "potential field",
+        "fitting the splines",
+        "checking the splines",
+    ):
         assert phase in phases, phases
     # and running out at any one of the checks stops the plan there, with that stage
     for k in sorted({1, 2, 3, len(full.stages) // 2, len(full.stages)}):
@@ -212,14 +218,23 @@ def test_the_largest_admitted_response_is_under_32_mib(n):
     N = max_samples(n)
     assert N * numbers_per_sample(n) <= MAX_RESPONSE_NUMBERS
     worst = -1.2345678901234567e-300  # 24 characters
-    doc = {"times": [worst] * N, "features": np.full((N, n, 2), worst).tolist(),
-           "rho": np.full((N, n), worst).tolist(), "camera_path": np.full((N, 6), worst).tolist(),
-           "spline": {"breaks": [worst] * N,
-                      "features_coefficients": np.full((4, N - 1, 2 * n), worst).tolist(),
-                      "rho_coefficients": np.full((4, N - 1, n), worst).tolist()},
-           "diagnostics": {"refinement": None, "min_occlusion_px": [worst] * 64,
-                           "influence_px": [worst] * 64},
-           "warnings": ["w" * 300] * 100}
+    doc = {
+        "times": [worst] * N,
+        "features": np.full((N, n, 2), worst).tolist(),
+        "rho": np.full((N, n), worst).tolist(),
+        "camera_path": np.full((N, 6), worst).tolist(),
+        "spline": {
+            "breaks": [worst] * N,
+            "features_coefficients": np.full((4, N - 1, 2 * n), worst).tolist(),
+            "rho_coefficients": np.full((4, N - 1, n), worst).tolist(),
+        },
+        "diagnostics": {
+            "refinement": None,
+            "min_occlusion_px": [worst] * 64,
+            "influence_px": [worst] * 64,
+        },
+        "warnings": ["w" * 300] * 100,
+    }
     assert len(orjson.dumps(doc)) < MAX_RESPONSE_BYTES
 
 

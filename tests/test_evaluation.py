@@ -55,9 +55,12 @@ def test_generated_scenes_follow_the_scene_format_and_their_truth(kind):
             # independently of the generator's own check: the planner without barriers (the
             # straight line) takes the mark within ζ of the polygon
             p = plan({**planner_view(s), "visibility": {"enabled": False}, "occlusions": []})
-            d = [boundary_distance_brute(f[o["point"]], f[o["polygon"]], samples=2000)
-                 if not _inside(f[o["point"]], f[o["polygon"]]) else -1.0
-                 for f in p.features[::3]]
+            d = [
+                boundary_distance_brute(f[o["point"]], f[o["polygon"]], samples=2000)
+                if not _inside(f[o["point"]], f[o["polygon"]])
+                else -1.0
+                for f in p.features[::3]
+            ]
             assert min(d) < o["min_distance"]
 
 
@@ -109,12 +112,12 @@ def test_parallel_evaluation_equals_the_sequential_one(tmp_path):
     seq = evaluate(paths, methods, jobs=1)
     par = evaluate(paths, methods, jobs=2)
     strip = [{k: v for k, v in r.items() if k not in ("wall_s", "plan_ms")} for r in seq]
-    assert strip == [{k: v for k, v in r.items() if k not in ("wall_s", "plan_ms")}
-                     for r in par]
+    assert strip == [{k: v for k, v in r.items() if k not in ("wall_s", "plan_ms")} for r in par]
     summary = summarise(seq)
     total = [s for s in summary if s["kind"] == "all" and s["method"] == "planner_rescue"][0]
     assert total["scenes"] == 2 and total["success"] == sum(
-        r["success"] for r in seq if r["method"] == "planner_rescue")
+        r["success"] for r in seq if r["method"] == "planner_rescue"
+    )
 
 
 def test_scene_seeds_pair_the_methods_and_differ_between_scenes():
@@ -128,12 +131,28 @@ def test_scene_seeds_pair_the_methods_and_differ_between_scenes():
 def test_evaluation_survives_bad_files_and_writes_strict_json(tmp_path):
     scenes = tmp_path / "s"
     write(generate(1, 4, "occlusion"), scenes)
-    (scenes / "notes.json").write_text(json.dumps({"hello": 1}))   # not a scene: skipped
-    (scenes / "broken.json").write_text("{not json")               # unreadable: a failed row
+    (scenes / "notes.json").write_text(json.dumps({"hello": 1}))  # not a scene: skipped
+    (scenes / "broken.json").write_text("{not json")  # unreadable: a failed row
     out = tmp_path / "r.md"
-    ev = subprocess.run([sys.executable, "-m", "vsplan.cli", "evaluate", str(scenes),
-                         "--jobs", "2", "--quiet", "--methods", "straight_line",
-                         "--out", str(out)], capture_output=True, text=True, timeout=300)
+    ev = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vsplan.cli",
+            "evaluate",
+            str(scenes),
+            "--jobs",
+            "2",
+            "--quiet",
+            "--methods",
+            "straight_line",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     # the report is written and the bad file is one of its rows, but the exit status says
     # that an input was bad
     assert ev.returncode == 1, ev.stderr
@@ -149,26 +168,72 @@ def test_evaluation_survives_bad_files_and_writes_strict_json(tmp_path):
     assert runs["broken"]["error"].startswith("unreadable") and not runs["broken"]["success"]
     # the straight line never succeeds on an occlusion scene: NaN statistics become null
     assert not runs["occlusion-4-000"]["success"]
-    bad = subprocess.run([sys.executable, "-m", "vsplan.cli", "evaluate", str(scenes),
-                          "--out", str(tmp_path / "r.json")], capture_output=True, text=True,
-                         timeout=60)
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vsplan.cli",
+            "evaluate",
+            str(scenes),
+            "--out",
+            str(tmp_path / "r.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "--out" in bad.stderr
 
 
 def test_cli_generate_and_evaluate(tmp_path):
-    gen = subprocess.run([sys.executable, "-m", "vsplan.cli", "scenes", "generate", "--count",
-                          "2", "--seed", "1", "--out", str(tmp_path / "s")],
-                         capture_output=True, text=True, timeout=120)
+    gen = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vsplan.cli",
+            "scenes",
+            "generate",
+            "--count",
+            "2",
+            "--seed",
+            "1",
+            "--out",
+            str(tmp_path / "s"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert gen.returncode == 0, gen.stderr
     out = tmp_path / "r.md"
-    ev = subprocess.run([sys.executable, "-m", "vsplan.cli", "evaluate", str(tmp_path / "s"),
-                         "--jobs", "1", "--quiet", "--methods", "planner_rescue",
-                         "--out", str(out)], capture_output=True, text=True, timeout=300)
+    ev = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vsplan.cli",
+            "evaluate",
+            str(tmp_path / "s"),
+            "--jobs",
+            "1",
+            "--quiet",
+            "--methods",
+            "planner_rescue",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert ev.returncode == 0, ev.stderr
     body = json.loads(out.with_suffix(".json").read_text())
     assert len(body["runs"]) == 2 and "| all (2) | planner_rescue |" in out.read_text()
-    bad = subprocess.run([sys.executable, "-m", "vsplan.cli", "evaluate", str(tmp_path / "x")],
-                         capture_output=True, text=True, timeout=60)
+    bad = subprocess.run(
+        [sys.executable, "-m", "vsplan.cli", "evaluate", str(tmp_path / "x")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "no scene files" in bad.stderr
     assert set(METHODS) >= {"straight_line", "planner_refine"}
 
@@ -195,8 +260,9 @@ def test_a_placement_failure_is_its_own_outcome():
     assert plan(planner_view(far)).method in ("potential_field", "rescued")  # a plan exists
     with pytest.raises(PlacementFailed):
         simulate_scene(far)
-    rows = [evaluate_scene(far, m) for m in ("planner_rescue", "ibvs_desired",
-                                             "planner_closed_loop")]
+    rows = [
+        evaluate_scene(far, m) for m in ("planner_rescue", "ibvs_desired", "planner_closed_loop")
+    ]
     for r in rows:
         assert r["outcome"] == "no_placement" and r["error"].startswith("placement:")
         assert not r["success"]
@@ -220,8 +286,10 @@ def test_planner_closed_loop_on_a_shipped_scene():
     from conftest import load_scene
 
     scene = load_scene("occlusion-3-000")
-    rows = {m: evaluate_scene(scene, m, noise_px=0.5, calibration_error=0.05, seed=1)
-            for m in ("planner_rescue", "planner_closed_loop")}
+    rows = {
+        m: evaluate_scene(scene, m, noise_px=0.5, calibration_error=0.05, seed=1)
+        for m in ("planner_rescue", "planner_closed_loop")
+    }
     closed = rows["planner_closed_loop"]
     assert closed["method"] == "planner_closed_loop" and closed["error"] is None
     assert closed["outcome"] == "converged" and closed["success"]

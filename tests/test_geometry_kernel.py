@@ -33,14 +33,17 @@ def test_the_frame_transform_is_pinocchios_act_inv():
     poses = _poses(rng, 5)
     for M in poses:
         expected = np.array([M.actInv(x) for x in X])
-        np.testing.assert_allclose(to_camera_frame(X, M.rotation, M.translation), expected,
-                                   atol=1e-14)
-    batched = to_camera_frame(X, np.array([M.rotation for M in poses]),
-                              np.array([M.translation for M in poses]))
+        np.testing.assert_allclose(
+            to_camera_frame(X, M.rotation, M.translation), expected, atol=1e-14
+        )
+    batched = to_camera_frame(
+        X, np.array([M.rotation for M in poses]), np.array([M.translation for M in poses])
+    )
     assert batched.shape == (5, 7, 3)
     for k, M in enumerate(poses):
-        np.testing.assert_allclose(batched[k], to_camera_frame(X, M.rotation, M.translation),
-                                   atol=1e-15)
+        np.testing.assert_allclose(
+            batched[k], to_camera_frame(X, M.rotation, M.translation), atol=1e-15
+        )
 
 
 def test_project_pose_is_the_projection_of_the_transformed_marks():
@@ -57,8 +60,9 @@ def test_project_pose_is_the_projection_of_the_transformed_marks():
 
 def _square(c=(320.0, 240.0), h=50.0):
     cx, cy = c
-    return np.array([[cx - h, cy - h], [cx + h, cy - h], [cx + h, cy + h], [cx - h, cy + h],
-                     [cx + 2 * h, cy]])
+    return np.array(
+        [[cx - h, cy - h], [cx + h, cy - h], [cx + h, cy + h], [cx - h, cy + h], [cx + 2 * h, cy]]
+    )
 
 
 def test_end_clearances_are_the_brute_force_ones():

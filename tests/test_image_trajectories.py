@@ -28,7 +28,7 @@ def test_projection_of_scaled_marks_equals_the_homography_form(name):
         ups = lam * ups_i + rng.normal(size=6) * 0.02
         R = Rotation.from_rotvec(ups[3:]).as_matrix()
         td = ups[:3]
-        G = A @ (R.T - R.T @ np.outer(td, tr.normal)) @ Ainv           # eq. 13
+        G = A @ (R.T - R.T @ np.outer(td, tr.normal)) @ Ainv  # eq. 13
         # eq. 15 with the desired pixels recomputed exactly from the truth
         p_star_exact = (P @ A.T) / P[:, 2:3]
         mu_p = p_star_exact @ G.T + np.outer(kappa, A @ R.T @ td)

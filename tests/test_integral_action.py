@@ -64,15 +64,14 @@ def test_without_integral_the_law_is_the_papers(setup):
     for k in range(5):
         t = k * T
         s = _offset(setup, t)
-        np.testing.assert_allclose(law.twist(t, s), _papers_law(setup, t, s), rtol=1e-9,
-                                   atol=1e-12)
+        np.testing.assert_allclose(law.twist(t, s), _papers_law(setup, t, s), rtol=1e-9, atol=1e-12)
     # with an integral gain but no error, the feed-forward alone
     law = _tracker(setup, integral=KI)
     for k in range(3):
         t = k * T
-        np.testing.assert_allclose(law.twist(t, setup[0].s(t)),
-                                   _papers_law(setup, t, setup[0].s(t)), rtol=1e-9,
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            law.twist(t, setup[0].s(t)), _papers_law(setup, t, setup[0].s(t)), rtol=1e-9, atol=1e-12
+        )
 
 
 def test_the_integral_sums_a_constant_error_frame_by_frame(setup):
@@ -107,8 +106,9 @@ def test_a_held_frame_adds_nothing(setup):
     np.testing.assert_allclose(law.integral_twist, KI * 2 * T * DELTA, rtol=1e-9)
     t = 3 * T
     s = _offset(setup, t)
-    np.testing.assert_allclose(law.twist(t, s), p_law.twist(t, s) - KI * 3 * T * DELTA,
-                               rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(
+        law.twist(t, s), p_law.twist(t, s) - KI * 3 * T * DELTA, rtol=1e-9, atol=1e-12
+    )
 
 
 def test_a_held_frame_keeps_fading_after_the_plan(setup):
@@ -119,8 +119,7 @@ def test_a_held_frame_keeps_fading_after_the_plan(setup):
     before = law.integral_twist.copy()
     law.twist(t0 + T, plan.s(t0 + T))
     law.hold_integral()
-    np.testing.assert_allclose(law.integral_twist, before * math.exp(-0.5 * LAM * T),
-                               rtol=1e-12)
+    np.testing.assert_allclose(law.integral_twist, before * math.exp(-0.5 * LAM * T), rtol=1e-12)
 
 
 @pytest.mark.parametrize("offset_px, grows", [((6.0, 6.0), True), ((7.5, 7.5), False)])
@@ -138,8 +137,9 @@ def test_the_band_is_the_distance_of_each_mark(setup, offset_px, grows):
         assert not np.allclose(law.integral_twist, summed)
         assert not np.allclose(law.integral_twist, summed * math.exp(-0.5 * LAM * T))
     else:
-        np.testing.assert_allclose(law.integral_twist, summed * math.exp(-0.5 * LAM * T),
-                                   rtol=1e-12)
+        np.testing.assert_allclose(
+            law.integral_twist, summed * math.exp(-0.5 * LAM * T), rtol=1e-12
+        )
 
 
 def test_outside_the_band_the_integral_fades(setup):
@@ -149,8 +149,7 @@ def test_outside_the_band_the_integral_fades(setup):
     s = _offset(setup, T, big)
     assert np.max(np.linalg.norm(s - setup[0].s(T), axis=1)) > 10.0
     faded = KI * T * DELTA * math.exp(-0.5 * LAM * T)
-    np.testing.assert_allclose(law.twist(T, s), p_law.twist(T, s) - faded,
-                               rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(law.twist(T, s), p_law.twist(T, s) - faded, rtol=1e-9, atol=1e-12)
 
 
 def test_the_integral_fades_after_the_plan(setup):
@@ -161,8 +160,7 @@ def test_the_integral_fades_after_the_plan(setup):
     before = law.integral_twist.copy()
     t1 = t0 + T  # past the end: the reference holds the goal
     law.twist(t1, plan.s(t1))
-    np.testing.assert_allclose(law.integral_twist, before * math.exp(-0.5 * LAM * T),
-                               rtol=1e-12)
+    np.testing.assert_allclose(law.integral_twist, before * math.exp(-0.5 * LAM * T), rtol=1e-12)
 
 
 def test_frames_out_of_order_and_bad_gains_are_refused(setup):
@@ -241,13 +239,21 @@ def test_integral_action_removes_the_lag_of_a_wrong_interaction_matrix():
     scene = load_scene("occlusion-3-013")
     pert = Perturbation(0.5, 0.05, seed=scene_seed(3, "occlusion-3-013"))
     settings = SimulationSettings(converge_px=1.5)
-    runs = {ki: simulate_scene(scene, robot=_robot(), perturbation=pert, settings=settings,
-                               integral=ki) for ki in (0.0, None)}
+    runs = {
+        ki: simulate_scene(scene, robot=_robot(), perturbation=pert, settings=settings, integral=ki)
+        for ki in (0.0, None)
+    }
     truth = SceneTruth.from_scene(scene)
     plan = runs[None].plan
-    floor = reference_consistency(truth.camera, truth.points, plan.features,
-                                  truth.initial.rotation, truth.initial.translation,
-                                  every=2, minimax_from_px=np.inf).lsq_px
+    floor = reference_consistency(
+        truth.camera,
+        truth.points,
+        plan.features,
+        truth.initial.rotation,
+        truth.initial.translation,
+        every=2,
+        minimax_from_px=np.inf,
+    ).lsq_px
     p_err = runs[0.0].episode.metrics["max_tracking_error_px"]
     pi_err = runs[None].episode.metrics["max_tracking_error_px"]
     assert p_err > floor + 1.0

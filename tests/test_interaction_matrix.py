@@ -65,8 +65,7 @@ def test_velocity_jacobian_maps_upsilon_rate_to_camera_twist():
         u0 = ups(R, t)
         M = velocity_jacobian(u0, d_star)
         np.testing.assert_allclose(M @ fd, twist, atol=1e-6)
-        np.testing.assert_allclose(velocity_jacobian_inverse(u0, d_star) @ M, np.eye(6),
-                                   atol=1e-12)
+        np.testing.assert_allclose(velocity_jacobian_inverse(u0, d_star) @ M, np.eye(6), atol=1e-12)
 
 
 @pytest.mark.parametrize("name", ["paper-like", "occlusion-3-006"])
@@ -84,8 +83,9 @@ def test_feature_jacobian_matches_finite_differences_of_the_projection(name):
         for k in range(6):
             e = np.zeros(6)
             e[k] = H
-            fd[:, k] = (image_features(cam, P, ups + e)[0]
-                        - image_features(cam, P, ups - e)[0]).ravel() / (2 * H)
+            fd[:, k] = (
+                image_features(cam, P, ups + e)[0] - image_features(cam, P, ups - e)[0]
+            ).ravel() / (2 * H)
         np.testing.assert_allclose(J, fd, rtol=1e-5, atol=1e-3)
         # the paper's remark: L(d*) M(d*) does not depend on d*
         for d_star in (0.3, 2.0):
@@ -114,5 +114,6 @@ def test_right_jacobian_inverse():
     for a in (0.0, 1e-7, 0.3, 1.5, 3.0):
         w = rng.normal(size=3)
         w *= a / max(np.linalg.norm(w), 1e-300)
-        np.testing.assert_allclose(right_jacobian(w) @ right_jacobian_inverse(w), np.eye(3),
-                                   atol=1e-9)
+        np.testing.assert_allclose(
+            right_jacobian(w) @ right_jacobian_inverse(w), np.eye(3), atol=1e-9
+        )

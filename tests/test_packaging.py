@@ -18,23 +18,35 @@ def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
     # build from a copy of the tracked tree, so that the build writes nothing into the source
     src = tmp_path_factory.mktemp("src")
-    files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True,
-                           check=True).stdout.decode().split("\0")
+    files = (
+        subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True)
+        .stdout.decode()
+        .split("\0")
+    )
     for rel in filter(None, files):
         if (ROOT / rel).is_file():
             (src / rel).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(ROOT / rel, src / rel)
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out),
-                    str(src)], check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(src)],
+        check=True,
+        capture_output=True,
+    )
     (whl,) = out.glob("vsplan-*.whl")
     return whl
 
 
 def test_wheel_contains_the_namespace_sub_packages(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
-    for must in ("vsplan/planner/pipeline.py", "vsplan/server/cli.py", "vsplan/cli/__init__.py",
-                 "vsplan/control/__init__.py", "vsplan/control/robot.py",
-                 "vsplan/client/__init__.py", "vsplan/scenes/paper-like.json"):
+    for must in (
+        "vsplan/planner/pipeline.py",
+        "vsplan/server/cli.py",
+        "vsplan/cli/__init__.py",
+        "vsplan/control/__init__.py",
+        "vsplan/control/robot.py",
+        "vsplan/client/__init__.py",
+        "vsplan/scenes/paper-like.json",
+    ):
         assert must in names, must
     assert not any(n.startswith(("planner/", "server/", "control/", "tests/")) for n in names)
     entry = [n for n in names if n.endswith("entry_points.txt")]
@@ -44,12 +56,33 @@ def test_wheel_contains_the_namespace_sub_packages(wheel):
 
 def test_installed_wheel_plans_a_scene(wheel, tmp_path):
     target = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target",
-                    str(target), str(wheel)], check=True, capture_output=True)
-    code = ("import vsplan.planner.pipeline as m, vsplan.scenes as s; "
-            "p = m.plan(s.planner_view(s.load('mixed-1-007'))); "
-            "print(m.__file__); print(len(p.times))")
-    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
-                         text=True, check=True, env={"PYTHONPATH": str(target)})
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--no-deps",
+            "-q",
+            "--target",
+            str(target),
+            str(wheel),
+        ],
+        check=True,
+        capture_output=True,
+    )
+    code = (
+        "import vsplan.planner.pipeline as m, vsplan.scenes as s; "
+        "p = m.plan(s.planner_view(s.load('mixed-1-007'))); "
+        "print(m.__file__); print(len(p.times))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+        env={"PYTHONPATH": str(target)},
+    )
     file, n = out.stdout.split()
     assert file.startswith(str(target)) and int(n) > 10

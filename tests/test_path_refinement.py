@@ -35,7 +35,7 @@ def test_straight_evenly_spaced_line_costs_w_times_length_squared():
     a = rng.normal(size=6)
     knots = np.linspace(a, np.zeros(6), KNOTS + 2)
     length = np.linalg.norm(a)
-    assert smoothness_cost(knots, 0.1) == pytest.approx(0.1 * length ** 2, rel=1e-12)
+    assert smoothness_cost(knots, 0.1) == pytest.approx(0.1 * length**2, rel=1e-12)
     bent = knots.copy()
     bent[KNOTS // 2] += 0.05
     assert smoothness_cost(bent, 0.1) > smoothness_cost(knots, 0.1)
@@ -98,8 +98,11 @@ def test_soft_distance_gradient_matches_finite_differences():
     for p in rng.uniform([150, 50], [450, 350], size=(10, 2)):
         _, g = soft_polygon_distance(p, poly)
         h = 1e-5
-        fd = [(soft_polygon_distance(p + h * e, poly)[0]
-               - soft_polygon_distance(p - h * e, poly)[0]) / (2 * h) for e in np.eye(2)]
+        fd = [
+            (soft_polygon_distance(p + h * e, poly)[0] - soft_polygon_distance(p - h * e, poly)[0])
+            / (2 * h)
+            for e in np.eye(2)
+        ]
         np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-8)
 
 
@@ -123,8 +126,9 @@ def _problem(name: str, skew: bool = False):
     return req, cam, P, solver, knots, margins, zeta, orient, params
 
 
-@pytest.mark.parametrize("name, skew", [("paper-like", False), ("mixed-1-004", False),
-                                        ("paper-like", True)])
+@pytest.mark.parametrize(
+    "name, skew", [("paper-like", False), ("mixed-1-004", False), ("paper-like", True)]
+)
 def test_nlp_constraints_are_the_planners_geometry(name, skew):
     """Border, depth and occlusion rows at each knot, recomputed with the planner's numpy
     projection (an independent implementation of the same formulas), also with skew."""
@@ -134,19 +138,18 @@ def test_nlp_constraints_are_the_planners_geometry(name, skew):
     rows = solver.rows_per_knot
     for k in (0, KNOTS // 3, KNOTS - 1):
         px, rho = image_features(cam, P, knots[k + 1])
-        gk = g[k * rows:(k + 1) * rows]
-        clear = np.column_stack([px[:, 0], cam.width - px[:, 0], px[:, 1],
-                                 cam.height - px[:, 1]])
-        want = (clear - margins).T * rho       # rows are (clearance - m) Z, limit by limit
-        np.testing.assert_allclose(gk[:4 * n], want.ravel(), rtol=1e-9, atol=1e-9)
-        np.testing.assert_allclose(gk[4 * n:5 * n], rho - MIN_DEPTH, atol=1e-12)
+        gk = g[k * rows : (k + 1) * rows]
+        clear = np.column_stack([px[:, 0], cam.width - px[:, 0], px[:, 1], cam.height - px[:, 1]])
+        want = (clear - margins).T * rho  # rows are (clearance - m) Z, limit by limit
+        np.testing.assert_allclose(gk[: 4 * n], want.ravel(), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(gk[4 * n : 5 * n], rho - MIN_DEPTH, atol=1e-12)
         for q, c in enumerate(req.occlusions):
             # the orientation is the soft distance's own default (from the polygon's area)
             soft, _ = soft_polygon_distance(px[c.point], px[list(c.polygon)])
             assert gk[5 * n + q] == pytest.approx(soft - zeta[q], abs=1e-9)
         assert K == rows - 5 * n
-    steps = g[KNOTS * rows:]
-    d = np.sum(np.diff(knots, axis=0) ** 2, axis=1) - 0.05 ** 2
+    steps = g[KNOTS * rows :]
+    d = np.sum(np.diff(knots, axis=0) ** 2, axis=1) - 0.05**2
     np.testing.assert_allclose(steps, d, atol=1e-12)
 
 
@@ -165,8 +168,10 @@ def test_nlp_jacobians_match_finite_differences():
     for i in np.random.default_rng(5).choice(6 * KNOTS, 12, replace=False):
         e = np.zeros(6 * KNOTS)
         e[i] = h
-        fd_g = (np.asarray(solver.g_fn(x0 + e, params)).ravel()
-                - np.asarray(solver.g_fn(x0 - e, params)).ravel()) / (2 * h)
+        fd_g = (
+            np.asarray(solver.g_fn(x0 + e, params)).ravel()
+            - np.asarray(solver.g_fn(x0 - e, params)).ravel()
+        ) / (2 * h)
         np.testing.assert_allclose(J[:, i], fd_g, rtol=1e-5, atol=1e-5)
         fd_f = (float(solver.f_fn(x0 + e, params)) - float(solver.f_fn(x0 - e, params))) / (2 * h)
         assert G[i] == pytest.approx(fd_f, rel=1e-5, abs=1e-6)
@@ -218,16 +223,19 @@ def test_rescue_plans_every_scene_when_the_field_runs_out(name):
     assert any("rescue" in w for w in p.warnings)
     assert_constraints_hold(p, scene, factor=4)
     _assert_true_projections(p, scene)
-    np.testing.assert_allclose(p.features[[0, -1]], np.array([scene["initial"],
-                                                              scene["desired"]]), atol=1e-9)
+    np.testing.assert_allclose(
+        p.features[[0, -1]], np.array([scene["initial"], scene["desired"]]), atol=1e-9
+    )
 
 
 def _assert_true_projections(p, scene):
     """Every sample is the image of the true marks from its configuration (to the scene
     file's precision), so the NLP's path is a real camera path."""
     tr = truth_of(scene)
-    worst = max(float(np.abs(f - tr.project(*tr.pose_of(u))[0]).max())
-                for u, f in zip(p.camera_path[1:-1], p.features[1:-1], strict=True))
+    worst = max(
+        float(np.abs(f - tr.project(*tr.pose_of(u))[0]).max())
+        for u, f in zip(p.camera_path[1:-1], p.features[1:-1], strict=True)
+    )
     assert worst < 5e-3
 
 
@@ -249,8 +257,9 @@ def test_a_failed_rescue_reports_both_failures(monkeypatch):
     from vsplan.planner.path_refinement import PathOutcome, Refinement
 
     def failing(camera, points, start, settings, **kw):
-        ref = Refinement(resample(start, KNOTS + 2), False, "Infeasible_Problem_Detected", 7,
-                         1.0, 1.0, 5.0, 0.0)
+        ref = Refinement(
+            resample(start, KNOTS + 2), False, "Infeasible_Problem_Detected", 7, 1.0, 1.0, 5.0, 0.0
+        )
         return PathOutcome(None, ref, "the solver did not converge (Infeasible)")
 
     monkeypatch.setattr(pipeline, "optimise_camera_path", failing)

@@ -193,8 +193,10 @@ def test_local_minimum_without_escape_is_reported_not_returned():
     from vsplan.planner.barriers import OcclusionConstraint
     from vsplan.planner.parameterization import upsilon_from_pose
 
-    occ = tuple(OcclusionConstraint(o["point"], tuple(o["polygon"]), o["min_distance"])
-                for o in tr.scene["occlusions"])
+    occ = tuple(
+        OcclusionConstraint(o["point"], tuple(o["polygon"]), o["min_distance"])
+        for o in tr.scene["occlusions"]
+    )
     cam = Camera.from_dict(tr.scene["camera"])
     ups = upsilon_from_pose(tr.R, tr.t_scaled)
     with pytest.raises(PlanningFailed) as info:

@@ -50,8 +50,7 @@ def _ok(name: str, exact: bool = False):
 def test_every_shipped_scene_plans_with_both_barriers():
     """The issue asks for >= 14 of 16; all 16 plan, and this guards that."""
     results = {n: _plan(n) for n in SCENE_NAMES}
-    failed = {n: r.details["reason"] for n, r in results.items()
-              if isinstance(r, PlanningFailed)}
+    failed = {n: r.details["reason"] for n, r in results.items() if isinstance(r, PlanningFailed)}
     assert not failed, failed
     # the scenes whose straight line leaves the image needed the escape
     for n, p in results.items():
@@ -66,12 +65,14 @@ def test_regression_goal_inside_an_occlusion_zone_no_longer_stalls():
     scene = load_scene("mixed-1-000")
     p = _ok("mixed-1-000")
     o = scene["occlusions"][0]
-    clearance = min(boundary_distance_brute(np.array(scene[k])[o["point"]],
-                                            np.array(scene[k])[o["polygon"]])
-                    for k in ("initial", "desired"))
+    clearance = min(
+        boundary_distance_brute(np.array(scene[k])[o["point"]], np.array(scene[k])[o["polygon"]])
+        for k in ("initial", "desired")
+    )
     assert clearance - o["min_distance"] < 20.0
     assert p.diagnostics.influence_px[0] == pytest.approx(
-        0.5 * (clearance - o["min_distance"]), abs=1e-3)
+        0.5 * (clearance - o["min_distance"]), abs=1e-3
+    )
     np.testing.assert_allclose(p.camera_path[-1], 0.0)
 
 
@@ -124,8 +125,9 @@ def test_ends_are_the_initial_and_desired_images(name):
     np.testing.assert_allclose(p.features[0], scene["initial"], atol=1e-9)
     np.testing.assert_allclose(p.features[-1], scene["desired"], atol=1e-9)
     np.testing.assert_allclose(p.camera_path[-1], 0.0, atol=0)
-    np.testing.assert_allclose(p.timing.features(p.times[[0, -1]]).reshape(2, -1, 2),
-                               p.features[[0, -1]], atol=1e-9)
+    np.testing.assert_allclose(
+        p.timing.features(p.times[[0, -1]]).reshape(2, -1, 2), p.features[[0, -1]], atol=1e-9
+    )
     # the ends are not just copied in: the reconstruction projected at the first and last
     # configurations gives the same images (to the precision of the scene file)
     P = p.reconstruction.points
@@ -158,8 +160,7 @@ def test_splines_are_c2_at_the_breaks(name):
         _, b2, b1, b0 = (c[k][1:] for k in range(4))
         np.testing.assert_allclose(v_left, b0, rtol=0, atol=1e-9 * (1 + np.abs(b0).max()))
         np.testing.assert_allclose(d1_left, b1, rtol=0, atol=1e-9 * (1 + np.abs(b1).max()))
-        np.testing.assert_allclose(d2_left, 2 * b2, rtol=0,
-                                   atol=1e-8 * (1 + np.abs(2 * b2).max()))
+        np.testing.assert_allclose(d2_left, 2 * b2, rtol=0, atol=1e-8 * (1 + np.abs(2 * b2).max()))
 
 
 @pytest.mark.parametrize("name", SCENE_NAMES)
@@ -172,8 +173,9 @@ def test_json_spline_coefficients_rebuild_the_trajectory(name):
     c = np.array(sp["features_coefficients"])
     assert c.shape == (4, len(body["times"]) - 1, 2 * n)
     pp = PPoly(c, np.array(sp["breaks"]))
-    np.testing.assert_allclose(pp(np.array(body["times"])).reshape(-1, n, 2),
-                               np.array(body["features"]), atol=1e-6)
+    np.testing.assert_allclose(
+        pp(np.array(body["times"])).reshape(-1, n, 2), np.array(body["features"]), atol=1e-6
+    )
     rr = PPoly(np.array(sp["rho_coefficients"]), np.array(sp["breaks"]))
     np.testing.assert_allclose(rr(np.array(body["times"])), np.array(body["rho"]), atol=1e-9)
     assert len(body["diagnostics"]["min_occlusion_px"]) == len(load_scene(name)["occlusions"])
@@ -251,8 +253,9 @@ def test_initial_equal_to_desired_is_a_zero_length_plan():
     p = plan(req)
     assert p.camera_path.shape == (2, 6) and not np.any(p.camera_path)
     np.testing.assert_allclose(p.features[0], scene["desired"])
-    np.testing.assert_allclose(p.timing.features(0.5 * p.times[-1]).reshape(-1, 2),
-                               scene["desired"])
+    np.testing.assert_allclose(
+        p.timing.features(0.5 * p.times[-1]).reshape(-1, 2), scene["desired"]
+    )
     assert p.diagnostics.iterations == 0
 
 

@@ -40,13 +40,17 @@ def _off_plane(name: str, n: int, offset: float, plane_marks: int = 4) -> dict:
     """Scene ``name`` with ``n`` marks and mark 3 ``offset`` d* off the plane of the others."""
     sc = exact_scene(load_scene(name))
     X = np.array(sc["points"])
-    X = np.vstack([X, X[[4, 5, 6, 7]].mean(axis=0)])[:n]      # 12th mark: center of P2
+    X = np.vstack([X, X[[4, 5, 6, 7]].mean(axis=0)])[:n]  # 12th mark: center of P2
     plane = [0, 1, 2, 3]
-    if plane_marks == 5:                                       # a point of face P1, last
+    if plane_marks == 5:  # a point of face P1, last
         c = sc["points"]
-        q = 0.28 * np.array(c[0]) + 0.12 * np.array(c[1]) + 0.18 * np.array(c[2]) \
+        q = (
+            0.28 * np.array(c[0])
+            + 0.12 * np.array(c[1])
+            + 0.18 * np.array(c[2])
             + 0.42 * np.array(c[3])
-        X = np.vstack([X[:n - 1], q])
+        )
+        X = np.vstack([X[: n - 1], q])
         plane.append(n - 1)
     Q = X[[j for j in plane if j != 3]]
     nrm = np.linalg.svd(Q - Q.mean(axis=0))[2][-1]
@@ -55,8 +59,9 @@ def _off_plane(name: str, n: int, offset: float, plane_marks: int = 4) -> dict:
     X[3] += offset * d * nrm
     out = _project(sc, X)
     out["plane"] = plane
-    out["occlusions"] = [o for o in sc["occlusions"]
-                         if o["point"] < n - (plane_marks == 5) and max(o["polygon"]) < n]
+    out["occlusions"] = [
+        o for o in sc["occlusions"] if o["point"] < n - (plane_marks == 5) and max(o["polygon"]) < n
+    ]
     return out
 
 
@@ -173,7 +178,7 @@ def _face_between_the_cameras(name: str) -> dict:
     X = np.array(sc["points"])
     t = np.array(sc["initial_pose"]["t"])
     c = X[8:11].mean(axis=0)
-    a, b = -c, t - c                        # the two camera centers seen from the face
+    a, b = -c, t - c  # the two camera centers seen from the face
     nu = a / np.linalg.norm(a) - b / np.linalg.norm(b)
     nu /= np.linalg.norm(nu)
     X[8:11] -= np.outer((X[8:11] - c) @ nu, nu)
@@ -195,9 +200,12 @@ def test_a_face_seen_from_both_sides_is_warned(name):
 def test_face_orientation_warnings_name_each_flipped_polygon():
     initial = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [5.0, 5.0], [6.0, 5.0]])
     desired = initial.copy()
-    desired[[1, 2]] = desired[[2, 1]]       # triangle 0-1-2 mirrored, 0-3-4 is degenerate
-    occ = [OcclusionConstraint(3, (0, 1, 2), 1.0), OcclusionConstraint(1, (0, 3, 4), 1.0),
-           OcclusionConstraint(4, (2, 1, 0), 1.0)]
+    desired[[1, 2]] = desired[[2, 1]]  # triangle 0-1-2 mirrored, 0-3-4 is degenerate
+    occ = [
+        OcclusionConstraint(3, (0, 1, 2), 1.0),
+        OcclusionConstraint(1, (0, 3, 4), 1.0),
+        OcclusionConstraint(4, (2, 1, 0), 1.0),
+    ]
     warns = face_orientation_warnings(initial, desired, occ)
     assert [w.split(":")[0] for w in warns] == ["occlusion 0", "occlusion 2"]
     assert "[0, 1, 2]" in warns[0] and "[2, 1, 0]" in warns[1]
@@ -213,7 +221,8 @@ def test_a_large_noisy_planar_target_is_not_refused_as_not_coplanar(n):
 
     for seed in range(4):
         r = refine_request(n) | {"refine": False}
-        r["initial"] = (np.array(r["initial"])
-                        + np.random.default_rng(seed).normal(0, 0.1, (n, 2))).tolist()
+        r["initial"] = (
+            np.array(r["initial"]) + np.random.default_rng(seed).normal(0, 0.1, (n, 2))
+        ).tolist()
         p = plan(r)
         assert not [w for w in p.warnings if "coplanar" in w], (seed, p.warnings)

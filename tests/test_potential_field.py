@@ -17,8 +17,10 @@ from conftest import load_scene, request_of, truth_of
 def _field(name: str):
     tr = truth_of(load_scene(name))
     cam = Camera.from_dict(tr.scene["camera"])
-    occ = tuple(OcclusionConstraint(o["point"], tuple(o["polygon"]), o["min_distance"])
-                for o in tr.scene["occlusions"])
+    occ = tuple(
+        OcclusionConstraint(o["point"], tuple(o["polygon"]), o["min_distance"])
+        for o in tr.scene["occlusions"]
+    )
     P = tr.X / tr.d_star
     ups0 = upsilon_from_pose(tr.R, tr.t_scaled)
     px0, _ = cam.project((P - ups0[:3]) @ tr.R)
@@ -36,9 +38,12 @@ def test_centred_attraction_is_the_modified_force_of_eq6(name):
         ups = lam * ups0 + rng.normal(size=6) * 0.01
         F = fld.centred_attraction(ups)
         h = 1e-7
-        J = np.column_stack([(fld._centred_features(ups + h * e)
-                              - fld._centred_features(ups - h * e)) / (2 * h)
-                             for e in np.eye(6)])
+        J = np.column_stack(
+            [
+                (fld._centred_features(ups + h * e) - fld._centred_features(ups - h * e)) / (2 * h)
+                for e in np.eye(6)
+            ]
+        )
         err = fld._centred_features(ups) - fld.f_goal
         np.testing.assert_allclose(J @ F, -err, rtol=1e-6, atol=1e-8)
 

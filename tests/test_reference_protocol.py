@@ -55,10 +55,12 @@ def test_the_derivatives_are_those_of_s(plans):
     k = len(p.times) // 2
     t = 0.5 * (p.times[k] + p.times[k + 1])
     h = 1e-4 * (p.times[k + 1] - p.times[k])
-    np.testing.assert_allclose(p.s_dot(t), (p.s(t + h) - p.s(t - h)) / (2 * h), rtol=1e-5,
-                               atol=1e-6)
-    np.testing.assert_allclose(p.s_ddot(t), (p.s_dot(t + h) - p.s_dot(t - h)) / (2 * h),
-                               rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(
+        p.s_dot(t), (p.s(t + h) - p.s(t - h)) / (2 * h), rtol=1e-5, atol=1e-6
+    )
+    np.testing.assert_allclose(
+        p.s_ddot(t), (p.s_dot(t + h) - p.s_dot(t - h)) / (2 * h), rtol=1e-4, atol=1e-4
+    )
 
 
 def test_the_tracker_follows_the_planners_plan_without_the_sdk(plans):
@@ -86,8 +88,11 @@ def test_the_control_laws_import_neither_the_sdk_nor_the_simulator():
     for law in ("tracking_law.py", "safety_filter.py"):
         names = _imports(ROOT / "control" / law)
         assert not any(n.startswith("vsplan.client") for n in names), (law, names)
-        assert not any(n.lstrip(".").split(".")[0] in ("simulation", "robot", "servoing")
-                       for n in names if n.startswith(".")), (law, names)
+        assert not any(
+            n.lstrip(".").split(".")[0] in ("simulation", "robot", "servoing")
+            for n in names
+            if n.startswith(".")
+        ), (law, names)
         assert not any(n.startswith(("vsplan.control.simulation", "pinocchio")) for n in names)
 
 

@@ -24,21 +24,44 @@ from vsplan.planner.request import PlanRequest, parse_json
 
 from conftest import load_scene, request_of
 
-BASE = request_of(load_scene("mixed-1-007"), visibility={"enabled": True, "margin": 40.0,
-                                                         "weight": 1.0},
-                  step=0.01, frame_period=0.04, boundary="natural", max_iterations=20000,
-                  seed=0, max_residual_px=1.0, refine=False, rescue=True, noise_px=0.5,
-                  timing={"law": "constant_speed", "d_star": 1.0, "max_speed": [0.25, 1.0],
-                          "max_acceleration": [0.5, 2.0], "max_image_speed": 300.0})
-SETTINGS = settings(max_examples=100, derandomize=True, deadline=None,
-                    suppress_health_check=list(HealthCheck))
+BASE = request_of(
+    load_scene("mixed-1-007"),
+    visibility={"enabled": True, "margin": 40.0, "weight": 1.0},
+    step=0.01,
+    frame_period=0.04,
+    boundary="natural",
+    max_iterations=20000,
+    seed=0,
+    max_residual_px=1.0,
+    refine=False,
+    rescue=True,
+    noise_px=0.5,
+    timing={
+        "law": "constant_speed",
+        "d_star": 1.0,
+        "max_speed": [0.25, 1.0],
+        "max_acceleration": [0.5, 2.0],
+        "max_image_speed": 300.0,
+    },
+)
+SETTINGS = settings(
+    max_examples=100, derandomize=True, deadline=None, suppress_health_check=list(HealthCheck)
+)
 
-json_leaf = st.one_of(st.none(), st.booleans(), st.integers(-2**70, 2**70),
-                      st.floats(allow_nan=False, allow_infinity=False),
-                      st.text(max_size=8))
-json_value = st.recursive(json_leaf, lambda inner: st.one_of(
-    st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=6), inner, max_size=4)),
-    max_leaves=12)
+json_leaf = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**70), 2**70),
+    st.floats(allow_nan=False, allow_infinity=False),
+    st.text(max_size=8),
+)
+json_value = st.recursive(
+    json_leaf,
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=6), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
 
 
 def _paths(node: Any, prefix: tuple = ()) -> list[tuple]:
@@ -97,11 +120,20 @@ def test_any_bytes_are_a_value_or_invalid_json(data):
         pass
 
 
-json_leaf_64 = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1),
-                         st.floats(allow_nan=False, allow_infinity=False), st.text(max_size=8))
-json_value_64 = st.recursive(json_leaf_64, lambda inner: st.one_of(
-    st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=6), inner, max_size=4)),
-    max_leaves=12)
+json_leaf_64 = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**63), 2**64 - 1),
+    st.floats(allow_nan=False, allow_infinity=False),
+    st.text(max_size=8),
+)
+json_value_64 = st.recursive(
+    json_leaf_64,
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=6), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
 
 
 @SETTINGS
@@ -119,12 +151,19 @@ def test_integers_beyond_64_bits_become_floats_and_are_refused_as_integers():
     assert info.value.details["field"] == "seed"
 
 
-NUMBER_PATHS = [p for p in PATHS if isinstance(_get(BASE, p), float | int)
-                and not isinstance(_get(BASE, p), bool)]
+NUMBER_PATHS = [
+    p
+    for p in PATHS
+    if isinstance(_get(BASE, p), float | int) and not isinstance(_get(BASE, p), bool)
+]
 BOOL_PATHS = [p for p in PATHS if isinstance(_get(BASE, p), bool)]
-not_a_number = st.one_of(st.none(), st.booleans(), st.text(max_size=6),
-                         st.lists(st.integers(), max_size=2),
-                         st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
+not_a_number = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.text(max_size=6),
+    st.lists(st.integers(), max_size=2),
+    st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
+)
 
 
 @SETTINGS
@@ -134,29 +173,44 @@ def test_a_number_is_never_coerced_from_anything_else(path, value):
         PlanRequest.from_dict(_replace(BASE, path, value))
     name = _field_name(path)
     # the field named is the one replaced, or the container that holds it
-    assert name.startswith(info.value.details["field"]) or info.value.details[
-        "field"].startswith(name.split("[")[0]), (name, info.value.details)
+    assert name.startswith(info.value.details["field"]) or info.value.details["field"].startswith(
+        name.split("[")[0]
+    ), (name, info.value.details)
 
 
 @SETTINGS
-@given(path=st.sampled_from(BOOL_PATHS),
-       value=st.one_of(st.none(), st.integers(), st.floats(allow_nan=False),
-                       st.sampled_from(["true", "false", "yes", "0", "1"])))
+@given(
+    path=st.sampled_from(BOOL_PATHS),
+    value=st.one_of(
+        st.none(),
+        st.integers(),
+        st.floats(allow_nan=False),
+        st.sampled_from(["true", "false", "yes", "0", "1"]),
+    ),
+)
 def test_a_boolean_is_never_coerced_from_anything_else(path, value):
     with pytest.raises(InvalidInput) as info:
         PlanRequest.from_dict(_replace(BASE, path, value))
     assert info.value.details["field"] == _field_name(path)
 
 
-INDEX_PATHS = [p for p in PATHS if p[0] in ("plane", "occlusions")
-               and isinstance(_get(BASE, p), int) and not isinstance(_get(BASE, p), bool)
-               and p[-1] != "min_distance"]
+INDEX_PATHS = [
+    p
+    for p in PATHS
+    if p[0] in ("plane", "occlusions")
+    and isinstance(_get(BASE, p), int)
+    and not isinstance(_get(BASE, p), bool)
+    and p[-1] != "min_distance"
+]
 
 
 @SETTINGS
-@given(path=st.sampled_from(INDEX_PATHS),
-       value=st.one_of(st.floats(allow_nan=False, allow_infinity=False), st.booleans(),
-                       st.text(max_size=3)))
+@given(
+    path=st.sampled_from(INDEX_PATHS),
+    value=st.one_of(
+        st.floats(allow_nan=False, allow_infinity=False), st.booleans(), st.text(max_size=3)
+    ),
+)
 def test_an_index_is_never_coerced_from_a_float_a_boolean_or_a_string(path, value):
     with pytest.raises(InvalidInput) as info:
         PlanRequest.from_dict(_replace(BASE, path, value))

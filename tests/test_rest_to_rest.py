@@ -49,8 +49,13 @@ def test_a_straight_translation_takes_the_trapezoid_time(length, v, a):
     d_star = 0.5
     path = _line(400, np.array([1.0, 0, 0, 0, 0, 0]), length / d_star)
     feats = np.zeros((400, 1, 2))
-    lim = TimingLimits(d_star=d_star, max_speed=(v, HUGE), max_acceleration=(a, HUGE),
-                       max_image_speed=HUGE, max_path_speed=HUGE)
+    lim = TimingLimits(
+        d_star=d_star,
+        max_speed=(v, HUGE),
+        max_acceleration=(a, HUGE),
+        max_image_speed=HUGE,
+        max_path_speed=HUGE,
+    )
     t = rest_to_rest_times(path, feats, lim)
     # the acceleration ball is replaced by a polytope inside it: the optimum lies between
     # the trapezoids of a and of a times the polytope's covering cosine (grid error 1 %)
@@ -63,10 +68,14 @@ def test_a_straight_translation_takes_the_trapezoid_time(length, v, a):
 
 def test_a_pure_rotation_takes_the_angular_trapezoid_time():
     theta, w, alpha = 1.2, 0.5, 1.5
-    path = _line(300, np.array([0, 0, 0, 0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]),
-                 theta)
-    lim = TimingLimits(d_star=1.0, max_speed=(HUGE, w), max_acceleration=(HUGE, alpha),
-                       max_image_speed=HUGE, max_path_speed=HUGE)
+    path = _line(300, np.array([0, 0, 0, 0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]), theta)
+    lim = TimingLimits(
+        d_star=1.0,
+        max_speed=(HUGE, w),
+        max_acceleration=(HUGE, alpha),
+        max_image_speed=HUGE,
+        max_path_speed=HUGE,
+    )
     t = rest_to_rest_times(path, np.zeros((300, 1, 2)), lim)
     fastest = _trapezoid_duration(theta, w, alpha)
     slowest = _trapezoid_duration(theta, w, alpha * _COVER)
@@ -77,8 +86,13 @@ def test_the_image_speed_limit_bounds_the_fastest_mark():
     path = _line(200, np.array([1.0, 0, 0, 0, 0, 0]), 0.5)
     feats = np.zeros((200, 2, 2))
     feats[:, 1, 0] = np.linspace(0.0, 300.0, 200)  # mark 1 moves 300 px, mark 0 stays
-    lim = TimingLimits(d_star=1.0, max_speed=(HUGE, HUGE), max_acceleration=(HUGE, HUGE),
-                       max_image_speed=50.0, max_path_speed=HUGE)
+    lim = TimingLimits(
+        d_star=1.0,
+        max_speed=(HUGE, HUGE),
+        max_acceleration=(HUGE, HUGE),
+        max_image_speed=50.0,
+        max_path_speed=HUGE,
+    )
     t = rest_to_rest_times(path, feats, lim)
     assert (np.diff(feats[:, 1, 0]) / np.diff(t)).max() <= 50.0 * (1 + 1e-6)
     # at full speed throughout, except the first and last intervals, which start and end
@@ -126,9 +140,13 @@ def test_the_splines_keep_the_limits_sampled_densely(name):
     t = np.linspace(0.0, p.times[-1], 10 * len(p.times))
     S, Sd, rho = p.timing.features(t), p.timing.features(t, 1), p.timing.rho(t)
     n = S.shape[1] // 2
-    T = np.array([np.linalg.pinv(interaction_matrix(cam, S[k].reshape(n, 2), rho[k],
-                                                    lim["d_star"])) @ Sd[k]
-                  for k in range(len(t))])
+    T = np.array(
+        [
+            np.linalg.pinv(interaction_matrix(cam, S[k].reshape(n, 2), rho[k], lim["d_star"]))
+            @ Sd[k]
+            for k in range(len(t))
+        ]
+    )
     A = np.gradient(T, t[1] - t[0], axis=0)
     tol = 1.01  # finite differences and the two interpolants (image, camera) differ slightly
     assert np.linalg.norm(T[:, :3], axis=1).max() <= tol * lim["max_speed"][0]
@@ -148,9 +166,13 @@ def _turning(path: np.ndarray) -> np.ndarray:
 def test_smoothing_keeps_a_straight_path_and_its_ends_and_rounds_a_corner():
     line = _line(50, np.array([1.0, 2, 0, 0, 0, -1]), 0.3)
     np.testing.assert_allclose(smooth_path(line), line, atol=1e-15)
-    corner = np.concatenate([_line(40, np.array([1.0, 0, 0, 0, 0, 0]), 0.39),
-                             0.39 * np.array([1.0, 0, 0, 0, 0, 0])
-                             + _line(40, np.array([0, 1.0, 0, 0, 0, 0]), 0.39)[1:]])
+    corner = np.concatenate(
+        [
+            _line(40, np.array([1.0, 0, 0, 0, 0, 0]), 0.39),
+            0.39 * np.array([1.0, 0, 0, 0, 0, 0])
+            + _line(40, np.array([0, 1.0, 0, 0, 0, 0]), 0.39)[1:],
+        ]
+    )
     out = smooth_path(corner)
     np.testing.assert_array_equal(out[[0, -1]], corner[[0, -1]])
     assert _turning(corner).max() == pytest.approx(90.0)
@@ -175,9 +197,12 @@ def test_the_declared_noise_widens_the_safety_clearance_and_the_residual():
     req = PlanRequest.from_dict(request_of(scene, noise_px=1.0))
     assert field_settings(req).safety_px == pytest.approx(0.5 + 3 * 1.0)
     assert req.max_residual_px == pytest.approx(2.5)
-    geo = OcclusionGeometry([OcclusionConstraint(o["point"], tuple(o["polygon"]),
-                                                 o["min_distance"])
-                             for o in scene["occlusions"]])
+    geo = OcclusionGeometry(
+        [
+            OcclusionConstraint(o["point"], tuple(o["polygon"]), o["min_distance"])
+            for o in scene["occlusions"]
+        ]
+    )
     zeta = np.array([o["min_distance"] for o in scene["occlusions"]])
     ends = geo.distances(np.stack([np.array(scene["initial"]), np.array(scene["desired"])]))
     wanted = np.minimum(3.5, 0.5 * (ends.min(axis=0) - zeta))
@@ -188,10 +213,12 @@ def test_the_declared_noise_widens_the_safety_clearance_and_the_residual():
     quiet = plan(request_of(scene))
     noisy = plan(req)
     assert not any("base clearance" in w for w in noisy.warnings)
-    assert (clearance(quiet) < wanted).any()             # the test can fail
+    assert (clearance(quiet) < wanted).any()  # the test can fail
     assert (clearance(noisy) >= wanted - 1e-9).all()
-    assert PlanRequest.from_dict(request_of(scene, noise_px=1.0,
-                                            max_residual_px=1.0)).max_residual_px == 1.0
+    assert (
+        PlanRequest.from_dict(request_of(scene, noise_px=1.0, max_residual_px=1.0)).max_residual_px
+        == 1.0
+    )
 
 
 @pytest.mark.parametrize("shift", [0.5, 2.0, 8.0, 12.0])
@@ -214,7 +241,7 @@ def test_the_acceleration_polytope_lies_inside_the_unit_ball():
     from scipy.spatial import HalfspaceIntersection
 
     A = np.vstack([_DIRS, -_DIRS])
-    halfspaces = np.hstack([A, -_COVER * np.ones((len(A), 1))])   # A x - c <= 0
+    halfspaces = np.hstack([A, -_COVER * np.ones((len(A), 1))])  # A x - c <= 0
     vertices = HalfspaceIntersection(halfspaces, np.zeros(3)).intersections
     assert np.linalg.norm(vertices, axis=1).max() <= 1.0
     assert np.linalg.norm(vertices, axis=1).max() >= 0.99  # and not needlessly small
@@ -231,17 +258,20 @@ def test_the_schemas_defaults_are_accepted_by_the_validator():
     assert PlanRequest.from_dict(dict(full, boundary="clamped")).boundary == "clamped"
 
 
-@pytest.mark.parametrize("change,field", [
-    ({"boundary": "natural"}, "boundary"),
-    ({"timing": {"law": "fast"}}, "timing.law"),
-    ({"timing": {"max_speed": [0.1]}}, "timing.max_speed"),
-    ({"timing": {"max_acceleration": [0.1, -1.0]}}, "timing.max_acceleration[1]"),
-    ({"timing": {"d_star": 0}}, "timing.d_star"),
-    ({"timing": {"max_image_speed": "fast"}}, "timing.max_image_speed"),
-    ({"timing": {"jerk": 1}}, "timing"),
-    ({"timing": []}, "timing"),
-    ({"noise_px": -1}, "noise_px"),
-])
+@pytest.mark.parametrize(
+    "change,field",
+    [
+        ({"boundary": "natural"}, "boundary"),
+        ({"timing": {"law": "fast"}}, "timing.law"),
+        ({"timing": {"max_speed": [0.1]}}, "timing.max_speed"),
+        ({"timing": {"max_acceleration": [0.1, -1.0]}}, "timing.max_acceleration[1]"),
+        ({"timing": {"d_star": 0}}, "timing.d_star"),
+        ({"timing": {"max_image_speed": "fast"}}, "timing.max_image_speed"),
+        ({"timing": {"jerk": 1}}, "timing"),
+        ({"timing": []}, "timing"),
+        ({"noise_px": -1}, "noise_px"),
+    ],
+)
 def test_bad_timing_fields_are_refused_naming_the_field(change, field):
     with pytest.raises(InvalidInput) as info:
         PlanRequest.from_dict(request_of(load_scene("mixed-1-000"), **change))
@@ -249,8 +279,9 @@ def test_bad_timing_fields_are_refused_naming_the_field(change, field):
 
 
 def test_constant_speed_keeps_the_boundary_field():
-    req = PlanRequest.from_dict(request_of(load_scene("mixed-1-000"), boundary="clamped",
-                                           timing={"law": "constant_speed"}))
+    req = PlanRequest.from_dict(
+        request_of(load_scene("mixed-1-000"), boundary="clamped", timing={"law": "constant_speed"})
+    )
     assert req.boundary == "clamped" and req.timing.law == "constant_speed"
 
 
@@ -266,9 +297,12 @@ def test_a_noise_clearance_that_blocks_the_field_falls_back_to_the_base_clearanc
 
     rec = _reconstruction(req)
     with pytest.raises(PlanningFailed) as info:
-        plan_camera_path(req.camera, rec.points, upsilon_from_pose(rec.rotation,
-                                                                   rec.translation),
-                         field_settings(req))
+        plan_camera_path(
+            req.camera,
+            rec.points,
+            upsilon_from_pose(rec.rotation, rec.translation),
+            field_settings(req),
+        )
     assert info.value.details["reason"] == "local_minimum"
     p = plan(req)
     assert p.method == "potential_field"

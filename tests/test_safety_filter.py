@@ -29,8 +29,7 @@ CAM = Camera(fx=800.0, fy=800.0, cx=320.0, cy=240.0, width=640.0, height=480.0)
 W, H = CAM.width, CAM.height
 D_STAR = 0.8
 #: point 0 outside the quadrilateral (1, 2, 3, 4); point 5 outside the triangle (6, 7, 8)
-OCCLUSIONS = (OcclusionConstraint(0, (1, 2, 3, 4), 6.0),
-              OcclusionConstraint(5, (6, 7, 8), 4.0))
+OCCLUSIONS = (OcclusionConstraint(0, (1, 2, 3, 4), 6.0), OcclusionConstraint(5, (6, 7, 8), 4.0))
 ZETA = np.array([c.min_distance for c in OCCLUSIONS])
 
 
@@ -50,16 +49,16 @@ class FixedNominal:
 
 def clearances(s: np.ndarray) -> np.ndarray:
     """Every clearance of the filter, in its row order, from the barriers' functions."""
-    return np.concatenate([border_clearances(s, W, H).ravel(),
-                           occlusion_distances(s, OCCLUSIONS) - ZETA])
+    return np.concatenate(
+        [border_clearances(s, W, H).ravel(), occlusion_distances(s, OCCLUSIONS) - ZETA]
+    )
 
 
 def _place_at_distance(center, polygon, direction, target):
     """A point on the ray ``center + r direction`` at signed distance ``target`` (pixels)
     from the convex ``polygon`` (m, 2) around ``center`` (bisection: the distance grows
     along the ray)."""
-    geo = OcclusionGeometry([OcclusionConstraint(len(polygon), tuple(range(len(polygon))),
-                                                 0.0)])
+    geo = OcclusionGeometry([OcclusionConstraint(len(polygon), tuple(range(len(polygon))), 0.0)])
     lo, hi = 0.0, 500.0
     for _ in range(60):
         r = 0.5 * (lo + hi)
@@ -78,32 +77,46 @@ def random_image(rng: np.random.Generator) -> np.ndarray:
     ang = a + np.array([0.0, 0.5, 1.0, 1.5]) * np.pi + rng.uniform(-0.2, 0.2, 4)
     s[1:5] = c + r * np.stack([np.cos(ang), np.sin(ang)], axis=1)
     b = rng.uniform(0, 2 * np.pi)
-    s[0] = _place_at_distance(c, s[1:5], np.array([np.cos(b), np.sin(b)]),
-                              ZETA[0] + rng.uniform(-3.0, 8.0))
+    s[0] = _place_at_distance(
+        c, s[1:5], np.array([np.cos(b), np.sin(b)]), ZETA[0] + rng.uniform(-3.0, 8.0)
+    )
     side = rng.integers(4)
     inward = rng.uniform(10, 30)
     along = rng.uniform(60, 400)
-    ct = [np.array([inward, along * H / W]), np.array([W - inward, along * H / W]),
-          np.array([along, inward]), np.array([along, H - inward])][side]
+    ct = [
+        np.array([inward, along * H / W]),
+        np.array([W - inward, along * H / W]),
+        np.array([along, inward]),
+        np.array([along, H - inward]),
+    ][side]
     rt = rng.uniform(12, 25)
     ang = rng.uniform(0, 2 * np.pi) + np.array([0.0, 2.0, 4.0]) * np.pi / 3
     s[6:9] = ct + rt * np.stack([np.cos(ang), np.sin(ang)], axis=1)
     b = rng.uniform(0, 2 * np.pi)
-    s[5] = _place_at_distance(ct, s[6:9], np.array([np.cos(b), np.sin(b)]),
-                              ZETA[1] + rng.uniform(-2.0, 6.0))
+    s[5] = _place_at_distance(
+        ct, s[6:9], np.array([np.cos(b), np.sin(b)]), ZETA[1] + rng.uniform(-2.0, 6.0)
+    )
     return s
 
 
-def random_case(rng: np.random.Generator, noise_px: float = 0.5,
-                settings: FilterSettings | None = None):
+def random_case(
+    rng: np.random.Generator, noise_px: float = 0.5, settings: FilterSettings | None = None
+):
     """A measured image, a nominal twist, a reference near the image and a filter."""
     settings = FilterSettings() if settings is None else settings
     s = random_image(rng)
     rho = rng.uniform(0.7, 1.6, len(s))
     twist = np.concatenate([rng.normal(0.0, 0.15, 3), rng.normal(0.0, 0.4, 3)])
     reference = s + rng.normal(0.0, 6.0, s.shape)
-    f = SafetyFilter(FixedNominal(twist, reference), CAM, D_STAR, lambda t: rho, OCCLUSIONS,
-                     noise_px=noise_px, settings=settings)
+    f = SafetyFilter(
+        FixedNominal(twist, reference),
+        CAM,
+        D_STAR,
+        lambda t: rho,
+        OCCLUSIONS,
+        noise_px=noise_px,
+        settings=settings,
+    )
     return s, rho, twist, reference, f
 
 
@@ -122,8 +135,9 @@ def test_rows_are_the_barriers_clearances_and_their_gradients(seed):
     for i in range(2 * n):
         e = np.zeros(2 * n)
         e[i] = step
-        fd[:, i] = (clearances((flat + e).reshape(n, 2))
-                    - clearances((flat - e).reshape(n, 2))) / (2 * step)
+        fd[:, i] = (clearances((flat + e).reshape(n, 2)) - clearances((flat - e).reshape(n, 2))) / (
+            2 * step
+        )
     np.testing.assert_allclose(rows.gradient, fd, rtol=0, atol=1e-6)
     L = interaction_matrix(CAM, s, rho, D_STAR)
     np.testing.assert_allclose(rows.interaction, L, rtol=1e-14, atol=0)
@@ -151,8 +165,9 @@ def _nearest_boundary(point, polygon):
 def test_margins_follow_the_rule(seed):
     rng = np.random.default_rng(100 + seed)
     sigma = 0.7
-    settings = FilterSettings(base_margin_px=1.5, noise_factor=3.0, speed_factor=0.15,
-                              reference_fraction=0.5)
+    settings = FilterSettings(
+        base_margin_px=1.5, noise_factor=3.0, speed_factor=0.15, reference_fraction=0.5
+    )
     s, rho, twist, reference, f = random_case(rng, noise_px=sigma, settings=settings)
     rows = f.rows(0.0, s, twist)
     n = len(s)
@@ -223,9 +238,9 @@ def test_a_safe_nominal_twist_is_returned_unchanged():
 
 def _objective_matrix(L, damping, d_star):
     """``Lᵀ L + μ D²`` as the module docstring defines ``μ`` (plus its 1e-9 ridge)."""
-    trace_scaled = d_star ** 2 * np.sum(L[:, :3] ** 2) + np.sum(L[:, 3:] ** 2)
-    mu = damping * trace_scaled / 6.0 + 1e-9 * np.sum(L ** 2)
-    return L.T @ L + mu * np.diag([1 / d_star ** 2] * 3 + [1.0] * 3)
+    trace_scaled = d_star**2 * np.sum(L[:, :3] ** 2) + np.sum(L[:, 3:] ** 2)
+    mu = damping * trace_scaled / 6.0 + 1e-9 * np.sum(L**2)
+    return L.T @ L + mu * np.diag([1 / d_star**2] * 3 + [1.0] * 3)
 
 
 @pytest.mark.parametrize("damping", [0.0, 1e-3])
@@ -237,8 +252,9 @@ def test_the_qp_solution_is_optimal(damping):
         rows = f.rows(0.0, s, twist)
         if np.all(rows.A @ twist >= rows.b):
             continue
-        T, slack = solve_filter_qp(rows.interaction, rows.A, rows.b, twist,
-                                   damping=damping, d_star=D_STAR)
+        T, slack = solve_filter_qp(
+            rows.interaction, rows.A, rows.b, twist, damping=damping, d_star=D_STAR
+        )
         if slack > 0:
             continue
         Hm = _objective_matrix(rows.interaction, damping, D_STAR)
@@ -247,10 +263,16 @@ def test_the_qp_solution_is_optimal(damping):
         Ri = np.linalg.inv(R)
         Ay = rows.A @ Ri
         by = rows.b - rows.A @ twist
-        res = minimize(lambda y: y @ y, np.zeros(6), jac=lambda y: 2 * y, method="SLSQP",
-                       constraints=[{"type": "ineq", "fun": lambda y, A=Ay, b=by: A @ y - b,
-                                     "jac": lambda y, A=Ay: A}],
-                       options={"ftol": 1e-15, "maxiter": 500})
+        res = minimize(
+            lambda y: y @ y,
+            np.zeros(6),
+            jac=lambda y: 2 * y,
+            method="SLSQP",
+            constraints=[
+                {"type": "ineq", "fun": lambda y, A=Ay, b=by: A @ y - b, "jac": lambda y, A=Ay: A}
+            ],
+            options={"ftol": 1e-15, "maxiter": 500},
+        )
         T_ref = twist + Ri @ res.x
         assert np.all(rows.A @ T_ref - rows.b >= -1e-6 * (1 + np.abs(rows.b)))
         assert np.all(rows.A @ T - rows.b >= -1e-7)
@@ -266,8 +288,9 @@ def test_inconsistent_rows_use_the_slack():
     s = np.array([[300.0, 240.0]])
     twist = np.zeros(6)
     settings = FilterSettings(base_margin_px=400.0, reference_fraction=10.0)
-    f = SafetyFilter(FixedNominal(twist, s.copy()), CAM, D_STAR, lambda t: np.ones(1),
-                     settings=settings)
+    f = SafetyFilter(
+        FixedNominal(twist, s.copy()), CAM, D_STAR, lambda t: np.ones(1), settings=settings
+    )
     T = f.twist(0.0, s)
     assert (f.frames, f.active_frames, f.infeasible_frames) == (1, 1, 1)
     rows = f.rows(0.0, s, twist)
@@ -294,9 +317,15 @@ def _back(u, v, Z):
 
 def _target(cu, cv, half):
     """A square of four marks at 1 m around pixel (cu, cv) and a fifth mark at 1.3 m."""
-    return np.array([_back(cu - half, cv - half, 1.0), _back(cu + half, cv - half, 1.0),
-                     _back(cu + half, cv + half, 1.0), _back(cu - half, cv + half, 1.0),
-                     _back(cu, cv + 0.3 * half, 1.3)])
+    return np.array(
+        [
+            _back(cu - half, cv - half, 1.0),
+            _back(cu + half, cv - half, 1.0),
+            _back(cu + half, cv + half, 1.0),
+            _back(cu - half, cv + half, 1.0),
+            _back(cu, cv + 0.3 * half, 1.3),
+        ]
+    )
 
 
 def _project(R, p, X):
@@ -373,8 +402,15 @@ def test_closed_loop_keeps_the_marks_in_the_image():
 def test_closed_loop_keeps_a_mark_out_of_its_polygon():
     # the far mark (1.5 m) crosses behind the near square face (0.6 m) on the straight
     # image path of a sideways camera motion (parallax)
-    X = np.array([_back(430, 200, 0.6), _back(510, 200, 0.6), _back(510, 280, 0.6),
-                  _back(430, 280, 0.6), _back(360, 225, 1.5)])
+    X = np.array(
+        [
+            _back(430, 200, 0.6),
+            _back(510, 200, 0.6),
+            _back(510, 280, 0.6),
+            _back(430, 280, 0.6),
+            _back(360, 225, 1.5),
+        ]
+    )
     occ = [OcclusionConstraint(4, (0, 1, 2, 3), 5.0)]
     goal, _ = _project(np.eye(3), np.zeros(3), X)
     p0 = np.array([0.25, 0.0, 0.0])

@@ -32,10 +32,10 @@ from vsplan.planner.scaled_reconstruction import (
 )
 
 NAMES = scenes.names()
-ATOL = 1e-9          # exact synthetic data (measured max 3e-14)
+ATOL = 1e-9  # exact synthetic data (measured max 3e-14)
 RES_EXACT_PX = 1e-9  # measured max 4e-12 px
-FILE_ATOL = 5e-5     # scene-file pixels vs rounded truth (measured max 8.6e-6)
-SIGMA = 0.5          # pixel noise of the noisy tests
+FILE_ATOL = 5e-5  # scene-file pixels vs rounded truth (measured max 8.6e-6)
+SIGMA = 0.5  # pixel noise of the noisy tests
 # Per-run bounds at 0.5 px noise: (rotation deg, t-direction deg, normal deg, |t_d| relative).
 # Measured over 100 seeds x 3 routes per scene (docs/reconstruction.md): max 7.0 / 6.8 / 8.7 deg
 # and 0.14 on every scene but mixed-1-005, whose short baseline (|t_d| = 0.31) with a 103 deg
@@ -44,8 +44,8 @@ SIGMA = 0.5          # pixel noise of the noisy tests
 # that far from the truth, the solver is not at fault).
 NOISY_BOUNDS = (10.0, 10.0, 12.0, 0.25)
 NOISY_BOUNDS_SCENE = {"mixed-1-005": (10.0, 40.0, 90.0, math.inf)}
-NOISY_ROT_MEDIAN_DEG, NOISY_TDIR_MEDIAN_DEG = 2.0, 2.0   # measured 1.0 / 0.9 deg
-NOISY_RES_PX = 0.75                                      # measured max 0.49 px
+NOISY_ROT_MEDIAN_DEG, NOISY_TDIR_MEDIAN_DEG = 2.0, 2.0  # measured 1.0 / 0.9 deg
+NOISY_RES_PX = 0.75  # measured max 0.49 px
 
 
 # ------------------------------------------------------------------------------------------
@@ -163,8 +163,9 @@ def test_homography_and_reprojection(name: str) -> None:
         np.testing.assert_allclose(q[list(pl), :2] / q[list(pl), 2:], pi[list(pl)], atol=1e-7)
         H = cam.K_inv @ G @ cam.K
         assert abs(np.linalg.svd(H, compute_uv=False)[1] - 1.0) < 1e-12
-        np.testing.assert_allclose(H, compose_homography(r.rotation, r.translation, r.normal),
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            H, compose_homography(r.rotation, r.translation, r.normal), atol=1e-12
+        )
         # X_c / d* = R^T (P - t_d) reproduces the initial image, P the desired one
         pix_i, z_i = cam.project((r.points - r.translation) @ r.rotation)
         pix_s, z_s = cam.project(r.points)
@@ -173,8 +174,7 @@ def test_homography_and_reprojection(name: str) -> None:
         np.testing.assert_allclose(pix_s, ps, atol=1e-8)
         # P_j = m*_j / (n*^T m*_j - kappa_j)
         m = np.column_stack([cam.normalize(ps), np.ones(len(ps))])
-        np.testing.assert_allclose(r.points, m / (m @ r.normal - r.parallax)[:, None],
-                                   atol=1e-10)
+        np.testing.assert_allclose(r.points, m / (m @ r.normal - r.parallax)[:, None], atol=1e-10)
     G_dlt, rms = estimate_homography(ps[plane], pi[plane])
     assert rms < 1e-8
     np.testing.assert_allclose(G_dlt / G_dlt[2, 2], G / G[2, 2], atol=1e-8)
@@ -204,13 +204,15 @@ def test_decompose_homography_round_trip() -> None:
     for _ in range(200):
         R, t, n = _random_pose(rng)
         H = compose_homography(R, t, n)
-        sols = decompose_homography(H * rng.uniform(0.1, 10.0))   # positive scale allowed
+        sols = decompose_homography(H * rng.uniform(0.1, 10.0))  # positive scale allowed
         assert len(sols) == 4
-        for Rs, ts, ns in sols:                                    # all explain H
+        for Rs, ts, ns in sols:  # all explain H
             assert abs(np.linalg.det(Rs) - 1.0) < 1e-9
             np.testing.assert_allclose(compose_homography(Rs, ts, ns), H, atol=1e-9)
-        err = min(max(np.abs(Rs - R).max(), np.abs(ts - t).max(), np.abs(ns - n).max())
-                  for Rs, ts, ns in sols)
+        err = min(
+            max(np.abs(Rs - R).max(), np.abs(ts - t).max(), np.abs(ns - n).max())
+            for Rs, ts, ns in sols
+        )
         assert err < 1e-8
 
 
@@ -314,7 +316,7 @@ def test_planar_only_target_is_ambiguous() -> None:
         cam, X, R, t, pi, ps, plane = _scene(name)
         r = reconstruct(cam, pi[plane], ps[plane], [0, 1, 2, 3])
         assert r.residual_px < 1e-9
-        if not r.warnings:          # only one physically valid solution: it is the truth
+        if not r.warnings:  # only one physically valid solution: it is the truth
             _check(r, _truth(X[plane], R, t, [0, 1, 2, 3]), ATOL)
             continue
         seen += 1
@@ -328,12 +330,12 @@ def test_planar_only_target_is_ambiguous() -> None:
 
 def test_pure_rotation() -> None:
     cam, X, R, t, pi, ps, plane = _scene("paper-like")
-    pi_rot, _ = cam.project(X @ R)                     # camera rotated about the F* origin
+    pi_rot, _ = cam.project(X @ R)  # camera rotated about the F* origin
     r = reconstruct(cam, pi_rot, ps, plane)
     np.testing.assert_allclose(r.rotation, R, atol=1e-9)
     np.testing.assert_array_equal(r.translation, 0.0)
     assert any("pure rotation" in w for w in r.warnings)
-    r = reconstruct(cam, pi_rot, ps, None)             # general route falls back
+    r = reconstruct(cam, pi_rot, ps, None)  # general route falls back
     assert r.method == "homography"
     np.testing.assert_allclose(r.rotation, R, atol=1e-9)
     assert r.residual_px < 1e-9
@@ -474,7 +476,7 @@ def test_error_plane_collinear(good) -> None:
     cam, pi, ps, plane = good
 
     def line(X):
-        X[[1, 2, 3]] = X[0] + np.outer([0.3, 0.6, 1.0], X[2] - X[0])   # a 3-D line
+        X[[1, 2, 3]] = X[0] + np.outer([0.3, 0.6, 1.0], X[2] - X[0])  # a 3-D line
 
     qi, qs = _paper_like_images(cam, line)
     with pytest.raises(DegenerateConfiguration, match="collinear"):
@@ -508,7 +510,7 @@ def test_error_no_physical_solution(plane) -> None:
     X = np.array(sc["points"])
     R = np.array(sc["initial_pose"]["R"])
     t = np.array(sc["initial_pose"]["t"])
-    X[5] = -X[5]                      # same desired pixel, but behind the desired camera
+    X[5] = -X[5]  # same desired pixel, but behind the desired camera
     qi, _ = cam.project((X - t) @ R)
     qs, _ = cam.project(X)
     with pytest.raises(ReconstructionFailed, match="no physically valid") as e:
@@ -523,45 +525,130 @@ def test_error_no_physical_solution(plane) -> None:
 # intrinsics: its reference face P1 (marks 0-3) is seen nearly edge-on from the initial camera
 # (the four marks within 4 px of one image column over 180 px).  Its truth, marks in metres in
 # F* (rounded to 1e-6 m) and the initial pose ``X* = R X_c + t``:
-EDGE_ON_CAMERA = {"fx": 800.0, "fy": 800.0, "cx": 320.0, "cy": 240.0, "skew": 0.0,
-                  "width": 640, "height": 480}
-EDGE_ON_POINTS = np.array([
-    [-0.066027, 0.073685, 0.479595], [0.047545, 0.076844, 0.516893],
-    [0.059880, -0.065895, 0.510688], [-0.058484, -0.053990, 0.472905],
-    [-0.139262, 0.003840, 0.425843], [-0.071378, 0.019216, 0.423067],
-    [-0.068494, -0.052898, 0.423498], [-0.133894, -0.060128, 0.426115],
-    [0.043261, -0.007169, 0.490030], [0.097091, -0.039972, 0.462068],
-    [0.061445, -0.061437, 0.469702]])
-EDGE_ON_R = np.array([[0.300046114915, -0.237413819162, 0.923908549260],
-                      [0.051122718161, 0.971144209042, 0.232949335548],
-                      [-0.952553828722, -0.022662826733, 0.303525286709]])
+EDGE_ON_CAMERA = {
+    "fx": 800.0,
+    "fy": 800.0,
+    "cx": 320.0,
+    "cy": 240.0,
+    "skew": 0.0,
+    "width": 640,
+    "height": 480,
+}
+EDGE_ON_POINTS = np.array(
+    [
+        [-0.066027, 0.073685, 0.479595],
+        [0.047545, 0.076844, 0.516893],
+        [0.059880, -0.065895, 0.510688],
+        [-0.058484, -0.053990, 0.472905],
+        [-0.139262, 0.003840, 0.425843],
+        [-0.071378, 0.019216, 0.423067],
+        [-0.068494, -0.052898, 0.423498],
+        [-0.133894, -0.060128, 0.426115],
+        [0.043261, -0.007169, 0.490030],
+        [0.097091, -0.039972, 0.462068],
+        [0.061445, -0.061437, 0.469702],
+    ]
+)
+EDGE_ON_R = np.array(
+    [
+        [0.300046114915, -0.237413819162, 0.923908549260],
+        [0.051122718161, 0.971144209042, 0.232949335548],
+        [-0.952553828722, -0.022662826733, 0.303525286709],
+    ]
+)
 EDGE_ON_T = np.array([-0.677004270, -0.180726848, 0.248080192])
 EDGE_ON_PLANE = [0, 1, 2, 3]
 # Its exact images plus 1 px Gaussian noise on both (np.random.default_rng(seed), rounded to
 # 1e-3 px), for three seeds on which the homography route has no physically valid solution:
 # seed -> (initial, desired, why the homography route fails).
 EDGE_ON_NOISY = {
-    6: ([[293.155, 353.322], [292.300, 310.912], [297.461, 170.850], [294.243, 206.997],
-         [322.250, 304.610], [350.824, 295.263], [346.456, 210.246], [318.783, 219.546],
-         [315.663, 233.654], [355.033, 190.273], [336.138, 172.809]],
-        [[209.944, 363.194], [391.987, 357.201], [414.159, 135.911], [222.272, 149.062],
-         [58.686, 247.423], [185.922, 276.183], [191.698, 139.548], [68.399, 126.434],
-         [391.224, 228.332], [487.236, 172.796], [424.290, 135.244]],
-        "puts some plane marks behind the initial camera"),
-    2: ([[292.291, 351.023], [294.440, 308.609], [298.247, 170.642], [293.263, 206.274],
-         [322.241, 303.505], [351.623, 296.026], [346.974, 209.074], [319.819, 218.175],
-         [314.915, 231.248], [355.186, 187.997], [337.885, 173.813]],
-        [[210.193, 363.323], [392.575, 359.715], [415.860, 135.135], [219.334, 147.162],
-         [59.220, 247.343], [186.105, 277.059], [190.823, 140.358], [68.454, 127.983],
-         [389.496, 227.875], [488.341, 172.596], [423.889, 134.281]],
-        "every decomposition of the plane homography puts some mark behind a camera"),
-    32: ([[293.011, 352.297], [294.828, 311.703], [295.797, 167.669], [295.267, 205.976],
-          [319.894, 303.000], [350.026, 296.678], [348.630, 210.174], [318.931, 218.742],
-          [314.148, 232.038], [354.393, 187.682], [338.327, 173.305]],
-         [[209.981, 362.312], [393.041, 358.578], [414.461, 137.992], [221.606, 148.113],
-          [61.175, 248.054], [185.970, 275.789], [190.369, 140.683], [66.884, 126.340],
-          [391.026, 230.718], [488.522, 169.757], [423.436, 136.339]],
-         "nearly collinear"),
+    6: (
+        [
+            [293.155, 353.322],
+            [292.300, 310.912],
+            [297.461, 170.850],
+            [294.243, 206.997],
+            [322.250, 304.610],
+            [350.824, 295.263],
+            [346.456, 210.246],
+            [318.783, 219.546],
+            [315.663, 233.654],
+            [355.033, 190.273],
+            [336.138, 172.809],
+        ],
+        [
+            [209.944, 363.194],
+            [391.987, 357.201],
+            [414.159, 135.911],
+            [222.272, 149.062],
+            [58.686, 247.423],
+            [185.922, 276.183],
+            [191.698, 139.548],
+            [68.399, 126.434],
+            [391.224, 228.332],
+            [487.236, 172.796],
+            [424.290, 135.244],
+        ],
+        "puts some plane marks behind the initial camera",
+    ),
+    2: (
+        [
+            [292.291, 351.023],
+            [294.440, 308.609],
+            [298.247, 170.642],
+            [293.263, 206.274],
+            [322.241, 303.505],
+            [351.623, 296.026],
+            [346.974, 209.074],
+            [319.819, 218.175],
+            [314.915, 231.248],
+            [355.186, 187.997],
+            [337.885, 173.813],
+        ],
+        [
+            [210.193, 363.323],
+            [392.575, 359.715],
+            [415.860, 135.135],
+            [219.334, 147.162],
+            [59.220, 247.343],
+            [186.105, 277.059],
+            [190.823, 140.358],
+            [68.454, 127.983],
+            [389.496, 227.875],
+            [488.341, 172.596],
+            [423.889, 134.281],
+        ],
+        "every decomposition of the plane homography puts some mark behind a camera",
+    ),
+    32: (
+        [
+            [293.011, 352.297],
+            [294.828, 311.703],
+            [295.797, 167.669],
+            [295.267, 205.976],
+            [319.894, 303.000],
+            [350.026, 296.678],
+            [348.630, 210.174],
+            [318.931, 218.742],
+            [314.148, 232.038],
+            [354.393, 187.682],
+            [338.327, 173.305],
+        ],
+        [
+            [209.981, 362.312],
+            [393.041, 358.578],
+            [414.461, 137.992],
+            [221.606, 148.113],
+            [61.175, 248.054],
+            [185.970, 275.789],
+            [190.369, 140.683],
+            [66.884, 126.340],
+            [391.026, 230.718],
+            [488.522, 169.757],
+            [423.436, 136.339],
+        ],
+        "nearly collinear",
+    ),
 }
 # Bounds on the error against the truth at this noise level, measured on this scene: over 400
 # draws of 1 px noise (seeds 0-399 as above; docs/reconstruction.md, "Fallback") the old code
@@ -596,7 +683,8 @@ def _check_edge_on(r: Reconstruction, cam: Camera, ini: np.ndarray, des: np.ndar
     G = cam.K @ compose_homography(r.rotation, r.translation, r.normal) @ cam.K_inv
     np.testing.assert_allclose(r.homography, G, atol=1e-9 * np.abs(G).max())
     assert r.residual_px == pytest.approx(
-        sr._residual_px(cam, r.rotation, r.translation, r.points, ini, des), rel=1e-12)
+        sr._residual_px(cam, r.rotation, r.translation, r.points, ini, des), rel=1e-12
+    )
     assert 0.1 < r.residual_px < EDGE_ON_RES_PX
     assert _rot_deg(r.rotation, tr["R"]) < EDGE_ON_ROT_DEG
     assert np.max(np.linalg.norm(r.points - tr["P"], axis=1)) < EDGE_ON_P
@@ -610,7 +698,7 @@ def test_noisy_plane_marks_behind_camera_falls_back_to_essential_route(seed: int
     initial camera (or every decomposition puts a mark behind a camera), and the valid scene
     used to be refused with ReconstructionFailed."""
     cam, ini, des, why = _edge_on(seed)
-    with pytest.raises(ReconstructionFailed, match=why):        # the route alone still fails
+    with pytest.raises(ReconstructionFailed, match=why):  # the route alone still fails
         sr._homography_route(cam, ini, des, tuple(EDGE_ON_PLANE), [], refine=True)
     r = reconstruct(cam, ini, des, EDGE_ON_PLANE)
     assert r.method == "essential"
@@ -625,7 +713,7 @@ def test_noisy_nearly_collinear_plane_marks_fall_back_to_essential_route() -> No
     """Regression: the same noise can leave three of the four plane marks nearly collinear in
     the initial image (measure below COLLINEAR_TOL), which used to be refused as collinear."""
     cam, ini, des, _ = _edge_on(32)
-    assert sr._collinearity(ini[[0, 2, 3]]) < sr.COLLINEAR_TOL        # the old refusal
+    assert sr._collinearity(ini[[0, 2, 3]]) < sr.COLLINEAR_TOL  # the old refusal
     with pytest.raises(DegenerateConfiguration, match="collinear"):
         sr._check_plane_shape(tuple(EDGE_ON_PLANE), ini, des)
     r = reconstruct(cam, ini, des, EDGE_ON_PLANE)
@@ -639,15 +727,17 @@ def test_exactly_collinear_plane_marks_with_noise_elsewhere_are_refused() -> Non
     refused, whatever the other marks (n = 11 >= 8 here)."""
     cam, ini, des, _ = _edge_on(32)
     ini = ini.copy()
-    ini[3] = ini[0] + 0.25 * (ini[2] - ini[0])              # on the line of marks 0 and 2
+    ini[3] = ini[0] + 0.25 * (ini[2] - ini[0])  # on the line of marks 0 and 2
     with pytest.raises(DegenerateConfiguration, match=r"\[0, 2, 3\], are collinear"):
         reconstruct(cam, ini, des, EDGE_ON_PLANE)
 
 
 # a permutation of the 11 marks (np.random.default_rng(0).permutation(11)), and a plane mark
 # exchanged with an off-plane mark
-EDGE_ON_WRONG = {"permuted": [4, 6, 7, 2, 0, 3, 5, 10, 9, 8, 1],
-                 "swapped": [4, 1, 2, 3, 0, 5, 6, 7, 8, 9, 10]}
+EDGE_ON_WRONG = {
+    "permuted": [4, 6, 7, 2, 0, 3, 5, 10, 9, 8, 1],
+    "swapped": [4, 1, 2, 3, 0, 5, 6, 7, 8, 9, 10],
+}
 
 
 @pytest.mark.parametrize("wrong", sorted(EDGE_ON_WRONG))
@@ -662,8 +752,14 @@ def test_noisy_plane_fallback_refuses_permuted_correspondences(wrong: str) -> No
         reconstruct(cam, bad, des, EDGE_ON_PLANE)
     assert "no fallback" in info.value.message and info.value.code == "reconstruction_failed"
     with pytest.raises(ReconstructionFailed):
-        plan({"camera": cam.to_dict(), "initial": bad.tolist(), "desired": des.tolist(),
-              "plane": EDGE_ON_PLANE})
+        plan(
+            {
+                "camera": cam.to_dict(),
+                "initial": bad.tolist(),
+                "desired": des.tolist(),
+                "plane": EDGE_ON_PLANE,
+            }
+        )
 
 
 def test_noisy_plane_marks_behind_camera_are_planned() -> None:
@@ -671,8 +767,13 @@ def test_noisy_plane_marks_behind_camera_are_planned() -> None:
     from vsplan.planner.pipeline import plan
 
     cam, ini, des, why = _edge_on(6)
-    p = plan({"camera": cam.to_dict(), "initial": ini.tolist(), "desired": des.tolist(),
-              "plane": EDGE_ON_PLANE})
+    p = plan(
+        {
+            "camera": cam.to_dict(),
+            "initial": ini.tolist(),
+            "desired": des.tolist(),
+            "plane": EDGE_ON_PLANE,
+        }
+    )
     assert p.reconstruction.method == "essential"
-    assert any(w.startswith("fallback from the homography method") and why in w
-               for w in p.warnings)
+    assert any(w.startswith("fallback from the homography method") and why in w for w in p.warnings)

@@ -64,13 +64,16 @@ def test_serve_applies_its_options_and_logs_in_every_worker(tmp_path, workers):
         finally:
             _stop(proc)
     text = log.read_text()
-    started = [line for line in text.splitlines() if "vsplan.server" in line
-               and "serving with settings" in line]
+    started = [
+        line
+        for line in text.splitlines()
+        if "vsplan.server" in line and "serving with settings" in line
+    ]
     assert len(started) == workers, text
-    assert all('"timeout_s": 3.0' in line and f'"workers": {workers}' in line
-               for line in started)
-    access = [json.loads(line[line.index("{"):]) for line in text.splitlines()
-              if "vsplan.access" in line]
+    assert all('"timeout_s": 3.0' in line and f'"workers": {workers}' in line for line in started)
+    access = [
+        json.loads(line[line.index("{") :]) for line in text.splitlines() if "vsplan.access" in line
+    ]
     plan_lines = [a for a in access if a["path"] == "/plan"]
     assert len(plan_lines) == 1 and plan_lines[0]["status"] == 200
     assert plan_lines[0]["planning_ms"] == pytest.approx(planning_ms, abs=1e-3)
@@ -119,14 +122,24 @@ def test_compact_encodings_carry_bit_identical_values(server, encoding):
         r = _post(server, request_of(scene), headers={"accept": "application/msgpack"})
         assert r.headers["content-type"] == "application/msgpack"
         assert r.headers["vary"].lower() == "accept"
-        prefers_json = _post(server, request_of(scene), headers={
-            "accept": "application/json, application/msgpack;q=0.5"})
+        prefers_json = _post(
+            server,
+            request_of(scene),
+            headers={"accept": "application/json, application/msgpack;q=0.5"},
+        )
         assert prefers_json.headers["content-type"] == "application/json"
         packed = msgpack.unpackb(r.content)
     assert r.status_code == 200 and len(r.content) < 0.6 * len(r0.content)
     lists = r0.json()
-    for path in (("times",), ("features",), ("rho",), ("camera_path",), ("spline", "breaks"),
-                 ("spline", "features_coefficients"), ("spline", "rho_coefficients")):
+    for path in (
+        ("times",),
+        ("features",),
+        ("rho",),
+        ("camera_path",),
+        ("spline", "breaks"),
+        ("spline", "features_coefficients"),
+        ("spline", "rho_coefficients"),
+    ):
         a, b = lists, packed
         for key in path:
             a, b = a[key], b[key]
@@ -138,7 +151,8 @@ def test_compact_encodings_carry_bit_identical_values(server, encoding):
     assert packed["reconstruction"] == lists["reconstruction"]
     assert packed["method"] == lists["method"] and packed["warnings"] == lists["warnings"]
     assert {k: v for k, v in packed["diagnostics"].items() if k != "planning_ms"} == {
-        k: v for k, v in lists["diagnostics"].items() if k != "planning_ms"}
+        k: v for k, v in lists["diagnostics"].items() if k != "planning_ms"
+    }
 
 
 def test_errors_stay_json_when_msgpack_is_asked_for(server):
@@ -174,8 +188,13 @@ def test_sdk_against_the_server(server):
     scene = load_scene("paper-like")
     with PlannerClient(server, timeout=30) as c:
         assert c.health()["status"] == "ok"
-        plan = c.plan(scene["camera"], scene["initial"], scene["desired"], plane=scene["plane"],
-                      occlusions=scene["occlusions"])
+        plan = c.plan(
+            scene["camera"],
+            scene["initial"],
+            scene["desired"],
+            plane=scene["plane"],
+            occlusions=scene["occlusions"],
+        )
     np.testing.assert_allclose(plan.s(plan.times), plan.features, atol=1e-6)
     np.testing.assert_allclose(plan.rho_at(plan.times), plan.rho, atol=1e-9)
     # s_dot is the derivative of s: central differences at interior times
@@ -206,18 +225,24 @@ def test_a_missing_field_is_422_in_the_one_error_shape(server, good):
     del good["camera"]
     r = _post(server, good)
     assert r.status_code == 422
-    assert r.json() == {"detail": {"code": "invalid_input", "field": "camera", "reason": None,
-                                   "message": "the request needs 'camera'"}}
+    assert r.json() == {
+        "detail": {
+            "code": "invalid_input",
+            "field": "camera",
+            "reason": None,
+            "message": "the request needs 'camera'",
+        }
+    }
 
 
-@pytest.mark.parametrize("literal, key, j, k", [("NaN", "initial", 0, 0),
-                                                  ("Infinity", "desired", 2, 1)])
+@pytest.mark.parametrize(
+    "literal, key, j, k", [("NaN", "initial", 0, 0), ("Infinity", "desired", 2, 1)]
+)
 def test_non_finite_numbers_are_400_not_json(server, good, literal, key, j, k):
     """NaN and Infinity are not JSON (RFC 8259): 400 invalid_json, as from ``vsplan plan``.
     Regression: the 422 body echoed the NaN and could not be encoded (a 500)."""
     text = json.dumps(good).replace(str(good[key][j][k]), literal, 1)
-    r = httpx.post(server + "/plan", content=text,
-                   headers={"content-type": "application/json"})
+    r = httpx.post(server + "/plan", content=text, headers={"content-type": "application/json"})
     assert r.status_code == 400 and r.json()["detail"]["code"] == "invalid_json"
 
 
@@ -327,8 +352,10 @@ def test_cli_plan_through_the_server(server, tmp_path, capsys):
 
     scene_file = tmp_path / "s.json"
     scene_file.write_text(json.dumps(load_scene("mixed-1-007")))
-    assert main(["plan", "--scene", str(scene_file), "--out", str(tmp_path / "o"),
-                 "--server", server]) == 0
+    assert (
+        main(["plan", "--scene", str(scene_file), "--out", str(tmp_path / "o"), "--server", server])
+        == 0
+    )
     body = json.loads((tmp_path / "o" / "mixed-1-007.json").read_text())
     assert body["status"] == "ok"
     bad = request_of(load_scene("mixed-1-007"))

@@ -28,6 +28,12 @@ def test_api_conforms_to_its_schema(case):
     if response.status_code == 503:
         assert response.json()["detail"]["code"] == "timeout"
         return
-    case.validate_response(response, checks=[not_a_server_error, status_code_conformance,
-                                             content_type_conformance,
-                                             response_schema_conformance])
+    case.validate_response(
+        response,
+        checks=[
+            not_a_server_error,
+            status_code_conformance,
+            content_type_conformance,
+            response_schema_conformance,
+        ],
+    )

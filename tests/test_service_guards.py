@@ -34,12 +34,15 @@ def _run(settings: Settings, bodies: list[dict]) -> list[tuple[httpx.Response, f
 
     async def go():
         transport = httpx.ASGITransport(app=app, raise_app_exceptions=False)
-        async with httpx.AsyncClient(transport=transport,
-                                     base_url="http://vsplan", timeout=60) as c:
+        async with httpx.AsyncClient(
+            transport=transport, base_url="http://vsplan", timeout=60
+        ) as c:
+
             async def one(body):
                 t0 = time.perf_counter()
                 r = await c.post("/plan", json=body)
                 return r, time.perf_counter() - t0
+
             return await asyncio.gather(*(one(b) for b in bodies))
 
     return asyncio.run(go())
@@ -60,11 +63,14 @@ def test_a_plan_stuck_past_its_budget_is_answered_503_at_the_guard(monkeypatch, 
         raise AssertionError("not reached in time")
 
     monkeypatch.setattr(app_module, "run_plan", stuck)
-    (r, took), = _run(Settings(timeout_s=0.3), [GOOD])
+    ((r, took),) = _run(Settings(timeout_s=0.3), [GOOD])
     assert r.status_code == 503
-    assert r.json()["detail"] == {"code": "timeout", "reason": "timeout", "field": None,
-                                  "message": "planning exceeded the server's time budget "
-                                             "of 0.3 s"}
+    assert r.json()["detail"] == {
+        "code": "timeout",
+        "reason": "timeout",
+        "field": None,
+        "message": "planning exceeded the server's time budget of 0.3 s",
+    }
     assert 0.3 <= took < 15.0  # the guard at 0.3 + GRACE_S, not the 30 s of the call
     assert GRACE_S == 0.5
 
@@ -76,12 +82,11 @@ def test_a_plan_that_honors_its_budget_is_503_timeout(monkeypatch):
             time.sleep(0.005)
 
     monkeypatch.setattr(app_module, "run_plan", honest)
-    (r, _), = _run(Settings(timeout_s=0.2), [GOOD])
+    ((r, _),) = _run(Settings(timeout_s=0.2), [GOOD])
     assert r.status_code == 503 and r.json()["detail"]["code"] == "timeout"
 
 
-def test_no_free_slot_within_the_budget_is_503_overloaded_with_retry_after(monkeypatch,
-                                                                           release):
+def test_no_free_slot_within_the_budget_is_503_overloaded_with_retry_after(monkeypatch, release):
     started = threading.Event()
 
     def holds_the_slot(request, budget):
@@ -102,7 +107,7 @@ def test_a_defect_of_the_planner_is_a_json_500_not_a_traceback(monkeypatch):
         raise ValueError("a bug")
 
     monkeypatch.setattr(app_module, "run_plan", broken)
-    (r, _), = _run(Settings(), [GOOD])
+    ((r, _),) = _run(Settings(), [GOOD])
     assert r.status_code == 500 and r.headers["content-type"] == "application/json"
     d = r.json()["detail"]
     assert d["code"] == "internal_error" and "ValueError" in d["message"]
@@ -114,7 +119,7 @@ def test_a_defect_in_validation_is_a_json_500(monkeypatch):
         raise KeyError("x")
 
     monkeypatch.setattr(app_module, "_validated", broken)
-    (r, _), = _run(Settings(), [GOOD])
+    ((r, _),) = _run(Settings(), [GOOD])
     assert r.status_code == 500 and r.json()["detail"]["code"] == "internal_error"
 
 
@@ -128,15 +133,20 @@ def _send(url: str, raw: bytes) -> socket.socket:
 
 def _post_bytes(body: dict) -> bytes:
     data = json.dumps(body).encode()
-    return (b"POST /plan HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
-            b"content-length: " + str(len(data)).encode() + b"\r\n\r\n" + data)
+    return (
+        b"POST /plan HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
+        b"content-length: " + str(len(data)).encode() + b"\r\n\r\n" + data
+    )
 
 
 def test_a_plan_whose_client_hangs_up_is_cancelled(tmp_path):
     log = tmp_path / "serve.log"
     env = {k: v for k, v in os.environ.items() if not k.startswith("VSPLAN_")}
-    env |= {"VSPLAN_TIMEOUT_S": "60", "VSPLAN_MAX_CONCURRENT_PLANS": "1",
-            "VSPLAN_LOG_LEVEL": "warning"}
+    env |= {
+        "VSPLAN_TIMEOUT_S": "60",
+        "VSPLAN_MAX_CONCURRENT_PLANS": "1",
+        "VSPLAN_LOG_LEVEL": "warning",
+    }
     with log.open("w") as err:
         proc, url = start_serve(["--workers", "1"], env, stderr=err)
         try:
@@ -159,13 +169,14 @@ def test_a_parked_pipelined_request_does_not_close_the_running_ones_connection()
     """Regression: the second request's body timer ran while it was parked behind the
     first (uvicorn pauses reading), and closed the connection under the first's answer."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("VSPLAN_")}
-    env |= {"VSPLAN_TIMEOUT_S": "3", "VSPLAN_BODY_TIMEOUT_S": "1",
-            "VSPLAN_LOG_LEVEL": "warning"}
+    env |= {"VSPLAN_TIMEOUT_S": "3", "VSPLAN_BODY_TIMEOUT_S": "1", "VSPLAN_LOG_LEVEL": "warning"}
     proc, url = start_serve(["--workers", "1"], env)
     try:
         slow = _post_bytes(repeated_occlusions("occlusion-3-013", 1e-3))  # ~3.5 s: a 503
-        parked = (b"POST /plan HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
-                  b"content-length: 100\r\n\r\n{\"camera\"")  # body never completed
+        parked = (
+            b"POST /plan HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
+            b'content-length: 100\r\n\r\n{"camera"'
+        )  # body never completed
         s = _send(url, slow + parked)
         data = b""
         s.settimeout(30)
@@ -189,8 +200,14 @@ def test_uvicorn_has_what_the_timed_protocol_relies_on():
 
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-    for name in ("connection_made", "connection_lost", "on_message_begin",
-                 "on_headers_complete", "on_message_complete", "send_400_response"):
+    for name in (
+        "connection_made",
+        "connection_lost",
+        "on_message_begin",
+        "on_headers_complete",
+        "on_message_complete",
+        "send_400_response",
+    ):
         assert callable(getattr(HttpToolsProtocol, name)), name
     init = inspect.getsource(HttpToolsProtocol.__init__)
     for attr in ("self.loop", "self.pipeline", "self.cycle", "self.flow"):
@@ -215,8 +232,10 @@ def test_a_worker_above_its_memory_limit_is_replaced_and_service_goes_on(tmp_pat
                 r = httpx.post(url + "/plan", json=GOOD, timeout=60)
                 assert r.status_code == 200  # the request in flight is answered
                 deadline = time.monotonic() + 60  # until the old worker has retired
-                while (log.read_text().count("Finished server process") < k + 1
-                       and time.monotonic() < deadline):
+                while (
+                    log.read_text().count("Finished server process") < k + 1
+                    and time.monotonic() < deadline
+                ):
                     # meanwhile the service keeps answering (a new connection each time)
                     assert httpx.get(url + "/health", timeout=10).status_code == 200
                     time.sleep(0.05)
@@ -241,7 +260,7 @@ def test_a_worker_retires_only_under_a_supervisor(monkeypatch, supervised):
         monkeypatch.setenv("VSPLAN_SUPERVISED", "1")
     else:
         monkeypatch.delenv("VSPLAN_SUPERVISED", raising=False)
-    (r, _), = _run(Settings(recycle_mib=1.0), [GOOD])
+    ((r, _),) = _run(Settings(recycle_mib=1.0), [GOOD])
     assert r.status_code == 200
     # the supervisor (the parent) is asked: it starts new workers before retiring old ones
     assert sent == ([(os.getppid(), signal.SIGHUP)] if supervised else [])

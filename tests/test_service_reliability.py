@@ -51,8 +51,15 @@ _stop = stop_serve
 
 @pytest.fixture(scope="module")
 def server():
-    proc, url = _serve({"VSPLAN_TIMEOUT_S": str(BUDGET_S), "VSPLAN_HEADER_TIMEOUT_S": "1",
-                        "VSPLAN_BODY_TIMEOUT_S": "1", "VSPLAN_KEEPALIVE_S": "1"}, workers=2)
+    proc, url = _serve(
+        {
+            "VSPLAN_TIMEOUT_S": str(BUDGET_S),
+            "VSPLAN_HEADER_TIMEOUT_S": "1",
+            "VSPLAN_BODY_TIMEOUT_S": "1",
+            "VSPLAN_KEEPALIVE_S": "1",
+        },
+        workers=2,
+    )
     yield url, proc
     _stop(proc)
 
@@ -88,14 +95,20 @@ def test_the_request_that_exhausted_memory_is_refused_before_planning(server):
     assert d["value"] > d["maximum"] == 259 and "samples" in d["message"]
 
 
-@pytest.mark.parametrize("body", [
-    pytest.param(lambda: circle_request(step=1e-3), id="circle-256-marks-12800-edges"),
-    pytest.param(lambda: repeated_occlusions("occlusion-3-013", 1e-3),
-                 id="occlusion-3-013-x64"),
-    pytest.param(lambda: repeated_occlusions("paper-like", 1e-3), id="paper-like-x64"),
-    pytest.param(lambda: circle_request(step=1e-3, occlusions=64) | {"refine": True},
-                 id="refine-too-large"),
-])
+@pytest.mark.parametrize(
+    "body",
+    [
+        pytest.param(lambda: circle_request(step=1e-3), id="circle-256-marks-12800-edges"),
+        pytest.param(
+            lambda: repeated_occlusions("occlusion-3-013", 1e-3), id="occlusion-3-013-x64"
+        ),
+        pytest.param(lambda: repeated_occlusions("paper-like", 1e-3), id="paper-like-x64"),
+        pytest.param(
+            lambda: circle_request(step=1e-3, occlusions=64) | {"refine": True},
+            id="refine-too-large",
+        ),
+    ],
+)
 def test_heavy_requests_within_the_limits_answer_within_the_budget(server, body):
     url, _ = server
     r = _post(url, body())
@@ -115,8 +128,11 @@ def test_the_largest_accepted_plans_stay_under_the_cap(server):
     url, _ = server
     body = circle_request(step=5.5e-4, occlusions=0)
     sizes = {}
-    for name, headers, params in (("lists", None, ""), ("base64", None, "?arrays=base64"),
-                                  ("msgpack", {"accept": "application/msgpack"}, "")):
+    for name, headers, params in (
+        ("lists", None, ""),
+        ("base64", None, "?arrays=base64"),
+        ("msgpack", {"accept": "application/msgpack"}, ""),
+    ):
         r = httpx.post(url + "/plan" + params, json=body, headers=headers, timeout=60)
         assert r.status_code in (200, 503), r.text[:300]
         assert len(r.content) <= MAX_RESPONSE_BYTES
@@ -127,23 +143,28 @@ def test_the_largest_accepted_plans_stay_under_the_cap(server):
 
 
 # -- what used to be a 500 --------------------------------------------------------------------
-@pytest.mark.parametrize("raw", [
-    b'{"\\ud800": 1}',                       # a lone surrogate escape in a key
-    b'{"camera": "\\udfff"}',                # ... in a value
-    b'{"\xed\xa0\x80": 1}',                  # raw WTF-8 bytes of a surrogate
-    b"\xff\xfe{}",                           # not UTF-8
-    b"not json",
-    b'{"camera": NaN}',
-    b"[" * 5000 + b"]" * 5000,               # nesting beyond the parser's depth
-], ids=["surrogate-key", "surrogate-value", "wtf8", "not-utf8", "not-json", "nan", "deep"])
+@pytest.mark.parametrize(
+    "raw",
+    [
+        b'{"\\ud800": 1}',  # a lone surrogate escape in a key
+        b'{"camera": "\\udfff"}',  # ... in a value
+        b'{"\xed\xa0\x80": 1}',  # raw WTF-8 bytes of a surrogate
+        b"\xff\xfe{}",  # not UTF-8
+        b"not json",
+        b'{"camera": NaN}',
+        b"[" * 5000 + b"]" * 5000,  # nesting beyond the parser's depth
+    ],
+    ids=["surrogate-key", "surrogate-value", "wtf8", "not-utf8", "not-json", "nan", "deep"],
+)
 def test_what_is_not_json_is_400(server, raw):
     url, _ = server
     r = _post(url, content=raw, headers={"content-type": "application/json"})
     assert r.status_code == 400 and r.json()["detail"]["code"] == "invalid_json"
 
 
-@pytest.mark.parametrize("key, value", [("fx", 1e-310), ("fy", 2e-308), ("fx", 0.5),
-                                        ("width", 1e-300)])
+@pytest.mark.parametrize(
+    "key, value", [("fx", 1e-310), ("fy", 2e-308), ("fx", 0.5), ("width", 1e-300)]
+)
 def test_degenerate_intrinsics_are_422_not_500(server, key, value):
     url, _ = server
     body = request_of(load_scene("mixed-1-007"))
@@ -158,9 +179,10 @@ def test_a_body_of_60000_unknown_keys_is_a_short_422_and_health_answers(server):
     text = json.dumps(body).encode()
     assert 900_000 < len(text) < 1 << 20
     with ThreadPoolExecutor(4) as pool:
-        futures = [pool.submit(_post, url, content=text,
-                               headers={"content-type": "application/json"})
-                   for _ in range(4)]
+        futures = [
+            pool.submit(_post, url, content=text, headers={"content-type": "application/json"})
+            for _ in range(4)
+        ]
         for _ in range(5):
             assert httpx.get(url + "/health", timeout=5).status_code == 200
         for f in futures:
@@ -194,12 +216,16 @@ def test_a_declared_body_over_the_limit_is_413(server):
     assert r.status_code == 413
 
 
-@pytest.mark.parametrize("ctype", ["text/plain", "application/x-www-form-urlencoded",
-                                   "multipart/form-data; boundary=x"])
+@pytest.mark.parametrize(
+    "ctype", ["text/plain", "application/x-www-form-urlencoded", "multipart/form-data; boundary=x"]
+)
 def test_a_wrong_content_type_is_415(server, ctype):
     url, _ = server
-    r = _post(url, content=json.dumps(request_of(load_scene("mixed-1-007"))),
-              headers={"content-type": ctype})
+    r = _post(
+        url,
+        content=json.dumps(request_of(load_scene("mixed-1-007"))),
+        headers={"content-type": ctype},
+    )
     assert r.status_code == 415 and r.json()["detail"]["code"] == "unsupported_media_type"
 
 
@@ -255,8 +281,10 @@ def test_a_connection_that_sends_nothing_is_closed(server):
 def test_a_body_that_never_arrives_is_closed(server):
     url, _ = server
     with _connect(url) as s:
-        s.sendall(b"POST /plan HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
-                  b"content-length: 1000\r\n\r\n{\"camera\"")
+        s.sendall(
+            b"POST /plan HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
+            b'content-length: 1000\r\n\r\n{"camera"'
+        )
         data, took = _read_all(s, 10)
     assert took < 1 + SLACK_S and b"HTTP/1.1 200" not in data
 
@@ -306,6 +334,7 @@ def _set(path: str, value):
             node[int(last)] = value
         else:
             node[last] = value
+
     return change
 
 
@@ -357,10 +386,10 @@ PARITY = {
     "extra-key": _set("colour", "red"),
     "initial-object": _set("initial", {"0": [1, 2]}),
     "initial-empty": lambda b: b.update(initial=[], desired=[]),
-    "too-many-marks": lambda b: b.update(initial=[[1.0 + i % 600, 1.0 + i // 600]
-                                                  for i in range(257)],
-                                         desired=[[1.0 + i % 600, 1.0 + i // 600]
-                                                  for i in range(257)]),
+    "too-many-marks": lambda b: b.update(
+        initial=[[1.0 + i % 600, 1.0 + i // 600] for i in range(257)],
+        desired=[[1.0 + i % 600, 1.0 + i // 600] for i in range(257)],
+    ),
     "max-residual-zero": _set("max_residual_px", 0),
     "mark-outside": _set("initial.3", [-5.0, 100.0]),
 }
@@ -391,13 +420,27 @@ def _decision_http(body: dict, url: str) -> str:
 def test_every_entry_point_decides_alike(server, tmp_path, capsys, name):
     url, _ = server
     body = _variant(PARITY[name])
-    decisions = (_decision_in_process(body), _decision_cli(body, tmp_path, capsys),
-                 _decision_http(body, url))
+    decisions = (
+        _decision_in_process(body),
+        _decision_cli(body, tmp_path, capsys),
+        _decision_http(body, url),
+    )
     assert len(set(decisions)) == 1, decisions
 
 
-@pytest.mark.parametrize("raw", [b'{"camera": NaN}', b'{"\\ud800": 1}', b"\xff\xfe",
-                                 b"[1, 2", b"", b'"a string"', b"[]", b"null"])
+@pytest.mark.parametrize(
+    "raw",
+    [
+        b'{"camera": NaN}',
+        b'{"\\ud800": 1}',
+        b"\xff\xfe",
+        b"[1, 2",
+        b"",
+        b'"a string"',
+        b"[]",
+        b"null",
+    ],
+)
 def test_the_cli_and_the_service_read_documents_alike(server, tmp_path, capsys, raw):
     url, _ = server
     f = tmp_path / "request.json"
@@ -408,12 +451,16 @@ def test_the_cli_and_the_service_read_documents_alike(server, tmp_path, capsys, 
     assert r.json()["detail"]["code"] == cli
 
 
-@pytest.mark.parametrize("raw", [
-    b"BREW /plan HTTP/1.1\r\nHost: x\r\n\r\n",
-    b"POST /plan HTTP/1.1\r\nHost: x\r\ncontent-length: -5\r\n\r\n",
-    b"POST /plan HTTP/1.1\r\nHost: x\r\ntransfer-encoding: chunked\r\n\r\nzz\r\n",
-    b"GET /health HTTP/9.9\r\nHost: x\r\n\r\n",
-], ids=["method", "negative-length", "bad-chunk", "version"])
+@pytest.mark.parametrize(
+    "raw",
+    [
+        b"BREW /plan HTTP/1.1\r\nHost: x\r\n\r\n",
+        b"POST /plan HTTP/1.1\r\nHost: x\r\ncontent-length: -5\r\n\r\n",
+        b"POST /plan HTTP/1.1\r\nHost: x\r\ntransfer-encoding: chunked\r\n\r\nzz\r\n",
+        b"GET /health HTTP/9.9\r\nHost: x\r\n\r\n",
+    ],
+    ids=["method", "negative-length", "bad-chunk", "version"],
+)
 def test_what_is_not_http_gets_the_one_error_shape(server, raw):
     """Regression: uvicorn's parser answered these with a plain-text 400."""
     url, _ = server
@@ -464,10 +511,15 @@ def test_z_worker_peak_memory_is_under_the_documented_figure(server):
     worker after every heavy request above."""
     url, proc = server
     # the worst accepted requests once more, concurrently, on both workers
-    heavy = [circle_request(step=1e-3), circle_request(step=1e-3, occlusions=32),
-             repeated_occlusions("occlusion-3-013", 1e-3),
-             repeated_occlusions("paper-like", 1e-3),
-             refine_request(128), refine_request(64, 32), refine_request(96, 16)]
+    heavy = [
+        circle_request(step=1e-3),
+        circle_request(step=1e-3, occlusions=32),
+        repeated_occlusions("occlusion-3-013", 1e-3),
+        repeated_occlusions("paper-like", 1e-3),
+        refine_request(128),
+        refine_request(64, 32),
+        refine_request(96, 16),
+    ]
     with ThreadPoolExecutor(len(heavy)) as pool:
         list(pool.map(lambda b: _post(url, b), heavy))
     peaks = {pid: m for pid in descendants(proc.pid) if (m := peak_mib(pid)) is not None}
