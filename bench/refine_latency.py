@@ -4,7 +4,7 @@ rescue from the straight line, with the solver cached.
     python bench/refine_latency.py [--repeat 5]
 
 For each scene: the build time of its solver (first call for that shape), then the median
-over ``repeat`` runs of the refine step (``optimise_camera_path`` on the potential-field
+over ``repeat`` runs of the refine step (``optimize_camera_path`` on the potential-field
 path: NLP solve, densification and the exact feasibility check) and of the rescue step (the
 same from the straight line), with IPOPT's iterations and whether the result was accepted.
 Then the p50 / p90 over the scenes.  The machine is shared and noisy: quote medians.
@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from vsplan.planner.parameterization import upsilon_from_pose
-from vsplan.planner.path_refinement import optimise_camera_path
+from vsplan.planner.path_refinement import optimize_camera_path
 from vsplan.planner.pipeline import PlanRequest, field_settings, plan
 from vsplan.scenes import load, names, planner_view
 
@@ -44,13 +44,13 @@ def main() -> None:
         fs = field_settings(req)
         ups0 = upsilon_from_pose(p.reconstruction.rotation, p.reconstruction.translation)
         line = np.stack([ups0, np.zeros(6)])
-        build = optimise_camera_path(req.camera, P, p.camera_path, fs).refinement.build_ms
+        build = optimize_camera_path(req.camera, P, p.camera_path, fs).refinement.build_ms
         rows = {}
         for label, start, lower in (("refine", p.camera_path, True), ("rescue", line, False)):
             times, last = [], None
             for _ in range(args.repeat):
                 t0 = time.perf_counter()
-                last = optimise_camera_path(req.camera, P, start, fs, require_lower_cost=lower)
+                last = optimize_camera_path(req.camera, P, start, fs, require_lower_cost=lower)
                 times.append((time.perf_counter() - t0) * 1e3)
             rows[label] = (float(np.median(times)), last)
         refine_ms.append(rows["refine"][0])

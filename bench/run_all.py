@@ -163,7 +163,7 @@ def main() -> None:
 
     # -- the NLP
     from vsplan.planner.parameterization import upsilon_from_pose
-    from vsplan.planner.path_refinement import optimise_camera_path
+    from vsplan.planner.path_refinement import optimize_camera_path
 
     refine_ms, rescue_ms = [], []
     for req_d in sets["shipped"]:
@@ -173,10 +173,10 @@ def main() -> None:
         P = p.reconstruction.points
         ups0 = upsilon_from_pose(p.reconstruction.rotation, p.reconstruction.translation)
         line = np.stack([ups0, np.zeros(6)])
-        optimise_camera_path(req.camera, P, p.camera_path, fs)  # build / warm
+        optimize_camera_path(req.camera, P, p.camera_path, fs)  # build / warm
         for start, lower, acc in ((p.camera_path, True, refine_ms), (line, False, rescue_ms)):
             t0 = time.perf_counter()
-            optimise_camera_path(req.camera, P, start, fs, require_lower_cost=lower)
+            optimize_camera_path(req.camera, P, start, fs, require_lower_cost=lower)
             acc.append((time.perf_counter() - t0) * 1e3)
     rows.append(
         (

@@ -6,7 +6,7 @@ distance (in its minimax form) bounds the tracking error of any controller from 
 (``docs/control.md``).  For each planned
 sample ``s*(t_k)`` (pixels) the pose of the true target is fitted two ways:
 
-- least squares (scipy ``least_squares``): the pose minimising the sum of squared mark
+- least squares (scipy ``least_squares``): the pose minimizing the sum of squared mark
   errors, which an image-based law built on a pseudo-inverse (the tracker of §5,
   classical IBVS) approaches at rest -- exactly so only with the true intrinsics and
   depths in its ``L``, hence not a strict bound for the tracker (``docs/control.md``);
@@ -16,7 +16,7 @@ sample ``s*(t_k)`` (pixels) the pose of the true target is fitted two ways:
   (elsewhere that value stands in); the value is the one a pose *reaches*, so it is an
   upper estimate of the true minimax, exact where the search finds the global optimum.
 
-Poses are ``*M_c`` = (``*R_c``, ``*t_c``): a mark ``X*`` (metres, ``F*``) is seen at
+Poses are ``*M_c`` = (``*R_c``, ``*t_c``): a mark ``X*`` (meters, ``F*``) is seen at
 ``X_c = *R_c^T (X* - *t_c)``.
 """
 
@@ -37,7 +37,7 @@ MINIMAX_FROM_PX = 4.0
 
 def _minimax(marks, k: int, x0: np.ndarray) -> tuple[float, np.ndarray]:
     """The smallest max-mark residual (pixels) reached from the pose ``x0`` (rotation
-    vector, translation), and that pose: the p-norm of the mark residuals minimised by
+    vector, translation), and that pose: the p-norm of the mark residuals minimized by
     least squares for p = 4 ... 64, each from the previous optimum, then SLSQP on the
     epigraph form ``min ρ s.t. |r_j| <= ρ`` from the best pose; every candidate counts by
     the max it actually has."""
@@ -98,8 +98,8 @@ def reference_consistency(
 ) -> ConsistencyBound:
     """The distance of the planned images to the images of the true target.
 
-    camera: the true intrinsics; points: (n, 3) metres in ``F*``; features: (N, n, 2)
-    pixels, the planned samples; start_rotation (3, 3), start_translation (3,) metres: the
+    camera: the true intrinsics; points: (n, 3) meters in ``F*``; features: (N, n, 2)
+    pixels, the planned samples; start_rotation (3, 3), start_translation (3,) meters: the
     pose ``*M_c`` the fit of the first sample starts from (each later fit is warm-started
     from the previous one); every: fit every ``every``-th sample (and the last).
     """

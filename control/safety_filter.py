@@ -57,7 +57,7 @@ Choices:
   on the directions of the twist that ``L̂`` barely sees (the classic coupling of ``v_x``
   with ``ω_y`` and of ``v_y`` with ``ω_x`` for a target of small angular extent).  There
   the image-velocity objective alone is nearly flat: the QP then answers a constraint with
-  metres per second and radians per second that cancel each other in ``L̂`` but not in the
+  meters per second and radians per second that cancel each other in ``L̂`` but not in the
   true ``L``, whose depths differ, so the prediction and the clearance fail.  Measured on
   56 kinematic loops of classical IBVS (random targets, rotations up to 120°, 2.5 %
   calibration and 10 % depth errors) in which the unfiltered marks left the image, the
@@ -208,7 +208,7 @@ def solve_filter_qp(
     L: (2n, 6) pixel units; A: (m, 6); b: (m,) px/s; twist_nominal: (6,) m/s, rad/s;
     damping: ``ε``, with ``μ = ε trace(L_sᵀ L_s) / 6 + 1e-9 trace(Lᵀ L)`` where
     ``L_s = L D⁻¹`` is ``L`` for the scaled twist ``D T = (v/d*, ω)`` (``D`` the diagonal
-    ``(1/d*, 1/d*, 1/d*, 1, 1, 1)``); d_star: ``d̂*`` metres.
+    ``(1/d*, 1/d*, 1/d*, 1, 1, 1)``); d_star: ``d̂*`` meters.
     Returns ``(T (6,), δ)``: ``δ = 0.0`` when the rows are consistent; otherwise ``T`` and
     ``δ > 0`` (px/s) solve the relaxed problem ``A T + δ >= b``, ``δ >= 0`` with the cost
     increased by ``slack_weight δ²``.
@@ -250,7 +250,7 @@ class SafetyFilter:
     docstring for the law).
 
     nominal: a ``Controller``; camera: the believed intrinsics (image limits ``W, H`` and
-    ``L̂``); d_star: ``d̂*`` metres; rho_at: ``t -> (n,)`` the plan's ``ρ*(t) = Z/d*``
+    ``L̂``); d_star: ``d̂*`` meters; rho_at: ``t -> (n,)`` the plan's ``ρ*(t) = Z/d*``
     (for classical IBVS, ``lambda t: rho_desired``); occlusions: the constraints to keep
     (``ζ`` their ``min_distance``); noise_px: the declared σ (pixels) of the measurement
     noise; settings: the filter's parameters.
@@ -271,7 +271,7 @@ class SafetyFilter:
         settings: FilterSettings = FilterSettings(),
     ) -> None:
         if not (math.isfinite(d_star) and d_star > 0):
-            raise ValueError(f"d_star must be a positive distance in metres, got {d_star}")
+            raise ValueError(f"d_star must be a positive distance in meters, got {d_star}")
         if not (math.isfinite(noise_px) and noise_px >= 0):
             raise ValueError(f"noise_px must be >= 0, got {noise_px}")
         self.nominal = nominal

@@ -1,7 +1,7 @@
 """Placing a scene's target in the robot's workspace (``oMstar``) so that the camera poses
 of the episode are reachable, with the initial and desired joint configurations.
 
-A scene gives everything in ``F*`` (the desired camera frame), in metres
+A scene gives everything in ``F*`` (the desired camera frame), in meters
 (``scene-format.md``); the robot needs the placement ``oMstar`` of ``F*`` in its base frame.
 The desired camera pose is then ``oMstar`` itself and every other camera pose ``starMc`` of
 the episode is ``oMstar * starMc``.
@@ -64,7 +64,7 @@ MIN_CAMERA_HEIGHT = 0.05
 #: Largest joint change (rad) between the IK solutions of two consecutive poses of the
 #: checked path: more means the IK jumped to another branch.
 MAX_JOINT_JUMP = 0.5
-#: Reach band of the camera positions around the shoulder (metres).
+#: Reach band of the camera positions around the shoulder (meters).
 REACH = (0.2, 0.8)
 SHOULDER = np.array([0.0, 0.0, 0.089159])
 #: Elbow-up seeds of the IK of the initial pose (rad).
@@ -75,7 +75,7 @@ SEEDS = (
     np.array([0.8, -1.57, 1.57, -1.57, -1.57, 0.0]),
     np.array([-0.8, -1.57, 1.57, -1.57, -1.57, 0.0]),
 )
-#: Fallback: metres of kinematic margin one unit of ``|sin q5|`` is worth.
+#: Fallback: meters of kinematic margin one unit of ``|sin q5|`` is worth.
 WRIST_WEIGHT = 0.3
 #: Fallback: optimizations started from the best grid candidates of each IK branch.
 FALLBACK_STARTS = 3
@@ -146,7 +146,7 @@ def place_scene(
 ) -> Placement:
     """A placement of the target for which the camera can go through ``star_poses``.
 
-    points: (n, 3) the marks in ``F*``, metres; star_poses: the camera poses ``starMc`` the
+    points: (n, 3) the marks in ``F*``, meters; star_poses: the camera poses ``starMc`` the
     robot must reach, in order (the first is the initial pose; the desired pose, identity,
     is appended if missing).  The grid is tried first; only when none of its candidates
     passes, the optimized fallback (module docstring).  Raises :class:`RobotError` if
@@ -227,7 +227,7 @@ def _solve_chain(
 
 @dataclass(frozen=True)
 class _ArmGeometry:
-    """The UR arm read from the model (metres).  pan: origin of ``shoulder_pan`` in the
+    """The UR arm read from the model (meters).  pan: origin of ``shoulder_pan`` in the
     base; lateral: offset (``d4``) of the ``wrist_2`` axis from the pan axis along the
     normal ``y_arm`` of the arm's plane; wrist2: offset of the ``wrist_3`` origin along the
     ``wrist_2`` axis; upper, fore: the two link lengths; rho_fold: the smallest in-plane

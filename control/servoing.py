@@ -120,7 +120,7 @@ class Perturbation:
 
 @dataclass(frozen=True)
 class SceneTruth:
-    """camera: true intrinsics; points: (n, 3) metres in F*; initial: ``*M_i`` (SE3);
+    """camera: true intrinsics; points: (n, 3) meters in F*; initial: ``*M_i`` (SE3);
     initial_px, desired_px: (n, 2) exact images; occlusions: the scene's constraints."""
 
     camera: Camera
@@ -190,11 +190,11 @@ class SceneTruth:
         return cls(cam, X, M, initial_px, desired_px, tuple(occ), tuple(plane))
 
     def depths_desired(self) -> np.ndarray:
-        """(n,) ``Z*_j``, metres (the depths at the desired pose)."""
+        """(n,) ``Z*_j``, meters (the depths at the desired pose)."""
         return self.points[:, 2].copy()
 
     def d_star(self, plane: tuple[int, ...] | list[int]) -> float:
-        """The true distance (metres) of F*'s origin to the plane through ``plane``."""
+        """The true distance (meters) of F*'s origin to the plane through ``plane``."""
         P = self.points[list(plane)]
         c = P.mean(axis=0)
         n = np.linalg.svd(P - c)[2][-1]
@@ -301,7 +301,7 @@ def clean_request(truth: SceneTruth, scene: dict[str, Any]) -> dict[str, Any]:
 
 def placement_poses(truth: SceneTruth, scene: dict[str, Any]) -> list[pin.SE3]:
     """The camera poses ``*M_c`` a placement must make reachable: the initial pose, then
-    the noise-free plan's camera path in metres (true ``d*``); the screw motion
+    the noise-free plan's camera path in meters (true ``d*``); the screw motion
     (:func:`_straight_poses`) when the noise-free plan does not exist."""
     try:
         clean = fetch_plan(clean_request(truth, scene))

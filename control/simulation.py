@@ -84,7 +84,7 @@ class SimulationSettings:
     frame_period: float = FRAME_PERIOD
     latency_frames: int = 0
     noise_px: float = 0.0
-    converge_px: float = 0.5
+    converge_px: float = converge_threshold(0.0)
     hold_s: float = 10.0
     max_time_s: float = 120.0
     damping: float = 1e-3
@@ -138,7 +138,7 @@ class Episode:
     ``twists`` (F, 6) ``T_c`` sent, ``occlusion_px`` (F, K), ``executed_twists`` (F, 6) the
     camera twist the joints executed, camera frame, mean over each frame's steps (the last
     frame, where the episode ends, has none: zero).  Along the motion (1 kHz):
-    ``camera_positions`` (S, 3) metres in F*, ``q`` (S, nq) rad.  ``metrics``: the summary
+    ``camera_positions`` (S, 3) meters in F*, ``q`` (S, nq) rad.  ``metrics``: the summary
     (``vsplan simulate --json``); ``outcome``: converged | lost | occluded | timeout.
     """
 
@@ -188,7 +188,7 @@ def run_episode(
 ) -> Episode:
     """Run one episode from ``placement.q_initial``.
 
-    camera: the true intrinsics; points: (n, 3) true marks in F*, metres; desired: (n, 2)
+    camera: the true intrinsics; points: (n, 3) true marks in F*, meters; desired: (n, 2)
     the true desired image (for the errors); occlusions: the constraints to check;
     reference_end: time (s) at which the controller's reference reaches ``desired`` (the
     plan's duration; 0 for classical IBVS); tracks_plan: False when the controller has
@@ -314,7 +314,7 @@ def run_episode(
     occ_frames = (
         occlusion_distances(features, occlusions) if occlusions else np.zeros((len(times), 0))
     )
-    # the camera centre's path length over the straight line between its two ends
+    # the camera center's path length over the straight line between its two ends
     straight = float(np.linalg.norm(pos[-1] - pos[0]))
     length = float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)))
     final = float(np.max(np.linalg.norm(features[-1] - desired, axis=1)))

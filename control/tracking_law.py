@@ -77,9 +77,12 @@ class Gain:
 
 @runtime_checkable
 class ReferenceTrajectory(Protocol):
-    """What the tracking law needs of a plan: the reference image trajectory and its depth
-    ratios at any time ``t`` (s).  Both the planner's ``Plan`` and the SDK's ``Plan``
-    satisfy it (so a plan made in-process is tracked without going through JSON).
+    """What a control law may ask of a plan: the reference image trajectory, its first two
+    derivatives and its depth ratios at any time ``t`` (s).  Both the planner's ``Plan``
+    and the SDK's ``Plan`` satisfy it (so a plan made in-process is tracked without going
+    through JSON).  ``runtime_checkable`` for ``isinstance`` (``issubclass`` does not work
+    with the ``duration`` property).  The tracker uses ``s``, ``s_dot``, ``rho_at`` and
+    ``duration``.
 
     ``s(t)`` (n, 2) pixels, ``s_dot(t)`` pixels/s, ``s_ddot(t)`` pixels/s², ``rho_at(t)``
     (n,) ``Z/d*``; ``duration`` s.  After the end ``s`` holds the desired image and the
@@ -129,7 +132,7 @@ class PlannedTracker:
 
     plan: a :class:`ReferenceTrajectory` (the planner's or the SDK's plan: splines ``s*``,
     ``∂s*/∂t``, ``ρ*``); camera: the intrinsics the
-    controller believes (``Â``); d_star: ``d̂*`` metres; gain: λ; frame_period: the vision
+    controller believes (``Â``); d_star: ``d̂*`` meters; gain: λ; frame_period: the vision
     period ``T`` (s) over which the twist is held.
 
     feedforward: ``"frame"`` (default) uses the mean of ``∂s*/∂t`` over the frame the twist
@@ -156,7 +159,7 @@ class PlannedTracker:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.d_star) and self.d_star > 0):
-            raise ValueError(f"d_star must be a positive distance in metres, got {self.d_star}")
+            raise ValueError(f"d_star must be a positive distance in meters, got {self.d_star}")
         if not (math.isfinite(self.frame_period) and self.frame_period > 0):
             raise ValueError(f"frame_period must be positive, got {self.frame_period}")
         if self.feedforward not in ("frame", "instant"):
@@ -238,7 +241,7 @@ class ClassicalIBVS:
     """Point-to-point IBVS to ``desired`` (n, 2) pixels.
 
     rho_desired: (n,) ``Z*_j / d*`` of the desired image (depths at the goal); camera: the
-    believed intrinsics; d_star: ``d̂*`` metres; interaction: ``"current"`` (L at the
+    believed intrinsics; d_star: ``d̂*`` meters; interaction: ``"current"`` (L at the
     measured features), ``"desired"`` (constant L at the goal) or ``"mean"`` of the two.
     """
 
@@ -255,7 +258,7 @@ class ClassicalIBVS:
                 f"interaction must be current, desired or mean, got {self.interaction!r}"
             )
         if not (math.isfinite(self.d_star) and self.d_star > 0):
-            raise ValueError(f"d_star must be a positive distance in metres, got {self.d_star}")
+            raise ValueError(f"d_star must be a positive distance in meters, got {self.d_star}")
         L = interaction_matrix(self.camera, self.desired, self.rho_desired, self.d_star)
         object.__setattr__(self, "_L_desired", L)
         object.__setattr__(self, "_L_desired_pinv", np.linalg.pinv(L))

@@ -2,7 +2,7 @@
 (eq. 22), with their gradients with respect to the pixels.
 
 The printed eq. 18 divides by the image limits ``u_m, v_m`` (0 for a usual image) and its
-normalising factor ``v_1s`` is a product over all marks of degree 4n.  We implement what the
+normalizing factor ``v_1s`` is a product over all marks of degree 4n.  We implement what the
 text requires of both potentials instead (``docs/paper-notes.md``): a sum, over every mark
 and every constraint, of the one-dimensional barrier profile
 
@@ -91,7 +91,8 @@ def endpoint_clearances(
     Returns the border clearances (2, n, 4) (zeros when ``visibility`` is off) and the
     signed occlusion distances (2, K) pixels.  Raises ``PlanningFailed`` (reason
     ``infeasible_endpoint``) for a mark within :data:`ON_LIMIT_PX` of an image limit, or a
-    constrained mark at or below its ``min_distance`` from its polygon, in either image.
+    constrained mark at or below its ``min_distance`` from its polygon (V2 infinite), in
+    either image.
     """
     which = ("initial", "desired")
     E = np.asarray(ends, dtype=float)
@@ -112,7 +113,7 @@ def endpoint_clearances(
             worst = int(np.argmin(d[:, k]))
             raise PlanningFailed(
                 f"mark {c.point} is {float(d[worst, k]):.3g} px from polygon "
-                f"{list(c.polygon)} in the {which[worst]} image, less than "
+                f"{list(c.polygon)} in the {which[worst]} image, not more than "
                 f"min_distance={c.min_distance:g} px",
                 reason="infeasible_endpoint",
             )

@@ -33,13 +33,19 @@ def to_camera_frame(
 ) -> np.ndarray:
     """Marks in the camera frame: ``X_c = *R_c^T (X* - *t_c)``, row-wise.
 
-    points: (n, 3) in ``F*`` (any length unit: metres, or scaled by ``d*``); rotation
+    points: (n, 3) in ``F*`` (any length unit: meters, or scaled by ``d*``); rotation
     ``*R_c`` (3, 3) or (N, 3, 3); translation ``*t_c`` (3,) or (N, 3), the unit of
-    ``points``.  Returns (n, 3), or (N, n, 3) for N poses.
+    ``points``.  Returns (n, 3), or (N, n, 3) for N poses.  Raises ``ValueError`` when
+    the rotations and translations do not pair up.
     """
     P = np.asarray(points, dtype=float)
     R = np.asarray(rotation, dtype=float)
     t = np.asarray(translation, dtype=float)
+    if R.shape[-2:] != (3, 3) or t.shape[-1:] != (3,) or R.shape[:-2] != t.shape[:-1] or R.ndim > 3:
+        raise ValueError(
+            f"rotation (3, 3) or (N, 3, 3) with translation (3,) or (N, 3) "
+            f"expected, got {R.shape} and {t.shape}"
+        )
     if R.ndim == 2:
         return (P - t) @ R
     return np.einsum("...ji,...nj->...ni", R, P[None, :, :] - t[..., None, :])
@@ -70,7 +76,7 @@ class Camera:
                 raise InvalidInput(
                     f"camera.{name} = {getattr(self, name):g} is below {MIN_PIXELS:g} px: "
                     "the intrinsics and the image size are in pixels (normalized "
-                    "coordinates or metres are not accepted)",
+                    "coordinates or meters are not accepted)",
                     field=f"camera.{name}",
                 )
         for name in ("fx", "fy", "cx", "cy", "width", "height", "skew"):
@@ -109,19 +115,19 @@ class Camera:
 
     @property
     def a(self) -> np.ndarray:
-        """The 2x2 block ``a`` of ``A`` that maps normalised to pixel displacements (eq. 9)."""
+        """The 2x2 block ``a`` of ``A`` that maps normalized to pixel displacements (eq. 9)."""
         return np.array([[self.fx, self.skew], [0.0, self.fy]])
 
     # -- conversions ----------------------------------------------------------------------
     def normalize(self, pixels: np.ndarray) -> np.ndarray:
-        """Pixels ``(..., 2)`` -> normalised image coordinates ``(..., 2)`` (``A^-1 p``)."""
+        """Pixels ``(..., 2)`` -> normalized image coordinates ``(..., 2)`` (``A^-1 p``)."""
         p = np.asarray(pixels, dtype=float)
         y = (p[..., 1] - self.cy) / self.fy
         x = (p[..., 0] - self.cx - self.skew * y) / self.fx
         return np.stack([x, y], axis=-1)
 
     def to_pixels(self, normalized: np.ndarray) -> np.ndarray:
-        """Normalised coordinates ``(..., 2)`` -> pixels ``(..., 2)`` (``A m``)."""
+        """Normalized coordinates ``(..., 2)`` -> pixels ``(..., 2)`` (``A m``)."""
         m = np.asarray(normalized, dtype=float)
         u = self.fx * m[..., 0] + self.skew * m[..., 1] + self.cx
         v = self.fy * m[..., 1] + self.cy
@@ -146,7 +152,7 @@ class Camera:
         return self.project(to_camera_frame(points, rotation, translation))
 
     def project_normalized(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`project`, plus the normalised coordinates ``(X/Z, Y/Z)`` (..., 2)."""
+        """:meth:`project`, plus the normalized coordinates ``(X/Z, Y/Z)`` (..., 2)."""
         P = np.asarray(points, dtype=float)
         Z = P[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):

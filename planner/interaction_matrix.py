@@ -21,7 +21,7 @@ def interaction_blocks(
 
     pixels: (n, 2); rho: (n,) ``Z_j/d*``; normalized: ``A^-1 p`` (n, 2) if already known.
     ``S`` multiplies ``v/d*``, ``Q`` multiplies ``ω``; rows ``u_1, v_1, u_2, ...``.  The
-    normalised-coordinate matrix of eq. 9 is premultiplied by ``a = [[fx, skew], [0, fy]]``.
+    normalized-coordinate matrix of eq. 9 is premultiplied by ``a = [[fx, skew], [0, fy]]``.
     """
     m = camera.normalize(pixels) if normalized is None else normalized
     x, y = m[:, 0], m[:, 1]
@@ -51,7 +51,7 @@ def interaction_matrix(
 ) -> np.ndarray:
     """``L`` (2n, 6) in pixel units (eqs. 9 and 20).
 
-    pixels: (n, 2) pixels; rho: (n,) ``Z_j/d*``; d_star: metres (``Z_j = ρ_j d*``).
+    pixels: (n, 2) pixels; rho: (n,) ``Z_j/d*``; d_star: meters (``Z_j = ρ_j d*``).
     Rows ``2j, 2j+1`` are ``du_j/dt, dv_j/dt`` per unit ``(v [m/s], ω [rad/s])``.
     """
     S, Q = interaction_blocks(camera, pixels, rho)

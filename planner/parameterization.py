@@ -1,4 +1,4 @@
-"""The scaled workspace parameterisation ``Υ = [t/d*, uθ]`` (§3.2) and its Jacobian M (eq. 20).
+"""The scaled workspace parameterization ``Υ = [t/d*, uθ]`` (§3.2) and its Jacobian M (eq. 20).
 
 Frame convention (written once, used everywhere): a pose ``(R, t)`` is the placement of the
 current camera frame ``F_c`` in the desired frame ``F*`` -- ``X* = R @ X_c + t`` -- i.e. the
@@ -111,7 +111,7 @@ def right_jacobian_inverse(utheta: np.ndarray) -> np.ndarray:
 def velocity_jacobian(upsilon: np.ndarray, d_star: float = 1.0) -> np.ndarray:
     """The paper's ``M(d*)`` (6, 6), eq. 20: ``T_c = M dΥ/dt``.
 
-    upsilon: (6,) ``[t/d*, uθ]``; d_star: the (unknown) plane distance in metres, so ``T_c``
+    upsilon: (6,) ``[t/d*, uθ]``; d_star: the (unknown) plane distance in meters, so ``T_c``
     is in m/s and rad/s for ``dΥ/dt`` in 1/s.  ``M = diag(d* R^T, J_r(uθ))``.
     """
     R, _ = pose_from_upsilon(upsilon)
@@ -161,7 +161,7 @@ def right_jacobians(utheta: np.ndarray) -> np.ndarray:
 
 def camera_twists(upsilon: np.ndarray, upsilon_rate: np.ndarray, d_star: float = 1.0) -> np.ndarray:
     """``T_c = M(Υ) dΥ/dt`` (eq. 20) at many configurations: (N, 6) m/s and rad/s in the
-    camera frame, for ``upsilon`` (N, 6), ``upsilon_rate`` (N, 6) 1/s and d* metres
+    camera frame, for ``upsilon`` (N, 6), ``upsilon_rate`` (N, 6) 1/s and d* meters
     (:func:`velocity_jacobian` is the oracle)."""
     U = np.asarray(upsilon, dtype=float).reshape(-1, 6)
     Ud = np.asarray(upsilon_rate, dtype=float).reshape(-1, 6)

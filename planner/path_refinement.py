@@ -559,7 +559,7 @@ class PathOutcome:
         }
 
 
-def optimise_camera_path(
+def optimize_camera_path(
     camera: Camera,
     points: np.ndarray,
     start: np.ndarray,

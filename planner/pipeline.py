@@ -35,7 +35,7 @@ from .errors import (
 )
 from .image_trajectories import image_trajectories
 from .parameterization import upsilon_from_pose
-from .path_refinement import optimise_camera_path
+from .path_refinement import optimize_camera_path
 from .plane_check import face_orientation_warnings, plane_claim
 from .potential_field import (
     CameraPath,
@@ -161,7 +161,7 @@ class Plan:
         """The JSON response of the contract.
 
         arrays: leave the numeric arrays as (C-contiguous float64) numpy arrays instead of
-        lists -- for serialisers that write numpy directly (the service uses orjson).
+        lists -- for serializers that write numpy directly (the service uses orjson).
         """
         rec = self.reconstruction
         d = self.diagnostics
@@ -245,7 +245,9 @@ def plan(
     warnings = list(rec.warnings)
     method, refinement = "potential_field", None
     if np.max(np.abs(req.initial - req.desired)) <= COINCIDE_TOL_PX:
-        # the camera is already at the goal: a zero-length plan of two equal samples
+        # the camera is already at the goal: a zero-length plan of two equal samples; the
+        # field's end-point check on the measured images (the field reads the reprojected
+        # ones, equal to them within the accepted residual)
         endpoint_clearances(ends, cam.width, cam.height, req.occlusions, visibility=False)
         path = np.zeros((2, 6))
         feats = np.stack([req.desired, req.desired])
@@ -301,7 +303,7 @@ def plan(
         # of the reconstruction by at most the residual (0 on exact data)
         feats[0], feats[-1] = req.initial, req.desired
         if req.refine and method == "potential_field":
-            got = optimise_camera_path(cam, rec.points, path, settings)
+            got = optimize_camera_path(cam, rec.points, path, settings)
             refinement = got.diagnostics("refine")
             if got.path is not None:
                 r_feats, r_rho = image_trajectories(cam, rec.points, got.path)
@@ -394,7 +396,7 @@ def _rescue(
             f"{failure.message} -- the rescue NLP was not tried: {exc.message}", **failure.details
         ) from None
     straight = np.stack([ups0, np.zeros(6)])
-    got = optimise_camera_path(req.camera, points, straight, settings, require_lower_cost=False)
+    got = optimize_camera_path(req.camera, points, straight, settings, require_lower_cost=False)
     info = got.diagnostics("rescue")
     if got.path is None:
         raise PlanningFailed(

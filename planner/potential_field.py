@@ -17,11 +17,11 @@ Guarantees (what this module adds to the paper's rules):
 * **The goal is an equilibrium.**  A barrier whose zone of influence would contain the
   initial or the desired image is narrowed to half the clearance there.
 * **Escape from local minima** (the paper: "a motion is executed to take out of it by
-  favouring the repulsive force").  When the Cartesian field stalls, the attraction is
-  switched to a *target-centred* potential -- built with the same modified-force rule (eq. 6)
+  favoring the repulsive force").  When the Cartesian field stalls, the attraction is
+  switched to a *target-centered* potential -- built with the same modified-force rule (eq. 6)
   on the features ``f = (x_g, y_g, log ρ_g, uθ)`` of the marks' centroid ``g``, the features
   of 2½-D visual servoing -- which pulls the target's image toward the image of the goal
-  instead of pulling the camera centre straight; the Cartesian attraction is restored as
+  instead of pulling the camera center straight; the Cartesian attraction is restored as
   soon as the straight segment to the goal is free.  If that stalls too, a short motion
   along the repulsive force with a seeded random tangential component is made before trying
   again.  A plan either reaches ``Υ = 0`` with every sample feasible, or raises
@@ -48,7 +48,7 @@ from .image_trajectories import camera_frame_points
 from .interaction_matrix import feature_jacobian
 from .parameterization import right_jacobian_inverse, rotation_from_utheta, velocity_jacobian
 
-CARTESIAN, CENTRED, REPULSE = "cartesian", "centred", "repulse"
+CARTESIAN, CENTERED, REPULSE = "cartesian", "centered", "repulse"
 
 
 @dataclass(frozen=True)
@@ -115,7 +115,7 @@ class _State:
     border: float
     occ_d: np.ndarray
     R: np.ndarray  # *R_c (3, 3)
-    xn: np.ndarray  # normalised image coordinates (n, 2)
+    xn: np.ndarray  # normalized image coordinates (n, 2)
 
 
 class _Field:
@@ -139,7 +139,7 @@ class _Field:
         self._endpoint_zones(np.stack([initial_px, goal_px]))
         g = self.P.mean(axis=0)
         self.centroid = g
-        self.f_goal = self._centred_features(np.zeros(6))
+        self.f_goal = self._centered_features(np.zeros(6))
 
     def _endpoint_zones(self, ends: np.ndarray) -> None:
         """Zones of influence and safety clearances that never contain an end of the path.
@@ -249,12 +249,12 @@ class _Field:
         except np.linalg.LinAlgError:
             return -np.linalg.lstsq(J, self.scale * g.ravel(), rcond=None)[0]
 
-    def _centred_features(self, ups: np.ndarray) -> np.ndarray:
+    def _centered_features(self, ups: np.ndarray) -> np.ndarray:
         """``f = (x_g, y_g, log ρ_g, uθ)`` of the marks' centroid ``g`` at ``Υ`` (6,)."""
         gc = camera_frame_points(self.centroid[None, :], ups)[0]
         return np.array([gc[0] / gc[2], gc[1] / gc[2], np.log(gc[2]), *ups[3:]])
 
-    def centred_attraction(self, ups: np.ndarray) -> np.ndarray:
+    def centered_attraction(self, ups: np.ndarray) -> np.ndarray:
         """``-(∂f/∂Υ)^-1 (f - f*)`` (6,): the modified force (eq. 6) of ``½||f - f*||²``."""
         gc = camera_frame_points(self.centroid[None, :], ups)[0]
         x, y, Z = gc[0] / gc[2], gc[1] / gc[2], gc[2]
@@ -328,8 +328,8 @@ def plan_camera_path(
     zero = np.zeros(6)
 
     def progress_metric() -> float:
-        if mode == CENTRED:
-            return float(np.linalg.norm(fld._centred_features(st.ups) - fld.f_goal))
+        if mode == CENTERED:
+            return float(np.linalg.norm(fld._centered_features(st.ups) - fld.f_goal))
         return math.sqrt(float(st.ups @ st.ups))
 
     def result(it: int) -> CameraPath:
@@ -364,8 +364,8 @@ def plan_camera_path(
         Fr = fld.repulsive_force(st)
         if mode == CARTESIAN:
             F = -ups + Fr
-        elif mode == CENTRED:
-            Fa = fld.centred_attraction(ups)
+        elif mode == CENTERED:
+            Fa = fld.centered_attraction(ups)
             Fa *= dist / max(float(np.linalg.norm(Fa)), 1e-12)  # same magnitude as -Υ
             F = Fa + Fr
         else:
@@ -391,7 +391,7 @@ def plan_camera_path(
         if mode == REPULSE:
             repulse_left -= 1
             if repulse_left <= 0 or stalled:
-                mode = CENTRED
+                mode = CENTERED
                 best, best_it = progress_metric(), it
             continue
         metric = progress_metric()
@@ -399,7 +399,7 @@ def plan_camera_path(
             best, best_it = metric, it
         elif it - best_it > settings.stall_window:
             stalled = True
-        if mode == CENTRED and it % 5 == 0 and fld.segment_free(st.ups, zero, clear=True):
+        if mode == CENTERED and it % 5 == 0 and fld.segment_free(st.ups, zero, clear=True):
             mode = CARTESIAN
             best, best_it = progress_metric(), it
             continue
@@ -414,7 +414,7 @@ def plan_camera_path(
                 )
             escapes += 1
             if mode == CARTESIAN:
-                mode = CENTRED
+                mode = CENTERED
             else:
                 mode = REPULSE
                 repulse_left = settings.stall_window // 2

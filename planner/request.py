@@ -65,7 +65,7 @@ RESIDUAL_SIGMAS = 2.5
 @dataclass(frozen=True)
 class Timing:
     """The timing law: ``law`` ``"rest_to_rest"`` (default) or ``"constant_speed"`` (the
-    paper's); for the rest-to-rest law, ``d_star`` d̂* (metres, converts the linear
+    paper's); for the rest-to-rest law, ``d_star`` d̂* (meters, converts the linear
     limits), ``max_speed`` (m/s, rad/s), ``max_acceleration`` (m/s², rad/s²) of the camera
     twist and ``max_image_speed`` (px/s) of any mark (``docs/timing-law.md``)."""
 

@@ -13,12 +13,12 @@ the paper needs to plan a path without a model of the target:
 Two routes (``docs/reconstruction.md``):
 
 ``"homography"``
-    four or more marks of ``Pi`` are given: normalised DLT for ``G`` (eq. 9 with ``beta_j=0``),
+    four or more marks of ``Pi`` are given: normalized DLT for ``G`` (eq. 9 with ``beta_j=0``),
     ``H = K^-1 G K`` (eq. 11), analytic decomposition of ``H`` (eq. 12) into up to four
     ``(R, t_d, n*)``, physical validity (positive depths), and the parallax of the other marks
     from eq. 15/16 picks the right solution.
 ``"essential"``
-    three marks of ``Pi`` (or none: the best-conditioned triple is chosen): normalised
+    three marks of ``Pi`` (or none: the best-conditioned triple is chosen): normalized
     8-point essential matrix, cheirality, linear triangulation, ``Pi`` through the three marks,
     everything divided by ``d*``.
 
@@ -79,7 +79,7 @@ __all__ = [
 #: not coplanar.  0.5 px image noise gives ~0.5 px; a mark 1 cm off a plane 0.5 m away seen
 #: with a 0.5 m baseline gives tens of pixels.
 COPLANAR_TOL_PX = 2.0
-#: Collinearity measure (smallest / largest singular value of the centred pixels of a set of
+#: Collinearity measure (smallest / largest singular value of the centered pixels of a set of
 #: marks, ~ height / base of a triangle) below which the marks are declared collinear.
 COLLINEAR_TOL = 1e-3
 #: Plane marks (>= 4, or three of four) with a collinearity measure below ``COLLINEAR_TOL``
@@ -97,7 +97,7 @@ COINCIDE_TOL_PX = 1e-9
 #: 8-point method is degenerate (coplanar target or pure rotation) and the homography route
 #: over all marks is used instead.
 ALL_PLANAR_TOL_PX = 0.5
-#: Relative spread ``(sigma_1 - sigma_3)`` of the singular values of a normalised Euclidean
+#: Relative spread ``(sigma_1 - sigma_3)`` of the singular values of a normalized Euclidean
 #: homography below which it is taken as a pure rotation (``t_d = 0``).
 PURE_ROTATION_TOL = 1e-9
 #: Homography route with off-plane marks, without refinement (exact data): the parallax test
@@ -197,7 +197,7 @@ def _dehomog(x: np.ndarray) -> np.ndarray:
 
 
 def _collinearity(pts: np.ndarray) -> float:
-    """Smallest / largest singular value of the centred pixels (n, 2); 0 means collinear."""
+    """Smallest / largest singular value of the centered pixels (n, 2); 0 means collinear."""
     s = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
     return float(s[1] / s[0]) if s[0] > 0 else 0.0
 
@@ -235,10 +235,10 @@ def _residual_px(
 # homography (eqs. 9, 11, 12)
 # ------------------------------------------------------------------------------------------
 def estimate_homography(desired: np.ndarray, initial: np.ndarray) -> tuple[np.ndarray, float]:
-    """Normalised DLT estimate of the pixel homography ``G`` with ``p_i ~ G p*`` (eq. 9).
+    """Normalized DLT estimate of the pixel homography ``G`` with ``p_i ~ G p*`` (eq. 9).
 
     desired, initial: (m, 2) pixels of ``m >= 4`` marks of one plane, same order.
-    Hartley normalisation of each image, SVD least squares over all marks, denormalisation.
+    Hartley normalization of each image, SVD least squares over all marks, denormalization.
     Returns ``(G (3, 3), rms)``: ``G`` scaled to unit Frobenius norm (sign arbitrary) and the
     RMS (pixels) of the symmetric transfer distances ``|p_i - G p*|``, ``|p* - G^-1 p_i|``.
     Raises ``DegenerateConfiguration`` when the marks do not determine a homography (three of
@@ -281,7 +281,7 @@ def estimate_homography(desired: np.ndarray, initial: np.ndarray) -> tuple[np.nd
 def compose_homography(
     rotation: np.ndarray, translation: np.ndarray, normal: np.ndarray
 ) -> np.ndarray:
-    """Euclidean homography ``H = R^T - R^T t_d n*^T`` (eq. 12), (3, 3), normalised coordinates.
+    """Euclidean homography ``H = R^T - R^T t_d n*^T`` (eq. 12), (3, 3), normalized coordinates.
 
     rotation: (3, 3) ``*R_i``; translation: (3,) ``t_d = *t_i / d*``; normal: (3,) unit ``n*``
     (all in ``F*``).  For a mark of ``Pi``: ``X_c / Z* = H m*`` so ``m_i ~ H m*``; the pixel
@@ -296,7 +296,7 @@ def compose_homography(
 def decompose_homography(H: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """All ``(R, t_d, n*)`` with ``H ~ R^T - R^T t_d n*^T`` (eq. 12), in this module's frames.
 
-    H: (3, 3) Euclidean homography in normalised coordinates (``m_i ~ H m*``).  It is first
+    H: (3, 3) Euclidean homography in normalized coordinates (``m_i ~ H m*``).  It is first
     divided by its middle singular value (a positive factor): its *sign* must be the physical
     one, i.e. ``(H m*)_3 > 0`` for the marks of the plane (positive depths), as ``reconstruct``
     ensures.  Method: Ma, Soatto, Kosecka, Sastry, *An Invitation to 3-D Vision*, §5.3.3
@@ -346,9 +346,9 @@ def decompose_homography(H: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np
 def _parallax(
     H: np.ndarray, R: np.ndarray, t_d: np.ndarray, ms: np.ndarray, mi: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares ``kappa_j`` of ``mu m_i = H m* + kappa R^T t_d`` (eq. 15 normalised).
+    """Least-squares ``kappa_j`` of ``mu m_i = H m* + kappa R^T t_d`` (eq. 15 normalized).
 
-    ms, mi: (n, 3) homogeneous normalised coordinates.  Returns ``(kappa (n,), ok (n,))``;
+    ms, mi: (n, 3) homogeneous normalized coordinates.  Returns ``(kappa (n,), ok (n,))``;
     ``ok`` is False where the mark is imaged at the epipole (kappa undetermined, set to 0).
     """
     b = R.T @ t_d
@@ -364,7 +364,7 @@ def _parallax(
 # essential matrix
 # ------------------------------------------------------------------------------------------
 def _essential(ms: np.ndarray, mi: np.ndarray) -> np.ndarray:
-    """Normalised 8-point ``E`` (3, 3) with ``m_i^T E m* = 0``, singular values (1, 1, 0)."""
+    """Normalized 8-point ``E`` (3, 3) with ``m_i^T E m* = 0``, singular values (1, 1, 0)."""
     Ts, xs = _hartley(ms)
     Ti, xi = _hartley(mi)
     A = np.einsum("ni,nj->nij", _homog(xi), _homog(xs)).reshape(len(ms), 9)
@@ -396,7 +396,7 @@ def _decompose_essential(E: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def _triangulate(R: np.ndarray, t: np.ndarray, ms: np.ndarray, mi: np.ndarray) -> np.ndarray:
-    """Linear (DLT) triangulation in ``F*`` (n, 3) of normalised marks ms, mi (n, 2).
+    """Linear (DLT) triangulation in ``F*`` (n, 3) of normalized marks ms, mi (n, 2).
 
     Cameras ``[I | 0]`` (desired) and ``[R^T | -R^T t]`` (initial).  Points at infinity get
     ``nan``.
@@ -426,10 +426,10 @@ def _choose_triple(
     """Best-conditioned triple of marks to define ``Pi``.
 
     Xs, Xi: (n, 3) the marks in ``F*`` and in the initial camera frame (any common scale).
-    Criterion: minimise ``max(cond([X*_a X*_b X*_c]), cond([X_a X_b X_c]))``: the plane through
+    Criterion: minimize ``max(cond([X*_a X*_b X*_c]), cond([X_a X_b X_c]))``: the plane through
     the three marks is ``q^T X = 1`` with ``q = n/d = M^-T 1``, so the condition number of
     ``M`` bounds the relative error of ``n*/d*`` (and hence of ``t_d``, ``kappa``, ``P``); it
-    blows up for small or sliver triangles and for planes passing near either camera centre.
+    blows up for small or sliver triangles and for planes passing near either camera center.
     Triples collinear in either image are excluded.  Above ``_MAX_TRIPLE_SEARCH`` marks the
     search runs over a farthest-point sample of the marks.
     """
@@ -474,7 +474,7 @@ class _State:
     R: np.ndarray
     t: np.ndarray
     n: np.ndarray
-    ms: np.ndarray  # (n, 2) normalised desired coordinates of the marks
+    ms: np.ndarray  # (n, 2) normalized desired coordinates of the marks
     kappa: np.ndarray  # (n,)
 
     def points(self) -> np.ndarray:
@@ -506,7 +506,7 @@ def _bundle_adjust(
     """Minimise the pixel reprojection error in both images (Gaussian ML), analytic Jacobian.
 
     Parameters: rotation increment ``w`` (``R = R0 exp([w]x)``, 3), ``t_d`` (3), normal
-    increment in its tangent plane (2), desired-image normalised positions (2 n), and for the
+    increment in its tangent plane (2), desired-image normalized positions (2 n), and for the
     off-plane marks the log of their inverse scaled depth ``lambda = log(d*/Z*)`` (so that
     ``Z* > 0`` always; ``kappa = n*^T m* - d*/Z*``).  Marks with ``on_plane`` have
     ``kappa = 0``: they stay on ``Pi`` (``n*^T P = 1``).  Residuals: pixels, desired image then
@@ -905,7 +905,7 @@ def _refine_epipolar(
     """Refine ``(R, t/|t|)`` (5 DOF) by least squares on the Sampson distances (pixels).
 
     A structure-free first step before the bundle adjustment: it needs no depths, so it
-    cannot fall into the degenerate minima (marks sent to infinity or onto a camera centre)
+    cannot fall into the degenerate minima (marks sent to infinity or onto a camera center)
     that a bundle adjustment started from a poor 8-point estimate sometimes reaches.
     """
     from scipy.optimize import least_squares
@@ -954,7 +954,7 @@ def _state_from_points(
         nrm, d = -nrm, -d
     if d <= 1e-9 * float(np.max(np.linalg.norm(Q, axis=1))):
         raise DegenerateConfiguration(
-            f"the plane through marks {list(plane)} passes through the desired camera centre"
+            f"the plane through marks {list(plane)} passes through the desired camera center"
         )
     P = X / d
     ms_hat = P[:, :2] / P[:, 2:3]

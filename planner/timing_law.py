@@ -116,7 +116,7 @@ def bernstein_bounds(spline: PPoly) -> tuple[np.ndarray, np.ndarray]:
 class TimingLimits:
     """The limits of the rest-to-rest law.
 
-    d_star: d̂*, metres (converts the scaled translation to metres); max_speed: (m/s,
+    d_star: d̂*, meters (converts the scaled translation to meters); max_speed: (m/s,
     rad/s) of the camera twist's linear and angular parts (Euclidean norms, camera frame);
     max_acceleration: (m/s², rad/s²) of the twist's rate; max_image_speed: px/s of any
     mark; max_path_speed: Υ units/s (``ε / T``: the paper's speed, one full step per frame).

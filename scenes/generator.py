@@ -5,7 +5,7 @@
 The target: eleven marks on three faces, like the paper's (a square face ``P1`` of four marks,
 the reference plane; a smaller square ``P2`` of four marks in front of it and to one side; a
 triangle ``P3`` of three marks on the other side), each face tilted at random, about half a
-metre in front of the desired camera (``F*``, where every 3-D quantity lives).  The desired
+meter in front of the desired camera (``F*``, where every 3-D quantity lives).  The desired
 camera looks at the target; the initial camera looks at it from elsewhere, at a random
 distance, direction and roll about its optical axis.  Every mark is at least
 ``MIN_CLEARANCE_PX`` inside both images and in front of both cameras.
@@ -63,7 +63,7 @@ class _Ranges:
     rotation_deg: tuple[float, float]  # angle of *R_i
     roll_deg: tuple[float, float]  # roll of the initial camera about its optical axis
     cone_deg: float  # initial viewing direction within this of the desired
-    distance_m: tuple[float, float]  # initial camera to the target's centre
+    distance_m: tuple[float, float]  # initial camera to the target's center
     needs_broken_line: bool
 
 
@@ -75,10 +75,10 @@ _KIND = {
 
 
 def _face(
-    rng: np.random.Generator, centre: np.ndarray, size: float, corners: int, tilt_deg: float
+    rng: np.random.Generator, center: np.ndarray, size: float, corners: int, tilt_deg: float
 ) -> np.ndarray:
     """Marks of a planar face: a square (4) or a triangle (3) of side ``size`` around
-    ``centre``, tilted by up to ``tilt_deg`` about a random in-plane axis."""
+    ``center``, tilted by up to ``tilt_deg`` about a random in-plane axis."""
     if corners == 4:
         local = 0.5 * size * np.array([[-1, 1], [1, 1], [1, -1], [-1, -1]], float)
     else:
@@ -88,7 +88,7 @@ def _face(
     axis = np.array([*rng.normal(size=2), 0.0])
     axis /= np.linalg.norm(axis)
     R = Rotation.from_rotvec(np.radians(rng.uniform(0, tilt_deg)) * axis).as_matrix()
-    return pts @ R.T + centre
+    return pts @ R.T + center
 
 
 def _target(rng: np.random.Generator) -> tuple[np.ndarray, dict[str, list[int]]]:
@@ -123,10 +123,10 @@ def _target(rng: np.random.Generator) -> tuple[np.ndarray, dict[str, list[int]]]
     return points, {"P1": [0, 1, 2, 3], "P2": [4, 5, 6, 7], "P3": [8, 9, 10]}
 
 
-def _look_at(centre: np.ndarray, position: np.ndarray, roll: float) -> np.ndarray:
-    """``*R_c`` of a camera at ``position`` whose optical axis passes through ``centre``,
+def _look_at(center: np.ndarray, position: np.ndarray, roll: float) -> np.ndarray:
+    """``*R_c`` of a camera at ``position`` whose optical axis passes through ``center``,
     rolled by ``roll`` (rad) about that axis."""
-    z = centre - position
+    z = center - position
     z /= np.linalg.norm(z)
     # image "down" (+y of the camera) along +y of F* when possible
     up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
@@ -144,7 +144,7 @@ def _behind(
     cameras: tuple[np.ndarray, ...],
 ) -> list[int]:
     """The candidate marks on the far side of the plane of ``face`` from every camera
-    centre (those the face can hide)."""
+    center (those the face can hide)."""
     P = points[list(face)]
     c = P.mean(axis=0)
     n = np.linalg.svd(P - c)[2][-1]
@@ -194,15 +194,15 @@ def generate_scene(
             or border_clearances(desired, cam.width, cam.height).min() < MIN_CLEARANCE_PX
         ):
             continue
-        centre = points.mean(axis=0)
+        center = points.mean(axis=0)
         # the initial camera: a viewing direction within the cone of the desired one
         direction = rng.normal(size=3)
         direction[2] = -abs(direction[2]) - 0.3
         direction /= np.linalg.norm(direction)
         if np.degrees(np.arccos(-direction[2])) > ranges.cone_deg:
             continue
-        position = centre + direction * rng.uniform(*ranges.distance_m)
-        R = _look_at(centre, position, np.radians(rng.uniform(*ranges.roll_deg)))
+        position = center + direction * rng.uniform(*ranges.distance_m)
+        R = _look_at(center, position, np.radians(rng.uniform(*ranges.roll_deg)))
         angle = np.degrees(Rotation.from_matrix(R).magnitude())
         if not ranges.rotation_deg[0] <= angle <= ranges.rotation_deg[1]:
             continue

@@ -25,7 +25,7 @@ def _camera() -> dict[str, float]:
 
 
 def _image(X: np.ndarray, R: np.ndarray, t: np.ndarray) -> list[list[float]]:
-    """Pixels (n, 2) of the marks ``X`` (n, 3) in F*, metres, seen from the pose (R, t)."""
+    """Pixels (n, 2) of the marks ``X`` (n, 3) in F*, meters, seen from the pose (R, t)."""
     return Camera.from_dict(_camera()).project_pose(X, R, t)[0].tolist()
 
 

@@ -86,7 +86,7 @@ class TimingModel(_Strict):
     )
     d_star: Limit = Field(
         DEFAULTS["timing"]["d_star"],
-        description="estimate of d*, metres (converts the linear limits)",
+        description="estimate of d*, meters (converts the linear limits)",
     )
     max_speed: list[Limit] = Field(
         DEFAULTS["timing"]["max_speed"],

@@ -36,11 +36,11 @@ class Truth:
 
     scene: dict
     K: np.ndarray
-    X: np.ndarray  # (n, 3) marks in F*, metres
+    X: np.ndarray  # (n, 3) marks in F*, meters
     R: np.ndarray  # *R_i
-    t: np.ndarray  # *t_i, metres
+    t: np.ndarray  # *t_i, meters
     normal: np.ndarray  # n*
-    d_star: float  # metres
+    d_star: float  # meters
 
     @property
     def t_scaled(self) -> np.ndarray:
@@ -51,7 +51,7 @@ class Truth:
         return (self.X @ self.normal - self.d_star) / self.X[:, 2]
 
     def project(self, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pixels (n, 2) and depths Z (n,) metres of the true marks from the pose (R, t)."""
+        """Pixels (n, 2) and depths Z (n,) meters of the true marks from the pose (R, t)."""
         Xc = (self.X - t) @ R
         uvw = Xc @ self.K.T
         return uvw[:, :2] / uvw[:, 2:3], Xc[:, 2]
@@ -105,7 +105,7 @@ def scene_precision_px(scene: dict) -> float:
 
 
 def exact_scene(scene: dict) -> dict:
-    """The scene with its images recomputed exactly from its truth (R orthonormalised, plane
+    """The scene with its images recomputed exactly from its truth (R orthonormalized, plane
     marks projected onto their least-squares plane).
 
     Feeding these images to the planner allows checks at 1e-6 px against the truth.

@@ -49,8 +49,8 @@ def test_generated_scenes_follow_the_scene_format_and_their_truth(kind):
         Q = tr.X[o["polygon"]]
         n = np.linalg.svd(Q - Q.mean(0))[2][-1]
         side_mark = np.sign(n @ (tr.X[o["point"]] - Q.mean(0)))
-        for centre in (np.zeros(3), tr.t):
-            assert np.sign(n @ (centre - Q.mean(0))) == -side_mark
+        for center in (np.zeros(3), tr.t):
+            assert np.sign(n @ (center - Q.mean(0))) == -side_mark
         if kind == "occlusion":
             # independently of the generator's own check: the planner without barriers (the
             # straight line) takes the mark within ζ of the polygon

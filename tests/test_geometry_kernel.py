@@ -95,7 +95,7 @@ def test_a_mark_at_its_min_distance_at_an_end_is_refused():
     ends = np.stack([_square(), _square()])
     d = 50.0  # mark 4 at (420, 240), the square's right edge at u = 370
     endpoint_clearances(ends, 640.0, 480.0, [OcclusionConstraint(4, (0, 1, 2, 3), d - 1e-6)])
-    with pytest.raises(PlanningFailed, match="less than min_distance") as info:
+    with pytest.raises(PlanningFailed, match="not more than min_distance") as info:
         endpoint_clearances(ends, 640.0, 480.0, [OcclusionConstraint(4, (0, 1, 2, 3), d)])
     assert info.value.reason == "infeasible_endpoint"
 
@@ -109,6 +109,38 @@ def test_a_zero_length_plan_with_a_mark_inside_its_zeta_is_refused():
     o = dict(req["occlusions"][0])
     o["min_distance"] = 1e4
     req["occlusions"] = [o]
-    with pytest.raises(PlanningFailed, match="less than min_distance") as info:
+    with pytest.raises(PlanningFailed, match="not more than min_distance") as info:
         plan(req)
     assert info.value.reason == "infeasible_endpoint"
+
+
+def test_poses_that_do_not_pair_up_are_refused():
+    X = np.zeros((4, 3))
+    with pytest.raises(ValueError, match="rotation"):
+        to_camera_frame(X, np.eye(3), np.zeros((4, 3)))  # one rotation, four translations
+    with pytest.raises(ValueError, match="rotation"):
+        to_camera_frame(X, np.stack([np.eye(3)] * 2), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="rotation"):
+        to_camera_frame(X, np.eye(3)[:2], np.zeros(3))
+
+
+@pytest.mark.parametrize("above, refused", [(1e-6, False), (0.0, True)])
+def test_the_zero_length_plan_refuses_a_mark_exactly_at_its_zeta(above, refused):
+    """The camera at the goal, a constraint's ζ set to the goal's distance (minus ``above``
+    px): refused at equality (the barrier is infinite there), planned just above it."""
+    from vsplan.planner.barriers import occlusion_distances
+    from vsplan.planner.request import PlanRequest
+
+    scene = load_scene("occlusion-3-000")
+    req = request_of(scene)
+    req["initial"] = req["desired"]
+    parsed = PlanRequest.from_dict(req)
+    d = float(occlusion_distances(parsed.desired, parsed.occlusions[:1])[0])
+    o = dict(req["occlusions"][0])
+    o["min_distance"] = d - above
+    req["occlusions"] = [o]
+    if refused:
+        with pytest.raises(PlanningFailed, match="not more than min_distance"):
+            plan(req)
+    else:
+        assert len(plan(req).times) == 2

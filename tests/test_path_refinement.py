@@ -262,7 +262,7 @@ def test_a_failed_rescue_reports_both_failures(monkeypatch):
         )
         return PathOutcome(None, ref, "the solver did not converge (Infeasible)")
 
-    monkeypatch.setattr(pipeline, "optimise_camera_path", failing)
+    monkeypatch.setattr(pipeline, "optimize_camera_path", failing)
     with pytest.raises(PlanningFailed) as info:
         plan(request_of(load_scene("mixed-1-007"), max_iterations=5))
     err = info.value

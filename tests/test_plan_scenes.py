@@ -182,16 +182,16 @@ def test_json_spline_coefficients_rebuild_the_trajectory(name):
 
 
 @pytest.mark.parametrize("name", SCENE_NAMES)
-def test_without_barriers_the_camera_centre_moves_on_a_straight_line(name):
+def test_without_barriers_the_camera_center_moves_on_a_straight_line(name):
     scene = load_scene(name)
     p = plan(request_of(scene, visibility={"enabled": False}, occlusions=[]))
     tr = truth_of(scene)
-    centres = np.array([tr.pose_of(u)[1] for u in p.camera_path])  # *t_c, metres
-    u0 = centres[0] / np.linalg.norm(centres[0])
-    off_line = np.linalg.norm(centres - np.outer(centres @ u0, u0), axis=1)
+    centers = np.array([tr.pose_of(u)[1] for u in p.camera_path])  # *t_c, meters
+    u0 = centers[0] / np.linalg.norm(centers[0])
+    off_line = np.linalg.norm(centers - np.outer(centers @ u0, u0), axis=1)
     assert off_line.max() < 1e-12
     # monotone progress along it, and the rotation vector on its own line too
-    along = centres @ u0
+    along = centers @ u0
     assert np.all(np.diff(along) < 0)
     r = p.camera_path[:, 3:]
     r0 = r[0] / np.linalg.norm(r[0])
@@ -297,7 +297,7 @@ def test_noisy_images_still_give_feasible_plans(name):
 @pytest.mark.parametrize("name", ["paper-like", "mixed-1-005", "hard-2-001"])
 def test_omitted_plane_reports_the_best_conditioned_triple(name):
     """The documented criterion (docs/reconstruction.md), evaluated on the true marks:
-    the reported triple minimises max(cond[X*_a X*_b X*_c], cond[X_a X_b X_c])."""
+    the reported triple minimizes max(cond[X*_a X*_b X*_c], cond[X_a X_b X_c])."""
     import itertools
 
     scene = _scene(name, True)

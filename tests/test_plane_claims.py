@@ -24,7 +24,7 @@ from conftest import SCENE_NAMES, exact_scene, load_scene, request_of, truth_of
 
 
 def _project(scene: dict, X: np.ndarray) -> dict:
-    """The exact ``scene`` with marks ``X`` (n, 3, F*, metres) and their exact images."""
+    """The exact ``scene`` with marks ``X`` (n, 3, F*, meters) and their exact images."""
     tr = truth_of(scene)
     R, t = tr.R, tr.t
     out = dict(scene)

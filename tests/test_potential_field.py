@@ -29,22 +29,23 @@ def _field(name: str):
 
 
 @pytest.mark.parametrize("name", ["paper-like", "mixed-1-003"])
-def test_centred_attraction_is_the_modified_force_of_eq6(name):
+def test_centered_attraction_is_the_modified_force_of_eq6(name):
     """F = -(∂f/∂Υ)^-1 (f - f*) for f = (x_g, y_g, log ρ_g, uθ): check ∂f/∂Υ by finite
     differences of f, and that F moves f straight toward f*."""
     fld, ups0 = _field(name)
     rng = np.random.default_rng(0)
     for lam in (1.0, 0.6, 0.3):
         ups = lam * ups0 + rng.normal(size=6) * 0.01
-        F = fld.centred_attraction(ups)
+        F = fld.centered_attraction(ups)
         h = 1e-7
         J = np.column_stack(
             [
-                (fld._centred_features(ups + h * e) - fld._centred_features(ups - h * e)) / (2 * h)
+                (fld._centered_features(ups + h * e) - fld._centered_features(ups - h * e))
+                / (2 * h)
                 for e in np.eye(6)
             ]
         )
-        err = fld._centred_features(ups) - fld.f_goal
+        err = fld._centered_features(ups) - fld.f_goal
         np.testing.assert_allclose(J @ F, -err, rtol=1e-6, atol=1e-8)
 
 

@@ -100,3 +100,4 @@ def test_the_planner_imports_no_other_vsplan_package():
     for path in sorted((ROOT / "planner").glob("*.py")):
         for n in _imports(path):
             assert not n.startswith("vsplan.") or n.startswith("vsplan.planner"), (path, n)
+            assert not n.startswith(".."), (path, n)  # no relative way out of the package

@@ -336,7 +336,7 @@ def _project(R, p, X):
 
 def _rotated_about_target(X, angle_deg):
     """The initial pose: the goal camera rotated about the line through the target's
-    centre (the square's) by ``angle_deg``."""
+    center (the square's) by ``angle_deg``."""
     c = X[:4].mean(axis=0)
     R0 = rotation_from_utheta(np.radians(angle_deg) * c / np.linalg.norm(c))
     return R0, c - R0 @ c

@@ -3,7 +3,7 @@
 The reconstruction only ever gets pixels; the truth (``points``, ``initial_pose``) is used here
 to synthesise images and to check the result.  Two kinds of exact data:
 
-* ``exact`` images: the scene's truth made exactly consistent (rotation re-orthonormalised,
+* ``exact`` images: the scene's truth made exactly consistent (rotation re-orthonormalized,
   plane marks projected onto their best-fit plane, ~5e-7 m) and projected in float64;
   everything must match to ``ATOL`` (measured error ~1e-14).
 * the scene file's own ``initial``/``desired`` pixels: the file stores the points rounded to
@@ -61,7 +61,7 @@ def _plane_through(X: np.ndarray) -> tuple[np.ndarray, float]:
 def _scene(name: str, exact: bool = True, coplanar: bool = True):
     """camera, truth points (n, 3, F*), R, t, initial and desired pixels, plane.
 
-    exact: images recomputed in float64 from the truth with ``R`` re-orthonormalised;
+    exact: images recomputed in float64 from the truth with ``R`` re-orthonormalized;
     coplanar: the plane marks first projected onto their least-squares plane (~5e-7 m).
     """
     sc = scenes.load(name)
@@ -523,7 +523,7 @@ def test_error_no_physical_solution(plane) -> None:
 # ------------------------------------------------------------------------------------------
 # Generated scene occlusion-1-092 (``scenes.generator.generate(200, 1, "occlusion")``), true
 # intrinsics: its reference face P1 (marks 0-3) is seen nearly edge-on from the initial camera
-# (the four marks within 4 px of one image column over 180 px).  Its truth, marks in metres in
+# (the four marks within 4 px of one image column over 180 px).  Its truth, marks in meters in
 # F* (rounded to 1e-6 m) and the initial pose ``X* = R X_c + t``:
 EDGE_ON_CAMERA = {
     "fx": 800.0,
