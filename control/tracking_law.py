@@ -251,6 +251,8 @@ class ClassicalIBVS:
     d_star: float
     gain: Gain = Gain()
     interaction: Literal["current", "desired", "mean"] = "desired"
+    _L_desired: np.ndarray = field(init=False, repr=False)
+    _L_desired_pinv: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.interaction not in ("current", "desired", "mean"):
