@@ -48,10 +48,12 @@ from typing import Any
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from .barriers import OcclusionConstraint, signed_area
+from .barriers import OcclusionConstraint, OcclusionGeometry, signed_area
 from .camera import Camera
 from .cost_model import MAX_NLP_SIZE, UNLIMITED, Budget, nlp_size
 from .errors import TooExpensive
+from .image_trajectories import image_features
+from .potential_field import feasible_configurations, field_of
 
 #: Interior knots of the NLP (a fixed shape, so one cached solver serves every request).
 KNOTS = 48
@@ -467,7 +469,6 @@ def _orientations(
     edge, ``cross > 0``), +1 otherwise.  Taken from the desired image (the initial one if
     the polygon is degenerate there) and kept along the path: a face seen from the front
     keeps its orientation, while a knot of the starting path may see it edge-on."""
-    from .image_trajectories import image_features
 
     out = np.ones((len(constraints), knots))
     images = [
@@ -580,12 +581,9 @@ def optimize_camera_path(
     test (``feasible_configurations``: exact distances) and, with ``require_lower_cost``,
     if it lowers ``J``.
     """
-    from .barriers import OcclusionGeometry
-    from .image_trajectories import image_features
-    from .potential_field import _field_of, feasible_configurations
 
     start = np.asarray(start, dtype=float)
-    fld = _field_of(camera, points, start[0], field_settings)
+    fld = field_of(camera, points, start[0], field_settings)
     n = len(points)
     occ = tuple(field_settings.occlusions)
     if field_settings.visibility:

@@ -40,8 +40,8 @@ from .plane_check import face_orientation_warnings, plane_claim
 from .potential_field import (
     CameraPath,
     FieldSettings,
-    _field_of,
     feasible_configurations,
+    field_of,
     plan_camera_path,
 )
 from .request import (  # noqa: F401  (the request contract, re-exported)
@@ -406,7 +406,7 @@ def _rescue(
             **{k: v for k, v in failure.details.items() if k != "reason"},
         )
     feats, rho = image_trajectories(req.camera, points, got.path)
-    fld = _field_of(req.camera, points, ups0, settings)
+    fld = field_of(req.camera, points, ups0, settings)
     cp = CameraPath(
         path=got.path,
         features=feats,

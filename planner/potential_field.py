@@ -49,6 +49,15 @@ from .interaction_matrix import feature_jacobian
 from .parameterization import right_jacobian_inverse, rotation_from_utheta, velocity_jacobian
 
 CARTESIAN, CENTERED, REPULSE = "cartesian", "centered", "repulse"
+#: The time budget is checked every this many steps (and configurations checked).
+BUDGET_CHECK_EVERY = 64
+#: Backtracking halves an infeasible step down to ε over this before giving up the step.
+BACKTRACK_DIVISOR = 256
+#: A step counts as progress when the progress metric falls by this fraction of ε.
+PROGRESS_FRACTION = 0.25
+#: In the centered mode, every this many steps the field tries the straight segment to the
+#: goal (back to the Cartesian mode when it is free).
+LINE_CHECK_EVERY = 5
 
 
 @dataclass(frozen=True)
@@ -118,7 +127,7 @@ class _State:
     xn: np.ndarray  # normalized image coordinates (n, 2)
 
 
-class _Field:
+class Field:
     """The potentials of one request (built once per plan)."""
 
     def __init__(
@@ -267,12 +276,12 @@ class _Field:
         return -np.linalg.solve(Lf @ velocity_jacobian(ups), e)
 
 
-def _field_of(
+def field_of(
     camera: Camera, points: np.ndarray, upsilon_initial: np.ndarray, settings: FieldSettings
-) -> _Field:
+) -> Field:
     px0, _ = camera.project(camera_frame_points(points, upsilon_initial))
     pxg, _ = camera.project(camera_frame_points(points, np.zeros(6)))
-    return _Field(camera, points, settings, px0, pxg)
+    return Field(camera, points, settings, px0, pxg)
 
 
 def feasible_configurations(
@@ -289,10 +298,10 @@ def feasible_configurations(
     front of the camera, at least the safety clearance inside the image (with V1 on) and
     from ζ of every occlusion constraint.
     """
-    fld = _field_of(camera, points, np.asarray(upsilon_initial, dtype=float), settings)
+    fld = field_of(camera, points, np.asarray(upsilon_initial, dtype=float), settings)
     out = np.empty(len(configurations), dtype=bool)
     for k, u in enumerate(configurations):
-        if k % 64 == 63:
+        if k % BUDGET_CHECK_EVERY == BUDGET_CHECK_EVERY - 1:
             settings.budget.check("checking configurations")
         out[k] = fld.feasible(fld.evaluate(np.asarray(u, dtype=float)))
     return out
@@ -310,7 +319,7 @@ def plan_camera_path(
     ``infeasible_endpoint``).
     """
     ups = np.asarray(upsilon_initial, dtype=float).copy()
-    fld = _field_of(camera, points, ups, settings)
+    fld = field_of(camera, points, ups, settings)
     st = fld.evaluate(ups)
     if not fld.feasible(st):  # only a mark behind the camera can get here
         raise PlanningFailed(
@@ -348,7 +357,7 @@ def plan_camera_path(
     it = 0
     while it < settings.max_iterations:
         it += 1
-        if it % 64 == 0:
+        if it % BUDGET_CHECK_EVERY == 0:
             settings.budget.check("potential field", iterations=it, escapes=escapes)
         if settings.max_samples is not None and len(states) >= settings.max_samples:
             # this step adds a sample (a sample or the goal): one more than the cap allows
@@ -379,7 +388,7 @@ def plan_camera_path(
         cand: _State | None = fld.evaluate(ups + step * direction)
         while cand is not None and not fld.feasible(cand):
             step *= 0.5
-            if step < eps / 256:
+            if step < eps / BACKTRACK_DIVISOR:
                 cand = None
                 break
             cand = fld.evaluate(ups + step * direction)
@@ -395,11 +404,15 @@ def plan_camera_path(
                 best, best_it = progress_metric(), it
             continue
         metric = progress_metric()
-        if metric < best - 0.25 * eps:
+        if metric < best - PROGRESS_FRACTION * eps:
             best, best_it = metric, it
         elif it - best_it > settings.stall_window:
             stalled = True
-        if mode == CENTERED and it % 5 == 0 and fld.segment_free(st.ups, zero, clear=True):
+        if (
+            mode == CENTERED
+            and it % LINE_CHECK_EVERY == 0
+            and fld.segment_free(st.ups, zero, clear=True)
+        ):
             mode = CARTESIAN
             best, best_it = progress_metric(), it
             continue

@@ -9,7 +9,7 @@ from vsplan.planner.barriers import OcclusionConstraint
 from vsplan.planner.camera import Camera
 from vsplan.planner.parameterization import upsilon_from_pose
 from vsplan.planner.pipeline import plan
-from vsplan.planner.potential_field import FieldSettings, _Field
+from vsplan.planner.potential_field import Field, FieldSettings
 
 from conftest import load_scene, request_of, truth_of
 
@@ -25,7 +25,7 @@ def _field(name: str):
     ups0 = upsilon_from_pose(tr.R, tr.t_scaled)
     px0, _ = cam.project((P - ups0[:3]) @ tr.R)
     pxg, _ = cam.project(P)
-    return _Field(cam, P, FieldSettings(occlusions=occ), px0, pxg), ups0
+    return Field(cam, P, FieldSettings(occlusions=occ), px0, pxg), ups0
 
 
 @pytest.mark.parametrize("name", ["paper-like", "mixed-1-003"])
