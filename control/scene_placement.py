@@ -158,8 +158,9 @@ def place_scene(
     pts = np.asarray(points, dtype=float)
     centroid = pts.mean(axis=0)
     positions = np.array([p.translation for p in poses])  # in F*
+    grid = _candidates(centroid)
     scored: list[tuple[float, int, pin.SE3]] = []
-    for oMstar in _candidates(centroid):
+    for oMstar in grid:
         marks = pts @ oMstar.rotation.T + oMstar.translation
         if marks[:, 2].min() < MIN_TARGET_HEIGHT:
             continue  # the target stands on the robot's mounting plane, not below it
@@ -180,10 +181,11 @@ def place_scene(
                 break
     fallback = "the optimized fallback found none"
     if not passed:
-        if _arm_geometry(robot) is None:
+        arm = _arm_geometry(robot)
+        if arm is None:
             fallback = "no optimized fallback: the robot is not a UR-type arm"
         else:
-            passed = _fallback(robot, data, pts, poses, keep)
+            passed = _fallback(robot, arm, data, pts, poses, grid, keep)
     if not passed:
         raise RobotError(
             f"no placement of the target makes the {len(poses)} camera poses "
@@ -334,20 +336,23 @@ def _kinematic_margins(
 
 
 def _fallback(
-    robot: Robot, data: pin.Data, pts: np.ndarray, poses: Sequence[pin.SE3], keep: int
+    robot: Robot,
+    arm: _ArmGeometry,
+    data: pin.Data,
+    pts: np.ndarray,
+    poses: Sequence[pin.SE3],
+    grid: Sequence[pin.SE3],
+    keep: int,
 ) -> list[Placement]:
     """The placements of the optimized fallback that pass the exact checks (at most
-    ``keep``; empty when none does or the robot is not a UR arm)."""
-    arm = _arm_geometry(robot)
-    if arm is None:
-        return []
+    ``keep``; empty when none does); arm: the robot's UR geometry; grid: the grid's
+    candidate placements (the starts are the best of them per branch)."""
     star_w = [p * arm.cMw for p in poses]
     w_pos = np.array([m.translation for m in star_w])  # wrist_3 origins in F*
     w_axis = np.array([m.rotation @ arm.w_axis for m in star_w])
     cams = np.array([p.translation for p in poses])
 
     # starts: the grid candidates, ranked per branch by their smallest margin
-    grid = _candidates(pts.mean(axis=0))
     rots = np.array([c.rotation for c in grid])
     trans = np.array([c.translation for c in grid])
     world_w = np.einsum("kij,nj->kni", rots, w_pos) + trans[:, None, :]
