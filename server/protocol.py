@@ -14,14 +14,21 @@ client that sends its request slowly (or not at all).
   same until a response is written);
 - **idle:** uvicorn's own keep-alive timeout (``VSPLAN_KEEPALIVE_S``) closes a connection
   idle between requests, silently; the header timer covers a new connection that never
-  sends anything, and a request that has begun.
+  sends anything, and a request that has begun;
+- **graceful shutdown** (a worker retiring, e.g. above ``VSPLAN_RECYCLE_MIB``): uvicorn
+  closes every connection with no request in progress at once.  A client whose connection
+  the worker accepted a moment before, and whose request is still on the wire, would then
+  see the connection closed without an answer.  Here such a connection (idle, or with a
+  request's headers still arriving) is given ``SHUTDOWN_GRACE_S`` (at most the header
+  timeout) for its request to begin; a request that begins is answered, with
+  ``connection: close``; an idle one is closed when the grace ends.
 
 ``vsplan serve`` passes this class to uvicorn (``http=``); the timeouts are read from the
 environment once per worker process (``server/settings.py``).  It relies on these parts
 of uvicorn's ``HttpToolsProtocol`` (checked by ``tests/test_service_guards.py``
 against the installed uvicorn): the callbacks ``connection_made``, ``connection_lost``,
 ``on_message_begin``, ``on_headers_complete`` (which starts or parks the request cycle),
-``on_message_complete`` and ``send_400_response``, and the attributes
+``on_message_complete``, ``send_400_response`` and ``shutdown``, and the attributes
 ``loop``, ``transport``, ``flow``, ``cycle`` (``response_complete``, ``keep_alive``,
 ``more_body``) and ``pipeline``.
 """
@@ -45,6 +52,11 @@ def _settings() -> Settings:
     return Settings.from_env()
 
 
+#: Seconds a retiring worker waits for a request to begin on a connection it has accepted
+#: but on which nothing has arrived yet (module docstring, "graceful shutdown").
+SHUTDOWN_GRACE_S = 1.0
+
+
 class TimedHttpToolsProtocol(HttpToolsProtocol):
     """:class:`HttpToolsProtocol` with header and body read timeouts (module docstring)."""
 
@@ -54,6 +66,8 @@ class TimedHttpToolsProtocol(HttpToolsProtocol):
         self._header_timeout = settings.header_timeout_s
         self._body_timeout = settings.body_timeout_s
         self._read_timer: asyncio.TimerHandle | None = None
+        self._retiring = False  # the worker is shutting down: answer, then close
+        self._in_headers = False  # a request has begun and its headers are arriving
 
     def _arm(self, seconds: float, handler) -> None:
         self._disarm()
@@ -79,12 +93,18 @@ class TimedHttpToolsProtocol(HttpToolsProtocol):
 
     def on_message_begin(self) -> None:
         super().on_message_begin()
+        self._in_headers = True
+        if self._retiring and not self._answering():
+            self._disarm()  # the shutdown grace gives way to the header timer
         if self._read_timer is None and not self._answering():
             self._arm(self._header_timeout, self._headers_too_slow)  # a keep-alive request
 
     def on_headers_complete(self) -> None:
         self._disarm()
+        self._in_headers = False
         super().on_headers_complete()
+        if self._retiring and self.cycle is not None:
+            self.cycle.keep_alive = False  # answered, then closed
         # a pipelined request is parked behind the running one (uvicorn's ``pipeline``,
         # reading paused): its body is read when its turn comes, untimed
         if not self.pipeline:
@@ -93,6 +113,24 @@ class TimedHttpToolsProtocol(HttpToolsProtocol):
     def on_message_complete(self) -> None:
         self._disarm()
         super().on_message_complete()
+
+    def shutdown(self) -> None:
+        """Called by uvicorn when the worker begins a graceful shutdown.  A response in
+        progress is finished and closes the connection (uvicorn's behavior); otherwise
+        the connection is not closed at once but given ``SHUTDOWN_GRACE_S`` for a request
+        to begin (module docstring), so that one already sent is answered."""
+        self._retiring = True
+        if self._answering():
+            super().shutdown()
+            return
+        if self.transport.is_closing() or self._in_headers:
+            return  # the header timer bounds a request that has begun
+        self._arm(min(SHUTDOWN_GRACE_S, self._header_timeout), self._grace_over)
+
+    def _grace_over(self) -> None:
+        self._read_timer = None
+        if not self.transport.is_closing() and not self._answering() and not self._in_headers:
+            self.transport.close()
 
     def send_400_response(self, msg: str) -> None:
         """uvicorn's answer to a request it cannot parse (bad framing, method, version...),

@@ -207,6 +207,7 @@ def test_uvicorn_has_what_the_timed_protocol_relies_on():
         "on_headers_complete",
         "on_message_complete",
         "send_400_response",
+        "shutdown",
     ):
         assert callable(getattr(HttpToolsProtocol, name)), name
     init = inspect.getsource(HttpToolsProtocol.__init__)
@@ -215,6 +216,110 @@ def test_uvicorn_has_what_the_timed_protocol_relies_on():
     assert "response_complete" in inspect.getsource(HttpToolsProtocol.on_headers_complete)
     assert "keep_alive" in inspect.getsource(HttpToolsProtocol.on_headers_complete)
     assert "more_body" in inspect.getsource(HttpToolsProtocol.on_message_complete)
+
+
+def _serve_protocol_in_thread(app):
+    """A real asyncio server on 127.0.0.1 speaking :class:`TimedHttpToolsProtocol` to
+    ``app`` in a thread (the shutdown race needs to act on the accepted connection, which
+    a ``vsplan serve`` subprocess does not expose): (loop, port, server_state, stop)."""
+    import uvicorn
+    from uvicorn.server import ServerState
+
+    from vsplan.server.protocol import TimedHttpToolsProtocol
+
+    config = uvicorn.Config(app=app, lifespan="off", log_level="warning")
+    config.load()
+    state = ServerState()
+    loop = asyncio.new_event_loop()
+    ready = threading.Event()
+    box: dict = {}
+
+    def run():
+        asyncio.set_event_loop(loop)
+
+        async def start():
+            box["server"] = await loop.create_server(
+                lambda: TimedHttpToolsProtocol(
+                    config=config, server_state=state, app_state={}, _loop=loop
+                ),
+                "127.0.0.1",
+                0,
+            )
+            ready.set()
+
+        loop.run_until_complete(start())
+        loop.run_forever()
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    assert ready.wait(10)
+    port = box["server"].sockets[0].getsockname()[1]
+
+    def stop():
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(10)
+
+    return loop, port, state, stop
+
+
+async def _ok_app(scope, receive, send):
+    headers = [(b"content-length", b"2")]
+    await send({"type": "http.response.start", "status": 200, "headers": headers})
+    await send({"type": "http.response.body", "body": b"ok"})
+
+
+@pytest.mark.parametrize("sent_before_shutdown", [b"", b"GET /health HTTP/1.1\r\nHo"])
+def test_a_connection_accepted_just_before_shutdown_is_still_answered(sent_before_shutdown):
+    """Regression (seen once in CI as 'Server disconnected without sending a response'
+    during a worker's replacement): the retiring worker had accepted the connection, the
+    request was on its way, and uvicorn's graceful shutdown closed the connection because no
+    request was in progress on it.  Now the request is answered, with connection: close."""
+    loop, port, state, stop = _serve_protocol_in_thread(_ok_app)
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+            if sent_before_shutdown:
+                s.sendall(sent_before_shutdown)
+            deadline = time.monotonic() + 10
+            while not state.connections and time.monotonic() < deadline:
+                time.sleep(0.01)  # until the server has accepted it
+            time.sleep(0.05)  # and read what was sent
+            assert state.connections
+            done = threading.Event()
+
+            def shut_down_all():  # what uvicorn's Server.shutdown does to each connection
+                for connection in list(state.connections):
+                    connection.shutdown()
+                done.set()
+
+            loop.call_soon_threadsafe(shut_down_all)
+            assert done.wait(10)
+            s.sendall(b"GET /health HTTP/1.1\r\nHost: x\r\n\r\n"[len(sent_before_shutdown) :])
+            data = b""
+            while chunk := s.recv(65536):
+                data += chunk
+    finally:
+        stop()
+    assert data.startswith(b"HTTP/1.1 200"), data
+    assert b"connection: close" in data.lower() and data.endswith(b"ok"), data
+
+
+def test_an_idle_connection_of_a_retiring_worker_is_closed_after_the_grace():
+    from vsplan.server.protocol import SHUTDOWN_GRACE_S
+
+    loop, port, state, stop = _serve_protocol_in_thread(_ok_app)
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=10 + SHUTDOWN_GRACE_S) as s:
+            deadline = time.monotonic() + 10
+            while not state.connections and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert state.connections
+            t0 = time.monotonic()
+            loop.call_soon_threadsafe(lambda: [c.shutdown() for c in list(state.connections)])
+            assert s.recv(1) == b""  # closed by the server, without an answer
+            waited = time.monotonic() - t0
+    finally:
+        stop()
+    assert waited >= SHUTDOWN_GRACE_S * 0.9, waited
 
 
 def test_a_worker_above_its_memory_limit_is_replaced_and_service_goes_on(tmp_path):
