@@ -5,9 +5,11 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
 RUN useradd --create-home --uid 1000 vsplan
 WORKDIR /home/vsplan/app
 COPY --chown=vsplan:vsplan . .
+# WORKDIR made the folder as root and COPY --chown does not change it: the venv goes here
+RUN chown vsplan:vsplan /home/vsplan/app
 USER vsplan
-# the README's install command (a virtual environment, editable install)
-RUN python3 -m venv .venv && .venv/bin/pip install -e ".[test]"
+# the service and the planner, without the test tools (the README's first command adds them)
+RUN python3 -m venv .venv && .venv/bin/pip install .
 ENV PATH="/home/vsplan/app/.venv/bin:${PATH}" VSPLAN_HOST=0.0.0.0 VSPLAN_PORT=8000
 
 EXPOSE 8000

@@ -344,14 +344,15 @@ def test_settings_come_from_vsplan_environment_variables():
             Settings.from_env(bad)
 
 
-def test_dockerfile_installs_like_the_readme_and_serves_on_0_0_0_0():
+def test_dockerfile_installs_the_service_without_test_tools_and_serves_on_0_0_0_0():
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
     docker = (root / "Dockerfile").read_text()
-    readme = (root / "README.md").read_text()
-    install = 'python3 -m venv .venv && .venv/bin/pip install -e ".[test]"'
-    assert install in readme and install in docker
+    assert "python3 -m venv .venv && .venv/bin/pip install .\n" in docker
+    assert "[test]" not in docker and "-e " not in docker
+    # the non-root user owns the folder its venv is made in
+    assert docker.index("chown vsplan:vsplan /home/vsplan/app") < docker.index("\nUSER vsplan")
     assert "FROM python:3.11-slim" in docker and "\nUSER vsplan" in docker
     assert "EXPOSE 8000" in docker and "HEALTHCHECK" in docker and "/health" in docker
     assert 'CMD ["vsplan", "serve", "--host", "0.0.0.0"]' in docker

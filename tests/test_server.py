@@ -40,8 +40,19 @@ _free_port, _start_serve, _stop = free_port, start_serve, stop_serve
 
 @pytest.fixture(scope="module")
 def server():
-    """``vsplan serve --workers 2`` with a 2 s planning budget; yields its base URL."""
-    env = os.environ | {"VSPLAN_TIMEOUT_S": "2", "VSPLAN_LOG_LEVEL": "warning"}
+    """``vsplan serve --workers 2`` with a 60 s planning budget (a plan the tests expect
+    answered must not meet the budget on a loaded machine); yields its base URL."""
+    env = os.environ | {"VSPLAN_TIMEOUT_S": "60", "VSPLAN_LOG_LEVEL": "warning"}
+    proc, url = _start_serve(["--workers", "2"], env, subprocess.PIPE)
+    yield url
+    _stop(proc)
+
+
+@pytest.fixture(scope="module")
+def tight_server():
+    """``vsplan serve --workers 2`` with a ``BUDGET_S`` planning budget, for the tests of
+    what happens at the budget; yields its base URL."""
+    env = os.environ | {"VSPLAN_TIMEOUT_S": str(BUDGET_S), "VSPLAN_LOG_LEVEL": "warning"}
     proc, url = _start_serve(["--workers", "2"], env, subprocess.PIPE)
     yield url
     _stop(proc)
@@ -307,13 +318,13 @@ def slow_request() -> dict:
     return request_of(scene, occlusions=occ, step=1e-3, max_iterations=100_000)
 
 
-def test_timeout_is_503_and_the_worker_is_free_again(server):
+def test_timeout_is_503_and_the_worker_is_free_again(tight_server):
     slow = slow_request()
     t0 = time.perf_counter()
-    r = _post(server, slow)
+    r = _post(tight_server, slow)
     assert r.status_code == 503 and r.json()["detail"]["code"] == "timeout"
     assert time.perf_counter() - t0 < BUDGET_S + SLACK_S
-    with PlannerClient(server) as c:
+    with PlannerClient(tight_server) as c:
         with pytest.raises(PlanTimeout):
             c.plan_request(slow)
         # the workers plan again
@@ -394,12 +405,12 @@ def test_cli_without_a_server_is_a_clear_error(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["code"] == "server_unavailable"
 
 
-def test_a_long_plan_does_not_block_the_event_loop(server):
+def test_a_long_plan_does_not_block_the_event_loop(tight_server):
     """While a worker plans (up to its 2 s budget), /health keeps answering at once."""
     slow = slow_request()
     with ThreadPoolExecutor(2) as pool:
-        futures = [pool.submit(_post, server, slow) for _ in range(2)]  # both workers busy
+        futures = [pool.submit(_post, tight_server, slow) for _ in range(2)]  # both busy
         time.sleep(0.3)
         for _ in range(5):
-            assert httpx.get(server + "/health", timeout=5).status_code == 200
+            assert httpx.get(tight_server + "/health", timeout=5).status_code == 200
         assert all(f.result().status_code == 503 for f in futures)
