@@ -18,9 +18,9 @@ fits the pose of the true target (true intrinsics, warm-started along the path) 
   exceeds 4 px, else the ``lsq`` value; the value a pose reaches): an upper estimate of
   the lower bound of the max tracking error of any controller
 
-(``vsplan.control.reference_consistency``), next to the tracker's measured maximum in the
-simulation with the same perturbation (closed loop unless ``--open-loop``; its integral
-action off with ``--no-integral``).  With
+(``vsplan.control.experiments.reference_consistency``), next to the tracker's measured
+maximum in the simulation with the same perturbation (closed loop unless ``--open-loop``;
+its integral action off with ``--no-integral``).  With
 ``--evaluate-seeding`` the perturbation of each scene is seeded as ``vsplan evaluate`` seeds
 it (``scene_seed(seed, name)``), so the bound is that of the evaluation's run.
 """
@@ -29,12 +29,12 @@ from __future__ import annotations
 
 import argparse
 
-from vsplan.control.evaluation import scene_seed
-from vsplan.control.reference_consistency import reference_consistency
-from vsplan.control.robot import load_ur5
-from vsplan.control.servoing import Perturbation, SceneTruth, simulate_scene
-from vsplan.control.simulation import SimulationSettings
-from vsplan.control.tracking_law import Gain
+from vsplan.control.experiments.evaluation import scene_seed
+from vsplan.control.experiments.reference_consistency import reference_consistency
+from vsplan.control.laws.tracking_law import Gain
+from vsplan.control.robot.robot import load_ur5
+from vsplan.control.robot.servoing import Perturbation, SceneTruth, simulate_scene
+from vsplan.control.robot.simulation import SimulationSettings
 from vsplan.scenes import load, names
 
 
@@ -92,7 +92,7 @@ def main() -> None:
                 every=args.every,
             )
             lsq, mm = bound.lsq_px, bound.minimax_px
-            tracked = run.episode.metrics["max_tracking_error_px"]
+            tracked = run.episode.metrics.max_tracking_error_px
             over.append((tracked >= 5.0, lsq >= 5.0, mm >= 5.0))
             print(f"{name:16s} {seed:4d} {lsq:7.2f} {mm:10.2f} {tracked:10.2f}", flush=True)
     t, lq, m = (sum(col) for col in zip(*over, strict=True))

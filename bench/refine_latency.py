@@ -21,7 +21,8 @@ import numpy as np
 
 from vsplan.planner.parameterization import upsilon_from_pose
 from vsplan.planner.path_refinement import optimize_camera_path
-from vsplan.planner.pipeline import PlanRequest, field_settings, plan
+from vsplan.planner.pipeline import field_settings, plan
+from vsplan.planner.request import PlanRequest
 from vsplan.scenes import load, names, planner_view
 
 

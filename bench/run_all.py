@@ -31,7 +31,8 @@ import numpy as np
 import orjson
 
 from vsplan.client import PlannerClient
-from vsplan.planner.pipeline import PlanRequest, field_settings, plan
+from vsplan.planner.pipeline import field_settings, plan
+from vsplan.planner.request import PlanRequest
 from vsplan.scenes import load, names, planner_view
 from vsplan.scenes.generator import generate
 
@@ -193,14 +194,14 @@ def main() -> None:
     print(rows[-2], rows[-1], flush=True)
 
     # -- the simulation
-    from vsplan.control.robot import load_ur5
-    from vsplan.control.servoing import simulate_scene
+    from vsplan.control.robot.robot import load_ur5
+    from vsplan.control.robot.servoing import simulate_scene
 
     robot = load_ur5()
     factors = []
     for n in names():
         m = simulate_scene(load(n), robot=robot).episode.metrics
-        factors.append(m["duration_s"] / m["wall_s"])
+        factors.append(m.duration_s / m.wall_s)
     rows.append(
         (
             "simulation real-time factor (1 kHz joints, planned tracker)",

@@ -24,9 +24,9 @@ import platform
 
 import numpy as np
 
-from vsplan.control.robot import load_ur5
-from vsplan.control.servoing import Perturbation, simulate_scene
-from vsplan.control.simulation import SimulationSettings
+from vsplan.control.robot.robot import load_ur5
+from vsplan.control.robot.servoing import Perturbation, simulate_scene
+from vsplan.control.robot.simulation import SimulationSettings
 from vsplan.scenes import load, names
 
 CONTROLLERS = {
@@ -74,7 +74,7 @@ def main() -> None:
                 closed_loop=spec.get("closed_loop", False),
                 settings=SimulationSettings(converge_px=1.5 if noisy else 0.5),
             )
-            m = dict(run.episode.metrics)
+            m = run.episode.metrics.to_dict()
             occ = np.array(m["min_occlusion_px"]) - zetas
             m["occlusion_margin_px"] = float(occ.min()) if len(occ) else float("inf")
             m["speed"] = m["duration_s"] / m["wall_s"]

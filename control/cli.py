@@ -1,4 +1,6 @@
-"""``vsplan simulate`` and ``vsplan demo``: the client side on the simulated UR5.
+"""``vsplan simulate``, ``vsplan demo`` and ``vsplan evaluate``: the client side on the
+simulated UR5 -- the command layer over ``robot`` (``simulate``) and ``experiments``
+(``demo``, ``evaluate``).
 
 Pinocchio, matplotlib and the planner are imported by the commands, not by this module.
 """
@@ -11,7 +13,10 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from vsplan.control.robot.simulation import EpisodeMetrics
 
 #: The keys of ``vsplan simulate --json``, in order.
 JSON_KEYS = (
@@ -34,15 +39,20 @@ JSON_KEYS = (
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from vsplan.client import PlannerError
-    from vsplan.planner.errors import PlanningError
-
-    from .robot import RobotError
-    from .servoing import Perturbation, SceneError, SceneTruth, simulate_scene
-    from .simulation import SimulationSettings, converge_threshold
-    from .tracking_law import Gain
+    from vsplan.control.laws.tracking_law import Gain
+    from vsplan.control.robot.robot import RobotError
+    from vsplan.control.robot.servoing import (
+        Perturbation,
+        SceneError,
+        SceneTruth,
+        refusal_text,
+        simulate_scene,
+    )
+    from vsplan.control.robot.simulation import SimulationSettings, converge_threshold
+    from vsplan.planner import PlanningError
 
     scene, problem = read_scene(args.scene)
-    if problem is not None:
+    if scene is None:
         print(f"vsplan simulate: {problem}", file=sys.stderr)
         return 2
     if args.plot and (problem := _unwritable_figure(args.plot)) is not None:
@@ -91,13 +101,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             closed_loop=not args.open_loop,
             integral=args.integral,
         )
-    except PlannerError as exc:
-        print(f"vsplan simulate: no plan: {exc}", file=sys.stderr)
+    except (PlannerError, PlanningError) as exc:  # the service's refusal, or the planner's
+        print(f"vsplan simulate: no plan: {refusal_text(exc)}", file=sys.stderr)
         return 1
     except RobotError as exc:
         print(f"vsplan simulate: the robot cannot do this scene: {exc}", file=sys.stderr)
         return 1
-    except (PlanningError, ValueError) as exc:
+    except ValueError as exc:
         print(f"vsplan simulate: {_one_line(exc)}", file=sys.stderr)
         return 2
     except Exception as exc:  # a bug: one line that names it, not a traceback
@@ -108,11 +118,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         return 1
     m = run.episode.metrics
     name = _one_line(scene.get("name", args.scene))
-    status = 0 if m["converged"] else 1
+    status = 0 if m.converged else 1
     if args.plot:
+        from vsplan.control.experiments import figures
         from vsplan.planner.camera import Camera
-
-        from . import figures
 
         zetas = [float(o["min_distance"]) for o in scene.get("occlusions") or ()]
         try:
@@ -132,7 +141,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             )
             status = 1
     if args.json:
-        print(json.dumps({k: _strict(m[k]) for k in JSON_KEYS}, allow_nan=False))
+        metrics = m.to_dict()
+        print(json.dumps({k: _strict(metrics[k]) for k in JSON_KEYS}, allow_nan=False))
     else:
         label = (
             args.controller
@@ -208,47 +218,47 @@ def _strict(value: Any) -> Any:
     return value
 
 
-def _print_human(name: str, controller: str, m: dict[str, Any]) -> None:
-    occ = ", ".join(f"{v:.1f}" for v in m["min_occlusion_px"]) or "-"
-    track = m["max_tracking_error_px"]
+def _print_human(name: str, controller: str, m: EpisodeMetrics) -> None:
+    occ = ", ".join(f"{v:.1f}" for v in m.min_occlusion_px) or "-"
+    track = m.max_tracking_error_px
     print(
-        f"{name} ({controller}): {m['outcome']}; final error {m['final_error_px']:.3f} px"
+        f"{name} ({controller}): {m.outcome}; final error {m.final_error_px:.3f} px"
         + (f", max tracking error {track:.2f} px" if track is not None else "")
     )
     print(
-        f"  min border {m['min_border_px']:.1f} px, min occlusion distance {occ} px, "
-        f"camera path ratio {m['camera_path_ratio']:.2f}"
+        f"  min border {m.min_border_px:.1f} px, min occlusion distance {occ} px, "
+        f"camera path ratio {m.camera_path_ratio:.2f}"
     )
     print(
-        f"  joint-limit margin {m['joint_limit_margin_rad']:.2f} rad, "
-        f"{m['duration_s']:.2f} s simulated in {m['wall_s']:.2f} s "
-        f"({m['duration_s'] / max(m['wall_s'], 1e-9):.0f}x real time)"
+        f"  joint-limit margin {m.joint_limit_margin_rad:.2f} rad, "
+        f"{m.duration_s:.2f} s simulated in {m.wall_s:.2f} s "
+        f"({m.duration_s / max(m.wall_s, 1e-9):.0f}x real time)"
     )
-    v, w = m["max_camera_speed"]
-    a, b = m["max_camera_acceleration"]
+    v, w = m.max_camera_speed
+    a, b = m.max_camera_acceleration
     print(
         f"  max camera speed {v:.3f} m/s, {w:.3f} rad/s; max acceleration {a:.2f} m/s², "
         f"{b:.2f} rad/s²"
     )
     loop = [
-        f"{m[k]} {label}"
-        for k, label in (
-            ("filter_active_frames", "frames changed by the safety filter"),
-            ("remeasured", "new initial images at rest"),
+        f"{count} {label}"
+        for count, label in (
+            (m.filter_active_frames, "frames changed by the safety filter"),
+            (m.remeasured, "new initial images at rest"),
         )
-        if m.get(k)
+        if count
     ]
     if loop:
         print("  closed loop: " + "; ".join(loop))
     bound = [
-        f"{m[k]} {label}"
-        for k, label in (
-            ("speed_limited_frames", "frames at the Cartesian speed limit"),
-            ("acceleration_limited_frames", "frames at the acceleration limit"),
-            ("velocity_limit_steps", "steps at a joint velocity limit"),
-            ("position_limit_steps", "steps at a joint position limit"),
+        f"{count} {label}"
+        for count, label in (
+            (m.speed_limited_frames, "frames at the Cartesian speed limit"),
+            (m.acceleration_limited_frames, "frames at the acceleration limit"),
+            (m.velocity_limit_steps, "steps at a joint velocity limit"),
+            (m.position_limit_steps, "steps at a joint position limit"),
         )
-        if m[k]
+        if count
     ]
     if bound:
         print("  limits bound: " + "; ".join(bound))
@@ -256,9 +266,9 @@ def _print_human(name: str, controller: str, m: dict[str, Any]) -> None:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from vsplan.client import PlannerError
-
-    from .demo import run_demo, summary_table
-    from .servoing import Perturbation
+    from vsplan.control.experiments.demo import run_demo, summary_table
+    from vsplan.control.robot.servoing import Perturbation, refusal_text
+    from vsplan.planner import PlanningError
 
     try:
         perturbation = Perturbation(
@@ -278,8 +288,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return 2
     try:
         rows = run_demo(args.out, server=args.server, perturbation=perturbation)
-    except PlannerError as exc:
-        print(f"vsplan demo: no plan: {_one_line(exc)}", file=sys.stderr)
+    except (PlannerError, PlanningError) as exc:  # the service's refusal, or the planner's
+        print(f"vsplan demo: no plan: {_one_line(refusal_text(exc))}", file=sys.stderr)
         return 1
     except OSError as exc:
         print(
@@ -298,7 +308,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluation import (
+    from vsplan.control.experiments.evaluation import (
         METHODS,
         evaluate,
         is_scene_file,
@@ -395,7 +405,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                             "wall_s": wall,
                         },
                         "summary": summary,
-                        "runs": rows,
+                        "runs": [r.to_dict() for r in rows],
                     }
                 ),
                 indent=1,
@@ -417,7 +427,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``simulate`` and ``demo`` to the ``vsplan`` sub-commands."""
+    """Add ``simulate``, ``demo`` and ``evaluate`` to the ``vsplan`` sub-commands."""
     sp = sub.add_parser(
         "simulate",
         help="servo a scene on the simulated UR5",

@@ -7,17 +7,19 @@ One entry point, :func:`plan`, from a :class:`PlanRequest` (or its JSON form) to
 ``camera``                intrinsics ``A``, the one frame transform and projection
 ``parameterization``      ``Υ = [t/d*, uθ]`` and ``M`` (eq. 20)
 ``scaled_reconstruction`` homography / essential matrix, decomposition (§3.1, eq. 16)
-``plane_check``           is the claimed plane one plane? is a face seen from both sides?
+``plane_check``           the reconstruction accepted; is the claimed plane one plane?
+                          is a face seen from both sides? (§3.1)
 ``image_trajectories``    pixels and ``ρ = Z/d*`` along a camera path (§3.3, eqs. 13-15)
 ``interaction_matrix``    ``L`` in pixels (eqs. 9, 20), ``∂s/∂Υ = L M``
 ``barriers``              V1 visibility, V2 self-occlusion (§3.5, eqs. 18-22)
 ``potential_field``       the modified potential field and its escape (§2, §3.4)
 ``corner_rounding``       the field's corners rounded before the timing law
 ``path_refinement``       the CasADi NLP: smoothing and rescue with hard barriers
-``timing_law``            sample times and C2 splines (§4, eq. 23)
+``timing_law``            sample times, C2 splines (§4, eq. 23), the splines checked
 ``request``               the request: strict JSON, fields, defaults, the one validator
 ``cost_model``            the work limits of a request and its time budget
-``pipeline``              ``plan()``: the stages in order, the response and its JSON
+``pipeline``              ``plan()``: reconstruct -> path -> timing law, in order
+``response``              the response: ``Plan``, ``Diagnostics`` and their JSON
 ========================  ==========================================================
 """
 
@@ -31,7 +33,9 @@ from .errors import (
     ReconstructionFailed,
     TooExpensive,
 )
-from .pipeline import Plan, PlanRequest, plan
+from .pipeline import plan
+from .request import PlanRequest
+from .response import Plan
 
 __all__ = [
     "Camera",

@@ -26,8 +26,17 @@ polygon in the starting path at that knot) is a lower bound of the exact distanc
 it in front of an edge.  A soft maximum that is itself a lower bound of the maximum,
 ``LSE_β(s) - log(E)/β`` (β = ``OCC_SHARPNESS`` per pixel), makes it smooth.  So the NLP's
 occlusion constraint is conservative by at most ``log(E)/β`` px plus the corner regions;
-every returned sample is then checked with the exact distance anyway (by the caller:
-``feasible_configurations`` and the spline checks of ``pipeline``).
+every returned sample is then checked with the exact distance anyway
+(:func:`optimize_camera_path` runs ``feasible_configurations`` on the densified path, and
+the timing law checks its splines, :func:`~.timing_law.feasible_timing`).
+
+**Results.**  Three types, one per role: :class:`Refinement` is one IPOPT solve as the
+solver saw it (the knots, its status, the costs, the wall times) -- what
+:func:`solve_path` returns, before any exact check; :class:`PathOutcome` is the verdict of
+:func:`optimize_camera_path` on that solve (the densified path when every exact check
+passes, else the reason it was rejected); :class:`RefinementReport` is what the response
+says of it (``diagnostics.refinement``, and the ``rescue`` field of a failed rescue's
+error): which use of the NLP it was, the verdict, the solve.
 
 **Caching.**  The symbolic problem and the IPOPT solver are built once per shape
 ``(n, M, occlusion structure)`` and cached; everything else (marks, intrinsics, image size,
@@ -40,10 +49,10 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cache, lru_cache
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -53,7 +62,7 @@ from .camera import Camera
 from .cost_model import MAX_NLP_SIZE, UNLIMITED, Budget, nlp_size
 from .errors import TooExpensive
 from .image_trajectories import image_features
-from .potential_field import feasible_configurations, field_of
+from .potential_field import FieldSettings, feasible_configurations, field_of
 
 #: Interior knots of the NLP (a fixed shape, so one cached solver serves every request).
 KNOTS = 48
@@ -64,6 +73,10 @@ MIN_DEPTH = 0.05
 #: IPOPT's wall-time cap of one solve (seconds); the request's own budget is checked
 #: before building, before solving and after solving.
 MAX_WALL_S = 3.0
+
+#: The two uses of the NLP: smoothing the field's path (``refine``), or planning from the
+#: straight line where the field is stuck (``rescue``).
+RefinementKind = Literal["refine", "rescue"]
 
 
 @dataclass(frozen=True)
@@ -84,7 +97,7 @@ class RefinementSettings:
 
 @dataclass(frozen=True)
 class Refinement:
-    """The outcome of one NLP solve.
+    """One solve of the NLP, as the solver saw it (no exact check yet).
 
     path: (M+2, 6) knots ``Υ_k`` (the starting ones if ``success`` is False); status:
     IPOPT's return status; iterations; cost_before, cost_after: ``J`` of the starting and the
@@ -101,6 +114,7 @@ class Refinement:
     build_ms: float
 
     def to_dict(self) -> dict[str, Any]:
+        """The solver's fields of ``diagnostics.refinement``."""
         return {
             "status": self.status,
             "success": self.success,
@@ -385,14 +399,17 @@ class _Solver:
         )
 
 
+#: The key of a cached solver: marks n, knots M, the occlusion structure, IPOPT's max_iter
+#: and tol.
+_Shape = tuple[int, int, tuple[tuple[int, ...], ...], int, float]
 #: Solvers by shape, least recently used last (at most ``_CACHE_SIZE``).
-_CACHE: dict[tuple[Any, ...], _Solver] = {}
+_CACHE: dict[_Shape, _Solver] = {}
 _CACHE_SIZE = 16
 #: Bound on the summed NLP sizes (``n + 2 E``, cost_model) of the cached solvers: their
 #: memory grows with it (about 1.5 MB a unit).
 _CACHE_NLP_SIZE = 2 * MAX_NLP_SIZE
 _CACHE_LOCK = threading.Lock()
-_BUILD_LOCKS: dict[tuple[Any, ...], threading.Lock] = {}
+_BUILD_LOCKS: dict[_Shape, threading.Lock] = {}
 
 
 def _solver(
@@ -400,7 +417,7 @@ def _solver(
 ) -> tuple[_Solver, float]:
     """The cached solver of this shape and the time spent building it now (ms, 0 if it
     was cached).  Two threads asking for a new shape build it once."""
-    key = (n, M, structure, max_iter, tol)
+    key: _Shape = (n, M, structure, max_iter, tol)
     with _CACHE_LOCK:
         if key in _CACHE:
             _CACHE[key] = _CACHE.pop(key)  # most recently used
@@ -426,13 +443,16 @@ def _solver(
 
 
 @cache
-def _malloc_trim() -> Any:
+def _malloc_trim() -> Callable[[int], int] | None:
     """glibc's ``malloc_trim``, or None where there is none."""
     import ctypes
     import ctypes.util
 
     try:
-        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+        trim: Callable[[int], int] = ctypes.CDLL(
+            ctypes.util.find_library("c") or "libc.so.6"
+        ).malloc_trim
+        return trim
     except (OSError, AttributeError):
         return None
 
@@ -542,29 +562,51 @@ def solve_path(
 
 
 @dataclass(frozen=True)
+class RefinementReport:
+    """What the response says of one use of the NLP (``diagnostics.refinement``).
+
+    kind: ``"refine"`` or ``"rescue"``; accepted: whether the plan uses the NLP's path;
+    reason: why not ('' if accepted); solve: the solve (:class:`Refinement`).
+    """
+
+    kind: RefinementKind
+    accepted: bool
+    reason: str
+    solve: Refinement
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON object: ``kind``, ``accepted``, ``reason`` and the solve's fields."""
+        return {
+            "kind": self.kind,
+            "accepted": self.accepted,
+            "reason": self.reason,
+            **self.solve.to_dict(),
+        }
+
+
+@dataclass(frozen=True)
 class PathOutcome:
-    """A refined or rescued path: ``path`` (N, 6) dense samples (None if rejected),
-    ``refinement`` the solve, ``reason`` why the path was rejected ('' if accepted)."""
+    """The verdict of :func:`optimize_camera_path` on one solve.
+
+    path: (N, 6) ``Υ_k``, the solve's knots densified to about one step ε apart, every
+    sample checked exactly (None if rejected); refinement: the solve; reason: why the path
+    was rejected ('' if accepted).
+    """
 
     path: np.ndarray | None
     refinement: Refinement
     reason: str = ""
 
-    def diagnostics(self, kind: str) -> dict[str, Any]:
-        """The ``diagnostics.refinement`` object of the response."""
-        return {
-            "kind": kind,
-            "accepted": self.path is not None,
-            "reason": self.reason,
-            **self.refinement.to_dict(),
-        }
+    def report(self, kind: RefinementKind) -> RefinementReport:
+        """The response's account of this outcome as a ``kind`` use of the NLP."""
+        return RefinementReport(kind, self.path is not None, self.reason, self.refinement)
 
 
 def optimize_camera_path(
     camera: Camera,
     points: np.ndarray,
     start: np.ndarray,
-    field_settings: Any,
+    field_settings: FieldSettings,
     *,
     settings: RefinementSettings = RefinementSettings(),
     require_lower_cost: bool = True,
@@ -583,31 +625,14 @@ def optimize_camera_path(
     """
 
     start = np.asarray(start, dtype=float)
-    fld = field_of(camera, points, start[0], field_settings)
-    n = len(points)
     occ = tuple(field_settings.occlusions)
-    if field_settings.visibility:
-        margins = np.minimum(settings.margin_px, fld.margins)
-    else:
-        margins = np.zeros((n, 4))  # the border rows are released (solve_path)
-    zeta = np.zeros(len(occ))
-    if occ:
-        ends = np.stack(
-            [
-                image_features(camera, points, start[0])[0],
-                image_features(camera, points, start[-1])[0],
-            ]
-        )
-        d_end = OcclusionGeometry(occ).distances(ends).min(axis=0)
-        base = np.array([c.min_distance for c in occ])
-        zeta = base + np.minimum(settings.occlusion_margin_px, 0.5 * (d_end - base))
     ref = solve_path(
         camera,
         points,
         start,
-        margins,
+        _knot_margins(camera, points, start, field_settings, settings),
         occ,
-        zeta,
+        _knot_thresholds(camera, points, start, occ, settings),
         settings=settings,
         visibility=field_settings.visibility,
         budget=field_settings.budget,
@@ -634,3 +659,41 @@ def optimize_camera_path(
             f"{int((~ok).sum())} of {len(dense)} samples between the knots break a constraint",
         )
     return PathOutcome(dense, ref)
+
+
+def _knot_margins(
+    camera: Camera,
+    points: np.ndarray,
+    start: np.ndarray,
+    field_settings: FieldSettings,
+    settings: RefinementSettings,
+) -> np.ndarray:
+    """(n, 4) pixels asked inside each image limit at every knot: ``min(margin_px, α_j,l)``
+    with ``α`` narrowed at the ends as the field narrows it; zeros without V1 (the border
+    rows are then released, :func:`solve_path`)."""
+    fld = field_of(camera, points, start[0], field_settings)
+    if field_settings.visibility:
+        return np.minimum(settings.margin_px, fld.margins)
+    return np.zeros((len(points), 4))
+
+
+def _knot_thresholds(
+    camera: Camera,
+    points: np.ndarray,
+    start: np.ndarray,
+    occlusions: tuple[OcclusionConstraint, ...],
+    settings: RefinementSettings,
+) -> np.ndarray:
+    """(K,) pixels, the thresholds of the soft occlusion distances at every knot:
+    ``ζ + min(occlusion_margin_px, half the clearance over ζ at the ends)``."""
+    if not occlusions:
+        return np.zeros(0)
+    ends = np.stack(
+        [
+            image_features(camera, points, start[0])[0],
+            image_features(camera, points, start[-1])[0],
+        ]
+    )
+    d_end = OcclusionGeometry(occlusions).distances(ends).min(axis=0)
+    base = np.array([c.min_distance for c in occlusions])
+    return base + np.minimum(settings.occlusion_margin_px, 0.5 * (d_end - base))

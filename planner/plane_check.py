@@ -1,14 +1,24 @@
-"""What a request claims about planes, checked against its two images.
+"""The reconstruction stage (§3.1): the scaled Euclidean reconstruction of a request,
+accepted only when it explains the two images, and what the request claims about planes,
+checked against them.
 
+* :func:`accepted_reconstruction`: :func:`~.scaled_reconstruction.reconstruct` (eqs. 9-12,
+  15-16), refused when its RMS reprojection residual exceeds ``max_residual_px`` (the two
+  images are then no rigid motion of a static target), with the warnings of the two checks
+  below added to its own.
 * The marks given as the reference plane ``plane`` (>= 4) must be coplanar: the homography
   route forces them onto one plane, so a mark that is off it biases the whole reconstruction
   and no residual shows it (4 marks always fit a homography).  :func:`plane_claim` measures
   the distance of a plane mark to the plane of the others
   (:func:`~.scaled_reconstruction.measure_plane_offset`), in units of that plane's distance
-  ``d*`` to the desired camera, and refuses it beyond ``refuse_at`` (the planner's
-  ``COPLANAR_TOL``, 1 %) or warns beyond ``PLANE_WARN_TOL`` -- only when the images
-  resolve it (the F test of ``PlaneOffset.significant``), so that pixel noise on a correct
-  plane is not taken for a false plane.
+  ``d*`` to the desired camera, and refuses it beyond ``COPLANAR_TOL`` (1 %) or warns beyond
+  ``PLANE_WARN_TOL`` (0.2 %) -- only when the images resolve it (the F test of
+  ``PlaneOffset.significant``), so that pixel noise on a correct plane is not taken for a
+  false plane.  This is the second of two coplanarity criteria: the first,
+  ``scaled_reconstruction.COPLANAR_TOL_PX`` (2 px), is the reconstruction's own refusal of
+  >= 5 plane marks that no homography transfers within 2 px RMS -- a test in the image,
+  blind to an offset that the homography absorbs (always with 4 plane marks); this one
+  measures the offset in space, d*-relative, whatever the number of plane marks.
 * Each occlusion polygon is an opaque face: seen from the other side of its plane, its
   image polygon has the opposite orientation.  :func:`face_orientation_warnings` flags a
   polygon whose signed image area changes sign between the initial and the desired image:
@@ -21,22 +31,37 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from dataclasses import replace
 
 import numpy as np
 
 from .barriers import OcclusionConstraint, signed_area
 from .camera import Camera
-from .errors import DegenerateConfiguration
-from .scaled_reconstruction import PlaneOffset, Reconstruction, measure_plane_offset
+from .cost_model import UNLIMITED, Budget
+from .errors import DegenerateConfiguration, ReconstructionFailed
+from .request import PlanRequest
+from .scaled_reconstruction import (
+    PlaneOffset,
+    Reconstruction,
+    measure_plane_offset,
+    reconstruct,
+)
 
 __all__ = [
+    "COPLANAR_TOL",
     "PLANE_WARN_TOL",
     "FAILED_FALSE_ALARM",
+    "accepted_reconstruction",
     "plane_claim",
     "face_orientation_warnings",
     "signed_area",
 ]
+
+#: Distance of a plane mark off the plane of the others (fraction of d*) above which a
+#: resolved offset refuses the request (``DegenerateConfiguration``, ``field="plane"``,
+#: naming the mark).  On the shipped scenes 0.5 % / 1 % of d* biases the rotation by a
+#: median 2.2 / 4.8 deg with 5 marks, 0.9 / 1.8 deg with 8, 0.6 / 1.1 deg with 12.
+COPLANAR_TOL = 0.01
 
 #: Distance of a plane mark off the plane of the others (fraction of d*) above which a
 #: resolved offset is reported by a warning.  On the shipped scenes 0.2 % of d* biases the
@@ -50,6 +75,63 @@ PLANE_WARN_TOL = 0.002
 FAILED_FALSE_ALARM = 0.01
 
 
+def accepted_reconstruction(req: PlanRequest, budget: Budget = UNLIMITED) -> Reconstruction:
+    """The scaled reconstruction of ``req`` (§3.1), accepted as a rigid motion of a static
+    target.
+
+    Raises what :func:`~.scaled_reconstruction.reconstruct` raises, and
+    :class:`ReconstructionFailed` (with ``residual_px``) when its RMS reprojection residual
+    exceeds ``req.max_residual_px`` (or is NaN).  On every request the ``plane`` marks are
+    checked (:func:`plane_claim` at ``COPLANAR_TOL``): a resolved offset beyond it raises
+    :class:`DegenerateConfiguration` naming the mark -- also in place of a failure of the
+    reconstruction (when ``reconstruct`` fails, or refuses >= 5 plane marks at
+    ``COPLANAR_TOL_PX``, or the residual is too large), since a false plane is then the
+    likelier explanation.  Returns the reconstruction with the warnings of the plane check
+    and of the face check (:func:`face_orientation_warnings`) added to its own.  budget:
+    checked after the reconstruction and between the plane check's candidates.
+    """
+    try:
+        rec = reconstruct(req.camera, req.initial, req.desired, req.plane)
+        budget.check("after the scaled reconstruction, before the plane check")
+    except ReconstructionFailed:
+        _plane_claim_of(req, None, budget)
+        raise
+    except DegenerateConfiguration as exc:
+        if exc.details.get("field") == "plane":  # >= 5 plane marks fit no homography
+            _plane_claim_of(req, None, budget)
+        raise
+    if not rec.residual_px <= req.max_residual_px:  # also rejects a NaN residual
+        _plane_claim_of(req, rec, budget)
+        raise ReconstructionFailed(
+            f"the two images are not consistent with a rigid motion of a static target: the "
+            f"best scaled reconstruction leaves an RMS reprojection residual of "
+            f"{rec.residual_px:.3g} px (max_residual_px = {req.max_residual_px:g}); check the "
+            "mark correspondences",
+            residual_px=float(rec.residual_px),
+        )
+    notes = _plane_claim_of(req, rec, budget) + face_orientation_warnings(
+        req.initial, req.desired, req.occlusions
+    )
+    if notes:
+        rec = replace(rec, warnings=(*rec.warnings, *notes))
+    return rec
+
+
+def _plane_claim_of(req: PlanRequest, rec: Reconstruction | None, budget: Budget) -> list[str]:
+    """:func:`plane_claim` of the request's ``plane`` marks at ``COPLANAR_TOL``; ``rec``:
+    the reconstruction with every plane mark on the plane, ``None`` when it failed."""
+    return plane_claim(
+        req.camera,
+        req.initial,
+        req.desired,
+        req.plane,
+        rec,
+        req.max_residual_px,
+        COPLANAR_TOL,
+        budget=budget,
+    )
+
+
 def plane_claim(
     camera: Camera,
     initial: np.ndarray,
@@ -57,9 +139,9 @@ def plane_claim(
     plane: Sequence[int] | None,
     coplanar: Reconstruction | None,
     max_residual_px: float,
-    refuse_at: float,
+    refuse_at: float = COPLANAR_TOL,
     warn_at: float = PLANE_WARN_TOL,
-    budget: Any = None,
+    budget: Budget | None = None,
 ) -> list[str]:
     """Check that the marks given as ``plane`` are coplanar; returns the warnings.
 

@@ -22,19 +22,36 @@ The splines are scipy ``CubicSpline`` objects, i.e. ``PPoly`` with coefficients
 ``c (4, N-1, m)``: on ``[t_i, t_{i+1}]``, ``s(t) = Σ_k c[k, i] (t - t_i)^(3-k)`` (local
 variable).  ``boundary="natural"`` (zero second derivative at both ends, the paper's
 choice) or ``"clamped"`` (zero velocity at both ends: the robot starts and stops at rest).
+
+**The splines pass the barriers and the limits** (:func:`feasible_timing`).  The paper
+interpolates the samples and stops there; a cubic piece may leave the image or cross an
+occlusion polygon between two feasible samples.  Every piece is checked
+(:func:`check_splines`): its Bernstein hull must lie in the image (a proof, V1 of §3.5.1)
+and the occlusion distance (eq. 21) must be ``>= ζ`` at ``OCCLUSION_CHECK_POINTS`` points of
+the interval (V2 of §3.5.2).  Where a piece may break a constraint, the exact sample of the
+midpoint configuration is inserted (it passes the potential field's own feasibility test)
+and the law is fitted again, at most ``MAX_SPLINE_REFINEMENTS`` times.  The rest-to-rest law
+is then slowed down uniformly if its splines overshoot a limit.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 from scipy.interpolate import CubicSpline, PPoly
 
+from .barriers import OcclusionConstraint, OcclusionGeometry, border_clearances
+from .camera import Camera
+from .cost_model import UNLIMITED, Budget, check_samples, chunk_rows
+from .errors import PlanningFailed
+from .image_trajectories import image_trajectories
 from .parameterization import camera_twists
+from .potential_field import FieldSettings, feasible_configurations
 
 BOUNDARIES = ("natural", "clamped")
 LAWS = ("rest_to_rest", "constant_speed")
@@ -44,6 +61,10 @@ MIN_GRID_INTERVALS = 8
 #: interval ``Ϋ`` is linear, so the acceleration peaks at its ends up to the slow variation
 #: of ``M(Υ)``; the speed is quadratic and may peak inside.
 LIMIT_CHECK_POINTS = 5
+#: Points per spline interval at which the occlusion constraints are verified.
+OCCLUSION_CHECK_POINTS = 16
+#: Rounds of sample insertion allowed to repair a spline that may break a constraint.
+MAX_SPLINE_REFINEMENTS = 6
 
 
 def sample_times(path: np.ndarray, step: float, frame_period: float) -> np.ndarray:
@@ -54,14 +75,15 @@ def sample_times(path: np.ndarray, step: float, frame_period: float) -> np.ndarr
 
 @dataclass(frozen=True)
 class TimingLaw:
-    """``s*(t)`` and ``ρ(t)``: ``features`` is a CubicSpline of (2n,) pixels
+    """``s*(t)`` and ``ρ(t)`` (eq. 23): ``features`` is a cubic spline of (2n,) pixels
     ``[u1, v1, u2, v2, ...]``, ``rho`` one of (n,) ``Z/d*``; ``times`` (N,) seconds;
-    ``camera`` one of the (6,) ``Υ(t)`` (when the path was given), for the limits."""
+    ``camera`` one of the (6,) ``Υ(t)`` (when the path was given), for the limits.  The
+    splines are scipy ``CubicSpline`` objects, plain ``PPoly`` once :func:`stretched`."""
 
     times: np.ndarray
-    features: CubicSpline
-    rho: CubicSpline
-    camera: CubicSpline | None = None
+    features: PPoly
+    rho: PPoly
+    camera: PPoly | None = None
 
     @property
     def duration(self) -> float:
@@ -255,7 +277,7 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray, limits: TimingLim
 
         def compute_constraint_params(
             self, path: Any, gridpoints: np.ndarray, *args: Any, **kwargs: Any
-        ) -> tuple:
+        ) -> tuple[np.ndarray | None, ...]:
             return a, b, np.zeros_like(a), Fm, g, None, xbound
 
     class _Grid:  # the algorithm reads only the interval of the path parameter
@@ -276,9 +298,7 @@ def stretched(law: TimingLaw, k: float) -> TimingLaw:
     """``law`` slowed down uniformly by ``k``: ``s_k(t) = s(t / k)``, the same curves (the
     coefficients of each cubic piece scaled, ``c[m] / k^(3-m)``)."""
 
-    def scale(sp: CubicSpline | None) -> Any:
-        if sp is None:
-            return None
+    def scale(sp: PPoly) -> PPoly:
         powers = k ** (3.0 - np.arange(4)).reshape((4,) + (1,) * (sp.c.ndim - 1))
         return PPoly.construct_fast(sp.c / powers, sp.x * k, sp.extrapolate, sp.axis)
 
@@ -286,7 +306,7 @@ def stretched(law: TimingLaw, k: float) -> TimingLaw:
         times=law.times * k,
         features=scale(law.features),
         rho=scale(law.rho),
-        camera=scale(law.camera),
+        camera=None if law.camera is None else scale(law.camera),
     )
 
 
@@ -349,3 +369,281 @@ def limit_ratio(peaks: dict[str, Any], limits: TimingLimits) -> float:
         math.sqrt(peaks["acceleration"][1] / limits.max_acceleration[1]),
     ]
     return max(1.0, *r)
+
+
+# -- the splines pass the barriers and the limits -------------------------------------------
+@dataclass(frozen=True)
+class TimingSpec:
+    """The timing law a plan asks for (§4).
+
+    law: one of ``LAWS``; boundary: the end conditions of the ``"constant_speed"`` law (one
+    of ``BOUNDARIES``; the rest-to-rest law is always clamped); step: ε, the length of a
+    full step (Υ units); frame_period: T, the duration of a full step (s); limits: the
+    rest-to-rest law's limits (unused by the constant-speed law).
+    """
+
+    law: str
+    boundary: str
+    step: float
+    frame_period: float
+    limits: TimingLimits
+
+    @property
+    def rest_to_rest(self) -> bool:
+        """Whether the law is the time-optimal one that starts and ends at rest."""
+        return self.law == "rest_to_rest"
+
+    @property
+    def spline_boundary(self) -> str:
+        """The end conditions the splines are fitted with."""
+        return "clamped" if self.rest_to_rest else self.boundary
+
+
+@dataclass(frozen=True)
+class SplineCheck:
+    """What :func:`check_splines` found.
+
+    bad: (N-1,) bools, the intervals whose spline may break a constraint; min_border_px:
+    the smallest distance (pixels) of a mark to the image limits over the samples and the
+    check points; min_occlusion_px: (K,) per occlusion constraint, the smallest signed
+    distance (pixels) over the same.
+    """
+
+    bad: np.ndarray
+    min_border_px: float
+    min_occlusion_px: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class FeasibleTiming:
+    """A timing law whose splines keep every constraint between the samples.
+
+    path: (N, 6) ``Υ_k``; features: (N, n, 2) pixels; rho: (N, n) ``Z/d*`` -- the samples,
+    those inserted to repair the splines included; law: the splines (:class:`TimingLaw`, the
+    rest-to-rest law stretched within its limits); min_border_px, min_occlusion_px: as in
+    :class:`SplineCheck`, of the splines kept; inserted_samples: how many samples were
+    inserted; report: the response's ``diagnostics.timing`` (``law``, ``boundary``,
+    ``stretch``; the rest-to-rest law also its ``limits`` and the ``peaks`` measured by
+    :func:`peak_rates`).
+    """
+
+    path: np.ndarray
+    features: np.ndarray
+    rho: np.ndarray
+    law: TimingLaw
+    min_border_px: float
+    min_occlusion_px: tuple[float, ...]
+    inserted_samples: int
+    report: dict[str, Any]
+
+
+def check_splines(
+    camera: Camera,
+    law: TimingLaw,
+    features: np.ndarray,
+    visibility: bool,
+    occlusions: Sequence[OcclusionConstraint],
+    budget: Budget = UNLIMITED,
+) -> SplineCheck:
+    """Which spline intervals of ``law`` may leave the image or break an occlusion
+    constraint.
+
+    features: (N, n, 2) pixels, the samples ``law`` interpolates; visibility: V1 on (the
+    image limits are checked); occlusions: the V2 constraints.  Image limits: the Bernstein
+    hull of each cubic piece must lie in the image (a proof); occlusions: the distance
+    (eq. 21) at ``OCCLUSION_CHECK_POINTS`` points per interval must be >= ζ.  Also measures
+    the smallest clearances over the samples and those points.  The intervals are checked
+    in chunks (bounded memory, :func:`~.cost_model.chunk_rows`), the budget between them.
+    Raises :class:`PlanningFailed` (``numerical_error``) for non-finite coefficients.
+    """
+    t = law.times
+    coef = law.features.c
+    if not (np.all(np.isfinite(coef)) and np.all(np.isfinite(law.rho.c))):
+        raise PlanningFailed(
+            "the splines have non-finite coefficients (step or frame_period out of a usable range)",
+            reason="numerical_error",
+        )
+    sub = np.linspace(0.0, 1.0, OCCLUSION_CHECK_POINTS + 1)[1:-1]
+    bad = np.zeros(len(t) - 1, dtype=bool)
+    if visibility:
+        lo, hi = bernstein_bounds(law.features)
+        bad |= (lo[:, 0::2] < 0.0).any(axis=1) | (hi[:, 0::2] > camera.width).any(axis=1)
+        bad |= (lo[:, 1::2] < 0.0).any(axis=1) | (hi[:, 1::2] > camera.height).any(axis=1)
+    min_border = float(border_clearances(features, camera.width, camera.height).min())
+    geo = OcclusionGeometry(occlusions) if occlusions else None
+    zeta = np.array([c.min_distance for c in occlusions])
+    min_occ = geo.distances(features).min(axis=0) if geo is not None else np.zeros(0)
+    n = features.shape[1]
+    # temporaries per interval: the m check points' pixels and clearances, and the
+    # polygon-edge arrays of the distances (about 12 float64 of 2 per edge and point)
+    per_interval = len(sub) * 8 * (10 * n + 24 * (len(geo.pt) if geo is not None else 0))
+    rows = chunk_rows(per_interval)
+    for a in range(0, len(t) - 1, rows):
+        budget.check("checking the splines")
+        b = min(a + rows, len(t) - 1)
+        tt = t[a:b, None] + sub[None, :] * np.diff(t[a : b + 1])[:, None]  # (k, m)
+        dense = law.features(tt.ravel()).reshape(tt.shape + features.shape[1:])
+        min_border = min(
+            min_border, float(border_clearances(dense, camera.width, camera.height).min())
+        )
+        if geo is not None:
+            d = geo.distances(dense)  # (k, m, K)
+            bad[a:b] |= (d < zeta).any(axis=(1, 2))
+            min_occ = np.minimum(min_occ, d.min(axis=(0, 1)))
+    return SplineCheck(bad, min_border, tuple(float(v) for v in min_occ))
+
+
+def feasible_timing(
+    camera: Camera,
+    points: np.ndarray,
+    path: np.ndarray,
+    features: np.ndarray,
+    rho: np.ndarray,
+    spec: TimingSpec,
+    field: FieldSettings,
+) -> FeasibleTiming:
+    """The timing law of a camera path whose splines keep every constraint (§4 and the
+    barriers of §3.5 between the samples).
+
+    camera; points: (n, 3) scaled marks ``X*/d*``; path: (N, 6) ``Υ_k`` (``Υ_0 = Υ_i``,
+    ``Υ_{N-1} = 0``); features: (N, n, 2) pixels; rho: (N, n) ``Z/d*``; spec: the law;
+    field: the settings the path was planned with -- the barriers the splines keep
+    (``visibility``, ``occlusions``), the feasibility test of inserted samples and the time
+    ``budget``.
+
+    Fits the law; where a spline interval may break a constraint (:func:`check_splines`),
+    inserts the exact sample of the midpoint configuration (a point of the same
+    piecewise-linear camera path; with the constant-speed law the times of the other samples
+    do not change, the rest-to-rest law re-times the whole path) and fits again, checking
+    every interval, at most ``MAX_SPLINE_REFINEMENTS`` times.  Inserted samples pass the
+    same test as the samples of the potential field (:func:`feasible_configurations`).  The
+    rest-to-rest law is then stretched within its limits (:func:`within_limits`).  Raises
+    :class:`PlanningFailed` with reason ``spline_violation`` when the splines cannot be
+    repaired, ``numerical_error`` when the path cannot be timed.
+    """
+    inserted = 0
+    budget = field.budget
+    for refinement in range(MAX_SPLINE_REFINEMENTS + 1):
+        budget.check("fitting the splines")
+        if spec.rest_to_rest:
+            times = _rest_to_rest_times(path, features, spec.limits)
+        else:
+            times = sample_times(path, spec.step, spec.frame_period)
+        law = timing_law(
+            times, features, rho, spec.spline_boundary, path=path if spec.rest_to_rest else None
+        )
+        check = check_splines(camera, law, features, field.visibility, field.occlusions, budget)
+        if not check.bad.any():
+            kept = FeasibleTiming(
+                path,
+                features,
+                rho,
+                law,
+                check.min_border_px,
+                check.min_occlusion_px,
+                inserted,
+                _report(spec),
+            )
+            return within_limits(kept, spec, budget)
+        if refinement == MAX_SPLINE_REFINEMENTS:
+            break
+        idx = np.flatnonzero(check.bad)
+        check_samples(
+            len(path) + len(idx),
+            features.shape[1],
+            "the path with the samples inserted to keep the splines feasible",
+        )
+        mids = 0.5 * (path[idx] + path[idx + 1])
+        if not feasible_configurations(camera, points, path[0], field, mids).all():
+            break
+        mf, mr = image_trajectories(camera, points, mids)
+        path = np.insert(path, idx + 1, mids, axis=0)
+        features = np.insert(features, idx + 1, mf, axis=0)
+        rho = np.insert(rho, idx + 1, mr, axis=0)
+        inserted += len(idx)
+    raise _spline_violation()
+
+
+def stationary_timing(
+    camera: Camera,
+    path: np.ndarray,
+    features: np.ndarray,
+    rho: np.ndarray,
+    spec: TimingSpec,
+    field: FieldSettings,
+) -> FeasibleTiming:
+    """The timing law of the zero-length plan: its two equal samples (``path`` (2, 6)
+    zeros, ``features`` (2, n, 2), ``rho`` (2, n)) at ``t = 0`` and ``t = T``.
+
+    field: the barriers the splines keep (``visibility``, ``occlusions``); its budget is not
+    checked (the fit of two samples is instant).  No sample can be inserted and no rate is
+    measured (the plan does not move): ``spline_violation`` if the check fails.
+    """
+    times = np.array([0.0, spec.frame_period])
+    law = timing_law(
+        times, features, rho, spec.spline_boundary, path=path if spec.rest_to_rest else None
+    )
+    check = check_splines(camera, law, features, field.visibility, field.occlusions)
+    if check.bad.any():
+        raise _spline_violation()
+    return FeasibleTiming(
+        path,
+        features,
+        rho,
+        law,
+        check.min_border_px,
+        check.min_occlusion_px,
+        0,
+        _report(spec),
+    )
+
+
+def within_limits(
+    timed: FeasibleTiming, spec: TimingSpec, budget: Budget = UNLIMITED
+) -> FeasibleTiming:
+    """``timed`` within the limits of the rest-to-rest law: the rates measured on its
+    splines (:func:`peak_rates`) go into its report, and the law is stretched by the factor
+    ``k >= 1`` (:func:`limit_ratio`) that brings them within ``spec.limits``.  The
+    interpolation is invariant under time scaling (same curve, zero end velocities), so the
+    constraints checked on the splines still hold.  The constant-speed law is returned as
+    it is."""
+    if not spec.rest_to_rest:
+        return timed
+    budget.check("measuring the timing law's rates")
+    law, report = timed.law, dict(timed.report)
+    peaks = peak_rates(law, spec.limits.d_star)
+    k = limit_ratio(peaks, spec.limits)
+    if k > 1.0:
+        # interpolation overshot a limit: slow the whole law down
+        k *= 1.0 + 1e-9
+        law, peaks = stretched(law, k), stretched_peaks(peaks, k)
+        report["stretch"] = k
+    report["peaks"] = peaks
+    return replace(timed, law=law, report=report)
+
+
+def _report(spec: TimingSpec) -> dict[str, Any]:
+    """The ``diagnostics.timing`` report before any rate is measured."""
+    report: dict[str, Any] = {"law": spec.law, "boundary": spec.spline_boundary, "stretch": 1.0}
+    if spec.rest_to_rest:
+        report["limits"] = spec.limits.to_dict()
+    return report
+
+
+def _spline_violation() -> PlanningFailed:
+    return PlanningFailed(
+        "the interpolating spline leaves the image or breaks an occlusion constraint between "
+        "samples and inserting samples did not repair it; try a smaller step",
+        reason="spline_violation",
+    )
+
+
+def _rest_to_rest_times(path: np.ndarray, features: np.ndarray, limits: TimingLimits) -> np.ndarray:
+    """The sample times of the rest-to-rest law (:func:`rest_to_rest_times`), as a planning
+    error when the path cannot be timed."""
+    try:
+        return rest_to_rest_times(path, features, limits)
+    except ValueError as exc:
+        raise PlanningFailed(
+            f"the rest-to-rest timing law failed: {exc}", reason="numerical_error"
+        ) from None

@@ -379,7 +379,7 @@ def test_bad_files_never_print_a_traceback(tmp_path):
 
 def _sent_plans(monkeypatch):
     """The plan requests of ``vsplan simulate`` (not the placement's noise-free one)."""
-    from vsplan.control import servoing
+    from vsplan.control.robot import servoing
 
     original, sent = servoing.fetch_plan, []
 
@@ -439,7 +439,7 @@ def test_simulate_integral_option(capsys):
     """--integral 0 is the proportional law through the filter: on the run where the lag
     matters (occlusion-3-013, evaluation seed 3) it tracks worse than the default; a
     negative gain is refused in one line."""
-    from vsplan.control.evaluation import scene_seed
+    from vsplan.control.experiments.evaluation import scene_seed
 
     scene = str(SCENE_FILES[0].parent / "occlusion-3-013.json")
     noisy = [

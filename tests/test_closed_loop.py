@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vsplan.control.evaluation import _robot, scene_seed
-from vsplan.control.servoing import Perturbation, simulate_scene
-from vsplan.control.simulation import SimulationSettings
+from vsplan.control.experiments.evaluation import _robot, scene_seed
+from vsplan.control.robot.servoing import Perturbation, simulate_scene
+from vsplan.control.robot.simulation import SimulationSettings
 from vsplan.scenes.generator import generate
 
 from conftest import boundary_distance_brute
@@ -51,7 +51,7 @@ def test_the_closed_loop_keeps_the_occlusion_the_open_loop_breaks(scenes, index)
     assert runs[False].episode.outcome == "converged"
     assert _true_clearance(runs[False], scene) < 0.0
     assert _true_clearance(runs[True], scene) >= 0.0
-    assert runs[True].episode.metrics["filter_active_frames"] > 0
+    assert runs[True].episode.metrics.filter_active_frames > 0
     assert runs[True].episode.outcome == "converged"
     for key in ("oMstar", "q_initial"):  # the same robot set-up for both
         a, b = getattr(runs[False].placement, key), getattr(runs[True].placement, key)

@@ -18,18 +18,19 @@ import pinocchio as pin
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vsplan.control.reference_consistency import reference_consistency
-from vsplan.control.robot import damped_pinv_solve, inverse_kinematics, load_ur5
-from vsplan.control.scene_placement import place_scene
-from vsplan.control.servoing import (
+from vsplan.control.experiments.reference_consistency import reference_consistency
+from vsplan.control.laws.tracking_law import Gain, PlannedTracker
+from vsplan.control.robot.robot import damped_pinv_solve, inverse_kinematics, load_ur5
+from vsplan.control.robot.scene_placement import place_scene
+from vsplan.control.robot.servoing import (
     Perturbation,
     SceneTruth,
     _straight_poses,
     fetch_plan,
+    reference_plane,
     simulate_scene,
 )
-from vsplan.control.simulation import SimulationSettings, run_episode
-from vsplan.control.tracking_law import Gain, PlannedTracker
+from vsplan.control.robot.simulation import SimulationSettings, run_episode
 from vsplan.planner.camera import Camera
 from vsplan.planner.interaction_matrix import interaction_matrix
 
@@ -138,7 +139,7 @@ def test_classical_ibvs_decays_exponentially_near_the_goal(robot):
     rate = -np.log(err[i1] / err[i0]) / (ep.times[i1] - ep.times[i0])
     # the zero-order hold at 25 Hz turns λ into -ln(1 - λT)/T = 2.09 for λ = 2
     assert rate == pytest.approx(-np.log(1 - lam * 0.04) / 0.04, rel=0.05)
-    assert ep.metrics["max_tracking_error_px"] is None  # no reference trajectory
+    assert ep.metrics.max_tracking_error_px is None  # no reference trajectory
 
 
 @pytest.mark.parametrize("interaction", ["current", "mean"])
@@ -147,7 +148,7 @@ def test_classical_variants_converge_on_a_small_motion(robot, interaction):
     m = simulate_scene(
         scene, controller="classical", interaction=interaction, robot=robot
     ).episode.metrics
-    assert m["converged"] and m["final_error_px"] < 0.5
+    assert m.converged and m.final_error_px < 0.5
 
 
 def test_feed_forward_is_the_plans_own_camera_velocity():
@@ -196,7 +197,7 @@ def test_a_constant_twist_moves_the_camera_by_its_exponential(robot):
         reference_end=0.0,
     )
     start = placement.oMstar * truth.initial
-    expected = start * pin.exp6(pin.Motion(twist * ep.metrics["duration_s"]))
+    expected = start * pin.exp6(pin.Motion(twist * ep.metrics.duration_s))
     data = robot.create_data()
     reached = robot.camera_placement(data, ep.q[-1])
     err = pin.log6(expected.actInv(reached)).vector
@@ -213,12 +214,12 @@ def test_every_scene_is_tracked_without_noise(noise_free_runs, name):
     scene = load_scene(name)
     run = noise_free_runs[name]
     m = run.episode.metrics
-    assert m["converged"] and m["final_error_px"] < 0.5
-    assert m["max_tracking_error_px"] < 1.0
-    assert m["min_border_px"] >= 0.0
-    for got, occ in zip(m["min_occlusion_px"], scene["occlusions"], strict=True):
+    assert m.converged and m.final_error_px < 0.5
+    assert m.max_tracking_error_px < 1.0
+    assert m.min_border_px >= 0.0
+    for got, occ in zip(m.min_occlusion_px, scene["occlusions"], strict=True):
         assert got >= occ["min_distance"]
-    assert np.isfinite(m["camera_path_ratio"])
+    assert np.isfinite(m.camera_path_ratio)
 
 
 @pytest.mark.parametrize("name", SCENE_NAMES[:4])
@@ -258,8 +259,8 @@ def perturbed_runs(robot):
 @pytest.mark.parametrize("name", SCENE_NAMES)
 def test_noise_and_calibration_error_still_converge(perturbed_runs, name):
     m = perturbed_runs[name].episode.metrics
-    assert m["converged"]  # final error < converge_px = 1.5 px
-    assert m["min_border_px"] >= 0.0
+    assert m.converged  # final error < converge_px = 1.5 px
+    assert m.min_border_px >= 0.0
 
 
 #: With a 5 % calibration error the planned image trajectories are those of a distorted
@@ -286,7 +287,7 @@ _INCONSISTENT = {"occlusion-3-013"}
     ],
 )
 def test_noise_and_calibration_error_track_within_5_px(perturbed_runs, name):
-    assert perturbed_runs[name].episode.metrics["max_tracking_error_px"] < 5.0
+    assert perturbed_runs[name].episode.metrics.max_tracking_error_px < 5.0
 
 
 def test_the_exception_is_a_reference_no_rigid_motion_reproduces_within_5_px(perturbed_runs):
@@ -305,14 +306,14 @@ def test_the_exception_is_a_reference_no_rigid_motion_reproduces_within_5_px(per
             minimax_from_px=np.inf,
         )
         assert bound.lsq_px >= 5.0
-        assert perturbed_runs[name].episode.metrics["max_tracking_error_px"] >= bound.lsq_px
+        assert perturbed_runs[name].episode.metrics.max_tracking_error_px >= bound.lsq_px
 
 
 def test_the_minimax_pose_is_a_local_minimax_and_beats_least_squares():
     """An image of the true target with one mark pushed 12 px: least squares spreads the
     push over every mark; the minimax search from there lowers the worst mark, and no
     small random move of its pose lowers it further (a local min of the max)."""
-    from vsplan.control.reference_consistency import _minimax
+    from vsplan.control.experiments.reference_consistency import _minimax
 
     truth = SceneTruth.from_scene(load_scene("occlusion-3-013"))
     t0 = np.array([0.02, -0.01, -0.05])
@@ -364,7 +365,7 @@ def test_reference_consistency_refuses_mismatched_shapes():
 def test_the_exception_stays_within_8_px(perturbed_runs):
     assert _INCONSISTENT <= set(SCENE_NAMES)
     for name in _INCONSISTENT:
-        assert perturbed_runs[name].episode.metrics["max_tracking_error_px"] < 8.0
+        assert perturbed_runs[name].episode.metrics.max_tracking_error_px < 8.0
 
 
 def test_one_frame_latency_is_modelled_and_still_tracks(robot):
@@ -375,8 +376,8 @@ def test_one_frame_latency_is_modelled_and_still_tracks(robot):
     # the controller got the previous frame's image (the first: the camera at rest)
     np.testing.assert_array_equal(ep.measured[1:], ep.features[:-1])
     np.testing.assert_array_equal(ep.measured[0], ep.features[0])
-    assert ep.metrics["converged"]
-    assert ep.metrics["max_tracking_error_px"] < 1.0
+    assert ep.metrics.converged
+    assert ep.metrics.max_tracking_error_px < 1.0
 
 
 def test_depth_error_reaches_the_controller(robot):
@@ -385,8 +386,8 @@ def test_depth_error_reaches_the_controller(robot):
     off = simulate_scene(
         scene, robot=robot, perturbation=Perturbation(depth_error=0.3)
     ).episode.metrics
-    assert off["converged"]
-    assert off["max_tracking_error_px"] > 2 * exact["max_tracking_error_px"]
+    assert off.converged
+    assert off.max_tracking_error_px > 2 * exact.max_tracking_error_px
 
 
 def test_frame_feedforward_does_not_overshoot_at_the_plan_end(robot):
@@ -395,7 +396,7 @@ def test_frame_feedforward_does_not_overshoot_at_the_plan_end(robot):
     scene = load_scene("paper-like")
     frame = simulate_scene(scene, robot=robot).episode.metrics
     instant = simulate_scene(scene, robot=robot, feedforward="instant").episode.metrics
-    assert instant["max_tracking_error_px"] > 1.0 > 0.5 > frame["max_tracking_error_px"]
+    assert instant.max_tracking_error_px > 1.0 > 0.5 > frame.max_tracking_error_px
 
 
 def test_image_velocity_is_the_interaction_matrix_times_the_twist(robot, noise_free_runs):
@@ -435,7 +436,7 @@ def test_joint_limits_bind_and_are_reported(robot):
         lo[5] = mid
     narrow = dataclasses.replace(robot, q_min=lo, q_max=hi)
     truth = SceneTruth.from_scene(scene)
-    law = PlannedTracker(run.plan, truth.camera, truth.d_star(run.plan.reconstruction["plane"]))
+    law = PlannedTracker(run.plan, truth.camera, truth.d_star(reference_plane(run.plan)))
     ep = run_episode(
         narrow,
         run.placement,
@@ -447,8 +448,8 @@ def test_joint_limits_bind_and_are_reported(robot):
         SimulationSettings(),
         run.plan.duration,
     )
-    assert ep.metrics["position_limit_steps"] > 0
-    assert abs(ep.metrics["joint_limit_margin_rad"]) < 1e-9
+    assert ep.metrics.position_limit_steps > 0
+    assert abs(ep.metrics.joint_limit_margin_rad) < 1e-9
     assert np.all(ep.q[:, 5] <= hi[5] + 1e-12) and np.all(ep.q[:, 5] >= lo[5] - 1e-12)
 
 
@@ -458,7 +459,7 @@ def test_classical_ibvs_loses_the_marks_on_the_paper_like_scene(robot):
     m = simulate_scene(
         load_scene("paper-like"), controller="classical", robot=robot
     ).episode.metrics
-    assert not m["converged"] and m["min_border_px"] < 0
+    assert not m.converged and m.min_border_px < 0
 
 
 def test_bad_settings_are_clear_errors():
@@ -576,7 +577,7 @@ def test_importing_the_cli_loads_no_heavy_module():
 
 
 def test_demo_reproduces_the_papers_three_cases(tmp_path):
-    from vsplan.control.demo import run_demo
+    from vsplan.control.experiments.demo import run_demo
 
     rows = {r["case"]: r for r in run_demo(tmp_path, progress=sys.stderr)}
     zeta = load_scene("paper-like")["occlusions"][0]["min_distance"]
@@ -616,7 +617,7 @@ def test_placement_is_the_scenes_for_every_controller_and_perturbation(robot):
     images), not from the plan or the controller under test: the same ``oMstar`` and
     ``q_initial`` for the planned law (closed and open loop), classical IBVS and any
     perturbation, and the one found from the noise-free plan's camera path directly."""
-    from vsplan.control import servoing
+    from vsplan.control.robot import servoing
 
     scene = load_scene("occlusion-3-006")
     servoing._PLACEMENTS.clear()
@@ -647,7 +648,7 @@ def test_placement_is_the_scenes_for_every_controller_and_perturbation(robot):
             "occlusions": scene["occlusions"],
         }
     )
-    d = truth_of(scene, clean.reconstruction["plane"]).d_star
+    d = truth_of(scene, list(reference_plane(clean))).d_star
     ups = clean.camera_path
     idx = sorted(set(range(0, len(ups), 3)) | {len(ups) - 1})
     expected = place_scene(
@@ -701,13 +702,13 @@ def test_executed_speed_and_acceleration_are_those_of_the_camera_poses(robot):
         np.linalg.norm(acc[:, :3], axis=1).max(),
         np.linalg.norm(acc[:, 3:], axis=1).max(),
     ]
-    np.testing.assert_allclose(m["max_camera_speed"], speed, rtol=1e-3)
-    np.testing.assert_allclose(m["max_camera_acceleration"], acceleration, rtol=1e-3)
+    np.testing.assert_allclose(m.max_camera_speed, speed, rtol=1e-3)
+    np.testing.assert_allclose(m.max_camera_acceleration, acceleration, rtol=1e-3)
     np.testing.assert_allclose(ep.executed_twists[:-1], frames, atol=2e-3)
     # the executed twist is the commanded one here (no joint limit bound)
-    assert m["velocity_limit_steps"] == m["position_limit_steps"] == 0
+    assert m.velocity_limit_steps == m.position_limit_steps == 0
     np.testing.assert_allclose(ep.executed_twists, ep.twists, atol=1e-4)
-    assert m["replans"] == 0 and m["filter_active_frames"] > 0
+    assert m.replans == 0 and m.filter_active_frames > 0
 
 
 class _Step:
@@ -754,9 +755,9 @@ def test_the_acceleration_limit_ramps_a_step_of_the_twist(robot):
     )
     np.testing.assert_allclose(ep.twists[:-1], expected, atol=1e-12)
     # limited while a part is still ramping: frames 0-6 (linear), 0-8 (angular)
-    assert ep.metrics["acceleration_limited_frames"] == 9
-    np.testing.assert_allclose(ep.metrics["max_camera_acceleration"], [a, alpha], rtol=1e-4)
-    np.testing.assert_allclose(ep.metrics["max_camera_speed"], [v, w], rtol=1e-4)
+    assert ep.metrics.acceleration_limited_frames == 9
+    np.testing.assert_allclose(ep.metrics.max_camera_acceleration, [a, alpha], rtol=1e-4)
+    np.testing.assert_allclose(ep.metrics.max_camera_speed, [v, w], rtol=1e-4)
     free = run_episode(
         robot,
         placement,
@@ -767,8 +768,8 @@ def test_the_acceleration_limit_ramps_a_step_of_the_twist(robot):
         [],
         SimulationSettings(**common),
     )
-    assert free.metrics["acceleration_limited_frames"] == 0
-    np.testing.assert_allclose(free.metrics["max_camera_acceleration"], [v / T, w / T], rtol=1e-4)
+    assert free.metrics.acceleration_limited_frames == 0
+    np.testing.assert_allclose(free.metrics.max_camera_acceleration, [v / T, w / T], rtol=1e-4)
 
 
 def test_the_acceleration_limit_bounds_every_twist_change_of_an_episode(robot):
@@ -793,12 +794,12 @@ def test_the_acceleration_limit_bounds_every_twist_change_of_an_episode(robot):
     assert dv.max() <= lin * 0.04 * (1 + 1e-12) and dw.max() <= ang * 0.04 * (1 + 1e-12)
     fv, fw = changes(free.episode)
     assert fv.max() > lin * 0.04 * 1.5 or fw.max() > ang * 0.04 * 1.5
-    assert limited.episode.metrics["acceleration_limited_frames"] > 0
-    assert free.episode.metrics["acceleration_limited_frames"] == 0
+    assert limited.episode.metrics.acceleration_limited_frames > 0
+    assert free.episode.metrics.acceleration_limited_frames == 0
     # the executed motion follows the commanded one: its accelerations stay at the limit
-    a, alpha = limited.episode.metrics["max_camera_acceleration"]
+    a, alpha = limited.episode.metrics.max_camera_acceleration
     assert a <= lin * 1.01 and alpha <= ang * 1.01
-    assert limited.episode.metrics["converged"]
+    assert limited.episode.metrics.converged
     with pytest.raises(ValueError, match="max_acceleration"):
         SimulationSettings(max_acceleration=(0.5, 0.0))
     with pytest.raises(ValueError, match="max_acceleration"):
@@ -809,7 +810,7 @@ def test_the_closed_loop_filters_the_planned_law_only(robot, monkeypatch):
     """Closed loop (the default): the plan's tracker runs through the safety filter, which
     changes some twists on a perturbed occlusion scene (counted); open loop it never does,
     and classical IBVS is never filtered."""
-    from vsplan.control import safety_filter
+    from vsplan.control.laws import safety_filter
 
     calls = []
     original = safety_filter.SafetyFilter.twist
@@ -828,9 +829,9 @@ def test_the_closed_loop_filters_the_planned_law_only(robot, monkeypatch):
         scene, robot=robot, controller="classical", perturbation=pert
     ).episode
     assert n_closed == len(closed.times) - 1 == len(calls)  # every frame but the last
-    assert closed.metrics["filter_active_frames"] > 0
-    assert opened.metrics["filter_active_frames"] == 0
-    assert classical.metrics["filter_active_frames"] == 0
+    assert closed.metrics.filter_active_frames > 0
+    assert opened.metrics.filter_active_frames == 0
+    assert classical.metrics.filter_active_frames == 0
     changed = np.abs(closed.twists[: len(opened.twists)] - opened.twists[: len(closed.twists)])
     assert changed.max() > 1e-6
 
@@ -839,7 +840,7 @@ def _recording_fetch(monkeypatch, reject=0, code="reconstruction_failed"):
     """Record the requests ``simulate_scene`` sends for its plan (the noise-free request of
     the placement passes through unrecorded); refuse the first ``reject`` ones."""
     from vsplan.client import PlanRejected
-    from vsplan.control import servoing
+    from vsplan.control.robot import servoing
 
     original = servoing.fetch_plan
     sent = []
@@ -885,7 +886,7 @@ def test_a_refused_reconstruction_is_planned_again_from_a_new_image_at_rest(robo
     sigma, seed = 0.7, 4
     sent = _recording_fetch(monkeypatch, reject=2)
     run = simulate_scene(scene, robot=robot, perturbation=Perturbation(noise_px=sigma, seed=seed))
-    assert run.episode.metrics["remeasured"] == 2 and len(sent) == 3
+    assert run.episode.metrics.remeasured == 2 and len(sent) == 3
     # the noise draws in order: initial, desired, then each new initial image
     rng = np.random.default_rng(seed)
     draws = [rng.normal(0.0, sigma, (n, 2)) for _ in range(4)]
@@ -894,7 +895,7 @@ def test_a_refused_reconstruction_is_planned_again_from_a_new_image_at_rest(robo
     for k, req in enumerate(sent):
         np.testing.assert_allclose(req["initial"], px_i + draws[0 if k == 0 else k + 1], atol=1e-6)
         np.testing.assert_allclose(req["desired"], px_d + draws[1], atol=1e-6)
-    assert run.episode.metrics["converged"]
+    assert run.episode.metrics.converged
     # three new frames at most
     sent = _recording_fetch(monkeypatch, reject=10)
     with pytest.raises(PlanRejected):

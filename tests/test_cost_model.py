@@ -8,7 +8,7 @@ import numpy as np
 import orjson
 import pytest
 
-from vsplan.planner import pipeline
+from vsplan.planner import pipeline, timing_law
 from vsplan.planner.cost_model import (
     MAX_NLP_SIZE,
     MAX_RESPONSE_BYTES,
@@ -20,8 +20,10 @@ from vsplan.planner.cost_model import (
 )
 from vsplan.planner.errors import PlanningFailed, TooExpensive
 from vsplan.planner.path_refinement import densify
-from vsplan.planner.pipeline import PlanRequest, field_settings, plan
+from vsplan.planner.pipeline import field_settings, plan
+from vsplan.planner.plane_check import accepted_reconstruction
 from vsplan.planner.potential_field import FieldSettings, plan_camera_path
+from vsplan.planner.request import PlanRequest
 
 from conftest import load_scene, request_of
 
@@ -123,7 +125,7 @@ def test_a_path_beyond_the_response_cap_is_refused_before_the_field(monkeypatch)
 
 def test_the_field_stops_at_the_sample_cap_as_it_grows():
     req = PlanRequest.from_dict(request_of(load_scene("paper-like")))
-    rec = pipeline._reconstruction(req)
+    rec = accepted_reconstruction(req)
     from vsplan.planner.parameterization import upsilon_from_pose
 
     ups0 = upsilon_from_pose(rec.rotation, rec.translation)
@@ -154,7 +156,7 @@ def test_a_refine_above_the_nlp_limit_is_refused_before_any_work(monkeypatch):
     def must_not_run(*a, **k):
         raise AssertionError("the reconstruction ran")
 
-    monkeypatch.setattr(pipeline, "_reconstruction", must_not_run)
+    monkeypatch.setattr(pipeline, "accepted_reconstruction", must_not_run)
     scene = load_scene("paper-like")
     occ = scene["occlusions"] * (MAX_NLP_SIZE // 8)
     with pytest.raises(TooExpensive) as info:
@@ -186,7 +188,7 @@ def test_the_chunked_spline_check_equals_the_unchunked_one(monkeypatch):
     for name in ("occlusion-3-013", "paper-like", "mixed-1-004"):
         req = request_of(load_scene(name))
         whole = plan(req)
-        monkeypatch.setattr(pipeline, "chunk_rows", lambda _: 1)
+        monkeypatch.setattr(timing_law, "chunk_rows", lambda _: 1)
         chunked = plan(req)
         monkeypatch.undo()
         np.testing.assert_array_equal(whole.features, chunked.features)

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from vsplan.control.evaluation import METHODS, evaluate, evaluate_scene, summarise
+from vsplan.control.experiments.evaluation import METHODS, evaluate, evaluate_scene, summarise
 from vsplan.planner.pipeline import plan
 from vsplan.scenes import GENERATOR_KINDS, planner_view
 from vsplan.scenes.generator import generate, write
@@ -84,7 +84,7 @@ def test_generated_scenes_plan():
 
 def test_evaluate_scene_rows_and_success_definition():
     (scene,) = generate(1, 4, "occlusion")
-    rows = {m: evaluate_scene(scene, m) for m in ("straight_line", "planner_rescue")}
+    rows = {m: evaluate_scene(scene, m).to_dict() for m in ("straight_line", "planner_rescue")}
     good = rows["planner_rescue"]
     assert good["success"] and good["converged"] and good["in_view"] and good["occlusion_free"]
     assert good["min_occlusion_px"][0] >= scene["occlusions"][0]["min_distance"]
@@ -98,8 +98,8 @@ def test_evaluate_scene_rows_and_success_definition():
 def test_occlusion_margin_is_planned_but_success_judged_on_the_scenes_zeta():
     (scene,) = generate(1, 4, "occlusion")
     zeta = scene["occlusions"][0]["min_distance"]
-    plain = evaluate_scene(scene, "planner_rescue")
-    wide = evaluate_scene(scene, "planner_rescue", occlusion_margin_px=4.0)
+    plain = evaluate_scene(scene, "planner_rescue").to_dict()
+    wide = evaluate_scene(scene, "planner_rescue", occlusion_margin_px=4.0).to_dict()
     assert plain["success"] and wide["success"]
     # the executed motion keeps (about) the extra margin: tracking errors are ~0.2 px here
     assert wide["min_occlusion_px"][0] >= zeta + 3.0
@@ -111,17 +111,19 @@ def test_parallel_evaluation_equals_the_sequential_one(tmp_path):
     methods = ("ibvs_desired", "planner_rescue")
     seq = evaluate(paths, methods, jobs=1)
     par = evaluate(paths, methods, jobs=2)
-    strip = [{k: v for k, v in r.items() if k not in ("wall_s", "plan_ms")} for r in seq]
-    assert strip == [{k: v for k, v in r.items() if k not in ("wall_s", "plan_ms")} for r in par]
+    strip = [{k: v for k, v in r.to_dict().items() if k not in ("wall_s", "plan_ms")} for r in seq]
+    assert strip == [
+        {k: v for k, v in r.to_dict().items() if k not in ("wall_s", "plan_ms")} for r in par
+    ]
     summary = summarise(seq)
     total = [s for s in summary if s["kind"] == "all" and s["method"] == "planner_rescue"][0]
     assert total["scenes"] == 2 and total["success"] == sum(
-        r["success"] for r in seq if r["method"] == "planner_rescue"
+        r.success for r in seq if r.method == "planner_rescue"
     )
 
 
 def test_scene_seeds_pair_the_methods_and_differ_between_scenes():
-    from vsplan.control.evaluation import scene_seed
+    from vsplan.control.experiments.evaluation import scene_seed
 
     assert scene_seed(0, "mixed-1-000") == scene_seed(0, "mixed-1-000")
     assert len({scene_seed(0, f"mixed-1-{k:03d}") for k in range(50)}) == 50
@@ -251,8 +253,8 @@ def _scaled(scene: dict, k: float) -> dict:
 def test_a_placement_failure_is_its_own_outcome():
     """A target 5 times farther (the same images, so the same plans) is out of the UR5's
     reach: every method of that scene fails as ``no_placement``, not ``no_plan``."""
-    from vsplan.control.evaluation import report_markdown
-    from vsplan.control.servoing import PlacementFailed, simulate_scene
+    from vsplan.control.experiments.evaluation import report_markdown
+    from vsplan.control.robot.servoing import PlacementFailed, simulate_scene
 
     from conftest import load_scene
 
@@ -264,10 +266,10 @@ def test_a_placement_failure_is_its_own_outcome():
         evaluate_scene(far, m) for m in ("planner_rescue", "ibvs_desired", "planner_closed_loop")
     ]
     for r in rows:
-        assert r["outcome"] == "no_placement" and r["error"].startswith("placement:")
-        assert not r["success"]
+        assert r.outcome == "no_placement" and r.error.startswith("placement:")
+        assert not r.success
     near = evaluate_scene(load_scene("mixed-1-007"), "planner_rescue")
-    assert near["success"] and near["outcome"] == "converged" and near["error"] is None
+    assert near.success and near.outcome == "converged" and near.error is None
     summary = summarise([*rows, near])
     total = {s["method"]: s for s in summary if s["kind"] == "all"}
     assert total["planner_rescue"]["no_placement"] == 1
@@ -287,7 +289,7 @@ def test_planner_closed_loop_on_a_shipped_scene():
 
     scene = load_scene("occlusion-3-000")
     rows = {
-        m: evaluate_scene(scene, m, noise_px=0.5, calibration_error=0.05, seed=1)
+        m: evaluate_scene(scene, m, noise_px=0.5, calibration_error=0.05, seed=1).to_dict()
         for m in ("planner_rescue", "planner_closed_loop")
     }
     closed = rows["planner_closed_loop"]

@@ -9,18 +9,18 @@ import math
 import numpy as np
 import pytest
 
-from vsplan.control.evaluation import _robot, scene_seed
-from vsplan.control.reference_consistency import reference_consistency
-from vsplan.control.safety_filter import SafetyFilter
-from vsplan.control.servoing import (
+from vsplan.control.experiments.evaluation import _robot, scene_seed
+from vsplan.control.experiments.reference_consistency import reference_consistency
+from vsplan.control.laws.safety_filter import SafetyFilter
+from vsplan.control.laws.tracking_law import Gain, PlannedTracker
+from vsplan.control.robot.servoing import (
     Perturbation,
     SceneTruth,
     closed_loop_integral,
     fetch_plan,
     simulate_scene,
 )
-from vsplan.control.simulation import SimulationSettings
-from vsplan.control.tracking_law import Gain, PlannedTracker
+from vsplan.control.robot.simulation import SimulationSettings
 from vsplan.planner.camera import Camera
 from vsplan.planner.interaction_matrix import interaction_matrix
 
@@ -254,9 +254,9 @@ def test_integral_action_removes_the_lag_of_a_wrong_interaction_matrix():
         every=2,
         minimax_from_px=np.inf,
     ).lsq_px
-    p_err = runs[0.0].episode.metrics["max_tracking_error_px"]
-    pi_err = runs[None].episode.metrics["max_tracking_error_px"]
+    p_err = runs[0.0].episode.metrics.max_tracking_error_px
+    pi_err = runs[None].episode.metrics.max_tracking_error_px
     assert p_err > floor + 1.0
     assert pi_err < floor + 0.5
     for run in runs.values():
-        assert run.episode.metrics["converged"] and run.episode.metrics["min_border_px"] > 0
+        assert run.episode.metrics.converged and run.episode.metrics.min_border_px > 0

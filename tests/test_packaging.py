@@ -43,12 +43,21 @@ def test_wheel_contains_the_namespace_sub_packages(wheel):
         "vsplan/server/cli.py",
         "vsplan/cli/__init__.py",
         "vsplan/control/__init__.py",
-        "vsplan/control/robot.py",
+        "vsplan/control/laws/tracking_law.py",
+        "vsplan/control/robot/robot.py",
+        "vsplan/control/experiments/evaluation.py",
         "vsplan/client/__init__.py",
         "vsplan/scenes/paper-like.json",
     ):
         assert must in names, must
     assert not any(n.startswith(("planner/", "server/", "control/", "tests/")) for n in names)
+    # every module of every sub-package (a sub-package missing from pyproject's list of
+    # packages would be left out of the wheel although the editable install imports it)
+    for folder in ("planner", "server", "control", "client", "scenes", "cli"):
+        for module in (ROOT / folder).rglob("*.py"):
+            rel = module.relative_to(ROOT).as_posix()
+            if "__pycache__" not in rel and not rel.startswith("client/build/"):
+                assert f"vsplan/{rel}" in names, rel
     entry = [n for n in names if n.endswith("entry_points.txt")]
     text = zipfile.ZipFile(wheel).read(entry[0]).decode()
     assert "vsplan = vsplan.cli:main" in text

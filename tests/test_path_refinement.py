@@ -25,7 +25,8 @@ from vsplan.planner.path_refinement import (
     soft_polygon_distance,
     solve_path,
 )
-from vsplan.planner.pipeline import PlanRequest, plan
+from vsplan.planner.pipeline import plan
+from vsplan.planner.request import PlanRequest
 
 from conftest import SCENE_NAMES, assert_constraints_hold, load_scene, request_of, truth_of
 
@@ -203,14 +204,14 @@ def test_refine_lowers_the_cost_where_a_barrier_bends_the_path(name):
     base = _planned(name)
     p = _planned(name, refine=True)
     r = p.diagnostics.refinement
-    assert r["kind"] == "refine" and r["success"]
+    assert r.kind == "refine" and r.solve.success
     straight = smoothness_cost(np.linspace(base.camera_path[0], np.zeros(6), KNOTS + 2), 0.1)
-    bent = r["cost_before"] > straight * (1 + 1e-6)
+    bent = r.solve.cost_before > straight * (1 + 1e-6)
     if bent:
-        assert p.method == "refined" and r["accepted"]
-        assert r["cost_after"] < r["cost_before"]
+        assert p.method == "refined" and r.accepted
+        assert r.solve.cost_after < r.solve.cost_before
     else:  # already the straight, evenly spaced line: nothing to lower
-        assert p.method == "potential_field" and not r["accepted"]
+        assert p.method == "potential_field" and not r.accepted
     assert_constraints_hold(p, scene, factor=4)
     _assert_true_projections(p, scene)
 
@@ -219,7 +220,7 @@ def test_refine_lowers_the_cost_where_a_barrier_bends_the_path(name):
 def test_rescue_plans_every_scene_when_the_field_runs_out(name):
     scene = load_scene(name)
     p = _planned(name, max_iterations=5)
-    assert p.method == "rescued" and p.diagnostics.refinement["accepted"]
+    assert p.method == "rescued" and p.diagnostics.refinement.accepted
     assert any("rescue" in w for w in p.warnings)
     assert_constraints_hold(p, scene, factor=4)
     _assert_true_projections(p, scene)

@@ -178,7 +178,7 @@ def test_max_iterations_reached_is_a_planning_failure_without_rescue(req):
 def test_max_iterations_reached_is_rescued_by_default(req):
     req["max_iterations"] = 10
     p = plan(req)
-    assert p.method == "rescued" and p.diagnostics.refinement["accepted"]
+    assert p.method == "rescued" and p.diagnostics.refinement.accepted
     assert p.diagnostics.iterations == 10
 
 

@@ -16,8 +16,12 @@ from vsplan.planner import plan
 from vsplan.planner.barriers import OcclusionConstraint
 from vsplan.planner.camera import Camera
 from vsplan.planner.errors import DegenerateConfiguration
-from vsplan.planner.pipeline import COPLANAR_TOL
-from vsplan.planner.plane_check import PLANE_WARN_TOL, face_orientation_warnings, signed_area
+from vsplan.planner.plane_check import (
+    COPLANAR_TOL,
+    PLANE_WARN_TOL,
+    face_orientation_warnings,
+    signed_area,
+)
 from vsplan.planner.scaled_reconstruction import measure_plane_offset, reconstruct
 
 from conftest import SCENE_NAMES, exact_scene, load_scene, request_of, truth_of

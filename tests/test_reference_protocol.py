@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from vsplan.client import Plan as SdkPlan
-from vsplan.control.tracking_law import Gain, PlannedTracker, ReferenceTrajectory
+from vsplan.control.laws.tracking_law import Gain, PlannedTracker, ReferenceTrajectory
 from vsplan.planner import plan
 from vsplan.planner.camera import Camera
 
@@ -74,30 +74,56 @@ def test_the_tracker_follows_the_planners_plan_without_the_sdk(plans):
         np.testing.assert_allclose(a.twist(t, s), b.twist(t, s), rtol=1e-9, atol=1e-12)
 
 
+def _package(path: Path) -> str:
+    """The package a module file belongs to: ``control/laws/x.py`` is in
+    ``vsplan.control.laws`` (the top-level folders are ``vsplan``'s sub-packages)."""
+    return ".".join(["vsplan", *path.relative_to(ROOT).parent.parts])
+
+
 def _imports(path: Path) -> set[str]:
+    """Every module name ``path`` imports, relative imports resolved against its package;
+    ``from a import b`` counts as ``a`` and ``a.b`` (``b`` may be a module)."""
+    package = _package(path).split(".")
     names = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.ImportFrom):
-            names.add(("." * node.level) + (node.module or ""))
+            base = node.module or ""
+            if node.level:
+                up = package[: len(package) - (node.level - 1)]
+                base = ".".join(up + ([base] if base else []))
+            names.add(base)
+            names.update(f"{base}.{a.name}" for a in node.names)
         elif isinstance(node, ast.Import):
             names.update(a.name for a in node.names)
     return names
 
 
+def _within(name: str, *packages: str) -> bool:
+    return any(name == p or name.startswith(p + ".") for p in packages)
+
+
 def test_the_control_laws_import_neither_the_sdk_nor_the_simulator():
-    for law in ("tracking_law.py", "safety_filter.py"):
-        names = _imports(ROOT / "control" / law)
-        assert not any(n.startswith("vsplan.client") for n in names), (law, names)
-        assert not any(
-            n.lstrip(".").split(".")[0] in ("simulation", "robot", "servoing")
-            for n in names
-            if n.startswith(".")
-        ), (law, names)
-        assert not any(n.startswith(("vsplan.control.simulation", "pinocchio")) for n in names)
+    laws = sorted((ROOT / "control" / "laws").glob("*.py"))
+    assert {p.name for p in laws} >= {"__init__.py", "tracking_law.py", "safety_filter.py"}
+    for law in laws:
+        for n in _imports(law):
+            assert not _within(n, "vsplan.client"), (law, n)
+            assert not _within(
+                n, "vsplan.control.robot", "vsplan.control.experiments", "pinocchio"
+            ), (law, n)
+
+
+def test_the_simulated_robot_imports_no_experiment():
+    robot = sorted((ROOT / "control" / "robot").glob("*.py"))
+    assert {p.name for p in robot} >= {"__init__.py", "simulation.py", "servoing.py"}
+    for path in robot:
+        for n in _imports(path):
+            assert not _within(
+                n, "vsplan.control.experiments", "vsplan.control.cli", "vsplan.server"
+            ), (path, n)
 
 
 def test_the_planner_imports_no_other_vsplan_package():
     for path in sorted((ROOT / "planner").glob("*.py")):
         for n in _imports(path):
-            assert not n.startswith("vsplan.") or n.startswith("vsplan.planner"), (path, n)
-            assert not n.startswith(".."), (path, n)  # no relative way out of the package
+            assert not _within(n, "vsplan") or _within(n, "vsplan.planner"), (path, n)

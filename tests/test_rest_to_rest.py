@@ -292,10 +292,10 @@ def test_a_noise_clearance_that_blocks_the_field_falls_back_to_the_base_clearanc
     req = PlanRequest.from_dict(request_of(scene, noise_px=2.0))
     from vsplan.planner.errors import PlanningFailed
     from vsplan.planner.parameterization import upsilon_from_pose
-    from vsplan.planner.pipeline import _reconstruction
+    from vsplan.planner.plane_check import accepted_reconstruction
     from vsplan.planner.potential_field import plan_camera_path
 
-    rec = _reconstruction(req)
+    rec = accepted_reconstruction(req)
     with pytest.raises(PlanningFailed) as info:
         plan_camera_path(
             req.camera,

@@ -1,4 +1,4 @@
-"""The safety filter (``vsplan.control.safety_filter``).
+"""The safety filter (``vsplan.control.laws.safety_filter``).
 
 The rows are checked against the barriers' own clearances (finite differences, a brute
 force step along the predicted image motion), the QP against scipy's SLSQP on the same
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from vsplan.control.safety_filter import FilterSettings, SafetyFilter, solve_filter_qp
-from vsplan.control.tracking_law import ClassicalIBVS, Gain
+from vsplan.control.laws.safety_filter import FilterSettings, SafetyFilter, solve_filter_qp
+from vsplan.control.laws.tracking_law import ClassicalIBVS, Gain
 from vsplan.planner.barriers import (
     OcclusionConstraint,
     OcclusionGeometry,

@@ -11,9 +11,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from vsplan.control import scene_placement as sp
-from vsplan.control.robot import RobotError, inverse_kinematics, load_ur5
-from vsplan.control.servoing import SceneTruth, _straight_poses
+from vsplan.control.robot import scene_placement as sp
+from vsplan.control.robot.robot import RobotError, inverse_kinematics, load_ur5
+from vsplan.control.robot.servoing import SceneTruth, _straight_poses
 
 from conftest import load_scene
 

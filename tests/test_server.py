@@ -382,7 +382,7 @@ def test_simulate_through_the_server_equals_in_process(server, tmp_path, capsys)
     """``vsplan simulate --server`` fetches the plan through the SDK: bit-identical arrays,
     so the episode is the in-process one."""
     from vsplan.cli import main
-    from vsplan.control.servoing import simulate_scene
+    from vsplan.control.robot.servoing import simulate_scene
 
     scene = load_scene("mixed-1-004")
     scene_file = tmp_path / "s.json"
@@ -390,7 +390,7 @@ def test_simulate_through_the_server_equals_in_process(server, tmp_path, capsys)
     capsys.readouterr()
     assert main(["simulate", str(scene_file), "--server", server, "--json"]) == 0
     remote = json.loads(capsys.readouterr().out)
-    local = simulate_scene(scene).episode.metrics
+    local = simulate_scene(scene).episode.metrics.to_dict()
     for key, value in remote.items():
         if key != "wall_s":
             assert value == local[key], key

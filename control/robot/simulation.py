@@ -37,13 +37,14 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 import pinocchio as pin
 from scipy.linalg import lapack
 
+from vsplan.control.laws.tracking_law import Controller
 from vsplan.planner.barriers import (
     OcclusionConstraint,
     OcclusionGeometry,
@@ -55,7 +56,6 @@ from vsplan.planner.request import DEFAULTS
 
 from .robot import Robot, damped_pinv_solve
 from .scene_placement import Placement
-from .tracking_law import Controller
 
 #: The vision period (s) the planner's requests default to; the simulator's and the
 #: tracker's default too.
@@ -129,6 +129,55 @@ class SimulationSettings:
             )
 
 
+@dataclass(frozen=True)
+class EpisodeMetrics:
+    """The summary of an episode (``vsplan simulate --json`` prints the first fourteen).
+
+    converged: the outcome is ``converged`` and the final error is below ``converge_px``;
+    final_error_px: the largest mark error to the desired image at the end;
+    max_tracking_error_px: the largest mark error to the reference over the frames (None
+    without a reference trajectory: classical IBVS); min_border_px, min_occlusion_px (one
+    per constraint): the smallest clearances of the true marks along the executed motion
+    (1 kHz); camera_path_ratio: the camera center's path length over the straight line;
+    joint_limit_margin_rad: the smallest distance to a joint limit; duration_s: the last
+    frame's time; max_camera_speed, max_camera_acceleration: (linear, angular) of the
+    executed camera twist; filter_active_frames: frames a safety filter changed;
+    replans: always 0 (nothing is re-planned during an episode); remeasured: new initial
+    images taken at rest before the plan (set by ``servoing.simulate_scene``); wall_s: the
+    wall-clock seconds of the episode; outcome: converged | lost | occluded | timeout;
+    speed_limited_frames, acceleration_limited_frames: frames at the Cartesian speed and
+    acceleration limits; velocity_limit_steps, position_limit_steps: 1 kHz steps at a
+    joint velocity or position limit; steps: the 1 kHz steps recorded."""
+
+    converged: bool
+    final_error_px: float
+    max_tracking_error_px: float | None
+    min_border_px: float
+    min_occlusion_px: tuple[float, ...]
+    camera_path_ratio: float
+    joint_limit_margin_rad: float
+    duration_s: float
+    max_camera_speed: tuple[float, float]
+    max_camera_acceleration: tuple[float, float]
+    filter_active_frames: int
+    replans: int
+    remeasured: int
+    wall_s: float
+    outcome: str
+    speed_limited_frames: int
+    acceleration_limited_frames: int
+    velocity_limit_steps: int
+    position_limit_steps: int
+    steps: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON-ready summary: every field in order, the tuples as lists."""
+        return {
+            f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+            for f in fields(self)
+        }
+
+
 @dataclass(frozen=True, eq=False)
 class Episode:
     """An executed episode.
@@ -139,7 +188,7 @@ class Episode:
     camera twist the joints executed, camera frame, mean over each frame's steps (the last
     frame, where the episode ends, has none: zero).  Along the motion (1 kHz):
     ``camera_positions`` (S, 3) meters in F*, ``q`` (S, nq) rad.  ``metrics``: the summary
-    (``vsplan simulate --json``); ``outcome``: converged | lost | occluded | timeout.
+    (:class:`EpisodeMetrics`); ``outcome``: converged | lost | occluded | timeout.
     """
 
     times: np.ndarray
@@ -152,7 +201,7 @@ class Episode:
     q: np.ndarray
     desired: np.ndarray
     outcome: str
-    metrics: dict[str, Any] = field(default_factory=dict)
+    metrics: EpisodeMetrics
     executed_twists: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
 
 
@@ -327,44 +376,36 @@ def run_episode(
     exec_tw = np.vstack([frames_done, np.zeros((1, 6))])
     # the change of the executed twist from frame to frame, from rest before the first
     accel = np.diff(np.vstack([np.zeros((1, 6)), frames_done]), axis=0) / settings.frame_period
-    speed = [
-        float(np.linalg.norm(steps[:, p], axis=1).max(initial=0.0))
-        for p in (slice(0, 3), slice(3, 6))
-    ]
-    acceleration = [
-        float(np.linalg.norm(accel[:, p], axis=1).max(initial=0.0))
-        for p in (slice(0, 3), slice(3, 6))
-    ]
+    speed = _part_norms_max(steps)
+    acceleration = _part_norms_max(accel)
     if outcome == "converged":
         # between two vision frames a mark may have left the image or entered its polygon
         if float(border.min()) < 0.0:
             outcome = "lost"
         elif occlusions and float(occ_all.min()) < 0.0:
             outcome = "occluded"
-    metrics = {
-        "converged": bool(outcome == "converged" and final < settings.converge_px),
-        "final_error_px": final,
-        "max_tracking_error_px": float(tracking.max()) if tracks_plan else None,
-        "min_border_px": float(border.min()),
-        "min_occlusion_px": [float(v) for v in occ_all.min(axis=0)] if occlusions else [],
-        "camera_path_ratio": length / straight if straight > 0 else 1.0,
-        "joint_limit_margin_rad": float(margins),
-        "duration_s": float(times[-1]),
-        "max_camera_speed": speed,
-        "max_camera_acceleration": acceleration,
-        "filter_active_frames": int(_attribute(controller, "active_frames") or 0),
-        "replans": 0,  # nothing is re-planned during an episode
-        "remeasured": 0,  # new initial images before the plan: set by simulate_scene
-        "wall_s": time.perf_counter() - wall0,
-    }
-    extra = {
-        "outcome": outcome,
-        "speed_limited_frames": twist_bound,
-        "acceleration_limited_frames": acc_bound,
-        "velocity_limit_steps": vel_bound,
-        "position_limit_steps": pos_bound,
-        "steps": S,
-    }
+    metrics = EpisodeMetrics(
+        converged=bool(outcome == "converged" and final < settings.converge_px),
+        final_error_px=final,
+        max_tracking_error_px=float(tracking.max()) if tracks_plan else None,
+        min_border_px=float(border.min()),
+        min_occlusion_px=tuple(float(v) for v in occ_all.min(axis=0)) if occlusions else (),
+        camera_path_ratio=length / straight if straight > 0 else 1.0,
+        joint_limit_margin_rad=float(margins),
+        duration_s=float(times[-1]),
+        max_camera_speed=speed,
+        max_camera_acceleration=acceleration,
+        filter_active_frames=int(_attribute(controller, "active_frames") or 0),
+        replans=0,  # nothing is re-planned during an episode
+        remeasured=0,  # new initial images before the plan: set by simulate_scene
+        wall_s=time.perf_counter() - wall0,
+        outcome=outcome,
+        speed_limited_frames=twist_bound,
+        acceleration_limited_frames=acc_bound,
+        velocity_limit_steps=vel_bound,
+        position_limit_steps=pos_bound,
+        steps=S,
+    )
     return Episode(
         times=times,
         features=features,
@@ -376,9 +417,19 @@ def run_episode(
         q=qs,
         desired=np.asarray(desired, dtype=float),
         outcome=outcome,
-        metrics={**metrics, **extra},
+        metrics=metrics,
         executed_twists=exec_tw,
     )
+
+
+def _part_norms_max(twists: np.ndarray) -> tuple[float, float]:
+    """The largest norm of the linear and of the angular part of ``twists`` (K, 6); 0 for
+    none."""
+    lin, ang = (
+        float(np.linalg.norm(twists[:, p], axis=1).max(initial=0.0))
+        for p in (slice(0, 3), slice(3, 6))
+    )
+    return lin, ang
 
 
 def _rate_limited(

@@ -1,8 +1,8 @@
 """Figures of plans and episodes, like the paper's Figs. 5-7 (matplotlib, Agg backend).
 
 Every function draws into a given ``Axes``; :func:`episode_figure` composes a whole episode
-(``vsplan simulate --plot``) and ``control/demo.py`` the paper's figures.  Image axes are in
-pixels with ``v`` pointing down, as the camera sees it.
+(``vsplan simulate --plot``) and ``demo.py`` the paper's figures.  Image axes are in pixels
+with ``v`` pointing down, as the camera sees it.
 """
 
 from __future__ import annotations
@@ -16,9 +16,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from vsplan.control.robot.simulation import Episode  # noqa: E402
 from vsplan.planner.camera import Camera  # noqa: E402
-
-from .simulation import Episode  # noqa: E402
 
 _COLORS = plt.get_cmap("tab20")
 

@@ -24,6 +24,9 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from vsplan.control.robot.robot import load_ur5
+from vsplan.control.robot.servoing import EpisodePlan, Perturbation, SceneRun, simulate_scene
+from vsplan.control.robot.simulation import SimulationSettings, converge_threshold
 from vsplan.planner.barriers import (
     OcclusionConstraint,
     border_clearances,
@@ -31,20 +34,24 @@ from vsplan.planner.barriers import (
 )
 from vsplan.planner.camera import Camera
 
-from .robot import load_ur5
-from .servoing import Perturbation, SceneRun, simulate_scene
-from .simulation import SimulationSettings, converge_threshold
-
-CASES = (
+#: (case, label, plan options) of the three plans.
+CASES: tuple[tuple[str, str, dict[str, Any]], ...] = (
     ("a", "no repulsive potential", {"visibility": {"enabled": False}, "occlusions": []}),
     ("b", "visibility barrier only", {"occlusions": []}),
     ("c", "visibility and occlusion barriers", {}),
 )
 
 
-def _planned_occlusion(run: SceneRun, constraints: list[OcclusionConstraint]) -> np.ndarray:
+def _planned(run: SceneRun) -> EpisodePlan:
+    """The plan of a run of the planned controller (every case of the demo)."""
+    if run.plan is None:
+        raise ValueError("a run of the planned controller has a plan")
+    return run.plan
+
+
+def _planned_occlusion(plan: EpisodePlan, constraints: list[OcclusionConstraint]) -> np.ndarray:
     """(N, K) occlusion distances of the plan's samples, pixels."""
-    return occlusion_distances(run.plan.features, constraints)
+    return occlusion_distances(plan.features, constraints)
 
 
 def run_demo(
@@ -78,6 +85,7 @@ def run_demo(
     noise = perturbation.noise_px if perturbation else 0.0
     settings = SimulationSettings(converge_px=converge_threshold(noise))
     runs: dict[str, SceneRun] = {}
+    plans: dict[str, EpisodePlan] = {}
     rows = []
     for key, label, options in CASES:
         t0 = time.perf_counter()
@@ -92,27 +100,27 @@ def run_demo(
             settings=settings,
             closed_loop=False,
         )
-        runs[key] = run
+        runs[key], plans[key] = run, _planned(run)
         m = run.episode.metrics
-        planned_occ = _planned_occlusion(run, constraints)
-        f = run.plan.features
+        planned_occ = _planned_occlusion(plans[key], constraints)
+        f = plans[key].features
         row = {
             "case": key,
             "barriers": label,
             "planned_min_border_px": float(border_clearances(f, camera.width, camera.height).min()),
             "planned_min_occlusion_px": [float(v) for v in planned_occ.min(axis=0)],
-            "outcome": m["outcome"],
-            "converged": m["converged"],
-            "final_error_px": m["final_error_px"],
-            "max_tracking_error_px": m["max_tracking_error_px"],
-            "min_border_px": m["min_border_px"],
-            "min_occlusion_px": m["min_occlusion_px"],
-            "camera_path_ratio": m["camera_path_ratio"],
-            "duration_s": m["duration_s"],
+            "outcome": m.outcome,
+            "converged": m.converged,
+            "final_error_px": m.final_error_px,
+            "max_tracking_error_px": m.max_tracking_error_px,
+            "min_border_px": m.min_border_px,
+            "min_occlusion_px": list(m.min_occlusion_px),
+            "camera_path_ratio": m.camera_path_ratio,
+            "duration_s": m.duration_s,
         }
         rows.append(row)
         print(
-            f"[{key}] done in {time.perf_counter() - t0:.1f} s: {m['outcome']}, planned "
+            f"[{key}] done in {time.perf_counter() - t0:.1f} s: {m.outcome}, planned "
             f"min border {row['planned_min_border_px']:.1f} px, planned min occlusion "
             f"{row['planned_min_occlusion_px']} px",
             file=progress,
@@ -122,13 +130,13 @@ def run_demo(
             out / f"episode-{key}.png",
             camera,
             run.episode,
-            run.plan.features,
+            plans[key].features,
             zetas,
             f"({key}) {label}",
         )
 
     print("writing figures ...", file=progress, flush=True)
-    a, b, c = runs["a"], runs["b"], runs["c"]
+    a, b, c = plans["a"], plans["b"], plans["c"]
     initial, desired = np.asarray(scene["initial"]), np.asarray(scene["desired"])
     faces = scene.get("faces")
     # Fig. 5: initial and desired images, planned trajectories without repulsive potential
@@ -136,7 +144,7 @@ def run_demo(
     figures.plot_image(ax[0], camera, initial, "(a) initial image", faces)
     figures.plot_image(ax[1], camera, desired, "(b) desired image", faces)
     figures.plot_trajectories(
-        ax[2], camera, a.plan.features, "(c) planned trajectories, no repulsive potential"
+        ax[2], camera, a.features, "(c) planned trajectories, no repulsive potential"
     )
     fig.tight_layout()
     fig.savefig(out / "fig5.png", dpi=110)
@@ -145,22 +153,22 @@ def run_demo(
     j = constraints[0].point if constraints else 0
     fig, ax = plt.subplots(1, 3, figsize=(16, 5))
     figures.plot_trajectories(
-        ax[0], camera, b.plan.features, "(a) planned trajectories, visibility barrier only"
+        ax[0], camera, b.features, "(a) planned trajectories, visibility barrier only"
     )
     k = int(np.argmin(_planned_occlusion(b, constraints)[:, 0])) if constraints else 0
     poly = list(constraints[0].polygon) if constraints else []
     figures.plot_image(
         ax[1],
         camera,
-        b.plan.features[k],
-        f"(b) planned image at t = {b.plan.times[k]:.2f} s: mark {j} vs polygon {poly}",
+        b.features[k],
+        f"(b) planned image at t = {b.times[k]:.2f} s: mark {j} vs polygon {poly}",
         faces,
         highlight=[j] if constraints else [],
     )
     if constraints:
         figures.plot_occlusion_distance(
             ax[2],
-            b.plan.times,
+            b.times,
             _planned_occlusion(b, constraints)[:, 0],
             zetas[0],
             f"(c) distance of mark {j} to polygon {poly}",
@@ -169,16 +177,16 @@ def run_demo(
     fig.savefig(out / "fig6.png", dpi=110)
     plt.close(fig)
     # Fig. 7: both barriers, tracked
-    e = c.episode
+    e = runs["c"].episode
     fig, ax = plt.subplots(2, 3, figsize=(16, 9))
-    figures.plot_trajectories(ax[0, 0], camera, c.plan.features, "(a) planned trajectories")
+    figures.plot_trajectories(ax[0, 0], camera, c.features, "(a) planned trajectories")
     figures.plot_trajectories(
         ax[0, 1], camera, e.features, "(b) followed trajectories", desired=e.desired
     )
     if constraints:
         figures.plot_occlusion_distance(
             ax[0, 2],
-            c.plan.times,
+            c.times,
             _planned_occlusion(c, constraints)[:, 0],
             zetas[0],
             f"(c) distance of mark {j} to polygon {poly}",

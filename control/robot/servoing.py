@@ -10,10 +10,15 @@ and the controller get only what a real system would have:
 - ``d̂* = d* (1 + depth_error)``, ``d*`` being the true distance of the plan's reference
   plane.
 
-The plan comes through the SDK from ``server`` (a URL) or from the in-process planner.
+The plan comes from the in-process planner (its :class:`~vsplan.planner.Plan`, no JSON) or
+through the SDK from ``server`` (a URL; the SDK's :class:`~vsplan.client.Plan`): either is
+an :data:`EpisodePlan`, tracked through the laws' ``ReferenceTrajectory`` protocol.  A
+refusal is the refuser's error: the planner's :class:`~vsplan.planner.PlanningError`
+in-process, the SDK's :class:`~vsplan.client.PlanRejected` from a service -- both carry the
+contract's ``code`` (:func:`refusal_text` writes either the same way).
 
 **One placement per scene.**  The target is placed in the robot's workspace
-(:func:`~vsplan.control.scene_placement.place_scene`) once per scene, from the noise-free
+(:func:`~vsplan.control.robot.scene_placement.place_scene`) once per scene, from the noise-free
 plan with the true intrinsics (exact images, the scene's plane and occlusions, the
 planner's defaults) -- not from the plan under test -- and used for every controller and
 every perturbation of that scene, so that they all start from the same robot set-up
@@ -22,7 +27,7 @@ every perturbation of that scene, so that they all start from the same robot set
 
 **Closed loop** (``closed_loop=True``, the default for the planned controller): the
 tracking law of §5 with integral action (:func:`closed_loop_integral`) runs through the
-safety filter (:class:`vsplan.control.safety_filter.SafetyFilter`), and a plan refused
+safety filter (:class:`vsplan.control.laws.safety_filter.SafetyFilter`), and a plan refused
 because the reconstruction failed on the noisy initial image is asked again from a new
 image taken at rest (up to :data:`MAX_REMEASURE` new frames).  ``closed_loop=False`` is
 the paper's law alone, planned once.
@@ -35,12 +40,16 @@ import json
 import math
 from collections import OrderedDict
 from dataclasses import dataclass, replace
-from typing import Any, Literal
+from typing import Any, Literal, TypeAlias
 
 import numpy as np
 import pinocchio as pin
 
-from vsplan.client import Plan, PlannerClient, PlanRejected
+from vsplan.client import Plan as SdkPlan
+from vsplan.client import PlannerClient, PlannerError, PlanRejected
+from vsplan.control.laws.safety_filter import FilterSettings, SafetyFilter
+from vsplan.control.laws.tracking_law import ClassicalIBVS, Controller, Gain, PlannedTracker
+from vsplan.planner import Plan, PlanningError
 from vsplan.planner.barriers import OcclusionConstraint
 from vsplan.planner.camera import Camera
 from vsplan.planner.parameterization import rotation_from_utheta
@@ -48,13 +57,20 @@ from vsplan.planner.parameterization import rotation_from_utheta
 from .robot import Robot, RobotError, load_ur5
 from .scene_placement import Placement, place_scene
 from .simulation import FRAME_PERIOD, Episode, SimulationSettings, run_episode
-from .tracking_law import ClassicalIBVS, Gain, PlannedTracker
 
 #: New frames at rest the closed loop takes of the initial image when the plan is refused
 #: for its reconstruction (:data:`REMEASURE_CODES`) before giving up.
 MAX_REMEASURE = 3
 #: The refusals a new measurement of the initial image may cure.
 REMEASURE_CODES = ("reconstruction_failed", "degenerate_configuration")
+
+#: A plan an episode tracks: the planner's, made in-process, or the SDK's, from a service.
+#: Both satisfy the laws' ``ReferenceTrajectory`` and have ``times``, ``features``,
+#: ``camera_path`` and ``method``; their reconstruction and diagnostics differ in type
+#: (:func:`reference_plane`, :func:`planning_ms` read both).
+EpisodePlan: TypeAlias = Plan | SdkPlan
+#: What refuses a plan: the planner in-process, the service through the SDK.
+PLAN_REFUSED = (PlanningError, PlanRejected)
 
 
 def closed_loop_integral(gain: Gain) -> float:
@@ -207,7 +223,7 @@ class SceneRun:
     the robot placement and the believed camera."""
 
     episode: Episode
-    plan: Plan | None
+    plan: EpisodePlan | None
     placement: Placement
     believed_camera: Camera
 
@@ -228,24 +244,45 @@ def believed_camera(camera: Camera, rel: float, rng: np.random.Generator) -> Cam
     )
 
 
-def fetch_plan(request: dict[str, Any], server: str | None = None, timeout: float = 60.0) -> Plan:
-    """The plan of ``request`` through the SDK from ``server``, or in-process (same typed
-    :class:`~vsplan.client.Plan`).  Raises :class:`~vsplan.client.PlanRejected` when no
-    plan exists, in both cases."""
+def fetch_plan(
+    request: dict[str, Any], server: str | None = None, timeout: float = 60.0
+) -> EpisodePlan:
+    """The plan of ``request``: in-process, the planner's :class:`~vsplan.planner.Plan`
+    (raises its :class:`~vsplan.planner.PlanningError` when no plan exists); from
+    ``server``, the SDK's :class:`~vsplan.client.Plan` (raises
+    :class:`~vsplan.client.PlanRejected` when no plan exists, and the SDK's other
+    :class:`~vsplan.client.PlannerError` when the service does not answer)."""
     if server is not None:
         with PlannerClient(server, timeout=timeout) as client:
             return client.plan_request(request)
-    from vsplan.planner.errors import PlanningError
-    from vsplan.planner.pipeline import plan
+    from vsplan.planner import plan
 
-    try:
-        return Plan.from_json(plan(request).to_dict(arrays=True))
-    except PlanningError as exc:
-        d = exc.to_dict()
-        raise PlanRejected(422, d["code"], d["message"], d) from exc
+    return plan(request)
 
 
-def _path_poses(plan: Plan, d_star: float, every: int = 3) -> list[pin.SE3]:
+def reference_plane(plan: EpisodePlan) -> tuple[int, ...]:
+    """The mark indices of the plane whose distance is the plan's ``d*``."""
+    if isinstance(plan, Plan):
+        return tuple(plan.reconstruction.plane)
+    return tuple(int(i) for i in plan.reconstruction["plane"])
+
+
+def planning_ms(plan: EpisodePlan) -> float:
+    """The planner's wall time for ``plan``, milliseconds."""
+    if isinstance(plan, Plan):
+        return float(plan.diagnostics.planning_ms)
+    return float(plan.diagnostics["planning_ms"])
+
+
+def refusal_text(exc: PlannerError | PlanningError) -> str:
+    """What an error of planning says, the same whoever raised it: the SDK's text
+    (``code: message`` for a refusal), or ``code: message`` of the planner's error."""
+    if isinstance(exc, PlanningError):
+        return f"{exc.code}: {exc.message}"
+    return str(exc)
+
+
+def _path_poses(plan: EpisodePlan, d_star: float, every: int = 3) -> list[pin.SE3]:
     """The plan's camera configurations as metric poses ``*M_c`` (with the true d*)."""
     ups = plan.camera_path
     idx = sorted(set(range(0, len(ups), every)) | {len(ups) - 1})
@@ -305,9 +342,9 @@ def placement_poses(truth: SceneTruth, scene: dict[str, Any]) -> list[pin.SE3]:
     (:func:`_straight_poses`) when the noise-free plan does not exist."""
     try:
         clean = fetch_plan(clean_request(truth, scene))
-    except PlanRejected:
+    except PLAN_REFUSED:
         return _straight_poses(truth.initial)
-    return [truth.initial, *_path_poses(clean, truth.d_star(clean.reconstruction["plane"]))]
+    return [truth.initial, *_path_poses(clean, truth.d_star(reference_plane(clean)))]
 
 
 def scene_placement(
@@ -356,7 +393,7 @@ def simulate_scene(
     plan_options: dict[str, Any] | None = None,
     robot: Robot | None = None,
     closed_loop: bool = True,
-    filter_settings: Any = None,
+    filter_settings: FilterSettings | None = None,
     integral: float | None = None,
 ) -> SceneRun:
     """Plan (for ``controller="planned"``) and servo ``scene`` on the simulated UR5.
@@ -376,8 +413,11 @@ def simulate_scene(
     paper's proportional law) in open loop; refused for classical IBVS.
 
     The robot set-up is :func:`scene_placement` (the same for every controller and
-    perturbation).  Raises :class:`~vsplan.client.PlanRejected` (no plan),
-    :class:`PlacementFailed` (no placement), :class:`SceneError` (a bad scene).
+    perturbation).  Raises :class:`~vsplan.planner.PlanningError` (no plan, in-process),
+    :class:`~vsplan.client.PlanRejected` (no plan, from ``server``) or another
+    :class:`~vsplan.client.PlannerError` (the service did not answer),
+    :class:`PlacementFailed` (no placement), :class:`SceneError` (a bad scene, or one whose
+    camera the calibration error takes out of the planner's range).
     """
     if controller not in ("planned", "classical"):
         raise ValueError(f"controller must be 'planned' or 'classical', got {controller!r}")
@@ -387,7 +427,10 @@ def simulate_scene(
         raise ValueError(f"integral must be a finite number >= 0, got {integral!r}")
     truth = SceneTruth.from_scene(scene)
     rng = np.random.default_rng(perturbation.seed)
-    cam_hat = believed_camera(truth.camera, perturbation.calibration_error, rng)
+    try:
+        cam_hat = believed_camera(truth.camera, perturbation.calibration_error, rng)
+    except PlanningError as exc:  # intrinsics beyond the planner's range of cameras
+        raise SceneError(str(exc)) from exc
     noise = perturbation.noise_px
 
     def measure(px: np.ndarray) -> np.ndarray:
@@ -418,12 +461,14 @@ def simulate_scene(
     # every controller and perturbation
     placement = scene_placement(scene, robot, truth)
     remeasured = 0
+    law: Controller
+    plan: EpisodePlan | None
     if controller == "planned":
         while True:
             try:
                 plan = fetch_plan(request, server)
                 break
-            except PlanRejected as exc:
+            except PLAN_REFUSED as exc:
                 # the same image gives the same answer: only a noisy one is worth retaking
                 if (
                     not closed_loop
@@ -434,10 +479,10 @@ def simulate_scene(
                     raise
                 remeasured += 1  # a new frame, the camera still at rest at the initial pose
                 request = {**request, "initial": measure(truth.initial_px).tolist()}
-        d_true = truth.d_star(plan.reconstruction["plane"])
+        d_true = truth.d_star(reference_plane(plan))
         d_hat = d_true * (1.0 + perturbation.depth_error)
         g = gain or Gain()
-        law: Any = PlannedTracker(
+        law = PlannedTracker(
             plan,
             cam_hat,
             d_hat,
@@ -453,8 +498,6 @@ def simulate_scene(
             ),
         )
         if closed_loop:
-            from .safety_filter import FilterSettings, SafetyFilter
-
             law = SafetyFilter(
                 law,
                 cam_hat,
@@ -490,5 +533,5 @@ def simulate_scene(
         reference_end=reference_end,
         tracks_plan=controller == "planned",
     )
-    episode.metrics["remeasured"] = remeasured
+    episode = replace(episode, metrics=replace(episode.metrics, remeasured=remeasured))
     return SceneRun(episode, plan, placement, cam_hat)

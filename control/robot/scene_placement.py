@@ -50,6 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+from numpy.typing import ArrayLike
 from scipy.optimize import minimize
 
 from .robot import Robot, RobotError, inverse_kinematics
@@ -265,7 +266,7 @@ def _arm_geometry(robot: Robot) -> _ArmGeometry | None:
     w_axis = np.eye(3)[axes[names[5]]]
     tol = ARM_TOL
 
-    def near(a: np.ndarray | float, b: np.ndarray | float) -> bool:
+    def near(a: ArrayLike, b: ArrayLike) -> bool:
         return bool(np.all(np.abs(np.asarray(a) - np.asarray(b)) <= tol))
 
     ok = (

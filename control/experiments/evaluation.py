@@ -15,7 +15,8 @@ Methods (the same robot, gain and Cartesian speed limits for all; ``docs/control
 
 Every method but ``planner_closed_loop`` runs open loop (``closed_loop=False``: the
 paper's law alone, or classical IBVS).  Every method of a scene starts from the same robot
-set-up (``servoing.scene_placement``: placed once, from the scene's noise-free plan).
+set-up (``vsplan.control.robot.servoing.scene_placement``: placed once, from the scene's
+noise-free plan).
 
 A run *succeeds* when it converged (final error below ``converge_px`` = 0.5 + 2σ px), kept
 every mark in the image and every occlusion distance at least ζ along the whole executed
@@ -42,11 +43,16 @@ import time
 import zlib
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:  # the simulator (Pinocchio) is imported by the runs, not by this module
+    from vsplan.control.robot.robot import Robot
+    from vsplan.control.robot.simulation import EpisodeMetrics
 
 METHODS = (
     "straight_line",
@@ -73,9 +79,60 @@ _SPEC: dict[str, dict[str, Any]] = {
 NO_PLAN, NO_PLACEMENT, ERROR = "no_plan", "no_placement", "error"
 
 
+@dataclass(frozen=True)
+class EvaluationRow:
+    """One scene with one method (:func:`evaluate_scene`).
+
+    scene: its name; method: one of :data:`METHODS`; kind: the scene's generator kind (or
+    its name's prefix); success: converged, in view and occlusion-free; outcome: the
+    episode's, or :data:`NO_PLAN`, :data:`NO_PLACEMENT`, :data:`ERROR` when it did not
+    run; error: why it did not run (None when it ran); plan_ms, plan_method: the plan's
+    planning time and method (None without a plan); metrics: the episode's (None when it
+    did not run); in_view, occlusion_free: every mark in the image, every occlusion
+    distance at least the scene's ζ along the executed motion (None when it did not run);
+    wall_s: the row's wall-clock seconds (None for an unreadable scene file)."""
+
+    scene: str
+    method: str
+    kind: str
+    success: bool = False
+    outcome: str = ERROR
+    error: str | None = None
+    plan_ms: float | None = None
+    plan_method: str | None = None
+    metrics: EpisodeMetrics | None = None
+    in_view: bool | None = None
+    occlusion_free: bool | None = None
+    wall_s: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON-ready row of the report (``runs``): the row's fields, then the
+        episode's metrics (but its wall time), ``wall_s``, ``in_view`` and
+        ``occlusion_free``; the keys of what did not happen are left out."""
+        row: dict[str, Any] = {
+            "scene": self.scene,
+            "method": self.method,
+            "kind": self.kind,
+            "success": self.success,
+            "outcome": self.outcome,
+            "error": self.error,
+            "plan_ms": self.plan_ms,
+            "plan_method": self.plan_method,
+        }
+        if self.metrics is not None:
+            m = self.metrics.to_dict()
+            del m["wall_s"], m["outcome"]  # the row's own wall time; its outcome is above
+            row.update(m)
+        if self.wall_s is not None:
+            row["wall_s"] = self.wall_s
+        if self.metrics is not None:
+            row["in_view"], row["occlusion_free"] = self.in_view, self.occlusion_free
+        return row
+
+
 @lru_cache(maxsize=1)
-def _robot():
-    from .robot import load_ur5
+def _robot() -> Robot:
+    from vsplan.control.robot.robot import load_ur5
 
     return load_ur5()  # built once per process (Pinocchio's Model), a fresh Data per episode
 
@@ -94,18 +151,24 @@ def evaluate_scene(
     calibration_error: float = 0.0,
     seed: int = 0,
     occlusion_margin_px: float = 0.0,
-) -> dict[str, Any]:
-    """One scene with one method: a JSON-ready row (``success``, ``outcome``, the episode's
-    metrics, ``plan_ms``, ``plan_method``, ``error``).  The perturbation is seeded by
-    :func:`scene_seed`.  occlusion_margin_px: the planner methods plan with every ζ raised
-    by this much (room for the tracking error); success is still judged on the scene's ζ.
-    A scene that cannot be simulated is a row with ``error``."""
+) -> EvaluationRow:
+    """One scene with one method: its :class:`EvaluationRow` (``to_dict()``: the JSON-ready
+    row).  The perturbation is seeded by :func:`scene_seed`.  occlusion_margin_px: the
+    planner methods plan with every ζ raised by this much (room for the tracking error);
+    success is still judged on the scene's ζ.  A scene that cannot be simulated is a row
+    with ``error``."""
     from vsplan.client import PlannerError
-    from vsplan.planner.errors import PlanningError
-
-    from .robot import RobotError
-    from .servoing import Perturbation, PlacementFailed, SceneError, simulate_scene
-    from .simulation import SimulationSettings, converge_threshold
+    from vsplan.control.robot.robot import RobotError
+    from vsplan.control.robot.servoing import (
+        Perturbation,
+        PlacementFailed,
+        SceneError,
+        planning_ms,
+        refusal_text,
+        simulate_scene,
+    )
+    from vsplan.control.robot.simulation import SimulationSettings, converge_threshold
+    from vsplan.planner import PlanningError
 
     if method not in _SPEC:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -117,17 +180,12 @@ def evaluate_scene(
             dict(o, min_distance=float(o["min_distance"]) + occlusion_margin_px)
             for o in scene.get("occlusions", ())
         ]
-    row: dict[str, Any] = {
-        "scene": scene.get("name", "?"),
-        "method": method,
-        "kind": _kind(scene),
-        "success": False,
-        "outcome": ERROR,
-        "error": None,
-        "plan_ms": None,
-        "plan_method": None,
-    }
+    head = EvaluationRow(scene=str(scene.get("name", "?")), method=method, kind=_kind(scene))
     t0 = time.perf_counter()
+
+    def failed(outcome: str, error: str) -> EvaluationRow:
+        return replace(head, outcome=outcome, error=error[:300], wall_s=time.perf_counter() - t0)
+
     try:
         run = simulate_scene(
             scene,
@@ -139,39 +197,34 @@ def evaluate_scene(
             perturbation=Perturbation(
                 noise_px=noise_px,
                 calibration_error=calibration_error,
-                seed=scene_seed(seed, str(row["scene"])),
+                seed=scene_seed(seed, head.scene),
             ),
             settings=SimulationSettings(converge_px=converge_threshold(noise_px)),
         )
-    except PlannerError as exc:
-        row["outcome"] = NO_PLAN
-        row["error"] = f"no plan: {getattr(exc, 'code', 'error')}: {exc}"[:300]
-        row["wall_s"] = time.perf_counter() - t0
-        return row
+    except (PlannerError, PlanningError) as exc:
+        # refused by the service (the SDK's error) or in-process (the planner's)
+        return failed(NO_PLAN, f"no plan: {getattr(exc, 'code', 'error')}: {refusal_text(exc)}")
     except PlacementFailed as exc:
-        row["outcome"] = NO_PLACEMENT
-        row["error"] = f"placement: {exc}"[:300]
-        row["wall_s"] = time.perf_counter() - t0
-        return row
+        return failed(NO_PLACEMENT, f"placement: {exc}")
     except RobotError as exc:
-        row["error"] = f"robot: {exc}"[:300]
-        row["wall_s"] = time.perf_counter() - t0
-        return row
-    except (SceneError, PlanningError, ValueError, KeyError, TypeError) as exc:
-        row["error"] = f"scene: {type(exc).__name__}: {exc}"[:300]
-        row["wall_s"] = time.perf_counter() - t0
-        return row
-    m = {k: v for k, v in run.episode.metrics.items() if k != "wall_s"}
-    row.update(m)
-    row["wall_s"] = time.perf_counter() - t0
-    if run.plan is not None:
-        row["plan_ms"] = float(run.plan.diagnostics["planning_ms"])
-        row["plan_method"] = run.plan.method
-    in_view = m["min_border_px"] >= 0.0
-    occ_free = all(d >= z for d, z in zip(m["min_occlusion_px"], zetas, strict=True))
-    row["in_view"], row["occlusion_free"] = bool(in_view), bool(occ_free)
-    row["success"] = bool(m["converged"] and in_view and occ_free)
-    return row
+        return failed(ERROR, f"robot: {exc}")
+    except (SceneError, ValueError, KeyError, TypeError) as exc:
+        return failed(ERROR, f"scene: {type(exc).__name__}: {exc}")
+    m = run.episode.metrics
+    wall_s = time.perf_counter() - t0
+    in_view = m.min_border_px >= 0.0
+    occ_free = all(d >= z for d, z in zip(m.min_occlusion_px, zetas, strict=True))
+    return replace(
+        head,
+        success=bool(m.converged and in_view and occ_free),
+        outcome=m.outcome,
+        plan_ms=None if run.plan is None else planning_ms(run.plan),
+        plan_method=None if run.plan is None else run.plan.method,
+        metrics=m,
+        in_view=bool(in_view),
+        occlusion_free=bool(occ_free),
+        wall_s=wall_s,
+    )
 
 
 def _kind(scene: dict[str, Any]) -> str:
@@ -181,21 +234,14 @@ def _kind(scene: dict[str, Any]) -> str:
     return str(scene.get("name", "?")).split("-")[0]
 
 
-def _task(args: tuple[str, str, float, float, int, float]) -> dict[str, Any]:
+def _task(args: tuple[str, str, float, float, int, float]) -> EvaluationRow:
     path, method, noise, cal, seed, margin = args
     try:
         scene = json.loads(Path(path).read_text())
     except (OSError, ValueError) as exc:
-        return {
-            "scene": Path(path).stem,
-            "method": method,
-            "kind": "?",
-            "success": False,
-            "outcome": ERROR,
-            "error": f"unreadable: {exc}"[:300],
-            "plan_ms": None,
-            "plan_method": None,
-        }
+        return EvaluationRow(
+            scene=Path(path).stem, method=method, kind="?", error=f"unreadable: {exc}"[:300]
+        )
     return evaluate_scene(scene, method, noise, cal, seed, margin)
 
 
@@ -218,8 +264,8 @@ def evaluate(
     calibration_error: float = 0.0,
     seed: int = 0,
     occlusion_margin_px: float = 0.0,
-    progress: Callable[[int, int, dict[str, Any]], None] | None = None,
-) -> list[dict[str, Any]]:
+    progress: Callable[[int, int, EvaluationRow], None] | None = None,
+) -> list[EvaluationRow]:
     """Every scene file x every method, on ``jobs`` processes (1: in this process).
     Rows come back in the order of ``paths`` x ``methods`` whatever the completion order,
     so a report is reproducible."""
@@ -231,33 +277,33 @@ def evaluate(
         for p in paths
         for m in methods
     ]
-    rows: list[dict[str, Any] | None] = [None] * len(tasks)
+    rows: list[EvaluationRow | None] = [None] * len(tasks)
     if jobs <= 1:
         for i, t in enumerate(tasks):
-            rows[i] = _task(t)
+            rows[i] = row = _task(t)
             if progress:
-                progress(i + 1, len(tasks), rows[i])
+                progress(i + 1, len(tasks), row)
     else:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
             futures = {pool.submit(_task, t): i for i, t in enumerate(tasks)}
             for done, fut in enumerate(as_completed(futures), start=1):
-                rows[futures[fut]] = fut.result()
+                rows[futures[fut]] = row = fut.result()
                 if progress:
-                    progress(done, len(tasks), rows[futures[fut]])
+                    progress(done, len(tasks), row)
     return [r for r in rows if r is not None]
 
 
-def progress_bar(stream: Any = sys.stderr) -> Callable[[int, int, dict[str, Any]], None]:
+def progress_bar(stream: Any = sys.stderr) -> Callable[[int, int, EvaluationRow], None]:
     """A one-line text progress bar for :func:`evaluate`."""
     t0 = time.perf_counter()
 
-    def show(done: int, total: int, row: dict[str, Any]) -> None:
+    def show(done: int, total: int, row: EvaluationRow) -> None:
         width = 30
         filled = int(width * done / total)
         eta = (time.perf_counter() - t0) / done * (total - done)
         stream.write(
             f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} "
-            f"eta {eta:4.0f} s  {row['scene'][:22]:22s} {row['method']:15s}"
+            f"eta {eta:4.0f} s  {row.scene[:22]:22s} {row.method:15s}"
         )
         if done == total:
             stream.write("\n")
@@ -271,30 +317,31 @@ def _pct(values: Iterable[float], q: float) -> float:
     return float(np.percentile(v, q)) if v else float("nan")
 
 
-def _no_placement(row: dict[str, Any]) -> bool:
-    return str(row.get("error") or "").startswith("placement:")
+def _no_placement(row: EvaluationRow) -> bool:
+    return str(row.error or "").startswith("placement:")
 
 
-def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+def summarise(rows: Sequence[EvaluationRow]) -> list[dict[str, Any]]:
     """One summary per (kind, method), then per method over all kinds.  ``no_placement``:
     runs without a robot set-up; ``no_plan``: every other run that did not run (no plan,
     or an unusable scene)."""
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    groups: dict[tuple[str, str], list[EvaluationRow]] = {}
     for r in rows:
-        groups.setdefault((r["kind"], r["method"]), []).append(r)
-        groups.setdefault(("all", r["method"]), []).append(r)
+        groups.setdefault((r.kind, r.method), []).append(r)
+        groups.setdefault(("all", r.method), []).append(r)
     out = []
     order = {m: i for i, m in enumerate(METHODS)}
     for (kind, method), rs in sorted(
         groups.items(), key=lambda kv: (kv[0][0] == "all", kv[0][0], order.get(kv[0][1], 99))
     ):
-        ran = [r for r in rs if r["error"] is None]
-        ok = [r for r in rs if r["success"]]
-        ratio = [r["camera_path_ratio"] for r in ok]
+        ran = [r for r in rs if r.error is None]
+        ran_metrics = [r.metrics for r in ran if r.metrics is not None]
+        ok = [r.metrics for r in rs if r.success and r.metrics is not None]
+        ratio = [m.camera_path_ratio for m in ok]
         track = [
-            r["max_tracking_error_px"] for r in ran if r.get("max_tracking_error_px") is not None
+            m.max_tracking_error_px for m in ran_metrics if m.max_tracking_error_px is not None
         ]
-        plan_ms = [r["plan_ms"] for r in rs if r["plan_ms"] is not None]
+        plan_ms = [r.plan_ms for r in rs if r.plan_ms is not None]
         no_placement = sum(_no_placement(r) for r in rs)
         out.append(
             {
@@ -303,9 +350,9 @@ def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "scenes": len(rs),
                 "success": len(ok),
                 "success_rate": len(ok) / len(rs),
-                "converged": sum(bool(r.get("converged")) for r in ran),
-                "in_view": sum(bool(r.get("in_view")) for r in ran),
-                "occlusion_free": sum(bool(r.get("occlusion_free")) for r in ran),
+                "converged": sum(m.converged for m in ran_metrics),
+                "in_view": sum(bool(r.in_view) for r in ran),
+                "occlusion_free": sum(bool(r.occlusion_free) for r in ran),
                 "no_plan": len(rs) - len(ran) - no_placement,
                 "no_placement": no_placement,
                 "path_ratio_median": _pct(ratio, 50),

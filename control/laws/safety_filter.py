@@ -110,7 +110,7 @@ the first-order prediction over a held twist).  The rows are linear in ``T``; th
 sees only vision frames and the motion between them is open loop.  The filter is myopic:
 where the nominal twist drives a mark straight at a constraint, it holds the mark at its
 margin (a stall, not a crossing); going around an obstacle is the planner's work.  A
-uniform scaling of the twist by the robot's speed limits (``simulation.py``) keeps every
+uniform scaling of the twist by the robot's speed limits (``robot/simulation.py``) keeps every
 row with ``h >= m_h`` (its right-hand side is ``<= 0``), and the ones with ``h < m_h``
 still push back, more slowly.
 """
