@@ -30,6 +30,11 @@ from vsplan.planner.scaled_reconstruction import (
     estimate_homography,
     reconstruct,
 )
+from vsplan.planner.scaled_reconstruction.checks import check_plane_shape
+from vsplan.planner.scaled_reconstruction.geometry import collinearity
+from vsplan.planner.scaled_reconstruction.homography_route import homography_route
+from vsplan.planner.scaled_reconstruction.result import residual_px
+from vsplan.planner.scaled_reconstruction.routes import dispatch
 
 NAMES = scenes.names()
 ATOL = 1e-9  # exact synthetic data (measured max 3e-14)
@@ -276,14 +281,14 @@ def test_refinement_improves_noisy_and_keeps_exact() -> None:
     for name in NAMES[::3]:
         cam, X, R, t, pi, ps, plane = _scene(name)
         for pl in (plane, plane[:3]):
-            a = sr._reconstruct(cam, pi, ps, pl, refine=False)
+            a = dispatch(cam, pi, ps, pl, refine=False)
             b = reconstruct(cam, pi, ps, pl)
             assert b.residual_px <= a.residual_px + 1e-12
             _check(b, _truth(X, R, t, pl), ATOL)
             rng = np.random.default_rng(11)
             ni = pi + rng.normal(0.0, SIGMA, pi.shape)
             ns = ps + rng.normal(0.0, SIGMA, ps.shape)
-            a = sr._reconstruct(cam, ni, ns, pl, refine=False)
+            a = dispatch(cam, ni, ns, pl, refine=False)
             b = reconstruct(cam, ni, ns, pl)
             assert b.residual_px < a.residual_px
             lin.append(_rot_deg(a.rotation, R))
@@ -683,7 +688,7 @@ def _check_edge_on(r: Reconstruction, cam: Camera, ini: np.ndarray, des: np.ndar
     G = cam.K @ compose_homography(r.rotation, r.translation, r.normal) @ cam.K_inv
     np.testing.assert_allclose(r.homography, G, atol=1e-9 * np.abs(G).max())
     assert r.residual_px == pytest.approx(
-        sr._residual_px(cam, r.rotation, r.translation, r.points, ini, des), rel=1e-12
+        residual_px(cam, r.rotation, r.translation, r.points, ini, des), rel=1e-12
     )
     assert 0.1 < r.residual_px < EDGE_ON_RES_PX
     assert _rot_deg(r.rotation, tr["R"]) < EDGE_ON_ROT_DEG
@@ -699,7 +704,7 @@ def test_noisy_plane_marks_behind_camera_falls_back_to_essential_route(seed: int
     used to be refused with ReconstructionFailed."""
     cam, ini, des, why = _edge_on(seed)
     with pytest.raises(ReconstructionFailed, match=why):  # the route alone still fails
-        sr._homography_route(cam, ini, des, tuple(EDGE_ON_PLANE), [], refine=True)
+        homography_route(cam, ini, des, tuple(EDGE_ON_PLANE), [], refine=True)
     r = reconstruct(cam, ini, des, EDGE_ON_PLANE)
     assert r.method == "essential"
     assert len(r.warnings) == 1
@@ -713,9 +718,9 @@ def test_noisy_nearly_collinear_plane_marks_fall_back_to_essential_route() -> No
     """Regression: the same noise can leave three of the four plane marks nearly collinear in
     the initial image (measure below COLLINEAR_TOL), which used to be refused as collinear."""
     cam, ini, des, _ = _edge_on(32)
-    assert sr._collinearity(ini[[0, 2, 3]]) < sr.COLLINEAR_TOL  # the old refusal
+    assert collinearity(ini[[0, 2, 3]]) < sr.COLLINEAR_TOL  # the old refusal
     with pytest.raises(DegenerateConfiguration, match="collinear"):
-        sr._check_plane_shape(tuple(EDGE_ON_PLANE), ini, des)
+        check_plane_shape(tuple(EDGE_ON_PLANE), ini, des)
     r = reconstruct(cam, ini, des, EDGE_ON_PLANE)
     assert r.method == "essential"
     assert len(r.warnings) == 1 and "[0, 2, 3], are nearly collinear" in r.warnings[0]

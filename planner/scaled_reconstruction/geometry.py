@@ -1,0 +1,54 @@
+"""Small geometric helpers shared by the routes.
+
+Homogeneous coordinates, Hartley normalization, the collinearity measure of a set of pixels,
+the angle between two rotations, and the boolean mask of the marks of a plane.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+
+def homog(m: np.ndarray) -> np.ndarray:
+    """(n, 2) -> (n, 3) by appending ones."""
+    return np.column_stack([m, np.ones(len(m))])
+
+
+def hartley(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Similarity ``T`` (3, 3) moving ``pts`` (n, 2) to centroid 0, mean distance sqrt(2).
+
+    Returns ``(T, (pts - centroid) * scale)``, the normalized points (n, 2).
+    """
+    c = pts.mean(axis=0)
+    dist = np.linalg.norm(pts - c, axis=1).mean()
+    s = math.sqrt(2.0) / dist if dist > 0 else 1.0
+    T = np.array([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]])
+    return T, (pts - c) * s
+
+
+def dehomog(x: np.ndarray) -> np.ndarray:
+    """(n, 3) -> (n, 2) dividing by the last coordinate."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return x[:, :2] / x[:, 2:3]
+
+
+def collinearity(pts: np.ndarray) -> float:
+    """Smallest / largest singular value of the centered pixels (n, 2); 0 means collinear."""
+    s = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
+    return float(s[1] / s[0]) if s[0] > 0 else 0.0
+
+
+def angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
+    """Angle (degrees) of the rotation ``R1^T R2``."""
+    c = (float(np.trace(R1.T @ R2)) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def plane_mask(n: int, plane: Sequence[int]) -> np.ndarray:
+    """(n,) boolean mask, True for the marks ``plane`` (indices into the ``n`` marks)."""
+    on = np.zeros(n, dtype=bool)
+    on[list(plane)] = True
+    return on
