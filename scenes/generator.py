@@ -39,6 +39,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from vsplan.planner.barriers import OcclusionConstraint, border_clearances, occlusion_distances
 from vsplan.planner.camera import Camera
+from vsplan.planner.scaled_reconstruction import plane_through
 
 from . import GENERATOR_KINDS
 
@@ -145,9 +146,7 @@ def _behind(
 ) -> list[int]:
     """The candidate marks on the far side of the plane of ``face`` from every camera
     center (those the face can hide)."""
-    P = points[list(face)]
-    c = P.mean(axis=0)
-    n = np.linalg.svd(P - c)[2][-1]
+    n, c = plane_through(points[list(face)])
     sides = [np.sign(n @ (cam - c)) for cam in cameras]
     if len(set(sides)) != 1 or sides[0] == 0:
         return []  # the cameras see the face from different sides

@@ -53,6 +53,7 @@ from vsplan.planner import Plan, PlanningError
 from vsplan.planner.barriers import OcclusionConstraint
 from vsplan.planner.camera import Camera
 from vsplan.planner.parameterization import rotation_from_utheta
+from vsplan.planner.scaled_reconstruction import plane_through
 
 from .robot import Robot, RobotError, load_ur5
 from .scene_placement import Placement, place_scene
@@ -211,9 +212,7 @@ class SceneTruth:
 
     def d_star(self, plane: tuple[int, ...] | list[int]) -> float:
         """The true distance (meters) of F*'s origin to the plane through ``plane``."""
-        P = self.points[list(plane)]
-        c = P.mean(axis=0)
-        n = np.linalg.svd(P - c)[2][-1]
+        n, c = plane_through(self.points[list(plane)])
         return float(abs(n @ c))
 
 

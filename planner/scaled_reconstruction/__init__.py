@@ -75,6 +75,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..camera import Camera
+from .geometry import plane_through
 from .homography import compose_homography, decompose_homography, estimate_homography
 from .plane_offset import PLANE_FALSE_ALARM, PlaneOffset, measure_plane_offset
 from .result import Reconstruction
@@ -105,6 +106,7 @@ __all__ = [
     "FALLBACK_MAX_PX",
     "PlaneOffset",
     "measure_plane_offset",
+    "plane_through",
 ]
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from ..camera import Camera, to_camera_frame
 from ..errors import DegenerateConfiguration, ReconstructionFailed
 from ..parameterization import rotation_from_utheta, skew
-from .geometry import collinearity, hartley, homog
+from .geometry import collinearity, hartley, homog, plane_through
 from .result import State
 from .tolerances import COLLINEAR_TOL, EXACT_RMS_PX
 
@@ -186,8 +186,7 @@ def state_from_points(R: np.ndarray, t: np.ndarray, X: np.ndarray, plane: tuple[
         nrm = nrm / nn
         d = float(nrm @ Q[0])
     else:
-        c = Q.mean(axis=0)
-        nrm = np.linalg.svd(Q - c)[2][2]
+        nrm, c = plane_through(Q)
         d = float(nrm @ c)
     if d < 0:
         nrm, d = -nrm, -d

@@ -1,7 +1,8 @@
 """Small geometric helpers shared by the routes.
 
 Homogeneous coordinates, Hartley normalization, the collinearity measure of a set of pixels,
-the angle between two rotations, and the boolean mask of the marks of a plane.
+the least-squares plane through 3-D points, the angle between two rotations, and the boolean
+mask of the marks of a plane.
 """
 
 from __future__ import annotations
@@ -39,6 +40,14 @@ def collinearity(pts: np.ndarray) -> float:
     """Smallest / largest singular value of the centered pixels (n, 2); 0 means collinear."""
     s = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
     return float(s[1] / s[0]) if s[0] > 0 else 0.0
+
+
+def plane_through(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The least-squares plane through ``points`` (k, 3), k >= 3, in their frame: its unit
+    normal (3,) (the right singular vector of the centered points of least singular value;
+    its sign is arbitrary) and the centroid (3,) it passes through."""
+    c = points.mean(axis=0)
+    return np.linalg.svd(points - c)[2][-1], c
 
 
 def angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
