@@ -95,3 +95,17 @@ def test_installed_wheel_plans_a_scene(wheel, tmp_path):
     )
     file, n = out.stdout.split()
     assert file.startswith(str(target)) and int(n) > 10
+
+
+def test_the_type_checker_reads_every_sub_package_under_its_installed_name():
+    """mypy reads the library as ``vsplan.*`` through ``.mypy_links/vsplan`` (pyproject's
+    [tool.mypy]); a package folder without its link would go unchecked."""
+    import tomllib
+
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    mapping = config["tool"]["setuptools"]["package-dir"]
+    links = ROOT / config["tool"]["mypy"]["mypy_path"] / "vsplan"
+    assert {p.name for p in links.iterdir()} == {name.split(".")[1] for name in mapping}
+    for name, folder in mapping.items():
+        link = links / name.split(".")[1]
+        assert link.is_symlink() and link.resolve() == (ROOT / folder).resolve(), name
