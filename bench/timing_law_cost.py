@@ -63,7 +63,7 @@ def main() -> None:
         out[f.stem] = {"rest_ms": rest, "constant_ms": cst, "ratio": ratio}
         print(
             f"{f.stem:18s} {rest:8.1f} {cst:8.1f} {ratio:6.2f} {vs} {p.times[-1]:7.2f} "
-            f"{q.times[-1]:7.2f} {p.diagnostics.timing['stretch']:7.3f}"
+            f"{q.times[-1]:7.2f} {p.diagnostics.timing.stretch:7.3f}"
         )
     ratios = [v["ratio"] for v in out.values()]
     print(

@@ -18,7 +18,8 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from vsplan.control.robot.simulation import EpisodeMetrics
 
-#: The keys of ``vsplan simulate --json``, in order.
+#: The keys of ``vsplan simulate --json``, in order: the first fourteen fields of
+#: ``EpisodeMetrics`` (``tests/test_cli.py`` checks them; the simulator is not imported here).
 JSON_KEYS = (
     "converged",
     "final_error_px",
@@ -43,13 +44,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from vsplan.control.robot.robot import RobotError
     from vsplan.control.robot.servoing import (
         Perturbation,
+        PlanRefused,
         SceneError,
         SceneTruth,
-        refusal_text,
         simulate_scene,
     )
     from vsplan.control.robot.simulation import SimulationSettings, converge_threshold
-    from vsplan.planner import PlanningError
+    from vsplan.planner import InvalidInput
 
     scene, problem = read_scene(args.scene)
     if scene is None:
@@ -101,13 +102,16 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             closed_loop=not args.open_loop,
             integral=args.integral,
         )
-    except (PlannerError, PlanningError) as exc:  # the service's refusal, or the planner's
-        print(f"vsplan simulate: no plan: {refusal_text(exc)}", file=sys.stderr)
+    except PlanRefused as exc:  # refused, in-process or by the service
+        print(f"vsplan simulate: no plan: {exc}", file=sys.stderr)
+        return 1
+    except PlannerError as exc:  # the service did not answer
+        print(f"vsplan simulate: no plan: {exc}", file=sys.stderr)
         return 1
     except RobotError as exc:
         print(f"vsplan simulate: the robot cannot do this scene: {exc}", file=sys.stderr)
         return 1
-    except ValueError as exc:
+    except (InvalidInput, ValueError) as exc:  # InvalidInput: the believed camera's range
         print(f"vsplan simulate: {_one_line(exc)}", file=sys.stderr)
         return 2
     except Exception as exc:  # a bug: one line that names it, not a traceback
@@ -267,8 +271,7 @@ def _print_human(name: str, controller: str, m: EpisodeMetrics) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from vsplan.client import PlannerError
     from vsplan.control.experiments.demo import run_demo, summary_table
-    from vsplan.control.robot.servoing import Perturbation, refusal_text
-    from vsplan.planner import PlanningError
+    from vsplan.control.robot.servoing import Perturbation, PlanRefused
 
     try:
         perturbation = Perturbation(
@@ -288,8 +291,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return 2
     try:
         rows = run_demo(args.out, server=args.server, perturbation=perturbation)
-    except (PlannerError, PlanningError) as exc:  # the service's refusal, or the planner's
-        print(f"vsplan demo: no plan: {_one_line(refusal_text(exc))}", file=sys.stderr)
+    except PlanRefused as exc:  # refused, in-process or by the service
+        print(f"vsplan demo: no plan: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    except PlannerError as exc:  # the service did not answer
+        print(f"vsplan demo: no plan: {_one_line(exc)}", file=sys.stderr)
         return 1
     except OSError as exc:
         print(

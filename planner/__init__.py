@@ -7,14 +7,17 @@ One entry point, :func:`plan`, from a :class:`PlanRequest` (or its JSON form) to
 ``camera``                intrinsics ``A``, the one frame transform and projection
 ``parameterization``      ``Υ = [t/d*, uθ]`` and ``M`` (eq. 20)
 ``scaled_reconstruction`` homography / essential matrix, decomposition (§3.1, eq. 16)
-``plane_check``           the reconstruction accepted; is the claimed plane one plane?
-                          is a face seen from both sides? (§3.1)
+``plane_check``           is the claimed plane one plane? is a face seen from both
+                          sides? (§3.1)
+``reconstruction_stage``  reconstruct, accept the residual, diagnose a refused plane
+                          claim: §3.1 as ``plan()`` runs it
 ``image_trajectories``    pixels and ``ρ = Z/d*`` along a camera path (§3.3, eqs. 13-15)
 ``interaction_matrix``    ``L`` in pixels (eqs. 9, 20), ``∂s/∂Υ = L M``
 ``barriers``              V1 visibility, V2 self-occlusion (§3.5, eqs. 18-22)
 ``potential_field``       the modified potential field and its escape (§2, §3.4)
 ``corner_rounding``       the field's corners rounded before the timing law
 ``path_refinement``       the CasADi NLP: smoothing and rescue with hard barriers
+``timing_spec``           the laws, limits and report of the timing law (types, §4)
 ``timing_law``            sample times, C2 splines (§4, eq. 23), the splines checked
 ``request``               the request: strict JSON, fields, defaults, the one validator
 ``cost_model``            the work limits of a request and its time budget

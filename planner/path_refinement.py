@@ -30,13 +30,14 @@ every returned sample is then checked with the exact distance anyway
 (:func:`optimize_camera_path` runs ``feasible_configurations`` on the densified path, and
 the timing law checks its splines, :func:`~.timing_law.feasible_timing`).
 
-**Results.**  Three types, one per role: :class:`Refinement` is one IPOPT solve as the
-solver saw it (the knots, its status, the costs, the wall times) -- what
+**Results.**  Three types, one per role: :class:`~.response.Refinement` is one IPOPT solve
+as the solver saw it (the knots, its status, the costs, the wall times) -- what
 :func:`solve_path` returns, before any exact check; :class:`PathOutcome` is the verdict of
 :func:`optimize_camera_path` on that solve (the densified path when every exact check
-passes, else the reason it was rejected); :class:`RefinementReport` is what the response
-says of it (``diagnostics.refinement``, and the ``rescue`` field of a failed rescue's
-error): which use of the NLP it was, the verdict, the solve.
+passes, else the reason it was rejected); :class:`~.response.RefinementReport` is what the
+response says of it (``diagnostics.refinement``, and the ``rescue`` field of a failed
+rescue's error): which use of the NLP it was, the verdict, the solve.  The first and the
+last are the response contract's (:mod:`.response`), which does not depend on this module.
 
 **Caching.**  The symbolic problem and the IPOPT solver are built once per shape
 ``(n, M, occlusion structure)`` and cached; everything else (marks, intrinsics, image size,
@@ -52,7 +53,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cache, lru_cache
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -63,6 +64,7 @@ from .cost_model import MAX_NLP_SIZE, UNLIMITED, Budget, nlp_size
 from .errors import TooExpensive
 from .image_trajectories import image_features
 from .potential_field import FieldSettings, feasible_configurations, field_of
+from .response import Refinement, RefinementKind, RefinementReport
 
 #: Interior knots of the NLP (a fixed shape, so one cached solver serves every request).
 KNOTS = 48
@@ -73,10 +75,6 @@ MIN_DEPTH = 0.05
 #: IPOPT's wall-time cap of one solve (seconds); the request's own budget is checked
 #: before building, before solving and after solving.
 MAX_WALL_S = 3.0
-
-#: The two uses of the NLP: smoothing the field's path (``refine``), or planning from the
-#: straight line where the field is stuck (``rescue``).
-RefinementKind = Literal["refine", "rescue"]
 
 
 @dataclass(frozen=True)
@@ -93,37 +91,6 @@ class RefinementSettings:
     step_ratio: float = 2.0
     max_iter: int = 300
     tol: float = 1e-6
-
-
-@dataclass(frozen=True)
-class Refinement:
-    """One solve of the NLP, as the solver saw it (no exact check yet).
-
-    path: (M+2, 6) knots ``Υ_k`` (the starting ones if ``success`` is False); status:
-    IPOPT's return status; iterations; cost_before, cost_after: ``J`` of the starting and the
-    returned knots; solve_ms, build_ms: wall times (build 0 when the solver was cached).
-    """
-
-    path: np.ndarray
-    success: bool
-    status: str
-    iterations: int
-    cost_before: float
-    cost_after: float
-    solve_ms: float
-    build_ms: float
-
-    def to_dict(self) -> dict[str, Any]:
-        """The solver's fields of ``diagnostics.refinement``."""
-        return {
-            "status": self.status,
-            "success": self.success,
-            "iterations": self.iterations,
-            "cost_before": self.cost_before,
-            "cost_after": self.cost_after,
-            "solve_ms": self.solve_ms,
-            "build_ms": self.build_ms,
-        }
 
 
 def resample(path: np.ndarray, count: int) -> np.ndarray:
@@ -525,7 +492,7 @@ def solve_path(
     visibility: False drops the border rows; budget: the time budget --
     :class:`~vsplan.planner.errors.PlanningFailed` (reason ``timeout``) if it has run out
     before the build, before the solve or after it.
-    Returns a :class:`Refinement`; ``success`` means IPOPT converged -- the exact
+    Returns a :class:`~.response.Refinement`; ``success`` means IPOPT converged -- the exact
     constraints between and at the knots are the caller's to check.
     """
 
@@ -559,29 +526,6 @@ def solve_path(
         solve_ms=solve_ms,
         build_ms=build_ms,
     )
-
-
-@dataclass(frozen=True)
-class RefinementReport:
-    """What the response says of one use of the NLP (``diagnostics.refinement``).
-
-    kind: ``"refine"`` or ``"rescue"``; accepted: whether the plan uses the NLP's path;
-    reason: why not ('' if accepted); solve: the solve (:class:`Refinement`).
-    """
-
-    kind: RefinementKind
-    accepted: bool
-    reason: str
-    solve: Refinement
-
-    def to_dict(self) -> dict[str, Any]:
-        """The JSON object: ``kind``, ``accepted``, ``reason`` and the solve's fields."""
-        return {
-            "kind": self.kind,
-            "accepted": self.accepted,
-            "reason": self.reason,
-            **self.solve.to_dict(),
-        }
 
 
 @dataclass(frozen=True)

@@ -1,14 +1,15 @@
 """The planner's entry point, ``plan(request) -> Plan``: the paper's stages in order.
 
 1. The scaled Euclidean reconstruction (§3.1), accepted as a rigid motion and checked
-   against the request's plane claims (:func:`~.plane_check.accepted_reconstruction`).
+   against the request's plane claims (:func:`~.reconstruction_stage.accepted_reconstruction`).
 2. The camera path ``Υ_0 = Υ_i, ..., Υ_{N-1} = 0`` (§3.2-3.5, :func:`_path`): the modified
    potential field's (eqs. 1, 8, 17-22), its corners rounded for the rest-to-rest law; where
    the field is stuck, the rescue NLP's; smoothed by the NLP when asked
    (:mod:`.path_refinement`).  The image trajectories and depth ratios along it (§3.3,
    eqs. 13-16) come with it.  :class:`PathResult` says which (:class:`PathMethod`).
 3. The C2 timing law (§4, eq. 23) and its verification: the splines keep the barriers
-   between the samples and the rest-to-rest law its limits (:mod:`.timing_law`).
+   between the samples and the rest-to-rest law its limits (:mod:`.timing_law`); a sample
+   inserted to repair a spline passes the potential field's own test.
 
 The request, its parsing and its validation are :mod:`.request`, the work limits and the
 time budget :mod:`.cost_model`, the response and its JSON :mod:`.response`.
@@ -37,19 +38,26 @@ from .cost_model import (
 from .errors import PlanningFailed, TooExpensive
 from .image_trajectories import image_trajectories
 from .parameterization import upsilon_from_pose
-from .path_refinement import RefinementReport, optimize_camera_path
-from .plane_check import accepted_reconstruction
-from .potential_field import CameraPath, FieldSettings, field_of, plan_camera_path
+from .path_refinement import optimize_camera_path
+from .potential_field import (
+    CameraPath,
+    FieldSettings,
+    feasible_configurations,
+    field_of,
+    plan_camera_path,
+)
+from .reconstruction_stage import accepted_reconstruction
 from .request import SAFETY_PX, PlanRequest
-from .response import Diagnostics, Plan
+from .response import Diagnostics, Plan, RefinementReport
 from .scaled_reconstruction import COINCIDE_TOL_PX, Reconstruction
 from .timing_law import (
     FeasibleTiming,
-    TimingLimits,
-    TimingSpec,
+    SampleAt,
+    SplineBarriers,
     feasible_timing,
     stationary_timing,
 )
+from .timing_spec import TimingLimits, TimingSpec
 
 __all__ = [
     "STUCK",
@@ -93,21 +101,22 @@ class PathResult:
     path: (N, 6) ``Υ_k = [t_k/d*, (uθ)_k]`` in ``F*`` (``Υ_{N-1} = 0``); features:
     (N, n, 2) pixels, ``features[0]`` and ``features[-1]`` the measured images; rho:
     (N, n) ``Z/d*``; method: how it was obtained; settings: the potential field's settings
-    it keeps (the safety clearance actually kept; for ``AT_GOAL`` the request's, no field
-    ran) -- the samples the timing law inserts pass the same test; iterations, escapes:
-    the field's steps and escapes; margin_px: the smallest α used (pixels); influence_px:
-    (K,) the l used (pixels); rounded_samples: samples moved by the corner rounding;
-    refinement: the NLP's report when it ran (refine or rescue); warnings: the path's
-    (after the reconstruction's); fallback: for a ``REFINED`` path, the field's path it
-    refines -- with the refinement reported rejected -- planned instead if the refined
-    splines break a constraint between samples.
+    it keeps (the safety clearance actually kept) -- the samples the timing law inserts
+    pass the same test; None for ``AT_GOAL`` and only then (no field ran, no sample can be
+    inserted); iterations, escapes: the field's steps and escapes; margin_px: the smallest
+    α used (pixels); influence_px: (K,) the l used (pixels); rounded_samples: samples moved
+    by the corner rounding; refinement: the NLP's report when it ran (refine or rescue);
+    warnings: the path's (after the reconstruction's); fallback: the field's path that a
+    ``REFINED`` path refines -- with the refinement reported rejected -- planned instead if
+    the refined splines break a constraint between samples; a ``REFINED`` path has one,
+    no other path does.
     """
 
     path: np.ndarray
     features: np.ndarray
     rho: np.ndarray
     method: PathMethod
-    settings: FieldSettings
+    settings: FieldSettings | None
     iterations: int
     escapes: int
     margin_px: float
@@ -116,6 +125,17 @@ class PathResult:
     refinement: RefinementReport | None = None
     warnings: tuple[str, ...] = ()
     fallback: PathResult | None = None
+
+    def __post_init__(self) -> None:
+        assert (self.settings is None) == (self.method is PathMethod.AT_GOAL), (
+            "a path has the field's settings unless it is the zero-length one"
+        )
+        assert (self.fallback is not None) == (self.method is PathMethod.REFINED), (
+            "a refined path, and only a refined one, has the field's path as its fallback"
+        )
+        assert self.fallback is None or self.fallback.method is PathMethod.FIELD, (
+            "the fallback of a refined path is the field's path"
+        )
 
 
 @dataclass(frozen=True)
@@ -196,6 +216,12 @@ def timing_limits(req: PlanRequest) -> TimingLimits:
     )
 
 
+def _spline_barriers(req: PlanRequest) -> SplineBarriers:
+    """The barriers of a request that the timing law's splines keep between the samples
+    (those the field keeps at the samples: V1 when enabled, the V2 constraints)."""
+    return SplineBarriers(visibility=req.visibility.enabled, occlusions=req.occlusions)
+
+
 def timing_spec(req: PlanRequest) -> TimingSpec:
     """The timing law of a request (§4)."""
     return TimingSpec(
@@ -232,7 +258,7 @@ def _at_goal(req: PlanRequest, rec: Reconstruction) -> PathResult:
         features=np.stack([req.desired, req.desired]),
         rho=np.stack([np.asarray(rec.points)[:, 2]] * 2),
         method=PathMethod.AT_GOAL,
-        settings=field_settings(req),
+        settings=None,
         iterations=0,
         escapes=0,
         margin_px=req.visibility.margin if req.visibility.enabled else 0.0,
@@ -365,6 +391,7 @@ def _refined(req: PlanRequest, rec: Reconstruction, field: PathResult) -> PathRe
     """The field's path smoothed by the NLP (:func:`~.path_refinement.optimize_camera_path`),
     with the field's path as its ``fallback``; the field's path itself, with the report and
     a warning, when the NLP's path is rejected."""
+    assert field.settings is not None  # a field's path
     got = optimize_camera_path(req.camera, rec.points, field.path, field.settings)
     report = got.report("refine")
     if got.path is None:
@@ -410,15 +437,40 @@ def _timed(req: PlanRequest, rec: Reconstruction, found: PathResult) -> _TimedPa
 def _timing(
     req: PlanRequest, rec: Reconstruction, found: PathResult, spec: TimingSpec
 ) -> FeasibleTiming:
-    """:func:`~.timing_law.feasible_timing` of the path (the zero-length one:
-    :func:`~.timing_law.stationary_timing`)."""
-    if found.method is PathMethod.AT_GOAL:
-        return stationary_timing(
-            req.camera, found.path, found.features, found.rho, spec, found.settings
-        )
+    """:func:`~.timing_law.feasible_timing` of the path, its inserted samples tested and
+    projected as the field's (:func:`_field_samples`); the zero-length path's (no field
+    ran): :func:`~.timing_law.stationary_timing`."""
+    barriers = _spline_barriers(req)
+    settings = found.settings
+    if settings is None:  # AT_GOAL
+        return stationary_timing(req.camera, found.path, found.features, found.rho, spec, barriers)
     return feasible_timing(
-        req.camera, rec.points, found.path, found.features, found.rho, spec, found.settings
+        req.camera,
+        found.path,
+        found.features,
+        found.rho,
+        spec,
+        barriers,
+        _field_samples(req, rec, found.path[0], settings),
+        settings.budget,
     )
+
+
+def _field_samples(
+    req: PlanRequest, rec: Reconstruction, start: np.ndarray, settings: FieldSettings
+) -> SampleAt:
+    """The exact samples (pixels, ``Z/d*``: :func:`~.image_trajectories.image_trajectories`)
+    of configurations (M, 6) ``Υ`` that all pass the test of the field's samples
+    (:func:`~.potential_field.feasible_configurations`, with the clearances of the path
+    from ``start`` = ``Υ_i`` planned with ``settings``); None if one fails."""
+
+    def sample_at(configurations: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        ok = feasible_configurations(req.camera, rec.points, start, settings, configurations)
+        if not ok.all():
+            return None
+        return image_trajectories(req.camera, rec.points, configurations)
+
+    return sample_at
 
 
 def _plan_of(rec: Reconstruction, timed: _TimedPath, planning_ms: float) -> Plan:

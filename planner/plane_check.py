@@ -1,11 +1,6 @@
-"""The reconstruction stage (§3.1): the scaled Euclidean reconstruction of a request,
-accepted only when it explains the two images, and what the request claims about planes,
-checked against them.
+"""What the request claims about planes (§3.1), checked against the images: is the claimed
+reference plane one plane, is each occlusion face seen from one side?
 
-* :func:`accepted_reconstruction`: :func:`~.scaled_reconstruction.reconstruct` (eqs. 9-12,
-  15-16), refused when its RMS reprojection residual exceeds ``max_residual_px`` (the two
-  images are then no rigid motion of a static target), with the warnings of the two checks
-  below added to its own.
 * The marks given as the reference plane ``plane`` (>= 4) must be coplanar: the homography
   route forces them onto one plane, so a mark that is off it biases the whole reconstruction
   and no residual shows it (4 marks always fit a homography).  :func:`plane_claim` measures
@@ -24,34 +19,28 @@ checked against them.
   polygon whose signed image area changes sign between the initial and the desired image:
   the camera would have to cross the face's plane, where the face would hide the marks.
 
-``docs/reconstruction.md`` ("Plane claims") gives the measurements behind the thresholds.
+The reconstruction stage of :func:`~.pipeline.plan` runs both on every request
+(:func:`~.reconstruction_stage.accepted_reconstruction`).  ``docs/reconstruction.md``
+("Plane claims") gives the measurements behind the thresholds.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import replace
 
 import numpy as np
 
 from .barriers import OcclusionConstraint, signed_area
 from .camera import Camera
-from .cost_model import UNLIMITED, Budget
-from .errors import DegenerateConfiguration, ReconstructionFailed
-from .request import PlanRequest
-from .scaled_reconstruction import (
-    PlaneOffset,
-    Reconstruction,
-    measure_plane_offset,
-    reconstruct,
-)
+from .cost_model import Budget
+from .errors import DegenerateConfiguration
+from .scaled_reconstruction import PlaneOffset, Reconstruction, measure_plane_offset
 
 __all__ = [
     "COPLANAR_TOL",
     "PLANE_WARN_TOL",
     "FAILED_FALSE_ALARM",
-    "accepted_reconstruction",
     "plane_claim",
     "face_orientation_warnings",
     "signed_area",
@@ -73,63 +62,6 @@ PLANE_WARN_TOL = 0.002
 #: more than ``max_residual_px``: the request fails either way, and a false plane is then
 #: the better explanation of the failure whenever pixel noise explains it with less than 1 %.
 FAILED_FALSE_ALARM = 0.01
-
-
-def accepted_reconstruction(req: PlanRequest, budget: Budget = UNLIMITED) -> Reconstruction:
-    """The scaled reconstruction of ``req`` (§3.1), accepted as a rigid motion of a static
-    target.
-
-    Raises what :func:`~.scaled_reconstruction.reconstruct` raises, and
-    :class:`ReconstructionFailed` (with ``residual_px``) when its RMS reprojection residual
-    exceeds ``req.max_residual_px`` (or is NaN).  On every request the ``plane`` marks are
-    checked (:func:`plane_claim` at ``COPLANAR_TOL``): a resolved offset beyond it raises
-    :class:`DegenerateConfiguration` naming the mark -- also in place of a failure of the
-    reconstruction (when ``reconstruct`` fails, or refuses >= 5 plane marks at
-    ``COPLANAR_TOL_PX``, or the residual is too large), since a false plane is then the
-    likelier explanation.  Returns the reconstruction with the warnings of the plane check
-    and of the face check (:func:`face_orientation_warnings`) added to its own.  budget:
-    checked after the reconstruction and between the plane check's candidates.
-    """
-    try:
-        rec = reconstruct(req.camera, req.initial, req.desired, req.plane)
-        budget.check("after the scaled reconstruction, before the plane check")
-    except ReconstructionFailed:
-        _plane_claim_of(req, None, budget)
-        raise
-    except DegenerateConfiguration as exc:
-        if exc.details.get("field") == "plane":  # >= 5 plane marks fit no homography
-            _plane_claim_of(req, None, budget)
-        raise
-    if not rec.residual_px <= req.max_residual_px:  # also rejects a NaN residual
-        _plane_claim_of(req, rec, budget)
-        raise ReconstructionFailed(
-            f"the two images are not consistent with a rigid motion of a static target: the "
-            f"best scaled reconstruction leaves an RMS reprojection residual of "
-            f"{rec.residual_px:.3g} px (max_residual_px = {req.max_residual_px:g}); check the "
-            "mark correspondences",
-            residual_px=float(rec.residual_px),
-        )
-    notes = _plane_claim_of(req, rec, budget) + face_orientation_warnings(
-        req.initial, req.desired, req.occlusions
-    )
-    if notes:
-        rec = replace(rec, warnings=(*rec.warnings, *notes))
-    return rec
-
-
-def _plane_claim_of(req: PlanRequest, rec: Reconstruction | None, budget: Budget) -> list[str]:
-    """:func:`plane_claim` of the request's ``plane`` marks at ``COPLANAR_TOL``; ``rec``:
-    the reconstruction with every plane mark on the plane, ``None`` when it failed."""
-    return plane_claim(
-        req.camera,
-        req.initial,
-        req.desired,
-        req.plane,
-        rec,
-        req.max_residual_px,
-        COPLANAR_TOL,
-        budget=budget,
-    )
 
 
 def plane_claim(

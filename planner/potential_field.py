@@ -317,6 +317,10 @@ def plan_camera_path(
     Returns a :class:`CameraPath` whose every sample is feasible.
     Raises :class:`PlanningFailed` (reason ``local_minimum``, ``max_iterations`` or
     ``infeasible_endpoint``).
+
+    Each step (:class:`_Descent`): the goal is taken when it is within a full step and the
+    segment to it is free; else a step along the force of the current mode (eq. 1), halved
+    until its sample is feasible; then the mode follows the progress (the escape).
     """
     ups = np.asarray(upsilon_initial, dtype=float).copy()
     fld = field_of(camera, points, ups, settings)
@@ -326,117 +330,165 @@ def plan_camera_path(
             "the reconstructed initial configuration puts a mark behind the camera",
             reason="infeasible_endpoint",
         )
-
-    rng = np.random.default_rng(settings.seed)
-    eps = settings.step
-    states = [st]
-    mode = CARTESIAN
-    escapes = 0
-    repulse_left = 0
-    repulse_dir = np.zeros(6)
-    zero = np.zeros(6)
-
-    def progress_metric() -> float:
-        if mode == CENTERED:
-            return float(np.linalg.norm(fld._centered_features(st.ups) - fld.f_goal))
-        return math.sqrt(float(st.ups @ st.ups))
-
-    def result(it: int) -> CameraPath:
-        return CameraPath(
-            np.array([s.ups for s in states]),
-            np.array([s.px for s in states]),
-            np.array([s.rho for s in states]),
-            it,
-            escapes,
-            float(fld.margins.min()) if settings.visibility else 0.0,
-            fld.influences,
-            tuple(fld.warnings),
-        )
-
-    best, best_it = progress_metric(), 0
+    walk = _Descent(fld, settings, st)
     it = 0
     while it < settings.max_iterations:
         it += 1
-        if it % BUDGET_CHECK_EVERY == 0:
-            settings.budget.check("potential field", iterations=it, escapes=escapes)
-        if settings.max_samples is not None and len(states) >= settings.max_samples:
-            # this step adds a sample (a sample or the goal): one more than the cap allows
-            check_samples(
-                len(states) + 1, len(points), "the potential field's path", settings.max_samples
-            )
-        ups = st.ups
+        walk.check_limits(it, len(points))
+        ups = walk.st.ups
         dist = math.sqrt(float(ups @ ups))
-        if dist <= eps and fld.segment_free(ups, zero, 4):
-            states.append(fld.evaluate(zero))
-            return result(it)
-        # -- the force of the current mode -------------------------------------------------
-        Fr = fld.repulsive_force(st)
-        if mode == CARTESIAN:
-            F = -ups + Fr
-        elif mode == CENTERED:
-            Fa = fld.centered_attraction(ups)
-            Fa *= dist / max(float(np.linalg.norm(Fa)), 1e-12)  # same magnitude as -Υ
-            F = Fa + Fr
-        else:
-            F = repulse_dir + Fr / max(1.0, float(np.linalg.norm(Fr)))
-        nF = math.sqrt(float(F @ F))
-        if not np.isfinite(nF) or nF < 1e-12:
-            F, nF = -ups, dist
-        direction = F / nF
-        # -- backtracking: never accept an infeasible sample ----------------------------
-        step = min(eps, dist)
-        cand: _State | None = fld.evaluate(ups + step * direction)
-        while cand is not None and not fld.feasible(cand):
-            step *= 0.5
-            if step < eps / BACKTRACK_DIVISOR:
-                cand = None
-                break
-            cand = fld.evaluate(ups + step * direction)
-        stalled = cand is None
-        if cand is not None:
-            st = cand
-            states.append(st)
-        # -- mode logic ---------------------------------------------------------------------
-        if mode == REPULSE:
-            repulse_left -= 1
-            if repulse_left <= 0 or stalled:
-                mode = CENTERED
-                best, best_it = progress_metric(), it
-            continue
-        metric = progress_metric()
-        if metric < best - PROGRESS_FRACTION * eps:
-            best, best_it = metric, it
-        elif it - best_it > settings.stall_window:
-            stalled = True
-        if (
-            mode == CENTERED
-            and it % LINE_CHECK_EVERY == 0
-            and fld.segment_free(st.ups, zero, clear=True)
-        ):
-            mode = CARTESIAN
-            best, best_it = progress_metric(), it
-            continue
-        if stalled:
-            if not settings.escape or escapes >= settings.max_escapes:
-                raise PlanningFailed(
-                    f"the potential field is stuck in a local minimum at |Υ| = {dist:.3f} after "
-                    f"{it} steps and {escapes} escapes",
-                    reason="local_minimum",
-                    iterations=it,
-                    escapes=escapes,
-                )
-            escapes += 1
-            if mode == CARTESIAN:
-                mode = CENTERED
-            else:
-                mode = REPULSE
-                repulse_left = settings.stall_window // 2
-                r = rng.normal(size=6)
-                repulse_dir = 0.5 * r / np.linalg.norm(r)
-            best, best_it = progress_metric(), it
+        if dist <= settings.step and fld.segment_free(ups, walk.zero, 4):
+            walk.states.append(fld.evaluate(walk.zero))
+            return walk.result(it)
+        stalled = not walk.step(walk.direction(dist), dist)
+        walk.next_mode(it, stalled, dist)
     raise PlanningFailed(
         f"no convergence within max_iterations={settings.max_iterations}",
         reason="max_iterations",
         iterations=it,
-        escapes=escapes,
+        escapes=walk.escapes,
     )
+
+
+class _Descent:
+    """The field's walk to the goal (eq. 1): the samples so far (``states``, the last one
+    ``st``), the attraction mode (``CARTESIAN``, ``CENTERED`` or ``REPULSE``), the escapes
+    made, and the best progress and when it was made (the stall test)."""
+
+    def __init__(self, fld: Field, settings: FieldSettings, start: _State) -> None:
+        self.fld = fld
+        self.s = settings
+        self.rng = np.random.default_rng(settings.seed)
+        self.states = [start]
+        self.mode = CARTESIAN
+        self.escapes = 0
+        self.repulse_left = 0
+        self.repulse_dir = np.zeros(6)
+        self.zero = np.zeros(6)
+        self.best, self.best_it = self.progress_metric(), 0
+
+    @property
+    def st(self) -> _State:
+        """The last sample of the path."""
+        return self.states[-1]
+
+    def progress_metric(self) -> float:
+        """``|f - f*|`` in the centered mode, ``|Υ|`` otherwise."""
+        st = self.st
+        if self.mode == CENTERED:
+            return float(np.linalg.norm(self.fld._centered_features(st.ups) - self.fld.f_goal))
+        return math.sqrt(float(st.ups @ st.ups))
+
+    def result(self, it: int) -> CameraPath:
+        """The path of the samples so far, after ``it`` steps."""
+        fld = self.fld
+        return CameraPath(
+            np.array([s.ups for s in self.states]),
+            np.array([s.px for s in self.states]),
+            np.array([s.rho for s in self.states]),
+            it,
+            self.escapes,
+            float(fld.margins.min()) if self.s.visibility else 0.0,
+            fld.influences,
+            tuple(fld.warnings),
+        )
+
+    def check_limits(self, it: int, marks: int) -> None:
+        """The time budget (every ``BUDGET_CHECK_EVERY`` steps) and the cap on the samples
+        (this step adds one, a sample or the goal)."""
+        s = self.s
+        if it % BUDGET_CHECK_EVERY == 0:
+            s.budget.check("potential field", iterations=it, escapes=self.escapes)
+        if s.max_samples is not None and len(self.states) >= s.max_samples:
+            # this step adds a sample (a sample or the goal): one more than the cap allows
+            check_samples(len(self.states) + 1, marks, "the potential field's path", s.max_samples)
+
+    def direction(self, dist: float) -> np.ndarray:
+        """The unit direction (6,) of the force of the current mode at the last sample,
+        ``dist = |Υ|`` away from the goal: ``F = F_a + F_r`` with the Cartesian attraction
+        ``-Υ`` (eq. 17) or the centered one scaled to ``|Υ|``; along the escape direction
+        plus the repulsion (at most 1) in the repulsive mode; ``-Υ`` when ``F`` vanishes."""
+        st, ups = self.st, self.st.ups
+        Fr = self.fld.repulsive_force(st)
+        if self.mode == CARTESIAN:
+            F = -ups + Fr
+        elif self.mode == CENTERED:
+            Fa = self.fld.centered_attraction(ups)
+            Fa *= dist / max(float(np.linalg.norm(Fa)), 1e-12)  # same magnitude as -Υ
+            F = Fa + Fr
+        else:
+            F = self.repulse_dir + Fr / max(1.0, float(np.linalg.norm(Fr)))
+        nF = math.sqrt(float(F @ F))
+        if not np.isfinite(nF) or nF < 1e-12:
+            F, nF = -ups, dist
+        return F / nF
+
+    def step(self, direction: np.ndarray, dist: float) -> bool:
+        """A step ``ε_k = min(ε, |Υ|)`` along ``direction``, halved until its sample is
+        feasible (backtracking: never an infeasible sample), down to ``ε /
+        BACKTRACK_DIVISOR``; whether a sample was added."""
+        eps = self.s.step
+        ups = self.st.ups
+        step = min(eps, dist)
+        cand = self.fld.evaluate(ups + step * direction)
+        while not self.fld.feasible(cand):
+            step *= 0.5
+            if step < eps / BACKTRACK_DIVISOR:
+                return False
+            cand = self.fld.evaluate(ups + step * direction)
+        self.states.append(cand)
+        return True
+
+    def next_mode(self, it: int, stalled: bool, dist: float) -> None:
+        """The mode after step ``it``: the repulsive motion runs its course (or stalls)
+        back to the centered mode; no progress within ``stall_window`` steps is a stall; the
+        centered mode returns to the Cartesian one when the segment to the goal is free; a
+        stall escapes (:meth:`escape`)."""
+        if self.mode == REPULSE:
+            self.repulse_left -= 1
+            if self.repulse_left <= 0 or stalled:
+                self.switch(CENTERED, it)
+            return
+        metric = self.progress_metric()
+        if metric < self.best - PROGRESS_FRACTION * self.s.step:
+            self.best, self.best_it = metric, it
+        elif it - self.best_it > self.s.stall_window:
+            stalled = True
+        if (
+            self.mode == CENTERED
+            and it % LINE_CHECK_EVERY == 0
+            and self.fld.segment_free(self.st.ups, self.zero, clear=True)
+        ):
+            self.switch(CARTESIAN, it)
+            return
+        if stalled:
+            self.escape(it, dist)
+
+    def switch(self, mode: str, it: int) -> None:
+        """Into ``mode`` at step ``it``, its progress measured from here."""
+        self.mode = mode
+        self.best, self.best_it = self.progress_metric(), it
+
+    def escape(self, it: int, dist: float) -> None:
+        """Out of a local minimum at ``dist = |Υ|``: from the Cartesian mode to the centered
+        one, from the centered one a repulsive motion of ``stall_window // 2`` steps along a
+        seeded random direction; :class:`PlanningFailed` (``local_minimum``) when escapes
+        are off or used up."""
+        s = self.s
+        if not s.escape or self.escapes >= s.max_escapes:
+            raise PlanningFailed(
+                f"the potential field is stuck in a local minimum at |Υ| = {dist:.3f} after "
+                f"{it} steps and {self.escapes} escapes",
+                reason="local_minimum",
+                iterations=it,
+                escapes=self.escapes,
+            )
+        self.escapes += 1
+        if self.mode == CARTESIAN:
+            self.mode = CENTERED
+        else:
+            self.mode = REPULSE
+            self.repulse_left = s.stall_window // 2
+            r = self.rng.normal(size=6)
+            self.repulse_dir = 0.5 * r / np.linalg.norm(r)
+        self.best, self.best_it = self.progress_metric(), it

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import orjson
@@ -21,7 +21,7 @@ import orjson
 from .barriers import OcclusionConstraint, border_clearances
 from .camera import Camera
 from .errors import InvalidInput, InvalidJSON, finite_number, show, show_names
-from .timing_law import BOUNDARIES, LAWS
+from .timing_spec import BOUNDARIES, LAWS, Boundary, LawName
 
 #: Defaults of the request (documented in docs/api.md).
 DEFAULTS: dict[str, Any] = {
@@ -60,6 +60,25 @@ SAFETY_SIGMAS = 3.0
 #: Without an explicit ``max_residual_px``, the accepted residual grows with the noise:
 #: ``max(DEFAULTS["max_residual_px"], RESIDUAL_SIGMAS * noise_px)``.
 RESIDUAL_SIGMAS = 2.5
+#: The fields of a request object (any other is refused).
+_REQUEST_FIELDS = (
+    "camera",
+    "initial",
+    "desired",
+    "plane",
+    "visibility",
+    "occlusions",
+    "step",
+    "frame_period",
+    "boundary",
+    "max_iterations",
+    "seed",
+    "max_residual_px",
+    "refine",
+    "rescue",
+    "noise_px",
+    "timing",
+)
 
 
 @dataclass(frozen=True)
@@ -69,7 +88,7 @@ class Timing:
     limits), ``max_speed`` (m/s, rad/s), ``max_acceleration`` (m/s², rad/s²) of the camera
     twist and ``max_image_speed`` (px/s) of any mark (``docs/timing-law.md``)."""
 
-    law: str = DEFAULTS["timing"]["law"]
+    law: LawName = DEFAULTS["timing"]["law"]
     d_star: float = DEFAULTS["timing"]["d_star"]
     max_speed: tuple[float, float] = tuple(DEFAULTS["timing"]["max_speed"])
     max_acceleration: tuple[float, float] = tuple(DEFAULTS["timing"]["max_acceleration"])
@@ -110,7 +129,7 @@ class PlanRequest:
     occlusions: tuple[OcclusionConstraint, ...] = ()
     step: float = DEFAULTS["step"]
     frame_period: float = DEFAULTS["frame_period"]
-    boundary: str = DEFAULTS["boundary"]
+    boundary: Boundary = DEFAULTS["boundary"]
     max_iterations: int = DEFAULTS["max_iterations"]
     seed: int = DEFAULTS["seed"]
     max_residual_px: float = DEFAULTS["max_residual_px"]
@@ -129,131 +148,33 @@ class PlanRequest:
 
     @classmethod
     def from_dict(cls, data: Any) -> PlanRequest:
-        """Parse and validate the JSON request; raises :class:`InvalidInput` naming the field."""
-        if not isinstance(data, dict):
-            raise InvalidInput("the request must be a JSON object", field="")
-        known = {
-            "camera",
-            "initial",
-            "desired",
-            "plane",
-            "visibility",
-            "occlusions",
-            "step",
-            "frame_period",
-            "boundary",
-            "max_iterations",
-            "seed",
-            "max_residual_px",
-            "refine",
-            "rescue",
-            "noise_px",
-            "timing",
-        }
-        unknown = sorted((k for k in data if k not in known), key=str)
-        if unknown:
-            raise InvalidInput(
-                f"unknown request fields {show_names(unknown)}", field=str(unknown[0])[:40]
-            )
-        for key in ("camera", "initial", "desired"):
-            if key not in data:
-                raise InvalidInput(f"the request needs '{key}'", field=key)
+        """Parse and validate the JSON request; raises :class:`InvalidInput` naming the field.
+
+        The fields are read (types) in the order below, the first malformed one raising,
+        then the request is validated (values, :func:`_validate`) on construction.
+        """
+        _check_request_fields(data)
         camera = Camera.from_dict(data["camera"])
         initial = _pixels(data["initial"], "initial")
         desired = _pixels(data["desired"], "desired")
         plane = data.get("plane")
         if plane is not None:
             plane = tuple(_index(i, f"plane[{k}]") for k, i in enumerate(_list(plane, "plane")))
-        vis = data.get("visibility", {})
-        if not isinstance(vis, dict):
-            raise InvalidInput("visibility must be an object", field="visibility")
-        bad = sorted((k for k in vis if k not in ("enabled", "margin", "weight")), key=str)
-        if bad:
-            raise InvalidInput(f"unknown visibility fields {show_names(bad)}", field="visibility")
-        d_vis = DEFAULTS["visibility"]
-        enabled = vis.get("enabled", d_vis["enabled"])
-        if not isinstance(enabled, bool):
-            raise InvalidInput(
-                "visibility.enabled must be true or false", field="visibility.enabled"
-            )
-        visibility = Visibility(
-            enabled=enabled,
-            margin=_number(vis.get("margin", d_vis["margin"]), "visibility.margin"),
-            weight=_number(vis.get("weight", d_vis["weight"]), "visibility.weight"),
-        )
-        occlusions = []
-        occlusion_list = _list(data.get("occlusions", []), "occlusions")
-        if len(occlusion_list) > MAX_OCCLUSIONS:
-            raise InvalidInput(
-                f"at most {MAX_OCCLUSIONS} occlusion constraints are accepted, "
-                f"got {len(occlusion_list)}",
-                field="occlusions",
-            )
-        for k, o in enumerate(occlusion_list):
-            name = f"occlusions[{k}]"
-            if not isinstance(o, dict):
-                raise InvalidInput(f"{name} must be an object", field=name)
-            bad = sorted(
-                set(o) - {"point", "polygon", "min_distance", "influence", "weight"}, key=str
-            )
-            if bad:
-                raise InvalidInput(f"unknown {name} fields {show_names(bad)}", field=name)
-            for req in ("point", "polygon", "min_distance"):
-                if req not in o:
-                    raise InvalidInput(f"{name} needs '{req}'", field=f"{name}.{req}")
-            d_occ = DEFAULTS["occlusion"]
-            occlusions.append(
-                OcclusionConstraint(
-                    point=_index(o["point"], f"{name}.point"),
-                    polygon=tuple(
-                        _index(i, f"{name}.polygon[{j}]")
-                        for j, i in enumerate(_list(o["polygon"], f"{name}.polygon"))
-                    ),
-                    min_distance=_number(o["min_distance"], f"{name}.min_distance"),
-                    influence=_number(o.get("influence", d_occ["influence"]), f"{name}.influence"),
-                    weight=_number(o.get("weight", d_occ["weight"]), f"{name}.weight"),
-                )
-            )
-        max_it = data.get("max_iterations", DEFAULTS["max_iterations"])
-        seed = data.get("seed", DEFAULTS["seed"])
-        for key, val in (("max_iterations", max_it), ("seed", seed)):
-            if isinstance(val, bool) or not isinstance(val, int):
-                raise InvalidInput(f"{key} must be an integer, got {show(val)}", field=key)
-        # null is "the law's own ends" (what a client sends for an unset field)
-        boundary: Any = data.get("boundary")
-        explicit = boundary is not None
-        if not explicit:
-            boundary = DEFAULTS["boundary"]
-        flags = {}
-        for key in ("refine", "rescue"):
-            flags[key] = data.get(key, DEFAULTS[key])
-            if not isinstance(flags[key], bool):
-                raise InvalidInput(
-                    f"{key} must be true or false, got {show(flags[key])}", field=key
-                )
+        visibility = _visibility(data.get("visibility", {}))
+        occlusions = _occlusions(data.get("occlusions", []))
+        max_it, seed = _integer_fields(data)
+        flags = _flags(data)
         noise = _number(data.get("noise_px", DEFAULTS["noise_px"]), "noise_px")
         timing = _timing(data.get("timing", {}))
-        if explicit and boundary == "natural" and timing.law == "rest_to_rest":
-            raise InvalidInput(
-                'boundary "natural" applies to the constant_speed timing law '
-                "only (the rest_to_rest law starts and ends at rest: clamped); "
-                'set timing.law = "constant_speed" or leave boundary out',
-                field="boundary",
-            )
-        if "max_residual_px" in data:
-            residual = _number(data["max_residual_px"], "max_residual_px")
-        else:
-            residual = max(
-                DEFAULTS["max_residual_px"],
-                RESIDUAL_SIGMAS * noise if 0 <= noise <= MAX_NOISE_PX else 0.0,
-            )
+        boundary = _boundary(data.get("boundary"), timing)
+        residual = _max_residual(data, noise)
         return cls(
             camera=camera,
             initial=initial,
             desired=desired,
             plane=plane,
             visibility=visibility,
-            occlusions=tuple(occlusions),
+            occlusions=occlusions,
             step=_number(data.get("step", DEFAULTS["step"]), "step"),
             frame_period=_number(
                 data.get("frame_period", DEFAULTS["frame_period"]), "frame_period"
@@ -266,6 +187,122 @@ class PlanRequest:
             timing=timing,
             **flags,
         )
+
+
+def _check_request_fields(data: Any) -> None:
+    """A request is an object of known fields (``_REQUEST_FIELDS``) with ``camera``,
+    ``initial`` and ``desired``."""
+    if not isinstance(data, dict):
+        raise InvalidInput("the request must be a JSON object", field="")
+    unknown = sorted((k for k in data if k not in _REQUEST_FIELDS), key=str)
+    if unknown:
+        raise InvalidInput(
+            f"unknown request fields {show_names(unknown)}", field=str(unknown[0])[:40]
+        )
+    for key in ("camera", "initial", "desired"):
+        if key not in data:
+            raise InvalidInput(f"the request needs '{key}'", field=key)
+
+
+def _visibility(vis: Any) -> Visibility:
+    """The ``visibility`` object of a request (types only; values in :func:`_validate`)."""
+    if not isinstance(vis, dict):
+        raise InvalidInput("visibility must be an object", field="visibility")
+    bad = sorted((k for k in vis if k not in ("enabled", "margin", "weight")), key=str)
+    if bad:
+        raise InvalidInput(f"unknown visibility fields {show_names(bad)}", field="visibility")
+    d_vis = DEFAULTS["visibility"]
+    enabled = vis.get("enabled", d_vis["enabled"])
+    if not isinstance(enabled, bool):
+        raise InvalidInput("visibility.enabled must be true or false", field="visibility.enabled")
+    return Visibility(
+        enabled=enabled,
+        margin=_number(vis.get("margin", d_vis["margin"]), "visibility.margin"),
+        weight=_number(vis.get("weight", d_vis["weight"]), "visibility.weight"),
+    )
+
+
+def _occlusions(value: Any) -> tuple[OcclusionConstraint, ...]:
+    """The ``occlusions`` list of a request, at most ``MAX_OCCLUSIONS`` (types only)."""
+    occlusion_list = _list(value, "occlusions")
+    if len(occlusion_list) > MAX_OCCLUSIONS:
+        raise InvalidInput(
+            f"at most {MAX_OCCLUSIONS} occlusion constraints are accepted, "
+            f"got {len(occlusion_list)}",
+            field="occlusions",
+        )
+    return tuple(_occlusion(o, f"occlusions[{k}]") for k, o in enumerate(occlusion_list))
+
+
+def _occlusion(o: Any, name: str) -> OcclusionConstraint:
+    """One occlusion constraint ``name`` of a request (types only; values in
+    :func:`_validate`)."""
+    if not isinstance(o, dict):
+        raise InvalidInput(f"{name} must be an object", field=name)
+    bad = sorted(set(o) - {"point", "polygon", "min_distance", "influence", "weight"}, key=str)
+    if bad:
+        raise InvalidInput(f"unknown {name} fields {show_names(bad)}", field=name)
+    for req in ("point", "polygon", "min_distance"):
+        if req not in o:
+            raise InvalidInput(f"{name} needs '{req}'", field=f"{name}.{req}")
+    d_occ = DEFAULTS["occlusion"]
+    return OcclusionConstraint(
+        point=_index(o["point"], f"{name}.point"),
+        polygon=tuple(
+            _index(i, f"{name}.polygon[{j}]")
+            for j, i in enumerate(_list(o["polygon"], f"{name}.polygon"))
+        ),
+        min_distance=_number(o["min_distance"], f"{name}.min_distance"),
+        influence=_number(o.get("influence", d_occ["influence"]), f"{name}.influence"),
+        weight=_number(o.get("weight", d_occ["weight"]), f"{name}.weight"),
+    )
+
+
+def _integer_fields(data: dict[str, Any]) -> tuple[int, int]:
+    """``max_iterations`` and ``seed`` of a request, integers (values in :func:`_validate`)."""
+    max_it = data.get("max_iterations", DEFAULTS["max_iterations"])
+    seed = data.get("seed", DEFAULTS["seed"])
+    for key, val in (("max_iterations", max_it), ("seed", seed)):
+        if isinstance(val, bool) or not isinstance(val, int):
+            raise InvalidInput(f"{key} must be an integer, got {show(val)}", field=key)
+    return max_it, seed
+
+
+def _flags(data: dict[str, Any]) -> dict[str, bool]:
+    """``refine`` and ``rescue`` of a request, booleans."""
+    flags = {}
+    for key in ("refine", "rescue"):
+        flags[key] = data.get(key, DEFAULTS[key])
+        if not isinstance(flags[key], bool):
+            raise InvalidInput(f"{key} must be true or false, got {show(flags[key])}", field=key)
+    return flags
+
+
+def _boundary(value: Any, timing: Timing) -> Any:
+    """The ``boundary`` of a request: null (what a client sends for an unset field) is the
+    law's own ends, the default; an explicit ``"natural"`` is refused with the rest-to-rest
+    law (clamped).  Other values are checked in :func:`_validate`."""
+    if value is None:
+        return DEFAULTS["boundary"]
+    if value == "natural" and timing.law == "rest_to_rest":
+        raise InvalidInput(
+            'boundary "natural" applies to the constant_speed timing law '
+            "only (the rest_to_rest law starts and ends at rest: clamped); "
+            'set timing.law = "constant_speed" or leave boundary out',
+            field="boundary",
+        )
+    return value
+
+
+def _max_residual(data: dict[str, Any], noise: float) -> float:
+    """``max_residual_px`` of a request; without it ``max(DEFAULTS["max_residual_px"],
+    RESIDUAL_SIGMAS * noise_px)`` (a noise out of range is refused later)."""
+    if "max_residual_px" in data:
+        return _number(data["max_residual_px"], "max_residual_px")
+    return max(
+        DEFAULTS["max_residual_px"],
+        RESIDUAL_SIGMAS * noise if 0 <= noise <= MAX_NOISE_PX else 0.0,
+    )
 
 
 def _timing(value: Any) -> Timing:
@@ -292,7 +329,7 @@ def _timing(value: Any) -> Timing:
             )
         pairs[key] = (_number(items[0], f"timing.{key}[0]"), _number(items[1], f"timing.{key}[1]"))
     return Timing(
-        law=law,
+        law=cast(LawName, law),  # one of LAWS: checked by _validate
         d_star=_number(value.get("d_star", d["d_star"]), "timing.d_star"),
         max_speed=pairs["max_speed"],
         max_acceleration=pairs["max_acceleration"],
@@ -358,25 +395,12 @@ def _pixels(value: Any, name: str) -> np.ndarray:
 
 
 def _validate(req: PlanRequest) -> None:
-    """Domain checks of a request (types are assumed, values are not)."""
+    """Domain checks of a request (types are assumed, values are not), in this order: the
+    marks (stored as read-only copies), the plane, V1, V2, the scalar fields, the timing
+    law, ``max_iterations``."""
     cam = req.camera
     for name in ("initial", "desired"):
-        p = np.asarray(getattr(req, name), dtype=float)
-        if p.ndim != 2 or p.shape[1] != 2:
-            raise InvalidInput(f"{name} must be an (n, 2) array of pixels", field=name)
-        if not np.all(np.isfinite(p)):
-            raise InvalidInput(f"{name} has non-finite pixels", field=name)
-        outside = np.flatnonzero(border_clearances(p, cam.width, cam.height).min(axis=1) < 0)
-        if outside.size:
-            j = int(outside[0])
-            raise InvalidInput(
-                f"{name}[{j}] = {p[j].tolist()} lies outside the "
-                f"{cam.width:g}x{cam.height:g} image",
-                field=f"{name}[{j}]",
-            )
-        p = p.copy()
-        p.flags.writeable = False
-        object.__setattr__(req, name, p)
+        object.__setattr__(req, name, _checked_pixels(getattr(req, name), name, cam))
     n = len(req.initial)
     if len(req.desired) != n:
         raise InvalidInput(
@@ -386,25 +410,60 @@ def _validate(req: PlanRequest) -> None:
         raise InvalidInput(f"at most {MAX_MARKS} marks are accepted, got {n}", field="initial")
     if req.plane is not None:
         _check_indices(req.plane, n, "plane")
-    v = req.visibility
-    if v.enabled:  # margin and weight matter only when V1 acts
-        if v.margin <= 0 or v.weight <= 0:
-            raise InvalidInput(
-                "visibility.margin and visibility.weight must be positive",
-                field="visibility.margin" if v.margin <= 0 else "visibility.weight",
-            )
-        if 2 * v.margin >= min(cam.width, cam.height):
-            raise InvalidInput(
-                f"visibility.margin={v.margin} leaves no acceptable image region",
-                field="visibility.margin",
-            )
-    if len(req.occlusions) > MAX_OCCLUSIONS:
+    _check_visibility(req.visibility, cam)
+    _check_occlusions(req.occlusions, n)
+    _check_scalars(req)
+    _check_timing(req.timing)
+    if not 1 <= req.max_iterations <= MAX_ITERATIONS:
         raise InvalidInput(
-            f"at most {MAX_OCCLUSIONS} occlusion constraints are accepted, got "
-            f"{len(req.occlusions)}",
+            f"max_iterations must be in [1, {MAX_ITERATIONS}]", field="max_iterations"
+        )
+
+
+def _checked_pixels(value: Any, name: str, cam: Camera) -> np.ndarray:
+    """The marks ``name`` (n, 2) pixels, finite and inside the image, as a read-only copy."""
+    p = np.asarray(value, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise InvalidInput(f"{name} must be an (n, 2) array of pixels", field=name)
+    if not np.all(np.isfinite(p)):
+        raise InvalidInput(f"{name} has non-finite pixels", field=name)
+    outside = np.flatnonzero(border_clearances(p, cam.width, cam.height).min(axis=1) < 0)
+    if outside.size:
+        j = int(outside[0])
+        raise InvalidInput(
+            f"{name}[{j}] = {p[j].tolist()} lies outside the {cam.width:g}x{cam.height:g} image",
+            field=f"{name}[{j}]",
+        )
+    p = p.copy()
+    p.flags.writeable = False
+    return p
+
+
+def _check_visibility(v: Visibility, cam: Camera) -> None:
+    """V1's margin and weight positive, the margin leaving some image (only when V1 acts)."""
+    if not v.enabled:
+        return
+    if v.margin <= 0 or v.weight <= 0:
+        raise InvalidInput(
+            "visibility.margin and visibility.weight must be positive",
+            field="visibility.margin" if v.margin <= 0 else "visibility.weight",
+        )
+    if 2 * v.margin >= min(cam.width, cam.height):
+        raise InvalidInput(
+            f"visibility.margin={v.margin} leaves no acceptable image region",
+            field="visibility.margin",
+        )
+
+
+def _check_occlusions(occlusions: Sequence[OcclusionConstraint], n: int) -> None:
+    """At most ``MAX_OCCLUSIONS`` V2 constraints, each over marks of the ``n``: a point off
+    its polygon of >= 3 marks, ``ζ >= 0``, a positive influence and weight."""
+    if len(occlusions) > MAX_OCCLUSIONS:
+        raise InvalidInput(
+            f"at most {MAX_OCCLUSIONS} occlusion constraints are accepted, got {len(occlusions)}",
             field="occlusions",
         )
-    for k, c in enumerate(req.occlusions):
+    for k, c in enumerate(occlusions):
         name = f"occlusions[{k}]"
         _check_indices((c.point,), n, f"{name}.point")
         _check_indices(c.polygon, n, f"{name}.polygon")
@@ -419,6 +478,11 @@ def _validate(req: PlanRequest) -> None:
         for attr in ("influence", "weight"):
             if not getattr(c, attr) > 0:
                 raise InvalidInput(f"{name}.{attr} must be positive", field=f"{name}.{attr}")
+
+
+def _check_scalars(req: PlanRequest) -> None:
+    """The flags booleans; ``step``, ``frame_period``, ``seed``, ``noise_px`` in range;
+    ``max_residual_px`` positive; ``boundary`` one of ``BOUNDARIES``."""
     for name in ("refine", "rescue"):
         if not isinstance(getattr(req, name), bool):
             raise InvalidInput(f"{name} must be true or false", field=name)
@@ -440,7 +504,10 @@ def _validate(req: PlanRequest) -> None:
             f"noise_px must be in [0, {MAX_NOISE_PX:g}] pixels, got {req.noise_px}",
             field="noise_px",
         )
-    tm = req.timing
+
+
+def _check_timing(tm: Timing) -> None:
+    """The timing law one of ``LAWS``; its limits positive and at most ``MAX_LIMIT``."""
     if tm.law not in LAWS:
         raise InvalidInput(
             f"timing.law must be one of {list(LAWS)}, got {show(tm.law)}", field="timing.law"
@@ -458,10 +525,6 @@ def _validate(req: PlanRequest) -> None:
                 f"timing.{name} must be positive and at most {MAX_LIMIT:g}, got {value}",
                 field=f"timing.{name}",
             )
-    if not 1 <= req.max_iterations <= MAX_ITERATIONS:
-        raise InvalidInput(
-            f"max_iterations must be in [1, {MAX_ITERATIONS}]", field="max_iterations"
-        )
 
 
 def _check_indices(idx: Sequence[int], n: int, name: str) -> None:

@@ -5,18 +5,88 @@ service serves unchanged (lists, or numpy arrays for serializers that write them
 A plan is also a reference trajectory of the control laws (§5): ``s``, ``s_dot``,
 ``s_ddot`` and ``rho_at`` evaluate its C2 splines (eq. 23) at any time, as the SDK's plan
 does.  :func:`~.pipeline.plan` builds it; this module decides nothing.
+
+The diagnostics are typed, each with the ``to_dict`` of its JSON object: the timing law's
+report (:class:`~.timing_spec.TimingReport`) and the NLP's (:class:`RefinementReport`, of
+one :class:`Refinement` solve, which :mod:`.path_refinement` returns).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
-from .path_refinement import RefinementReport
 from .scaled_reconstruction import Reconstruction
 from .timing_law import TimingLaw
+from .timing_spec import TimingReport
+
+__all__ = [
+    "Diagnostics",
+    "Plan",
+    "Refinement",
+    "RefinementKind",
+    "RefinementReport",
+]
+
+#: The two uses of the NLP: smoothing the field's path (``refine``), or planning from the
+#: straight line where the field is stuck (``rescue``).
+RefinementKind = Literal["refine", "rescue"]
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """One solve of the NLP, as the solver saw it (no exact check yet).
+
+    path: (M+2, 6) knots ``Υ_k`` (the starting ones if ``success`` is False); status:
+    IPOPT's return status; iterations; cost_before, cost_after: ``J`` of the starting and the
+    returned knots; solve_ms, build_ms: wall times (build 0 when the solver was cached).
+    """
+
+    path: np.ndarray
+    success: bool
+    status: str
+    iterations: int
+    cost_before: float
+    cost_after: float
+    solve_ms: float
+    build_ms: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """The solver's fields of ``diagnostics.refinement``."""
+        return {
+            "status": self.status,
+            "success": self.success,
+            "iterations": self.iterations,
+            "cost_before": self.cost_before,
+            "cost_after": self.cost_after,
+            "solve_ms": self.solve_ms,
+            "build_ms": self.build_ms,
+        }
+
+
+@dataclass(frozen=True)
+class RefinementReport:
+    """What the response says of one use of the NLP (``diagnostics.refinement``).
+
+    kind: ``"refine"`` or ``"rescue"``; accepted: whether the plan uses the NLP's path;
+    reason: why not ('' if accepted); solve: the solve (:class:`Refinement`).
+    """
+
+    kind: RefinementKind
+    accepted: bool
+    reason: str
+    solve: Refinement
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON object: ``kind``, ``accepted``, ``reason`` and the solve's fields."""
+        return {
+            "kind": self.kind,
+            "accepted": self.accepted,
+            "reason": self.reason,
+            **self.solve.to_dict(),
+        }
 
 
 @dataclass(frozen=True)
@@ -43,7 +113,7 @@ class Diagnostics:
     influence_px: tuple[float, ...]
     inserted_samples: int = 0
     refinement: RefinementReport | None = None
-    timing: dict[str, Any] | None = None
+    timing: TimingReport | None = None
     rounded_samples: int = 0
 
     def to_dict(self) -> dict[str, Any]:
@@ -58,7 +128,7 @@ class Diagnostics:
             "influence_px": list(self.influence_px),
             "inserted_samples": self.inserted_samples,
             "refinement": None if self.refinement is None else self.refinement.to_dict(),
-            "timing": None if self.timing is None else dict(self.timing),
+            "timing": None if self.timing is None else self.timing.to_dict(),
             "rounded_samples": self.rounded_samples,
         }
 

@@ -1,14 +1,14 @@
 """The C2 timing law (§4, eqs. 23-24): sample times and cubic splines ``s*(t)``, ``ρ(t)``.
 
-Two laws give the times of the path's samples (``LAWS``):
+Two laws give the times of the path's samples (``LAWS``, :mod:`.timing_spec`):
 
 - ``"rest_to_rest"`` (the default): the time-optimal parameterization of the path under
-  limits (:class:`TimingLimits`) -- camera speed and acceleration (linear through the
-  estimate d̂*, angular), the image speed of every mark and the paper's path speed (one full
-  step ε per frame period) -- starting and ending at rest.  It is computed by toppra's
-  reachability analysis (TOPP-RA, Pham & Pham 2018) on the path's own samples as grid
-  points; the splines are then clamped (zero velocity at both ends) and checked densely,
-  and the whole law is slowed down uniformly if interpolation overshot a limit
+  limits (:class:`~.timing_spec.TimingLimits`) -- camera speed and acceleration (linear
+  through the estimate d̂*, angular), the image speed of every mark and the paper's path
+  speed (one full step ε per frame period) -- starting and ending at rest.  It is computed
+  by toppra's reachability analysis (TOPP-RA, Pham & Pham 2018) on the path's own samples
+  as grid points; the splines are then clamped (zero velocity at both ends) and checked
+  densely, and the whole law is slowed down uniformly if interpolation overshot a limit
   (:func:`limit_ratio`).  See ``docs/timing-law.md``.
 - ``"constant_speed"``: the paper's law.  Sample times are spaced in proportion to the
   camera displacement of each step:
@@ -26,19 +26,21 @@ choice) or ``"clamped"`` (zero velocity at both ends: the robot starts and stops
 **The splines pass the barriers and the limits** (:func:`feasible_timing`).  The paper
 interpolates the samples and stops there; a cubic piece may leave the image or cross an
 occlusion polygon between two feasible samples.  Every piece is checked
-(:func:`check_splines`): its Bernstein hull must lie in the image (a proof, V1 of §3.5.1)
-and the occlusion distance (eq. 21) must be ``>= ζ`` at ``OCCLUSION_CHECK_POINTS`` points of
-the interval (V2 of §3.5.2).  Where a piece may break a constraint, the exact sample of the
-midpoint configuration is inserted (it passes the potential field's own feasibility test)
-and the law is fitted again, at most ``MAX_SPLINE_REFINEMENTS`` times.  The rest-to-rest law
-is then slowed down uniformly if its splines overshoot a limit.
+(:func:`check_splines`, against the :class:`SplineBarriers`): its Bernstein hull must lie in
+the image (a proof, V1 of §3.5.1) and the occlusion distance (eq. 21) must be ``>= ζ`` at
+``OCCLUSION_CHECK_POINTS`` points of the interval (V2 of §3.5.2).  Where a piece may break a
+constraint, the exact sample of the midpoint configuration is inserted (the caller's
+:data:`SampleAt`: the pipeline gives the potential field's own feasibility test and
+projection) and the law is fitted again, at most ``MAX_SPLINE_REFINEMENTS`` times.  The
+rest-to-rest law is then slowed down uniformly if its splines overshoot a limit
+(:func:`within_limits`).  This module knows neither the potential field nor the request.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -49,12 +51,36 @@ from .barriers import OcclusionConstraint, OcclusionGeometry, border_clearances
 from .camera import Camera
 from .cost_model import UNLIMITED, Budget, check_samples, chunk_rows
 from .errors import PlanningFailed
-from .image_trajectories import image_trajectories
 from .parameterization import camera_twists
-from .potential_field import FieldSettings, feasible_configurations
+from .timing_spec import BOUNDARIES, Boundary, PeakRates, TimingLimits, TimingReport, TimingSpec
 
-BOUNDARIES = ("natural", "clamped")
-LAWS = ("rest_to_rest", "constant_speed")
+__all__ = [
+    "LIMIT_CHECK_POINTS",
+    "MAX_SPLINE_REFINEMENTS",
+    "MIN_GRID_INTERVALS",
+    "OCCLUSION_CHECK_POINTS",
+    "FeasibleTiming",
+    "SampleAt",
+    "SplineBarriers",
+    "SplineCheck",
+    "TimingLaw",
+    "acceleration_polytope",
+    "bernstein_bounds",
+    "check_splines",
+    "feasible_timing",
+    "limit_ratio",
+    "path_parameter",
+    "peak_rates",
+    "rest_to_rest_times",
+    "sample_times",
+    "stationary_timing",
+    "stretched",
+    "stretched_peaks",
+    "timing_law",
+    "warm_up",
+    "within_limits",
+]
+
 #: Fewest grid intervals of the parameterization (shorter paths have their intervals split).
 MIN_GRID_INTERVALS = 8
 #: Points per spline interval (ends included) at which the limits are measured: within an
@@ -95,7 +121,7 @@ def timing_law(
     times: np.ndarray,
     features: np.ndarray,
     rho: np.ndarray,
-    boundary: str = "natural",
+    boundary: Boundary = "natural",
     path: np.ndarray | None = None,
 ) -> TimingLaw:
     """Fit the C2 splines of eq. 23 through the samples.
@@ -134,30 +160,6 @@ def bernstein_bounds(spline: PPoly) -> tuple[np.ndarray, np.ndarray]:
 
 
 # -- the rest-to-rest law ------------------------------------------------------------------
-@dataclass(frozen=True)
-class TimingLimits:
-    """The limits of the rest-to-rest law.
-
-    d_star: d̂*, meters (converts the scaled translation to meters); max_speed: (m/s,
-    rad/s) of the camera twist's linear and angular parts (Euclidean norms, camera frame);
-    max_acceleration: (m/s², rad/s²) of the twist's rate; max_image_speed: px/s of any
-    mark; max_path_speed: Υ units/s (``ε / T``: the paper's speed, one full step per frame).
-    """
-
-    d_star: float
-    max_speed: tuple[float, float]
-    max_acceleration: tuple[float, float]
-    max_image_speed: float
-    max_path_speed: float
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "d_star": self.d_star,
-            "max_speed": list(self.max_speed),
-            "max_acceleration": list(self.max_acceleration),
-            "max_image_speed": self.max_image_speed,
-            "max_path_speed": self.max_path_speed,
-        }
 
 
 @functools.cache
@@ -207,41 +209,71 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray, limits: TimingLim
     (``a = M(Υ) dΥ/dσ``, eq. 20), the image velocity ``(ds/dσ) σ̇``: the speed limits bound
     ``x``, the acceleration limits are linear in ``(u, x)`` (each norm ball written as the
     polytope of :func:`acceleration_polytope` inside it) -- toppra's canonical linear form.
+    Then ``t(σ) = ∫ dσ / σ̇``, with ``σ̇`` the mean of its values at the ends of a grid
+    interval.
     """
-    import toppra
-    import toppra.algorithm
-    import toppra.constraint
-
     U = np.asarray(path, dtype=float)
     F = np.asarray(features, dtype=float).reshape(len(U), -1)
     sigma = path_parameter(U)
     if len(U) < 2 or not (np.diff(sigma) > 0).all():
         raise ValueError("the path's samples must be distinct")
-    geo = CubicSpline(sigma, U)
-    d = limits.d_star
-    # the grid of the parameterization: the samples, each interval subdivided when the path
-    # has few of them (a path of one interval cannot start and end at rest on its own grid)
-    sub = max(1, -(-MIN_GRID_INTERVALS // (len(U) - 1)))
+    grid, sub = _parameter_grid(sigma)
+    a, b = _twist_coefficients(CubicSpline(sigma, U), grid, limits.d_star)
+    x_max = _squared_speed_bounds(a, _image_slopes(F, sigma, len(grid), sub), limits)
+    rows, bounds = _acceleration_rows(limits)
+    sd = _max_speed_profile(grid, a, b, rows, bounds, x_max)
+    mean = 0.5 * (sd[1:] + sd[:-1])
+    if not (mean > 0).all():
+        raise ValueError("the parameterization stops inside the path")
+    return np.concatenate([[0.0], np.cumsum(np.diff(grid) / mean)])[::sub]
+
+
+def _parameter_grid(sigma: np.ndarray) -> tuple[np.ndarray, int]:
+    """The grid (G,) of the parameterization over the arc lengths ``sigma`` (N,) of the
+    samples, and ``sub``, the grid intervals per sample interval: the samples, each interval
+    subdivided when the path has few of them (a path of one interval cannot start and end
+    at rest on its own grid); ``grid[::sub]`` are the samples."""
+    sub = max(1, -(-MIN_GRID_INTERVALS // (len(sigma) - 1)))
     grid = np.append(
         (sigma[:-1, None] + np.diff(sigma)[:, None] * (np.arange(sub) / sub)[None, :]).ravel(),
         sigma[-1],
     )
+    return grid, sub
+
+
+def _twist_coefficients(
+    geo: CubicSpline, grid: np.ndarray, d_star: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``a = M(Υ) dΥ/dσ`` (G, 6) at the grid points of the geometric path ``geo`` (``Υ(σ)``)
+    and its derivative ``a' = da/dσ`` (G, 6) by a central difference (one-sided at the
+    ends): the twist is ``a σ̇`` (eq. 20, d* = ``d_star``), its rate ``a σ̈ + a' σ̇²``."""
 
     def a_of(s: np.ndarray) -> np.ndarray:
-        return camera_twists(geo(s), geo(s, 1), d)
+        return camera_twists(geo(s), geo(s, 1), d_star)
 
     a = a_of(grid)
     h = 1e-5 * float(grid[-1]) / max(1, len(grid) - 1)
     lo, hi = np.maximum(grid - h, 0.0), np.minimum(grid + h, grid[-1])
     b = (a_of(hi) - a_of(lo)) / (hi - lo)[:, None]
-    # |ds_j/dσ| of the fastest mark: the chord slope of the sample interval (of both, at a
-    # sample)
-    chord = np.linalg.norm(np.diff(F, axis=0).reshape(len(U) - 1, -1, 2), axis=2).max(axis=1)
+    return a, b
+
+
+def _image_slopes(F: np.ndarray, sigma: np.ndarray, points: int, sub: int) -> np.ndarray:
+    """``|ds_j/dσ|`` (G,) of the fastest mark at each of the ``points`` grid points: the
+    chord slope of the sample interval (of both, at a sample).  F: (N, 2n) pixels of the
+    samples; sigma: (N,) their arc lengths; sub: grid intervals per sample interval."""
+    chord = np.linalg.norm(np.diff(F, axis=0).reshape(len(sigma) - 1, -1, 2), axis=2).max(axis=1)
     chord /= np.diff(sigma)
-    g_idx = np.arange(len(grid))
+    g_idx = np.arange(points)
     before = np.clip((g_idx - 1) // sub, 0, len(chord) - 1)  # the interval ending at it
     after = np.minimum(g_idx // sub, len(chord) - 1)  # the one starting at it
-    speed = np.maximum(chord[before], chord[after])
+    return np.maximum(chord[before], chord[after])
+
+
+def _squared_speed_bounds(a: np.ndarray, speed: np.ndarray, limits: TimingLimits) -> np.ndarray:
+    """The largest ``x = σ̇²`` (G,) at each grid point: the camera's linear and angular
+    speed (``|a σ̇|``, a: (G, 6)), the image speed (``speed`` (G,) ``σ̇``) and the path speed
+    ``σ̇`` each within its limit."""
     tiny = 1e-24
     v_lin, v_ang = limits.max_speed
     x_max = np.minimum.reduce(
@@ -249,10 +281,16 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray, limits: TimingLim
             v_lin**2 / np.maximum(np.einsum("ij,ij->i", a[:, :3], a[:, :3]), tiny),
             v_ang**2 / np.maximum(np.einsum("ij,ij->i", a[:, 3:], a[:, 3:]), tiny),
             limits.max_image_speed**2 / np.maximum(speed**2, tiny),
-            np.full(len(grid), limits.max_path_speed**2),
+            np.full(len(a), limits.max_path_speed**2),
         ]
     )
-    x_max = np.minimum(x_max, 1e30)
+    return np.minimum(x_max, 1e30)
+
+
+def _acceleration_rows(limits: TimingLimits) -> tuple[np.ndarray, np.ndarray]:
+    """The acceleration limits as ``F r <= g`` on the twist's rate ``r`` (6,): F (4k, 6)
+    the ``±d`` of :func:`acceleration_polytope` on the linear and the angular part, g (4k,)
+    the limits times the covering cosine."""
     dirs, cover = acceleration_polytope()
     k = len(dirs)
     Fm = np.zeros((4 * k, 6))
@@ -268,6 +306,24 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray, limits: TimingLim
             np.full(2 * k, limits.max_acceleration[1] * cover),
         ]
     )
+    return Fm, g
+
+
+def _max_speed_profile(
+    grid: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    rows: np.ndarray,
+    bounds: np.ndarray,
+    x_max: np.ndarray,
+) -> np.ndarray:
+    """``σ̇`` (G,) at the grid points, from rest to rest: TOPP-RA (toppra, the seidel
+    solver) on the constraint ``F (a u + a' x) <= g`` (rows ``F``, bounds ``g``) with
+    ``0 <= x <= x_max``."""
+    import toppra
+    import toppra.algorithm
+    import toppra.constraint
+
     xbound = np.stack([np.zeros(len(grid)), x_max], axis=1)
 
     class _Limits(toppra.constraint.LinearConstraint):
@@ -278,7 +334,7 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray, limits: TimingLim
         def compute_constraint_params(
             self, path: Any, gridpoints: np.ndarray, *args: Any, **kwargs: Any
         ) -> tuple[np.ndarray | None, ...]:
-            return a, b, np.zeros_like(a), Fm, g, None, xbound
+            return a, b, np.zeros_like(a), rows, bounds, None, xbound
 
     class _Grid:  # the algorithm reads only the interval of the path parameter
         path_interval = np.array([grid[0], grid[-1]])
@@ -287,11 +343,7 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray, limits: TimingLim
     _, sd, _ = algo.compute_parameterization(0.0, 0.0)
     if sd is None or not np.all(np.isfinite(sd)):
         raise ValueError("no parameterization of the path within the limits")
-    sd = np.maximum(np.asarray(sd, dtype=float), 0.0)
-    mean = 0.5 * (sd[1:] + sd[:-1])
-    if not (mean > 0).all():
-        raise ValueError("the parameterization stops inside the path")
-    return np.concatenate([[0.0], np.cumsum(np.diff(grid) / mean)])[::sub]
+    return np.maximum(np.asarray(sd, dtype=float), 0.0)
 
 
 def stretched(law: TimingLaw, k: float) -> TimingLaw:
@@ -310,7 +362,7 @@ def stretched(law: TimingLaw, k: float) -> TimingLaw:
     )
 
 
-def peak_rates(law: TimingLaw, d_star: float, points: int = LIMIT_CHECK_POINTS) -> dict[str, Any]:
+def peak_rates(law: TimingLaw, d_star: float, points: int = LIMIT_CHECK_POINTS) -> PeakRates:
     """The largest rates of ``law`` measured at ``points`` per spline interval.
 
     Returns ``speed`` [m/s, rad/s] and ``acceleration`` [m/s², rad/s²] of the camera twist
@@ -333,70 +385,63 @@ def peak_rates(law: TimingLaw, d_star: float, points: int = LIMIT_CHECK_POINTS) 
     acc = camera_twists(U, Udd, d_star) + dM
     img = law.features(tt, 1)
     img = np.linalg.norm(img.reshape(len(tt), -1, 2), axis=2)
-    return {
-        "speed": [
+    return PeakRates(
+        speed=(
             float(np.linalg.norm(twist[:, :3], axis=1).max()),
             float(np.linalg.norm(twist[:, 3:], axis=1).max()),
-        ],
-        "acceleration": [
+        ),
+        acceleration=(
             float(np.linalg.norm(acc[:, :3], axis=1).max()),
             float(np.linalg.norm(acc[:, 3:], axis=1).max()),
-        ],
-        "image_speed": float(img.max()),
-        "path_speed": float(np.linalg.norm(Ud, axis=1).max()),
-    }
+        ),
+        image_speed=float(img.max()),
+        path_speed=float(np.linalg.norm(Ud, axis=1).max()),
+    )
 
 
-def stretched_peaks(peaks: dict[str, Any], k: float) -> dict[str, Any]:
+def stretched_peaks(peaks: PeakRates, k: float) -> PeakRates:
     """:func:`peak_rates` of ``stretched(law, k)`` from those of ``law``: speeds over
     ``k``, accelerations over ``k²``."""
-    out: dict[str, Any] = {}
-    for key, val in peaks.items():
-        div = k * k if key == "acceleration" else k
-        out[key] = [v / div for v in val] if isinstance(val, list) else val / div
-    return out
+    k2 = k * k
+    return PeakRates(
+        speed=(peaks.speed[0] / k, peaks.speed[1] / k),
+        acceleration=(peaks.acceleration[0] / k2, peaks.acceleration[1] / k2),
+        image_speed=peaks.image_speed / k,
+        path_speed=peaks.path_speed / k,
+    )
 
 
-def limit_ratio(peaks: dict[str, Any], limits: TimingLimits) -> float:
+def limit_ratio(peaks: PeakRates, limits: TimingLimits) -> float:
     """The uniform slow-down factor ``k >= 1`` that brings ``peaks`` within ``limits``:
     stretching time by ``k`` divides speeds by ``k`` and accelerations by ``k²``."""
     r = [
-        peaks["speed"][0] / limits.max_speed[0],
-        peaks["speed"][1] / limits.max_speed[1],
-        peaks["image_speed"] / limits.max_image_speed,
-        peaks["path_speed"] / limits.max_path_speed,
-        math.sqrt(peaks["acceleration"][0] / limits.max_acceleration[0]),
-        math.sqrt(peaks["acceleration"][1] / limits.max_acceleration[1]),
+        peaks.speed[0] / limits.max_speed[0],
+        peaks.speed[1] / limits.max_speed[1],
+        peaks.image_speed / limits.max_image_speed,
+        peaks.path_speed / limits.max_path_speed,
+        math.sqrt(peaks.acceleration[0] / limits.max_acceleration[0]),
+        math.sqrt(peaks.acceleration[1] / limits.max_acceleration[1]),
     ]
     return max(1.0, *r)
 
 
 # -- the splines pass the barriers and the limits -------------------------------------------
 @dataclass(frozen=True)
-class TimingSpec:
-    """The timing law a plan asks for (§4).
+class SplineBarriers:
+    """The barriers the splines keep between the samples (§3.5).
 
-    law: one of ``LAWS``; boundary: the end conditions of the ``"constant_speed"`` law (one
-    of ``BOUNDARIES``; the rest-to-rest law is always clamped); step: ε, the length of a
-    full step (Υ units); frame_period: T, the duration of a full step (s); limits: the
-    rest-to-rest law's limits (unused by the constant-speed law).
+    visibility: V1 on (every mark inside the image limits); occlusions: the V2 constraints
+    (each with its ζ, ``min_distance``, pixels).
     """
 
-    law: str
-    boundary: str
-    step: float
-    frame_period: float
-    limits: TimingLimits
+    visibility: bool
+    occlusions: tuple[OcclusionConstraint, ...] = ()
 
-    @property
-    def rest_to_rest(self) -> bool:
-        """Whether the law is the time-optimal one that starts and ends at rest."""
-        return self.law == "rest_to_rest"
 
-    @property
-    def spline_boundary(self) -> str:
-        """The end conditions the splines are fitted with."""
-        return "clamped" if self.rest_to_rest else self.boundary
+#: The exact samples of configurations inserted into a path: (M, 6) ``Υ`` -> (pixels
+#: (M, n, 2), ``Z/d*`` (M, n)), or None when one of them fails the feasibility test of the
+#: path's own samples (the pipeline gives the potential field's).
+SampleAt = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray] | None]
 
 
 @dataclass(frozen=True)
@@ -422,9 +467,8 @@ class FeasibleTiming:
     those inserted to repair the splines included; law: the splines (:class:`TimingLaw`, the
     rest-to-rest law stretched within its limits); min_border_px, min_occlusion_px: as in
     :class:`SplineCheck`, of the splines kept; inserted_samples: how many samples were
-    inserted; report: the response's ``diagnostics.timing`` (``law``, ``boundary``,
-    ``stretch``; the rest-to-rest law also its ``limits`` and the ``peaks`` measured by
-    :func:`peak_rates`).
+    inserted; report: the response's ``diagnostics.timing`` (the rest-to-rest law's with the
+    ``peaks`` measured by :func:`peak_rates`).
     """
 
     path: np.ndarray
@@ -434,28 +478,28 @@ class FeasibleTiming:
     min_border_px: float
     min_occlusion_px: tuple[float, ...]
     inserted_samples: int
-    report: dict[str, Any]
+    report: TimingReport
 
 
 def check_splines(
     camera: Camera,
     law: TimingLaw,
     features: np.ndarray,
-    visibility: bool,
-    occlusions: Sequence[OcclusionConstraint],
+    barriers: SplineBarriers,
     budget: Budget = UNLIMITED,
 ) -> SplineCheck:
     """Which spline intervals of ``law`` may leave the image or break an occlusion
     constraint.
 
-    features: (N, n, 2) pixels, the samples ``law`` interpolates; visibility: V1 on (the
-    image limits are checked); occlusions: the V2 constraints.  Image limits: the Bernstein
-    hull of each cubic piece must lie in the image (a proof); occlusions: the distance
-    (eq. 21) at ``OCCLUSION_CHECK_POINTS`` points per interval must be >= ζ.  Also measures
-    the smallest clearances over the samples and those points.  The intervals are checked
-    in chunks (bounded memory, :func:`~.cost_model.chunk_rows`), the budget between them.
-    Raises :class:`PlanningFailed` (``numerical_error``) for non-finite coefficients.
+    features: (N, n, 2) pixels, the samples ``law`` interpolates; barriers: V1 on (the
+    image limits are checked) and the V2 constraints.  Image limits: the Bernstein hull of
+    each cubic piece must lie in the image (a proof); occlusions: the distance (eq. 21) at
+    ``OCCLUSION_CHECK_POINTS`` points per interval must be >= ζ.  Also measures the smallest
+    clearances over the samples and those points.  The intervals are checked in chunks
+    (bounded memory, :func:`~.cost_model.chunk_rows`), the budget between them.  Raises
+    :class:`PlanningFailed` (``numerical_error``) for non-finite coefficients.
     """
+    occlusions = barriers.occlusions
     t = law.times
     coef = law.features.c
     if not (np.all(np.isfinite(coef)) and np.all(np.isfinite(law.rho.c))):
@@ -465,7 +509,7 @@ def check_splines(
         )
     sub = np.linspace(0.0, 1.0, OCCLUSION_CHECK_POINTS + 1)[1:-1]
     bad = np.zeros(len(t) - 1, dtype=bool)
-    if visibility:
+    if barriers.visibility:
         lo, hi = bernstein_bounds(law.features)
         bad |= (lo[:, 0::2] < 0.0).any(axis=1) | (hi[:, 0::2] > camera.width).any(axis=1)
         bad |= (lo[:, 1::2] < 0.0).any(axis=1) | (hi[:, 1::2] > camera.height).any(axis=1)
@@ -495,55 +539,41 @@ def check_splines(
 
 def feasible_timing(
     camera: Camera,
-    points: np.ndarray,
     path: np.ndarray,
     features: np.ndarray,
     rho: np.ndarray,
     spec: TimingSpec,
-    field: FieldSettings,
+    barriers: SplineBarriers,
+    sample_at: SampleAt,
+    budget: Budget = UNLIMITED,
 ) -> FeasibleTiming:
     """The timing law of a camera path whose splines keep every constraint (§4 and the
     barriers of §3.5 between the samples).
 
-    camera; points: (n, 3) scaled marks ``X*/d*``; path: (N, 6) ``Υ_k`` (``Υ_0 = Υ_i``,
-    ``Υ_{N-1} = 0``); features: (N, n, 2) pixels; rho: (N, n) ``Z/d*``; spec: the law;
-    field: the settings the path was planned with -- the barriers the splines keep
-    (``visibility``, ``occlusions``), the feasibility test of inserted samples and the time
-    ``budget``.
+    camera; path: (N, 6) ``Υ_k`` (``Υ_0 = Υ_i``, ``Υ_{N-1} = 0``); features: (N, n, 2)
+    pixels; rho: (N, n) ``Z/d*``; spec: the law; barriers: what the splines keep;
+    sample_at: the exact samples of configurations to insert, None when one of them fails
+    the test the path's own samples passed; budget: the time budget.
 
     Fits the law; where a spline interval may break a constraint (:func:`check_splines`),
     inserts the exact sample of the midpoint configuration (a point of the same
     piecewise-linear camera path; with the constant-speed law the times of the other samples
     do not change, the rest-to-rest law re-times the whole path) and fits again, checking
-    every interval, at most ``MAX_SPLINE_REFINEMENTS`` times.  Inserted samples pass the
-    same test as the samples of the potential field (:func:`feasible_configurations`).  The
-    rest-to-rest law is then stretched within its limits (:func:`within_limits`).  Raises
-    :class:`PlanningFailed` with reason ``spline_violation`` when the splines cannot be
-    repaired, ``numerical_error`` when the path cannot be timed.
+    every interval, at most ``MAX_SPLINE_REFINEMENTS`` times.  The rest-to-rest law is then
+    stretched within its limits (:func:`within_limits`).  Raises :class:`PlanningFailed`
+    with reason ``spline_violation`` when the splines cannot be repaired (or an inserted
+    sample fails ``sample_at``'s test), ``numerical_error`` when the path cannot be timed.
     """
     inserted = 0
-    budget = field.budget
     for refinement in range(MAX_SPLINE_REFINEMENTS + 1):
         budget.check("fitting the splines")
         if spec.rest_to_rest:
             times = _rest_to_rest_times(path, features, spec.limits)
         else:
             times = sample_times(path, spec.step, spec.frame_period)
-        law = timing_law(
-            times, features, rho, spec.spline_boundary, path=path if spec.rest_to_rest else None
-        )
-        check = check_splines(camera, law, features, field.visibility, field.occlusions, budget)
+        law, check = _checked_law(camera, times, path, features, rho, spec, barriers, budget)
         if not check.bad.any():
-            kept = FeasibleTiming(
-                path,
-                features,
-                rho,
-                law,
-                check.min_border_px,
-                check.min_occlusion_px,
-                inserted,
-                _report(spec),
-            )
+            kept = _feasible(path, features, rho, law, check, inserted, spec)
             return within_limits(kept, spec, budget)
         if refinement == MAX_SPLINE_REFINEMENTS:
             break
@@ -554,9 +584,10 @@ def feasible_timing(
             "the path with the samples inserted to keep the splines feasible",
         )
         mids = 0.5 * (path[idx] + path[idx + 1])
-        if not feasible_configurations(camera, points, path[0], field, mids).all():
+        exact = sample_at(mids)
+        if exact is None:
             break
-        mf, mr = image_trajectories(camera, points, mids)
+        mf, mr = exact
         path = np.insert(path, idx + 1, mids, axis=0)
         features = np.insert(features, idx + 1, mf, axis=0)
         rho = np.insert(rho, idx + 1, mr, axis=0)
@@ -570,32 +601,20 @@ def stationary_timing(
     features: np.ndarray,
     rho: np.ndarray,
     spec: TimingSpec,
-    field: FieldSettings,
+    barriers: SplineBarriers,
 ) -> FeasibleTiming:
     """The timing law of the zero-length plan: its two equal samples (``path`` (2, 6)
-    zeros, ``features`` (2, n, 2), ``rho`` (2, n)) at ``t = 0`` and ``t = T``.
+    zeros, ``features`` (2, n, 2) pixels, ``rho`` (2, n)) at ``t = 0`` and ``t = T``.
 
-    field: the barriers the splines keep (``visibility``, ``occlusions``); its budget is not
-    checked (the fit of two samples is instant).  No sample can be inserted and no rate is
-    measured (the plan does not move): ``spline_violation`` if the check fails.
+    barriers: what the splines keep; no time budget is checked (the fit of two samples is
+    instant).  No sample can be inserted and no rate is measured (the plan does not move):
+    ``spline_violation`` if the check fails.
     """
     times = np.array([0.0, spec.frame_period])
-    law = timing_law(
-        times, features, rho, spec.spline_boundary, path=path if spec.rest_to_rest else None
-    )
-    check = check_splines(camera, law, features, field.visibility, field.occlusions)
+    law, check = _checked_law(camera, times, path, features, rho, spec, barriers, UNLIMITED)
     if check.bad.any():
         raise _spline_violation()
-    return FeasibleTiming(
-        path,
-        features,
-        rho,
-        law,
-        check.min_border_px,
-        check.min_occlusion_px,
-        0,
-        _report(spec),
-    )
+    return _feasible(path, features, rho, law, check, 0, spec)
 
 
 def within_limits(
@@ -603,31 +622,71 @@ def within_limits(
 ) -> FeasibleTiming:
     """``timed`` within the limits of the rest-to-rest law: the rates measured on its
     splines (:func:`peak_rates`) go into its report, and the law is stretched by the factor
-    ``k >= 1`` (:func:`limit_ratio`) that brings them within ``spec.limits``.  The
-    interpolation is invariant under time scaling (same curve, zero end velocities), so the
-    constraints checked on the splines still hold.  The constant-speed law is returned as
-    it is."""
+    ``k >= 1`` (:func:`limit_ratio`, times ``1 + 1e-9``) that brings them within
+    ``spec.limits``.  The interpolation is invariant under time scaling (same curve, zero
+    end velocities), so the constraints checked on the splines still hold.  The
+    constant-speed law is returned as it is."""
     if not spec.rest_to_rest:
         return timed
     budget.check("measuring the timing law's rates")
-    law, report = timed.law, dict(timed.report)
+    law, report = timed.law, timed.report
     peaks = peak_rates(law, spec.limits.d_star)
     k = limit_ratio(peaks, spec.limits)
     if k > 1.0:
         # interpolation overshot a limit: slow the whole law down
         k *= 1.0 + 1e-9
         law, peaks = stretched(law, k), stretched_peaks(peaks, k)
-        report["stretch"] = k
-    report["peaks"] = peaks
-    return replace(timed, law=law, report=report)
+        report = replace(report, stretch=k)
+    return replace(timed, law=law, report=replace(report, peaks=peaks))
 
 
-def _report(spec: TimingSpec) -> dict[str, Any]:
+def _checked_law(
+    camera: Camera,
+    times: np.ndarray,
+    path: np.ndarray,
+    features: np.ndarray,
+    rho: np.ndarray,
+    spec: TimingSpec,
+    barriers: SplineBarriers,
+    budget: Budget,
+) -> tuple[TimingLaw, SplineCheck]:
+    """The splines of ``spec`` through the samples at ``times`` (with the camera spline for
+    the rest-to-rest law's rates) and what :func:`check_splines` finds on them."""
+    law = timing_law(
+        times, features, rho, spec.spline_boundary, path=path if spec.rest_to_rest else None
+    )
+    return law, check_splines(camera, law, features, barriers, budget)
+
+
+def _feasible(
+    path: np.ndarray,
+    features: np.ndarray,
+    rho: np.ndarray,
+    law: TimingLaw,
+    check: SplineCheck,
+    inserted: int,
+    spec: TimingSpec,
+) -> FeasibleTiming:
+    """The law kept, with its clearances, before any rate is measured."""
+    return FeasibleTiming(
+        path=path,
+        features=features,
+        rho=rho,
+        law=law,
+        min_border_px=check.min_border_px,
+        min_occlusion_px=check.min_occlusion_px,
+        inserted_samples=inserted,
+        report=_report(spec),
+    )
+
+
+def _report(spec: TimingSpec) -> TimingReport:
     """The ``diagnostics.timing`` report before any rate is measured."""
-    report: dict[str, Any] = {"law": spec.law, "boundary": spec.spline_boundary, "stretch": 1.0}
-    if spec.rest_to_rest:
-        report["limits"] = spec.limits.to_dict()
-    return report
+    return TimingReport(
+        law=spec.law,
+        boundary=spec.spline_boundary,
+        limits=spec.limits if spec.rest_to_rest else None,
+    )
 
 
 def _spline_violation() -> PlanningFailed:

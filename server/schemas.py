@@ -1,5 +1,7 @@
 """The JSON contract of ``POST /plan`` as pydantic models, for the OpenAPI document
-(``/openapi.json``, ``/docs``) with every field's unit and default.
+(``/openapi.json``, ``/docs``) with every field's unit and default, and what the document
+says of the routes' other answers (``PLAN_RESPONSES``, ``PLAN_REQUEST_BODY``,
+:func:`openapi_document`).
 
 The models document; they do not decide.  The service hands the body to the planner's one
 validator (``vsplan.planner.request``), so that a document gets the same answer over HTTP
@@ -12,6 +14,8 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
 from pydantic import BaseModel, ConfigDict, Field, StrictBool
 
 from vsplan.planner.camera import MIN_PIXELS
@@ -330,3 +334,63 @@ class ErrorModel(BaseModel):
 class HealthModel(BaseModel):
     status: Literal["ok"]
     version: str
+
+
+#: The media type of a plan in MessagePack (``Accept: application/msgpack``, docs/api.md).
+MSGPACK = "application/msgpack"
+
+#: The answers of ``POST /plan`` besides its JSON plan, as the OpenAPI document lists them.
+PLAN_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorModel, "description": "the body is not JSON (invalid_json)"},
+    413: {"model": ErrorModel, "description": "request body too large"},
+    415: {"model": ErrorModel, "description": "Content-Type is not application/json"},
+    422: {
+        "model": ErrorModel,
+        "description": "invalid request, too expensive, or no plan (docs/api.md)",
+    },
+    503: {
+        "model": ErrorModel,
+        "description": "time budget exceeded (timeout), or no planning slot (overloaded)",
+    },
+    200: {
+        "content": {
+            MSGPACK: {
+                "schema": {
+                    "type": "string",
+                    "format": "binary",
+                    "description": (
+                        "with Accept: application/msgpack -- the same document as "
+                        "MessagePack, each numeric array {dtype: '<f8', shape, "
+                        "data: raw C-order bytes (bin)} (docs/api.md)"
+                    ),
+                }
+            }
+        }
+    },
+}
+
+#: The request body of ``POST /plan`` in the OpenAPI document: the handler reads the raw
+#: body (the planner's validator decides), so FastAPI would not describe it.
+PLAN_REQUEST_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/PlanRequestModel"}}
+        },
+    }
+}
+
+
+def openapi_document(app: FastAPI) -> dict[str, Any]:
+    """The OpenAPI document of ``app`` (built once, then cached on it), with
+    ``PlanRequestModel`` and the models it uses among its component schemas."""
+    if app.openapi_schema is None:
+        doc = get_openapi(
+            title=app.title, version=app.version, description=app.description, routes=app.routes
+        )
+        schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+        req = PlanRequestModel.model_json_schema(ref_template="#/components/schemas/{model}")
+        schemas.update(req.pop("$defs", {}))
+        schemas["PlanRequestModel"] = req
+        app.openapi_schema = doc
+    return app.openapi_schema

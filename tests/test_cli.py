@@ -377,6 +377,54 @@ def test_bad_files_never_print_a_traceback(tmp_path):
     assert len(list((tmp_path / "o").iterdir())) == len(files)
 
 
+def _big_focal_length_scene(tmp_path):
+    """paper-like with ``fx = fy = 9.5e5`` px: a calibration error of 20 % takes the focal
+    length the controller believes beyond the planner's 1e6 px, or (the other sign) maps
+    the initial image far outside the image."""
+    scene = load_scene("paper-like")
+    scene["camera"] = dict(scene["camera"], fx=9.5e5, fy=9.5e5)
+    f = tmp_path / "big-fx.json"
+    f.write_text(json.dumps(scene))
+    return str(f)
+
+
+def test_simulate_a_refused_plan_is_no_plan_and_exit_1(tmp_path, capsys):
+    """Real refusals of the in-process planner: one line ``no plan: code: message``."""
+    scene = load_scene("paper-like")
+    scene["occlusions"] = [dict(o, influence=-1.0) for o in scene["occlusions"]]
+    f = tmp_path / "bad-influence.json"
+    f.write_text(json.dumps(scene))
+    assert main(["simulate", str(f)]) == 1
+    out = capsys.readouterr()
+    assert out.out == ""
+    assert out.err == (
+        "vsplan simulate: no plan: invalid_input: occlusions[0].influence must be positive\n"
+    )
+    big = _big_focal_length_scene(tmp_path)
+    assert main(["simulate", big, "--calibration-error", "0.2", "--seed", "1"]) == 1
+    (line,) = _lines(capsys.readouterr().err)
+    assert line.startswith("vsplan simulate: no plan: invalid_input: initial[0] = [")
+    assert line.endswith("] lies outside the 640x480 image")
+
+
+def test_simulate_a_believed_camera_beyond_the_planners_range_is_a_bad_input(tmp_path, capsys):
+    big = _big_focal_length_scene(tmp_path)
+    assert main(["simulate", big, "--calibration-error", "0.2", "--seed", "0"]) == 2
+    assert capsys.readouterr().err == (
+        "vsplan simulate: camera.fx = 1.14e+06 is beyond 1e+06 px: not a camera this "
+        "planner supports\n"
+    )
+
+
+def test_the_json_keys_are_the_first_fourteen_metrics():
+    from dataclasses import fields
+
+    from vsplan.control.cli import JSON_KEYS
+    from vsplan.control.robot.simulation import EpisodeMetrics
+
+    assert JSON_KEYS == tuple(f.name for f in fields(EpisodeMetrics))[:14]
+
+
 def _sent_plans(monkeypatch):
     """The plan requests of ``vsplan simulate`` (not the placement's noise-free one)."""
     from vsplan.control.robot import servoing

@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vsplan.control.experiments.evaluation import _robot, scene_seed
+from vsplan.control.experiments.evaluation import scene_seed
+from vsplan.control.robot import ur5
 from vsplan.control.robot.servoing import Perturbation, simulate_scene
 from vsplan.control.robot.simulation import SimulationSettings
 from vsplan.scenes.generator import generate
@@ -40,9 +41,7 @@ def test_the_closed_loop_keeps_the_occlusion_the_open_loop_breaks(scenes, index)
     pert = Perturbation(noise_px=1.0, calibration_error=0.1, seed=scene_seed(0, scene["name"]))
     settings = SimulationSettings(converge_px=2.5)
     runs = {
-        cl: simulate_scene(
-            scene, robot=_robot(), perturbation=pert, settings=settings, closed_loop=cl
-        )
+        cl: simulate_scene(scene, robot=ur5(), perturbation=pert, settings=settings, closed_loop=cl)
         for cl in (False, True)
     }
     # the brute-force distance is unsigned: it is the clearance while the mark is outside

@@ -27,7 +27,6 @@ from vsplan.control.robot.servoing import (
     SceneTruth,
     _straight_poses,
     fetch_plan,
-    reference_plane,
     simulate_scene,
 )
 from vsplan.control.robot.simulation import SimulationSettings, run_episode
@@ -436,7 +435,7 @@ def test_joint_limits_bind_and_are_reported(robot):
         lo[5] = mid
     narrow = dataclasses.replace(robot, q_min=lo, q_max=hi)
     truth = SceneTruth.from_scene(scene)
-    law = PlannedTracker(run.plan, truth.camera, truth.d_star(reference_plane(run.plan)))
+    law = PlannedTracker(run.plan, truth.camera, truth.d_star(run.plan.plane))
     ep = run_episode(
         narrow,
         run.placement,
@@ -648,7 +647,7 @@ def test_placement_is_the_scenes_for_every_controller_and_perturbation(robot):
             "occlusions": scene["occlusions"],
         }
     )
-    d = truth_of(scene, list(reference_plane(clean))).d_star
+    d = truth_of(scene, list(clean.plane)).d_star
     ups = clean.camera_path
     idx = sorted(set(range(0, len(ups), 3)) | {len(ups) - 1})
     expected = place_scene(
@@ -839,7 +838,6 @@ def test_the_closed_loop_filters_the_planned_law_only(robot, monkeypatch):
 def _recording_fetch(monkeypatch, reject=0, code="reconstruction_failed"):
     """Record the requests ``simulate_scene`` sends for its plan (the noise-free request of
     the placement passes through unrecorded); refuse the first ``reject`` ones."""
-    from vsplan.client import PlanRejected
     from vsplan.control.robot import servoing
 
     original = servoing.fetch_plan
@@ -850,7 +848,7 @@ def _recording_fetch(monkeypatch, reject=0, code="reconstruction_failed"):
             return original(request, server, timeout)
         sent.append(json.loads(json.dumps(request)))
         if len(sent) <= reject:
-            raise PlanRejected(422, code, "no valid reconstruction", {"code": code})
+            raise servoing.PlanRefused(code, "no valid reconstruction")
         return original(request, server, timeout)
 
     monkeypatch.setattr(servoing, "fetch_plan", fake)
@@ -878,7 +876,7 @@ def test_a_refused_reconstruction_is_planned_again_from_a_new_image_at_rest(robo
     """Closed loop: the initial image is taken again (a new noise draw, the camera at
     rest) up to 3 times; the desired image is not; open loop, or without noise, or for
     another refusal, the first refusal is final."""
-    from vsplan.client import PlanRejected
+    from vsplan.control.robot.servoing import PlanRefused
 
     scene = load_scene("mixed-1-007")
     tr = truth_of(scene)
@@ -898,7 +896,7 @@ def test_a_refused_reconstruction_is_planned_again_from_a_new_image_at_rest(robo
     assert run.episode.metrics.converged
     # three new frames at most
     sent = _recording_fetch(monkeypatch, reject=10)
-    with pytest.raises(PlanRejected):
+    with pytest.raises(PlanRefused):
         simulate_scene(scene, robot=robot, perturbation=Perturbation(noise_px=sigma))
     assert len(sent) == 4
     for kwargs, pert, code in (
@@ -907,6 +905,68 @@ def test_a_refused_reconstruction_is_planned_again_from_a_new_image_at_rest(robo
         ({}, Perturbation(noise_px=sigma), "planning_failed"),
     ):
         sent = _recording_fetch(monkeypatch, reject=10, code=code or "degenerate_configuration")
-        with pytest.raises(PlanRejected):
+        with pytest.raises(PlanRefused):
             simulate_scene(scene, robot=robot, perturbation=pert, **kwargs)
         assert len(sent) == 1
+
+
+def test_an_in_process_refusal_is_plan_refused_with_the_contracts_code(robot):
+    """Real refusals of the in-process planner (no fake): the field stopped after 30
+    iterations without its rescue, and an occlusion whose influence is not positive."""
+    from vsplan.control.robot.servoing import PlanRefused
+    from vsplan.planner import InvalidInput, PlanningFailed
+
+    scene = load_scene("mixed-1-004")
+    with pytest.raises(PlanRefused) as info:
+        simulate_scene(scene, robot=robot, plan_options={"max_iterations": 30, "rescue": False})
+    refused = info.value
+    assert (refused.code, refused.field) == ("planning_failed", None)
+    assert refused.message == "no convergence within max_iterations=30"
+    assert str(refused) == "planning_failed: no convergence within max_iterations=30"
+    assert isinstance(refused.__cause__, PlanningFailed)
+    assert refused.__cause__.reason == "max_iterations"
+    bad = [dict(o, influence=-1.0) for o in scene["occlusions"]]
+    with pytest.raises(PlanRefused) as info:
+        simulate_scene(scene, robot=robot, plan_options={"occlusions": bad})
+    refused = info.value
+    assert (refused.code, refused.field) == ("invalid_input", "occlusions[0].influence")
+    assert str(refused) == "invalid_input: occlusions[0].influence must be positive"
+    assert isinstance(refused.__cause__, InvalidInput)
+
+
+def test_a_believed_camera_beyond_the_planners_range_is_the_planners_invalid_input(robot):
+    """A calibration error that takes the believed focal length beyond the planner's range
+    is the planner's ``InvalidInput`` from the camera, raised before any plan is asked: not
+    a refused plan, not a bad scene file."""
+    from vsplan.control.robot.servoing import PlanRefused, SceneError
+    from vsplan.planner import InvalidInput
+
+    scene = load_scene("paper-like")
+    scene["camera"] = dict(scene["camera"], fx=9.5e5, fy=9.5e5)
+    with pytest.raises(InvalidInput) as info:
+        simulate_scene(scene, robot=robot, perturbation=Perturbation(calibration_error=0.2))
+    assert not isinstance(info.value, PlanRefused | SceneError)
+    assert str(info.value).startswith("camera.fx = 1.14e+06 is beyond 1e+06 px")
+
+
+def test_the_episode_plan_reads_the_planners_and_the_sdks_plan_alike():
+    """``EpisodePlan`` of the planner's plan and of the SDK's plan decoded from its JSON:
+    the same facts, the same reference trajectory."""
+    from vsplan.client import Plan as SdkPlan
+    from vsplan.control.laws.tracking_law import ReferenceTrajectory
+    from vsplan.control.robot.servoing import EpisodePlan
+    from vsplan.planner import plan as make_plan
+
+    made = make_plan(request_of(load_scene("occlusion-3-013")))
+    a, b = EpisodePlan.of_planner(made), EpisodePlan.of_sdk(SdkPlan.from_json(made.to_dict()))
+    assert a.reference is made and isinstance(a, ReferenceTrajectory)
+    assert a.plane == b.plane == tuple(made.reconstruction.plane)
+    assert a.method == b.method == made.method
+    assert a.planning_ms == b.planning_ms == made.diagnostics.planning_ms
+    for name in ("times", "features", "camera_path"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert a.duration == b.duration == made.duration
+    t = np.linspace(-0.5, a.duration + 0.5, 41)
+    for name in ("s", "s_dot", "s_ddot", "rho_at"):
+        np.testing.assert_array_equal(getattr(a, name)(t), getattr(made, name)(t))
+        np.testing.assert_allclose(getattr(b, name)(t), getattr(made, name)(t), atol=1e-9)

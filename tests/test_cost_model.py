@@ -21,8 +21,8 @@ from vsplan.planner.cost_model import (
 from vsplan.planner.errors import PlanningFailed, TooExpensive
 from vsplan.planner.path_refinement import densify
 from vsplan.planner.pipeline import field_settings, plan
-from vsplan.planner.plane_check import accepted_reconstruction
 from vsplan.planner.potential_field import FieldSettings, plan_camera_path
+from vsplan.planner.reconstruction_stage import accepted_reconstruction
 from vsplan.planner.request import PlanRequest
 
 from conftest import load_scene, request_of

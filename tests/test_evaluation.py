@@ -301,3 +301,30 @@ def test_planner_closed_loop_on_a_shipped_scene():
     assert closed["filter_active_frames"] > 0 and closed["replans"] == 0
     assert rows["planner_rescue"]["filter_active_frames"] == 0
     assert "planner_closed_loop" in METHODS
+
+
+def test_a_refused_plan_is_no_plan_and_an_out_of_range_camera_a_scene_error():
+    """paper-like with ``fx = 9.5e5`` px and a 20 % calibration error: the evaluation's seed
+    0 maps the initial image far outside the image (the planner refuses the request: "no
+    plan: code: message", the code once); seeds 1-3 take the believed focal length beyond
+    the planner's 1e6 px (the camera's ``InvalidInput``, a scene error)."""
+    from conftest import load_scene
+
+    scene = load_scene("paper-like")
+    scene["camera"] = dict(scene["camera"], fx=9.5e5, fy=9.5e5)
+    rows = [
+        evaluate_scene(scene, "planner_closed_loop", calibration_error=0.2, seed=seed)
+        for seed in range(4)
+    ]
+    refused = rows[0]
+    assert refused.outcome == "no_plan" and not refused.success
+    assert refused.error.startswith("no plan: invalid_input: initial[0] = [")
+    assert refused.error.endswith("] lies outside the 640x480 image")
+    assert refused.error.count("invalid_input") == 1
+    for row in rows[1:]:
+        assert row.outcome == "error" and row.error == (
+            "scene: InvalidInput: camera.fx = 1.14e+06 is beyond 1e+06 px: not a camera this "
+            "planner supports"
+        )
+    (total,) = [s for s in summarise(rows) if s["kind"] == "all"]
+    assert total["no_plan"] == 4 and total["no_placement"] == 0

@@ -9,10 +9,11 @@ import math
 import numpy as np
 import pytest
 
-from vsplan.control.experiments.evaluation import _robot, scene_seed
+from vsplan.control.experiments.evaluation import scene_seed
 from vsplan.control.experiments.reference_consistency import reference_consistency
 from vsplan.control.laws.safety_filter import SafetyFilter
 from vsplan.control.laws.tracking_law import Gain, PlannedTracker
+from vsplan.control.robot import ur5
 from vsplan.control.robot.servoing import (
     Perturbation,
     SceneTruth,
@@ -240,7 +241,7 @@ def test_integral_action_removes_the_lag_of_a_wrong_interaction_matrix():
     pert = Perturbation(0.5, 0.05, seed=scene_seed(3, "occlusion-3-013"))
     settings = SimulationSettings(converge_px=1.5)
     runs = {
-        ki: simulate_scene(scene, robot=_robot(), perturbation=pert, settings=settings, integral=ki)
+        ki: simulate_scene(scene, robot=ur5(), perturbation=pert, settings=settings, integral=ki)
         for ki in (0.0, None)
     }
     truth = SceneTruth.from_scene(scene)

@@ -24,7 +24,8 @@ from vsplan.planner.parameterization import (
 )
 from vsplan.planner.pipeline import field_settings, plan
 from vsplan.planner.request import PlanRequest
-from vsplan.planner.timing_law import TimingLimits, acceleration_polytope, rest_to_rest_times
+from vsplan.planner.timing_law import acceleration_polytope, rest_to_rest_times
+from vsplan.planner.timing_spec import TimingLimits
 
 from conftest import SCENE_NAMES, assert_constraints_hold, load_scene, request_of
 
@@ -119,7 +120,7 @@ def test_batched_geometry_matches_the_scalar_oracles(scale):
 def test_default_plans_start_and_end_at_rest(name):
     scene = load_scene(name)
     p = plan(request_of(scene))
-    assert p.diagnostics.timing["law"] == "rest_to_rest"
+    assert p.diagnostics.timing.law == "rest_to_rest"
     v = p.timing.features(p.times[[0, -1]], 1)
     assert np.abs(v).max() <= 1e-6, np.abs(v).max()
     r = p.timing.rho(p.times[[0, -1]], 1)
@@ -135,26 +136,25 @@ def test_the_splines_keep_the_limits_sampled_densely(name):
     scene = load_scene(name)
     acc = [0.3, 1.0]
     p = plan(request_of(scene, timing={"max_acceleration": acc}))
-    lim = p.diagnostics.timing["limits"]
+    lim = p.diagnostics.timing.limits
     cam = Camera.from_dict(scene["camera"])
     t = np.linspace(0.0, p.times[-1], 10 * len(p.times))
     S, Sd, rho = p.timing.features(t), p.timing.features(t, 1), p.timing.rho(t)
     n = S.shape[1] // 2
     T = np.array(
         [
-            np.linalg.pinv(interaction_matrix(cam, S[k].reshape(n, 2), rho[k], lim["d_star"]))
-            @ Sd[k]
+            np.linalg.pinv(interaction_matrix(cam, S[k].reshape(n, 2), rho[k], lim.d_star)) @ Sd[k]
             for k in range(len(t))
         ]
     )
     A = np.gradient(T, t[1] - t[0], axis=0)
     tol = 1.01  # finite differences and the two interpolants (image, camera) differ slightly
-    assert np.linalg.norm(T[:, :3], axis=1).max() <= tol * lim["max_speed"][0]
-    assert np.linalg.norm(T[:, 3:], axis=1).max() <= tol * lim["max_speed"][1]
+    assert np.linalg.norm(T[:, :3], axis=1).max() <= tol * lim.max_speed[0]
+    assert np.linalg.norm(T[:, 3:], axis=1).max() <= tol * lim.max_speed[1]
     assert np.linalg.norm(A[:, :3], axis=1).max() <= tol * acc[0]
     assert np.linalg.norm(A[:, 3:], axis=1).max() <= tol * acc[1]
     img = np.linalg.norm(Sd.reshape(len(t), n, 2), axis=2).max()
-    assert img <= tol * lim["max_image_speed"]
+    assert img <= tol * lim.max_image_speed
 
 
 def _turning(path: np.ndarray) -> np.ndarray:
@@ -229,10 +229,10 @@ def test_a_move_shorter_than_a_step_starts_and_ends_at_rest(shift):
     p = plan(request_of(scene, initial=(desired + [shift, 0.0]).tolist()))
     assert len(p.times) <= 3
     assert np.abs(p.timing.features(p.times[[0, -1]], 1)).max() <= 1e-6
-    lim = p.diagnostics.timing["limits"]
+    lim = p.diagnostics.timing.limits
     t = np.linspace(0.0, p.times[-1], 400)
     acc = np.abs(p.timing.features(t, 2)).max()
-    assert acc > 0 and np.abs(p.timing.features(t, 1)).max() <= lim["max_image_speed"]
+    assert acc > 0 and np.abs(p.timing.features(t, 1)).max() <= lim.max_image_speed
 
 
 def test_the_acceleration_polytope_lies_inside_the_unit_ball():
@@ -292,8 +292,8 @@ def test_a_noise_clearance_that_blocks_the_field_falls_back_to_the_base_clearanc
     req = PlanRequest.from_dict(request_of(scene, noise_px=2.0))
     from vsplan.planner.errors import PlanningFailed
     from vsplan.planner.parameterization import upsilon_from_pose
-    from vsplan.planner.plane_check import accepted_reconstruction
     from vsplan.planner.potential_field import plan_camera_path
+    from vsplan.planner.reconstruction_stage import accepted_reconstruction
 
     rec = accepted_reconstruction(req)
     with pytest.raises(PlanningFailed) as info:

@@ -7,7 +7,8 @@
 ``reference_consistency``  how far a planned image trajectory is from every image of the
                            true target: the lower bound of the tracking error
 
-Imports: the simulated robot (``vsplan.control.robot``), the laws, the planner, the
-shipped scenes (``vsplan.scenes``) and the SDK (``vsplan.client``: its errors); never the
-server.
+Imports: the simulated robot (``vsplan.control.robot``), the laws, the planner and the
+shipped scenes (``vsplan.scenes``); the SDK (``vsplan.client``) is allowed too (none needs it:
+a refused plan is the robot's ``PlanRefused``); never the server
+(``tests/test_reference_protocol.py`` checks these imports).
 """

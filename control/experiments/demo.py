@@ -64,34 +64,23 @@ def run_demo(
 ) -> list[dict[str, Any]]:
     """Run the three cases, write the figures and the summary into ``out``; returns the
     summary rows.  perturbation: pixel noise and calibration errors (default none)."""
-    import matplotlib.pyplot as plt
-
     from vsplan.scenes import load
-
-    from . import figures
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scene = load(scene_name)
     camera = Camera.from_dict(scene["camera"])
-    constraints = [
-        OcclusionConstraint(
-            int(o["point"]), tuple(int(i) for i in o["polygon"]), float(o["min_distance"])
-        )
-        for o in scene["occlusions"]
-    ]
-    zetas = [c.min_distance for c in constraints]
+    constraints = _constraints(scene)
     robot = load_ur5()
     noise = perturbation.noise_px if perturbation else 0.0
     settings = SimulationSettings(converge_px=converge_threshold(noise))
     runs: dict[str, SceneRun] = {}
-    plans: dict[str, EpisodePlan] = {}
     rows = []
     for key, label, options in CASES:
         t0 = time.perf_counter()
         print(f"[{key}] {label}: planning and tracking ...", file=progress, flush=True)
         # the paper's experiment: its tracking law alone (no safety filter in the loop)
-        run = simulate_scene(
+        runs[key] = run = simulate_scene(
             scene,
             server=server,
             plan_options=options,
@@ -100,46 +89,93 @@ def run_demo(
             settings=settings,
             closed_loop=False,
         )
-        runs[key], plans[key] = run, _planned(run)
-        m = run.episode.metrics
-        planned_occ = _planned_occlusion(plans[key], constraints)
-        f = plans[key].features
-        row = {
-            "case": key,
-            "barriers": label,
-            "planned_min_border_px": float(border_clearances(f, camera.width, camera.height).min()),
-            "planned_min_occlusion_px": [float(v) for v in planned_occ.min(axis=0)],
-            "outcome": m.outcome,
-            "converged": m.converged,
-            "final_error_px": m.final_error_px,
-            "max_tracking_error_px": m.max_tracking_error_px,
-            "min_border_px": m.min_border_px,
-            "min_occlusion_px": list(m.min_occlusion_px),
-            "camera_path_ratio": m.camera_path_ratio,
-            "duration_s": m.duration_s,
-        }
+        row = _case_row(key, label, run, camera, constraints)
         rows.append(row)
         print(
-            f"[{key}] done in {time.perf_counter() - t0:.1f} s: {m.outcome}, planned "
+            f"[{key}] done in {time.perf_counter() - t0:.1f} s: {row['outcome']}, planned "
             f"min border {row['planned_min_border_px']:.1f} px, planned min occlusion "
             f"{row['planned_min_occlusion_px']} px",
             file=progress,
             flush=True,
         )
-        figures.episode_figure(
-            out / f"episode-{key}.png",
-            camera,
-            run.episode,
-            plans[key].features,
-            zetas,
-            f"({key}) {label}",
-        )
-
+        _episode_figure(out, key, label, run, camera, constraints)
     print("writing figures ...", file=progress, flush=True)
-    a, b, c = plans["a"], plans["b"], plans["c"]
+    _fig5(out / "fig5.png", scene, camera, _planned(runs["a"]))
+    _fig6(out / "fig6.png", scene, camera, _planned(runs["b"]), constraints)
+    _fig7(out / "fig7.png", camera, runs["c"], constraints)
+    (out / "summary.json").write_text(json.dumps(rows, indent=2))
+    table = summary_table(rows)
+    (out / "summary.md").write_text(table + "\n")
+    return rows
+
+
+def _constraints(scene: dict[str, Any]) -> list[OcclusionConstraint]:
+    """The scene's occlusion constraints."""
+    return [
+        OcclusionConstraint(
+            int(o["point"]), tuple(int(i) for i in o["polygon"]), float(o["min_distance"])
+        )
+        for o in scene["occlusions"]
+    ]
+
+
+def _case_row(
+    key: str,
+    label: str,
+    run: SceneRun,
+    camera: Camera,
+    constraints: list[OcclusionConstraint],
+) -> dict[str, Any]:
+    """The summary row of one case: the plan's clearances and the episode's metrics."""
+    plan, m = _planned(run), run.episode.metrics
+    planned_occ = _planned_occlusion(plan, constraints)
+    f = plan.features
+    return {
+        "case": key,
+        "barriers": label,
+        "planned_min_border_px": float(border_clearances(f, camera.width, camera.height).min()),
+        "planned_min_occlusion_px": [float(v) for v in planned_occ.min(axis=0)],
+        "outcome": m.outcome,
+        "converged": m.converged,
+        "final_error_px": m.final_error_px,
+        "max_tracking_error_px": m.max_tracking_error_px,
+        "min_border_px": m.min_border_px,
+        "min_occlusion_px": list(m.min_occlusion_px),
+        "camera_path_ratio": m.camera_path_ratio,
+        "duration_s": m.duration_s,
+    }
+
+
+def _episode_figure(
+    out: Path,
+    key: str,
+    label: str,
+    run: SceneRun,
+    camera: Camera,
+    constraints: list[OcclusionConstraint],
+) -> None:
+    """``episode-<key>.png``: the episode of one case against its plan."""
+    from . import figures
+
+    figures.episode_figure(
+        out / f"episode-{key}.png",
+        camera,
+        run.episode,
+        _planned(run).features,
+        [c.min_distance for c in constraints],
+        f"({key}) {label}",
+    )
+
+
+def _fig5(path: Path, scene: dict[str, Any], camera: Camera, a: EpisodePlan) -> None:
+    """Fig. 5: the initial and desired images, the planned trajectories without repulsive
+    potential (case a)."""
+    import matplotlib.pyplot as plt
+
+    from . import figures
+
     initial, desired = np.asarray(scene["initial"]), np.asarray(scene["desired"])
     faces = scene.get("faces")
-    # Fig. 5: initial and desired images, planned trajectories without repulsive potential
     fig, ax = plt.subplots(1, 3, figsize=(16, 5))
     figures.plot_image(ax[0], camera, initial, "(a) initial image", faces)
     figures.plot_image(ax[1], camera, desired, "(b) desired image", faces)
@@ -147,22 +183,35 @@ def run_demo(
         ax[2], camera, a.features, "(c) planned trajectories, no repulsive potential"
     )
     fig.tight_layout()
-    fig.savefig(out / "fig5.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
-    # Fig. 6: visibility barrier only: in view, but the occlusion constraint is broken
-    j = constraints[0].point if constraints else 0
+
+
+def _fig6(
+    path: Path,
+    scene: dict[str, Any],
+    camera: Camera,
+    b: EpisodePlan,
+    constraints: list[OcclusionConstraint],
+) -> None:
+    """Fig. 6: the visibility barrier only (case b): in view, but the occlusion constraint
+    is broken -- the planned image where the first constraint's distance is smallest."""
+    import matplotlib.pyplot as plt
+
+    from . import figures
+
+    j, poly = _first_constraint(constraints)
     fig, ax = plt.subplots(1, 3, figsize=(16, 5))
     figures.plot_trajectories(
         ax[0], camera, b.features, "(a) planned trajectories, visibility barrier only"
     )
     k = int(np.argmin(_planned_occlusion(b, constraints)[:, 0])) if constraints else 0
-    poly = list(constraints[0].polygon) if constraints else []
     figures.plot_image(
         ax[1],
         camera,
         b.features[k],
         f"(b) planned image at t = {b.times[k]:.2f} s: mark {j} vs polygon {poly}",
-        faces,
+        scene.get("faces"),
         highlight=[j] if constraints else [],
     )
     if constraints:
@@ -170,14 +219,25 @@ def run_demo(
             ax[2],
             b.times,
             _planned_occlusion(b, constraints)[:, 0],
-            zetas[0],
+            constraints[0].min_distance,
             f"(c) distance of mark {j} to polygon {poly}",
         )
     fig.tight_layout()
-    fig.savefig(out / "fig6.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
-    # Fig. 7: both barriers, tracked
-    e = runs["c"].episode
+
+
+def _fig7(
+    path: Path, camera: Camera, run: SceneRun, constraints: list[OcclusionConstraint]
+) -> None:
+    """Fig. 7: both barriers (case c), planned and tracked: the trajectories, the first
+    constraint's distance, the image errors, the tracking errors, the camera velocities."""
+    import matplotlib.pyplot as plt
+
+    from . import figures
+
+    c, e = _planned(run), run.episode
+    j, poly = _first_constraint(constraints)
     fig, ax = plt.subplots(2, 3, figsize=(16, 9))
     figures.plot_trajectories(ax[0, 0], camera, c.features, "(a) planned trajectories")
     figures.plot_trajectories(
@@ -188,7 +248,7 @@ def run_demo(
             ax[0, 2],
             c.times,
             _planned_occlusion(c, constraints)[:, 0],
-            zetas[0],
+            constraints[0].min_distance,
             f"(c) distance of mark {j} to polygon {poly}",
             label="planned",
         )
@@ -200,13 +260,16 @@ def run_demo(
     figures.plot_errors(ax[1, 1], e.times, e.features - e.reference, "(e) tracking errors")
     figures.plot_velocities(ax[1, 2], e.times, e.twists, "(f) camera velocities")
     fig.tight_layout()
-    fig.savefig(out / "fig7.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
-    (out / "summary.json").write_text(json.dumps(rows, indent=2))
-    table = summary_table(rows)
-    (out / "summary.md").write_text(table + "\n")
-    return rows
+
+def _first_constraint(constraints: list[OcclusionConstraint]) -> tuple[int, list[int]]:
+    """The mark and the polygon of the first constraint (the figures show it); ``0, []``
+    without one."""
+    if not constraints:
+        return 0, []
+    return constraints[0].point, list(constraints[0].polygon)
 
 
 def summary_table(rows: list[dict[str, Any]]) -> str:

@@ -44,14 +44,12 @@ import zlib
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
-from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 if TYPE_CHECKING:  # the simulator (Pinocchio) is imported by the runs, not by this module
-    from vsplan.control.robot.robot import Robot
     from vsplan.control.robot.simulation import EpisodeMetrics
 
 METHODS = (
@@ -130,13 +128,6 @@ class EvaluationRow:
         return row
 
 
-@lru_cache(maxsize=1)
-def _robot() -> Robot:
-    from vsplan.control.robot.robot import load_ur5
-
-    return load_ur5()  # built once per process (Pinocchio's Model), a fresh Data per episode
-
-
 def scene_seed(seed: int, name: str) -> int:
     """The perturbation seed of one scene: the same for every method on that scene (a
     paired comparison), different from scene to scene (noise and calibration-error signs
@@ -157,18 +148,17 @@ def evaluate_scene(
     planner methods plan with every ζ raised by this much (room for the tracking error);
     success is still judged on the scene's ζ.  A scene that cannot be simulated is a row
     with ``error``."""
-    from vsplan.client import PlannerError
+    from vsplan.control.robot import ur5
     from vsplan.control.robot.robot import RobotError
     from vsplan.control.robot.servoing import (
         Perturbation,
         PlacementFailed,
+        PlanRefused,
         SceneError,
-        planning_ms,
-        refusal_text,
         simulate_scene,
     )
     from vsplan.control.robot.simulation import SimulationSettings, converge_threshold
-    from vsplan.planner import PlanningError
+    from vsplan.planner import InvalidInput
 
     if method not in _SPEC:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -190,7 +180,7 @@ def evaluate_scene(
         run = simulate_scene(
             scene,
             controller=spec["controller"],
-            robot=_robot(),
+            robot=ur5(),
             interaction=spec.get("interaction", "desired"),
             plan_options=options,
             closed_loop=bool(spec.get("closed_loop", False)),
@@ -201,14 +191,14 @@ def evaluate_scene(
             ),
             settings=SimulationSettings(converge_px=converge_threshold(noise_px)),
         )
-    except (PlannerError, PlanningError) as exc:
-        # refused by the service (the SDK's error) or in-process (the planner's)
-        return failed(NO_PLAN, f"no plan: {getattr(exc, 'code', 'error')}: {refusal_text(exc)}")
+    except PlanRefused as exc:  # "code: message"
+        return failed(NO_PLAN, f"no plan: {exc}")
     except PlacementFailed as exc:
         return failed(NO_PLACEMENT, f"placement: {exc}")
     except RobotError as exc:
         return failed(ERROR, f"robot: {exc}")
-    except (SceneError, ValueError, KeyError, TypeError) as exc:
+    except (SceneError, InvalidInput, ValueError, KeyError, TypeError) as exc:
+        # InvalidInput: a believed camera beyond the planner's range of cameras
         return failed(ERROR, f"scene: {type(exc).__name__}: {exc}")
     m = run.episode.metrics
     wall_s = time.perf_counter() - t0
@@ -218,7 +208,7 @@ def evaluate_scene(
         head,
         success=bool(m.converged and in_view and occ_free),
         outcome=m.outcome,
-        plan_ms=None if run.plan is None else planning_ms(run.plan),
+        plan_ms=None if run.plan is None else run.plan.planning_ms,
         plan_method=None if run.plan is None else run.plan.method,
         metrics=m,
         in_view=bool(in_view),
@@ -317,10 +307,6 @@ def _pct(values: Iterable[float], q: float) -> float:
     return float(np.percentile(v, q)) if v else float("nan")
 
 
-def _no_placement(row: EvaluationRow) -> bool:
-    return str(row.error or "").startswith("placement:")
-
-
 def summarise(rows: Sequence[EvaluationRow]) -> list[dict[str, Any]]:
     """One summary per (kind, method), then per method over all kinds.  ``no_placement``:
     runs without a robot set-up; ``no_plan``: every other run that did not run (no plan,
@@ -342,7 +328,7 @@ def summarise(rows: Sequence[EvaluationRow]) -> list[dict[str, Any]]:
             m.max_tracking_error_px for m in ran_metrics if m.max_tracking_error_px is not None
         ]
         plan_ms = [r.plan_ms for r in rs if r.plan_ms is not None]
-        no_placement = sum(_no_placement(r) for r in rs)
+        no_placement = sum(r.outcome == NO_PLACEMENT for r in rs)
         out.append(
             {
                 "kind": kind,

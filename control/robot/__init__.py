@@ -1,6 +1,7 @@
 """vsplan.control.robot -- the simulated eye-in-hand UR5 and the episodes it runs.
 
-``robot``            the UR5 of ``example-robot-data`` with a camera (Pinocchio), IK
+``robot``            the UR5 of ``example-robot-data`` with a camera (Pinocchio), IK;
+                     ``ur5()`` (exported here): the default UR5, built once per process
 ``scene_placement``  where a scene's target goes in the robot's workspace (``oMstar``)
 ``simulation``       one episode at 1 kHz (``run_episode``), its ``Episode`` and
                      ``EpisodeMetrics``
@@ -13,3 +14,7 @@ Imports: the laws (``vsplan.control.laws``), the planner, Pinocchio, and -- ``se
 only, for plans from a service -- the SDK (``vsplan.client``); never the experiments, the
 scenes package or the server.
 """
+
+from .robot import ur5
+
+__all__ = ["ur5"]

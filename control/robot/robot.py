@@ -1,7 +1,8 @@
 """The simulated eye-in-hand robot: the UR5 of ``example-robot-data`` with a camera on ``tool0``.
 
 Pinocchio's Model/Data split: :func:`load_ur5` builds the model once (a frozen
-:class:`Robot`); every episode makes its own ``data = robot.model.createData()``.
+:class:`Robot`; :func:`ur5`: the default one, built once per process); every episode makes
+its own ``data = robot.model.createData()``.
 
 Frames (Pinocchio's ``aMb`` = placement of b in a): ``o`` the robot base (world), ``c`` the
 camera.  The camera follows the pinhole convention of ``scene-format.md`` (+z along the
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import importlib.metadata
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -103,6 +105,14 @@ def load_ur5(hand_eye: pin.SE3 | None = None) -> Robot:
         v_max=np.array(model.velocityLimit, dtype=float),
         name="ur5",
     )
+
+
+@lru_cache(maxsize=1)
+def ur5() -> Robot:
+    """The UR5 with the default camera (:func:`load_ur5`), built once per process: the
+    :class:`Robot` is shared (its model is never mutated), every episode makes its own
+    ``data``."""
+    return load_ur5()
 
 
 def damped_pinv_solve(J: np.ndarray, twist: np.ndarray, damping: float) -> np.ndarray:

@@ -1,5 +1,5 @@
-"""A scene, end to end: what the camera sees, the plan from the service, the robot set-up
-and the episode -- the job of ``vsplan simulate``.
+"""A scene, end to end: what the camera sees, the plan, the robot set-up and the episode --
+the job of ``vsplan simulate``.
 
 The simulator knows the truth (``points``, ``initial_pose`` of the scene file); the planner
 and the controller get only what a real system would have:
@@ -10,12 +10,14 @@ and the controller get only what a real system would have:
 - ``d̂* = d* (1 + depth_error)``, ``d*`` being the true distance of the plan's reference
   plane.
 
-The plan comes from the in-process planner (its :class:`~vsplan.planner.Plan`, no JSON) or
-through the SDK from ``server`` (a URL; the SDK's :class:`~vsplan.client.Plan`): either is
-an :data:`EpisodePlan`, tracked through the laws' ``ReferenceTrajectory`` protocol.  A
-refusal is the refuser's error: the planner's :class:`~vsplan.planner.PlanningError`
-in-process, the SDK's :class:`~vsplan.client.PlanRejected` from a service -- both carry the
-contract's ``code`` (:func:`refusal_text` writes either the same way).
+The plan is made by the in-process planner (the default: its :class:`~vsplan.planner.Plan`,
+no JSON round trip) or comes through the SDK from ``server`` (a URL: the SDK's
+:class:`~vsplan.client.Plan`).  :func:`fetch_plan` reads either once into an
+:class:`EpisodePlan`, the one plan type of an episode, which the laws track through their
+``ReferenceTrajectory`` protocol.  A refused plan is a :class:`PlanRefused` in both cases
+(the contract's ``code``, ``message`` and ``field``), raised from the planner's
+:class:`~vsplan.planner.PlanningError` in-process and from the SDK's
+:class:`~vsplan.client.PlanRejected` from a service.
 
 **One placement per scene.**  The target is placed in the robot's workspace
 (:func:`~vsplan.control.robot.scene_placement.place_scene`) once per scene, from the noise-free
@@ -39,17 +41,25 @@ import hashlib
 import json
 import math
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any, Literal, TypeAlias
+from typing import Any, Literal
 
 import numpy as np
 import pinocchio as pin
 
 from vsplan.client import Plan as SdkPlan
-from vsplan.client import PlannerClient, PlannerError, PlanRejected
+from vsplan.client import PlannerClient, PlanRejected
 from vsplan.control.laws.safety_filter import FilterSettings, SafetyFilter
-from vsplan.control.laws.tracking_law import ClassicalIBVS, Controller, Gain, PlannedTracker
+from vsplan.control.laws.tracking_law import (
+    ClassicalIBVS,
+    Controller,
+    Gain,
+    PlannedTracker,
+    ReferenceTrajectory,
+)
 from vsplan.planner import Plan, PlanningError
+from vsplan.planner import plan as plan_in_process
 from vsplan.planner.barriers import OcclusionConstraint
 from vsplan.planner.camera import Camera
 from vsplan.planner.parameterization import rotation_from_utheta
@@ -65,14 +75,6 @@ MAX_REMEASURE = 3
 #: The refusals a new measurement of the initial image may cure.
 REMEASURE_CODES = ("reconstruction_failed", "degenerate_configuration")
 
-#: A plan an episode tracks: the planner's, made in-process, or the SDK's, from a service.
-#: Both satisfy the laws' ``ReferenceTrajectory`` and have ``times``, ``features``,
-#: ``camera_path`` and ``method``; their reconstruction and diagnostics differ in type
-#: (:func:`reference_plane`, :func:`planning_ms` read both).
-EpisodePlan: TypeAlias = Plan | SdkPlan
-#: What refuses a plan: the planner in-process, the service through the SDK.
-PLAN_REFUSED = (PlanningError, PlanRejected)
-
 
 def closed_loop_integral(gain: Gain) -> float:
     """``k_i`` (1/s²) of the closed loop's tracker: ``λ²/4`` (``λ = gain.lam0``), both poles
@@ -87,6 +89,89 @@ class SceneError(ValueError):
 class PlacementFailed(RobotError):
     """No placement of the scene's target lets the robot follow the scene's noise-free
     plan (:func:`scene_placement`)."""
+
+
+class PlanRefused(Exception):
+    """No plan exists for the request: the in-process planner refused it (raised from its
+    :class:`~vsplan.planner.PlanningError`) or the service did (raised from the SDK's
+    :class:`~vsplan.client.PlanRejected`).
+
+    code: the contract's error code (``invalid_input``, ``degenerate_configuration``,
+    ``reconstruction_failed``, ``planning_failed``, ``too_expensive``, ...); message: for a
+    person; field: the JSON path of the offending field, or None when the refusal names
+    none.  ``str()`` is ``"code: message"``."""
+
+    def __init__(self, code: str, message: str, field: str | None = None) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code, self.message, self.field = code, message, field
+
+
+@dataclass(frozen=True, eq=False)
+class EpisodePlan:
+    """The plan an episode tracks, read once from the planner's or the SDK's plan
+    (:func:`fetch_plan`).
+
+    reference: the plan itself, as the laws see it (their ``ReferenceTrajectory``:
+    ``s``, ``s_dot``, ``s_ddot``, ``rho_at``, ``duration``, which this class forwards, so an
+    ``EpisodePlan`` is one too); method: the response's ``method`` (``potential_field``,
+    ``rescued``, ``refined``, ...); plane: the mark indices of the plane whose distance is
+    the plan's ``d*``; planning_ms: the planner's wall time; times (N,) s, features
+    (N, n, 2) pixels, camera_path (N, 6) ``Υ``: the plan's samples."""
+
+    reference: ReferenceTrajectory
+    method: str
+    plane: tuple[int, ...]
+    planning_ms: float
+    times: np.ndarray
+    features: np.ndarray
+    camera_path: np.ndarray
+
+    @classmethod
+    def of_planner(cls, plan: Plan) -> EpisodePlan:
+        """The episode's view of the in-process planner's plan."""
+        return cls(
+            reference=plan,
+            method=plan.method,
+            plane=tuple(int(i) for i in plan.reconstruction.plane),
+            planning_ms=float(plan.diagnostics.planning_ms),
+            times=plan.times,
+            features=plan.features,
+            camera_path=plan.camera_path,
+        )
+
+    @classmethod
+    def of_sdk(cls, plan: SdkPlan) -> EpisodePlan:
+        """The episode's view of a plan from a service (the SDK's)."""
+        return cls(
+            reference=plan,
+            method=plan.method,
+            plane=tuple(int(i) for i in plan.reconstruction["plane"]),
+            planning_ms=float(plan.diagnostics["planning_ms"]),
+            times=plan.times,
+            features=plan.features,
+            camera_path=plan.camera_path,
+        )
+
+    @property
+    def duration(self) -> float:
+        """The plan's duration, s."""
+        return self.reference.duration
+
+    def s(self, t: float | np.ndarray) -> np.ndarray:
+        """The reference image at ``t``, pixels."""
+        return self.reference.s(t)
+
+    def s_dot(self, t: float | np.ndarray) -> np.ndarray:
+        """Its first derivative, pixels/s."""
+        return self.reference.s_dot(t)
+
+    def s_ddot(self, t: float | np.ndarray) -> np.ndarray:
+        """Its second derivative, pixels/s²."""
+        return self.reference.s_ddot(t)
+
+    def rho_at(self, t: float | np.ndarray) -> np.ndarray:
+        """The depth ratios ``Z/d*`` of the reference at ``t``."""
+        return self.reference.rho_at(t)
 
 
 def _array(value: Any, name: str) -> np.ndarray:
@@ -152,8 +237,6 @@ class SceneTruth:
     def from_scene(cls, scene: dict[str, Any]) -> SceneTruth:
         """The truth of a scene file (``scene-format.md``); raises :class:`SceneError`
         naming the field when the scene is not usable."""
-        from vsplan.planner.errors import PlanningError
-
         if not isinstance(scene, dict):
             raise SceneError("a scene must be a JSON object")
         for key in ("camera", "points", "initial_pose", "plane"):
@@ -230,7 +313,9 @@ class SceneRun:
 def believed_camera(camera: Camera, rel: float, rng: np.random.Generator) -> Camera:
     """``camera`` as a coarse calibration knows it: the focal length scaled by ``1 ± rel``
     (``fx`` and ``fy`` together: the aspect ratio of a sensor is known far better than its
-    focal length) and ``cx``, ``cy`` each scaled by ``1 ± rel`` (random signs)."""
+    focal length) and ``cx``, ``cy`` each scaled by ``1 ± rel`` (random signs).  Raises the
+    planner's :class:`~vsplan.planner.InvalidInput` when the intrinsics it gives are beyond
+    the planner's range of cameras."""
     if rel == 0:
         return camera
     signs = rng.choice([-1.0, 1.0], size=3)
@@ -246,39 +331,26 @@ def believed_camera(camera: Camera, rel: float, rng: np.random.Generator) -> Cam
 def fetch_plan(
     request: dict[str, Any], server: str | None = None, timeout: float = 60.0
 ) -> EpisodePlan:
-    """The plan of ``request``: in-process, the planner's :class:`~vsplan.planner.Plan`
-    (raises its :class:`~vsplan.planner.PlanningError` when no plan exists); from
-    ``server``, the SDK's :class:`~vsplan.client.Plan` (raises
-    :class:`~vsplan.client.PlanRejected` when no plan exists, and the SDK's other
-    :class:`~vsplan.client.PlannerError` when the service does not answer)."""
-    if server is not None:
-        with PlannerClient(server, timeout=timeout) as client:
-            return client.plan_request(request)
-    from vsplan.planner import plan
-
-    return plan(request)
-
-
-def reference_plane(plan: EpisodePlan) -> tuple[int, ...]:
-    """The mark indices of the plane whose distance is the plan's ``d*``."""
-    if isinstance(plan, Plan):
-        return tuple(plan.reconstruction.plane)
-    return tuple(int(i) for i in plan.reconstruction["plane"])
-
-
-def planning_ms(plan: EpisodePlan) -> float:
-    """The planner's wall time for ``plan``, milliseconds."""
-    if isinstance(plan, Plan):
-        return float(plan.diagnostics.planning_ms)
-    return float(plan.diagnostics["planning_ms"])
-
-
-def refusal_text(exc: PlannerError | PlanningError) -> str:
-    """What an error of planning says, the same whoever raised it: the SDK's text
-    (``code: message`` for a refusal), or ``code: message`` of the planner's error."""
-    if isinstance(exc, PlanningError):
-        return f"{exc.code}: {exc.message}"
-    return str(exc)
+    """The plan of ``request``, made in-process by the planner, or by the service at
+    ``server`` through the SDK.  Raises :class:`PlanRefused` when no plan exists (from the
+    planner's :class:`~vsplan.planner.PlanningError`, or the SDK's
+    :class:`~vsplan.client.PlanRejected`); from a service that does not answer, the SDK's
+    other :class:`~vsplan.client.PlannerError`."""
+    if server is None:
+        try:
+            made = plan_in_process(request)
+        except PlanningError as exc:
+            field = exc.details.get("field")
+            raise PlanRefused(
+                exc.code, exc.message, field if isinstance(field, str) else None
+            ) from exc
+        return EpisodePlan.of_planner(made)
+    with PlannerClient(server, timeout=timeout) as client:
+        try:
+            got = client.plan_request(request)
+        except PlanRejected as exc:
+            raise PlanRefused(exc.code, exc.message, exc.field) from exc
+    return EpisodePlan.of_sdk(got)
 
 
 def _path_poses(plan: EpisodePlan, d_star: float, every: int = 3) -> list[pin.SE3]:
@@ -341,9 +413,9 @@ def placement_poses(truth: SceneTruth, scene: dict[str, Any]) -> list[pin.SE3]:
     (:func:`_straight_poses`) when the noise-free plan does not exist."""
     try:
         clean = fetch_plan(clean_request(truth, scene))
-    except PLAN_REFUSED:
+    except PlanRefused:
         return _straight_poses(truth.initial)
-    return [truth.initial, *_path_poses(clean, truth.d_star(reference_plane(clean)))]
+    return [truth.initial, *_path_poses(clean, truth.d_star(clean.plane))]
 
 
 def scene_placement(
@@ -412,113 +484,53 @@ def simulate_scene(
     paper's proportional law) in open loop; refused for classical IBVS.
 
     The robot set-up is :func:`scene_placement` (the same for every controller and
-    perturbation).  Raises :class:`~vsplan.planner.PlanningError` (no plan, in-process),
-    :class:`~vsplan.client.PlanRejected` (no plan, from ``server``) or another
-    :class:`~vsplan.client.PlannerError` (the service did not answer),
-    :class:`PlacementFailed` (no placement), :class:`SceneError` (a bad scene, or one whose
-    camera the calibration error takes out of the planner's range).
+    perturbation).  Raises :class:`PlanRefused` (no plan, in-process or from ``server``),
+    another :class:`~vsplan.client.PlannerError` (the service did not answer),
+    :class:`PlacementFailed` (no placement), :class:`SceneError` (a bad scene), the
+    planner's :class:`~vsplan.planner.InvalidInput` (a camera the calibration error takes
+    out of the planner's range: :func:`believed_camera`).
     """
-    if controller not in ("planned", "classical"):
-        raise ValueError(f"controller must be 'planned' or 'classical', got {controller!r}")
-    if integral is not None and controller != "planned":
-        raise ValueError("integral is a gain of the planned tracker; classical IBVS has none")
-    if integral is not None and not (math.isfinite(integral) and integral >= 0):
-        raise ValueError(f"integral must be a finite number >= 0, got {integral!r}")
+    _check_controller(controller, integral)
     truth = SceneTruth.from_scene(scene)
     rng = np.random.default_rng(perturbation.seed)
-    try:
-        cam_hat = believed_camera(truth.camera, perturbation.calibration_error, rng)
-    except PlanningError as exc:  # intrinsics beyond the planner's range of cameras
-        raise SceneError(str(exc)) from exc
+    cam_hat = believed_camera(truth.camera, perturbation.calibration_error, rng)
     noise = perturbation.noise_px
-
-    def measure(px: np.ndarray) -> np.ndarray:
-        return px + rng.normal(0.0, noise, px.shape) if noise > 0 else px.copy()
-
-    d_hat_plane = truth.d_star(truth.plane) * (1.0 + perturbation.depth_error)
-    request = _merged_request(
-        {
-            "camera": cam_hat.to_dict(),
-            "initial": measure(truth.initial_px).tolist(),
-            "desired": measure(truth.desired_px).tolist(),
-            "plane": list(truth.plane),
-            "occlusions": [dict(o) for o in scene.get("occlusions", ())],
-            "noise_px": noise,
-            "timing": {"d_star": d_hat_plane},
-        },
-        dict(plan_options or {}),
-    )
-    frame_period = float(request.get("frame_period", FRAME_PERIOD))
+    measure = _measurement(rng, noise)
+    request = episode_request(truth, scene, cam_hat, measure, perturbation, plan_options)
     settings = replace(
         settings or SimulationSettings(),
         noise_px=noise,
-        frame_period=frame_period,
+        frame_period=float(request.get("frame_period", FRAME_PERIOD)),
         seed=perturbation.seed + 1,
     )
     robot = robot or load_ur5()
     # the robot set-up comes first, and is the scene's (not this plan's): the same for
     # every controller and perturbation
     placement = scene_placement(scene, robot, truth)
-    remeasured = 0
     law: Controller
     plan: EpisodePlan | None
     if controller == "planned":
-        while True:
-            try:
-                plan = fetch_plan(request, server)
-                break
-            except PLAN_REFUSED as exc:
-                # the same image gives the same answer: only a noisy one is worth retaking
-                if (
-                    not closed_loop
-                    or noise <= 0
-                    or remeasured >= MAX_REMEASURE
-                    or exc.code not in REMEASURE_CODES
-                ):
-                    raise
-                remeasured += 1  # a new frame, the camera still at rest at the initial pose
-                request = {**request, "initial": measure(truth.initial_px).tolist()}
-        d_true = truth.d_star(reference_plane(plan))
-        d_hat = d_true * (1.0 + perturbation.depth_error)
-        g = gain or Gain()
-        law = PlannedTracker(
-            plan,
-            cam_hat,
-            d_hat,
-            g,
-            frame_period,
-            feedforward,
-            integral=(
-                integral
-                if integral is not None
-                else closed_loop_integral(g)
-                if closed_loop
-                else 0.0
-            ),
+        # the same image gives the same answer: only a noisy one is worth retaking
+        retake = closed_loop and noise > 0
+        plan, remeasured = plan_remeasuring(
+            request, server, (lambda: measure(truth.initial_px).tolist()) if retake else None
         )
-        if closed_loop:
-            law = SafetyFilter(
-                law,
-                cam_hat,
-                d_hat,
-                plan.rho_at,
-                occlusions=truth.occlusions,
-                noise_px=noise,
-                settings=filter_settings if filter_settings is not None else FilterSettings(),
-            )
+        law = planned_law(
+            plan,
+            truth,
+            cam_hat,
+            perturbation,
+            settings.frame_period,
+            gain=gain,
+            feedforward=feedforward,
+            integral=integral,
+            closed_loop=closed_loop,
+            filter_settings=filter_settings,
+        )
         reference_end = plan.duration
     else:
-        plan = None
-        d_true = truth.d_star(truth.plane)
-        d_hat = d_true * (1.0 + perturbation.depth_error)
-        law = ClassicalIBVS(
-            np.asarray(request["desired"]),
-            truth.depths_desired() / d_true,
-            cam_hat,
-            d_hat,
-            gain or Gain(),
-            interaction,
-        )
+        plan, remeasured = None, 0
+        law = classical_law(request, truth, cam_hat, perturbation, gain, interaction)
         reference_end = 0.0
     episode = run_episode(
         robot,
@@ -534,3 +546,139 @@ def simulate_scene(
     )
     episode = replace(episode, metrics=replace(episode.metrics, remeasured=remeasured))
     return SceneRun(episode, plan, placement, cam_hat)
+
+
+def _check_controller(controller: str, integral: float | None) -> None:
+    """Refuse (``ValueError``) an unknown controller and an integral gain it cannot take."""
+    if controller not in ("planned", "classical"):
+        raise ValueError(f"controller must be 'planned' or 'classical', got {controller!r}")
+    if integral is not None and controller != "planned":
+        raise ValueError("integral is a gain of the planned tracker; classical IBVS has none")
+    if integral is not None and not (math.isfinite(integral) and integral >= 0):
+        raise ValueError(f"integral must be a finite number >= 0, got {integral!r}")
+
+
+def _measurement(rng: np.random.Generator, noise: float) -> Callable[[np.ndarray], np.ndarray]:
+    """A measurement of an image: the true pixels plus a draw of the noise σ = ``noise``
+    from ``rng`` (each call the next draw), or a copy of them without noise."""
+
+    def measure(px: np.ndarray) -> np.ndarray:
+        return px + rng.normal(0.0, noise, px.shape) if noise > 0 else px.copy()
+
+    return measure
+
+
+def episode_request(
+    truth: SceneTruth,
+    scene: dict[str, Any],
+    camera: Camera,
+    measure: Callable[[np.ndarray], np.ndarray],
+    perturbation: Perturbation,
+    plan_options: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The request of an episode: the believed ``camera``, the initial then the desired
+    image measured (in that order: two draws of ``measure``), the scene's plane and
+    occlusions, the noise σ and the believed ``d̂*`` of the scene's plane; then
+    ``plan_options`` (:func:`_merged_request`)."""
+    d_hat_plane = truth.d_star(truth.plane) * (1.0 + perturbation.depth_error)
+    return _merged_request(
+        {
+            "camera": camera.to_dict(),
+            "initial": measure(truth.initial_px).tolist(),
+            "desired": measure(truth.desired_px).tolist(),
+            "plane": list(truth.plane),
+            "occlusions": [dict(o) for o in scene.get("occlusions", ())],
+            "noise_px": perturbation.noise_px,
+            "timing": {"d_star": d_hat_plane},
+        },
+        dict(plan_options or {}),
+    )
+
+
+def plan_remeasuring(
+    request: dict[str, Any],
+    server: str | None,
+    retake: Callable[[], list[Any]] | None,
+) -> tuple[EpisodePlan, int]:
+    """The plan of ``request`` (:func:`fetch_plan`) and the number of new initial images
+    it took: when the plan is refused for its reconstruction (:data:`REMEASURE_CODES`),
+    ``retake()`` gives a new initial image (a new frame, the camera still at rest at the
+    initial pose) and the plan is asked again, up to :data:`MAX_REMEASURE` times.  Without
+    ``retake`` (open loop, or no noise), and for any other refusal, the refusal
+    (:class:`PlanRefused`) is final."""
+    remeasured = 0
+    while True:
+        try:
+            return fetch_plan(request, server), remeasured
+        except PlanRefused as exc:
+            if retake is None or remeasured >= MAX_REMEASURE or exc.code not in REMEASURE_CODES:
+                raise
+        remeasured += 1
+        request = {**request, "initial": retake()}
+
+
+def planned_law(
+    plan: EpisodePlan,
+    truth: SceneTruth,
+    camera: Camera,
+    perturbation: Perturbation,
+    frame_period: float,
+    *,
+    gain: Gain | None = None,
+    feedforward: Literal["frame", "instant"] = "frame",
+    integral: float | None = None,
+    closed_loop: bool = True,
+    filter_settings: FilterSettings | None = None,
+) -> Controller:
+    """The law that tracks ``plan`` with the believed ``camera`` and ``d̂*`` (the true
+    distance of the plan's plane, off by ``perturbation.depth_error``): the tracking law of
+    §5 (integral gain ``integral``, default :func:`closed_loop_integral` in closed loop, 0
+    in open loop), in closed loop through the safety filter."""
+    d_true = truth.d_star(plan.plane)
+    d_hat = d_true * (1.0 + perturbation.depth_error)
+    g = gain or Gain()
+    law: Controller = PlannedTracker(
+        plan,
+        camera,
+        d_hat,
+        g,
+        frame_period,
+        feedforward,
+        integral=(
+            integral if integral is not None else closed_loop_integral(g) if closed_loop else 0.0
+        ),
+    )
+    if not closed_loop:
+        return law
+    return SafetyFilter(
+        law,
+        camera,
+        d_hat,
+        plan.rho_at,
+        occlusions=truth.occlusions,
+        noise_px=perturbation.noise_px,
+        settings=filter_settings if filter_settings is not None else FilterSettings(),
+    )
+
+
+def classical_law(
+    request: dict[str, Any],
+    truth: SceneTruth,
+    camera: Camera,
+    perturbation: Perturbation,
+    gain: Gain | None = None,
+    interaction: Literal["current", "desired", "mean"] = "desired",
+) -> Controller:
+    """Classical IBVS to the request's (measured) desired image with the believed
+    ``camera`` and ``d̂*`` (the true distance of the scene's plane, off by
+    ``perturbation.depth_error``), the depths those of the desired pose."""
+    d_true = truth.d_star(truth.plane)
+    d_hat = d_true * (1.0 + perturbation.depth_error)
+    return ClassicalIBVS(
+        np.asarray(request["desired"]),
+        truth.depths_desired() / d_true,
+        camera,
+        d_hat,
+        gain or Gain(),
+        interaction,
+    )

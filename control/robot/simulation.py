@@ -131,7 +131,8 @@ class SimulationSettings:
 
 @dataclass(frozen=True)
 class EpisodeMetrics:
-    """The summary of an episode (``vsplan simulate --json`` prints the first fourteen).
+    """The summary of an episode: its first fourteen fields, in order (``converged`` to
+    ``remeasured``), are the object ``vsplan simulate --json`` prints.
 
     converged: the outcome is ``converged`` and the final error is below ``converge_px``;
     final_error_px: the largest mark error to the desired image at the end;
@@ -140,14 +141,14 @@ class EpisodeMetrics:
     per constraint): the smallest clearances of the true marks along the executed motion
     (1 kHz); camera_path_ratio: the camera center's path length over the straight line;
     joint_limit_margin_rad: the smallest distance to a joint limit; duration_s: the last
-    frame's time; max_camera_speed, max_camera_acceleration: (linear, angular) of the
-    executed camera twist; filter_active_frames: frames a safety filter changed;
-    replans: always 0 (nothing is re-planned during an episode); remeasured: new initial
-    images taken at rest before the plan (set by ``servoing.simulate_scene``); wall_s: the
-    wall-clock seconds of the episode; outcome: converged | lost | occluded | timeout;
-    speed_limited_frames, acceleration_limited_frames: frames at the Cartesian speed and
-    acceleration limits; velocity_limit_steps, position_limit_steps: 1 kHz steps at a
-    joint velocity or position limit; steps: the 1 kHz steps recorded."""
+    frame's time; wall_s: the wall-clock seconds of the episode; max_camera_speed,
+    max_camera_acceleration: (linear, angular) of the executed camera twist;
+    filter_active_frames: frames a safety filter changed; replans: always 0 (nothing is
+    re-planned during an episode); remeasured: new initial images taken at rest before the
+    plan (set by ``servoing.simulate_scene``); outcome: converged | lost | occluded |
+    timeout; speed_limited_frames, acceleration_limited_frames: frames at the Cartesian
+    speed and acceleration limits; velocity_limit_steps, position_limit_steps: 1 kHz steps
+    at a joint velocity or position limit; steps: the 1 kHz steps recorded."""
 
     converged: bool
     final_error_px: float
@@ -157,12 +158,12 @@ class EpisodeMetrics:
     camera_path_ratio: float
     joint_limit_margin_rad: float
     duration_s: float
+    wall_s: float
     max_camera_speed: tuple[float, float]
     max_camera_acceleration: tuple[float, float]
     filter_active_frames: int
     replans: int
     remeasured: int
-    wall_s: float
     outcome: str
     speed_limited_frames: int
     acceleration_limited_frames: int
@@ -244,177 +245,277 @@ def run_episode(
     no reference trajectory (classical IBVS): ``max_tracking_error_px`` is then None.
     """
     wall0 = time.perf_counter()
-    rng = np.random.default_rng(settings.seed)
-    dt = 1.0 / settings.rate_hz
-    per_frame = max(1, round(settings.frame_period * settings.rate_hz))
-    t_end = min(reference_end + settings.hold_s, settings.max_time_s)
-    max_steps = int(math.ceil(t_end * settings.rate_hz)) + per_frame + 1
-    model, data = robot.model, robot.create_data()
-    starMo = placement.oMstar.inverse()
-    Rso, tso = starMo.rotation, starMo.translation
-    v_max, q_min, q_max = robot.v_max, robot.q_min, robot.q_max
-    W, H = camera.width, camera.height
+    loop = _EpisodeLoop(
+        robot, placement, controller, camera, points, desired, occlusions, settings, reference_end
+    )
+    loop.run()
+    return _episode_of(loop, tracks_plan, wall0)
 
-    q = placement.q_initial.copy()
-    qs = np.empty((max_steps, model.nq))
-    homog = np.empty((max_steps, 4, 4))  # oMc at every step
-    f_t, f_true, f_meas, f_ref, f_tw = [], [], [], [], []
-    vel_bound = pos_bound = twist_bound = acc_bound = 0
-    if settings.max_acceleration is not None:
-        dv_max = settings.max_acceleration[0] * settings.frame_period
-        dw_max = settings.max_acceleration[1] * settings.frame_period
-    commanded = np.zeros(6)  # the previous frame's twist: at rest before the start
-    done = np.empty((max_steps, 6))  # the executed camera twist of every step
-    previous = None
-    outcome, twist, step, settled = "timeout", np.zeros(6), 0, 0
-    settle_frames = max(1, round(0.2 / settings.frame_period))
-    inv_vmax = 1.0 / v_max
-    dposv, damp = lapack.dposv, settings.damping**2 * np.eye(model.nv)
-    joint_jacobians, frame_placement = pin.computeJointJacobians, pin.updateFramePlacement
-    frame_jacobian, LOCAL, fid = pin.getFrameJacobian, pin.LOCAL, robot.camera_frame
-    q_mid, q_half = 0.5 * (q_max + q_min), 0.5 * (q_max - q_min)
-    reach = v_max * (per_frame + 1) * dt  # the farthest a joint moves in one frame
-    near_limit = True
-    geometry = OcclusionGeometry(occlusions) if occlusions else None
-    while True:
-        # robot.camera_kinematics, inlined
-        joint_jacobians(model, data, q)
-        homog[step] = M = frame_placement(model, data, fid).homogeneous
-        J = frame_jacobian(model, data, fid, LOCAL)
-        qs[step] = q
-        if step % per_frame == 0:
-            t = step * dt
-            R = Rso @ M[:3, :3]
-            p = Rso @ M[:3, 3] + tso
-            px, depth = _true_pixels(camera, points, R, p)
-            noisy = (
-                px + rng.normal(0.0, settings.noise_px, px.shape) if settings.noise_px > 0 else px
-            )
-            seen = previous if (settings.latency_frames and previous is not None) else noisy
-            previous = noisy
-            ref = controller.reference(t)
-            f_t.append(t)
-            f_true.append(px)
-            f_meas.append(seen)
-            f_ref.append(ref)
-            if np.any(depth <= 0) or np.min(border_clearances(px, W, H)) < 0:
-                f_tw.append(np.zeros(6))
-                outcome = "lost"
-                break
-            if geometry is not None and np.min(geometry.distances(px)) < 0:
-                f_tw.append(np.zeros(6))  # a mark inside its polygon is hidden
-                outcome = "occluded"
-                break
-            err = float(np.max(np.linalg.norm(px - desired, axis=1)))
-            if t >= reference_end and err < settings.converge_px:
-                settled += 1
-                if settled >= settle_frames:
-                    f_tw.append(np.zeros(6))
-                    outcome = "converged"
+
+class _EpisodeLoop:
+    """One episode while it runs: the 1 kHz joint integration (:meth:`run`) and, every
+    ``frame_period``, the vision frame (:meth:`_frame`: the image, the checks that end the
+    episode, the twist held until the next frame).  What it records: per step ``qs`` (the
+    joint positions), ``homog`` (``oMc``), ``done`` (the executed camera twist); per frame
+    ``f_t``, ``f_true``, ``f_meas``, ``f_ref``, ``f_tw``; the counters of the limits that
+    bound; ``outcome``; ``step``: the last step's index."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        placement: Placement,
+        controller: Controller,
+        camera: Camera,
+        points: np.ndarray,
+        desired: np.ndarray,
+        occlusions: list[OcclusionConstraint],
+        settings: SimulationSettings,
+        reference_end: float,
+    ) -> None:
+        self.robot, self.controller, self.settings = robot, controller, settings
+        self.camera, self.points, self.desired = camera, points, desired
+        self.occlusions, self.reference_end = occlusions, reference_end
+        self.rng = np.random.default_rng(settings.seed)
+        self.dt = 1.0 / settings.rate_hz
+        self.per_frame = max(1, round(settings.frame_period * settings.rate_hz))
+        self.t_end = min(reference_end + settings.hold_s, settings.max_time_s)
+        max_steps = int(math.ceil(self.t_end * settings.rate_hz)) + self.per_frame + 1
+        starMo = placement.oMstar.inverse()
+        self.Rso, self.tso = starMo.rotation, starMo.translation
+        self.q_initial = placement.q_initial.copy()
+        self.qs = np.empty((max_steps, robot.model.nq))
+        self.homog = np.empty((max_steps, 4, 4))  # oMc at every step
+        self.done = np.empty((max_steps, 6))  # the executed camera twist of every step
+        self.f_t: list[float] = []
+        self.f_true: list[np.ndarray] = []
+        self.f_meas: list[np.ndarray] = []
+        self.f_ref: list[np.ndarray] = []
+        self.f_tw: list[np.ndarray] = []
+        self.vel_bound = self.pos_bound = self.twist_bound = self.acc_bound = 0
+        if settings.max_acceleration is not None:
+            self.dv_max = settings.max_acceleration[0] * settings.frame_period
+            self.dw_max = settings.max_acceleration[1] * settings.frame_period
+        self.commanded = np.zeros(6)  # the previous frame's twist: at rest before the start
+        self.previous: np.ndarray | None = None  # the previous frame's measured image
+        self.outcome, self.twist, self.step, self.settled = "timeout", np.zeros(6), 0, 0
+        self.settle_frames = max(1, round(0.2 / settings.frame_period))
+        self.q_mid = 0.5 * (robot.q_max + robot.q_min)
+        self.q_half = 0.5 * (robot.q_max - robot.q_min)
+        self.reach = robot.v_max * (self.per_frame + 1) * self.dt  # a joint's most in a frame
+        self.near_limit = True
+        self.geometry = OcclusionGeometry(occlusions) if occlusions else None
+
+    def run(self) -> None:
+        """Integrate the joints at ``rate_hz`` from ``q_initial`` until a frame ends the
+        episode: ``q̇ = J_c⁺ T_c`` (damped least squares), scaled to the velocity limits,
+        ``q`` clamped to the position limits."""
+        settings, dt, per_frame = self.settings, self.dt, self.per_frame
+        model, data, fid = self.robot.model, self.robot.create_data(), self.robot.camera_frame
+        qs, homog, done = self.qs, self.homog, self.done
+        q_min, q_max, q_mid, q_half = self.robot.q_min, self.robot.q_max, self.q_mid, self.q_half
+        inv_vmax = 1.0 / self.robot.v_max
+        dposv, damp = lapack.dposv, settings.damping**2 * np.eye(model.nv)
+        joint_jacobians, frame_placement = pin.computeJointJacobians, pin.updateFramePlacement
+        frame_jacobian, LOCAL = pin.getFrameJacobian, pin.LOCAL
+        q, step, twist, near_limit = self.q_initial.copy(), 0, self.twist, self.near_limit
+        vel_bound = pos_bound = 0
+        while True:
+            # robot.camera_kinematics, inlined
+            joint_jacobians(model, data, q)
+            homog[step] = M = frame_placement(model, data, fid).homogeneous
+            J = frame_jacobian(model, data, fid, LOCAL)
+            qs[step] = q
+            if step % per_frame == 0:
+                if self._frame(step * dt, M, q):
                     break
-            else:
-                settled = 0
-            if t >= t_end:
-                f_tw.append(np.zeros(6))
-                break
-            near_limit = bool((np.abs(q - q_mid) > q_half - reach).any())
-            t_image = max(0.0, t - settings.latency_frames * settings.frame_period)
-            twist = controller.twist(t, seen, t_image)
-            scale = max(
-                np.linalg.norm(twist[:3]) / settings.max_linear,
-                np.linalg.norm(twist[3:]) / settings.max_angular,
-            )
-            if scale > 1.0:
-                twist = twist / scale
-                twist_bound += 1
-            if settings.max_acceleration is not None:
-                twist, limited = _rate_limited(twist, commanded, dv_max, dw_max)
-                acc_bound += limited
-            commanded = twist
-            f_tw.append(twist)
-        # damped_pinv_solve, inlined (the 1 kHz loop's main cost)
-        _, x, info = dposv(J @ J.T + damp, twist)
-        qd = J.T @ x if info == 0 else damped_pinv_solve(J, twist, settings.damping)
-        over = (np.abs(qd) * inv_vmax).max()
-        if over > 1.0:
-            qd /= over
-            vel_bound += 1
-        q_next = q + qd * dt
-        # |q̇| <= v_max: a joint farther than v_max * frame_period from its limits at the
-        # frame's start cannot reach them before the next frame
-        if near_limit and (np.abs(q_next - q_mid) > q_half).any():
-            q_next = np.clip(q_next, q_min, q_max)
-            pos_bound += 1
-        done[step] = J @ ((q_next - q) * settings.rate_hz)  # J_c(q_k) q̇_k, as executed
-        q = q_next
-        step += 1
+                twist, near_limit = self.twist, self.near_limit
+            # damped_pinv_solve, inlined (the 1 kHz loop's main cost)
+            _, x, info = dposv(J @ J.T + damp, twist)
+            qd = J.T @ x if info == 0 else damped_pinv_solve(J, twist, settings.damping)
+            over = (np.abs(qd) * inv_vmax).max()
+            if over > 1.0:
+                qd /= over
+                vel_bound += 1
+            q_next = q + qd * dt
+            # |q̇| <= v_max: a joint farther than v_max * frame_period from its limits at the
+            # frame's start cannot reach them before the next frame
+            if near_limit and (np.abs(q_next - q_mid) > q_half).any():
+                q_next = np.clip(q_next, q_min, q_max)
+                pos_bound += 1
+            done[step] = J @ ((q_next - q) * settings.rate_hz)  # J_c(q_k) q̇_k, as executed
+            q = q_next
+            step += 1
+        self.step, self.vel_bound, self.pos_bound = step, vel_bound, pos_bound
 
-    S = step + 1
-    qs = qs[:S]
-    rot = np.einsum("ij,sjk->sik", Rso, homog[:S, :3, :3])  # starMc = starMo oMc
-    pos = homog[:S, :3, 3] @ Rso.T + tso
-    times = np.array(f_t)
-    features = np.array(f_true)
-    reference = np.array(f_ref)
-    # the constraints along the executed motion, at 1 kHz
-    px_all, _ = _true_pixels(camera, points, rot, pos)
-    border = border_clearances(px_all, W, H).min(axis=(-1, -2))
+    def _frame(self, t: float, M: np.ndarray, q: np.ndarray) -> bool:
+        """The vision frame at ``t``, the camera at ``oMc = M`` (4x4) and the joints at
+        ``q``: the true and the measured image, the reference; True when the episode ends
+        here (:meth:`_end`, a zero twist recorded), else the twist to hold
+        (:meth:`_command`) and whether a joint may reach its limit before the next frame."""
+        settings = self.settings
+        R = self.Rso @ M[:3, :3]
+        p = self.Rso @ M[:3, 3] + self.tso
+        px, depth = _true_pixels(self.camera, self.points, R, p)
+        noisy = (
+            px + self.rng.normal(0.0, settings.noise_px, px.shape) if settings.noise_px > 0 else px
+        )
+        previous = self.previous
+        seen = previous if (settings.latency_frames and previous is not None) else noisy
+        self.previous = noisy
+        self.f_t.append(t)
+        self.f_true.append(px)
+        self.f_meas.append(seen)
+        self.f_ref.append(self.controller.reference(t))
+        outcome = self._end(t, px, depth)
+        if outcome is not None:
+            self.f_tw.append(np.zeros(6))
+            self.outcome = outcome
+            return True
+        self.near_limit = bool((np.abs(q - self.q_mid) > self.q_half - self.reach).any())
+        self.twist = self._command(t, seen)
+        self.f_tw.append(self.twist)
+        return False
+
+    def _end(self, t: float, px: np.ndarray, depth: np.ndarray) -> str | None:
+        """How the true image ``px`` (depths ``depth``) at ``t`` ends the episode: ``lost``
+        (a mark out of the image or behind the camera), ``occluded`` (a mark inside its
+        polygon: hidden), ``converged`` (within ``converge_px`` of the desired image after
+        the reference's end, for ``settle_frames`` frames), ``timeout``; None: it goes on."""
+        if (
+            np.any(depth <= 0)
+            or np.min(border_clearances(px, self.camera.width, self.camera.height)) < 0
+        ):
+            return "lost"
+        if self.geometry is not None and np.min(self.geometry.distances(px)) < 0:
+            return "occluded"
+        err = float(np.max(np.linalg.norm(px - self.desired, axis=1)))
+        if t >= self.reference_end and err < self.settings.converge_px:
+            self.settled += 1
+            if self.settled >= self.settle_frames:
+                return "converged"
+        else:
+            self.settled = 0
+        return "timeout" if t >= self.t_end else None
+
+    def _command(self, t: float, seen: np.ndarray) -> np.ndarray:
+        """The controller's twist for the image ``seen`` (taken a latency earlier than
+        ``t``), within the Cartesian speed limits and, with ``max_acceleration``, the change
+        from the previous frame's twist."""
+        settings = self.settings
+        t_image = max(0.0, t - settings.latency_frames * settings.frame_period)
+        twist = self.controller.twist(t, seen, t_image)
+        scale = max(
+            np.linalg.norm(twist[:3]) / settings.max_linear,
+            np.linalg.norm(twist[3:]) / settings.max_angular,
+        )
+        if scale > 1.0:
+            twist = twist / scale
+            self.twist_bound += 1
+        if settings.max_acceleration is not None:
+            twist, limited = _rate_limited(twist, self.commanded, self.dv_max, self.dw_max)
+            self.acc_bound += limited
+        self.commanded = twist
+        return twist
+
+
+@dataclass(frozen=True)
+class _Motion:
+    """The executed motion at 1 kHz (S steps): ``qs`` (S, nq) rad; ``positions`` (S, 3)
+    the camera center in F*, meters; ``border`` (S,) the smallest border clearance of the
+    true marks, pixels; ``occlusion`` (S, K) their occlusion distances, pixels."""
+
+    qs: np.ndarray
+    positions: np.ndarray
+    border: np.ndarray
+    occlusion: np.ndarray
+
+
+def _motion_of(loop: _EpisodeLoop) -> _Motion:
+    """The constraints along the executed motion of ``loop``, at 1 kHz."""
+    S = loop.step + 1
+    rot = np.einsum("ij,sjk->sik", loop.Rso, loop.homog[:S, :3, :3])  # starMc = starMo oMc
+    pos = loop.homog[:S, :3, 3] @ loop.Rso.T + loop.tso
+    px_all, _ = _true_pixels(loop.camera, loop.points, rot, pos)
+    border = border_clearances(px_all, loop.camera.width, loop.camera.height).min(axis=(-1, -2))
+    occlusions = loop.occlusions
     occ_all = occlusion_distances(px_all, occlusions) if occlusions else np.zeros((S, 0))
+    return _Motion(loop.qs[:S], pos, border, occ_all)
+
+
+def _executed_twists(
+    loop: _EpisodeLoop,
+) -> tuple[np.ndarray, tuple[float, float], tuple[float, float]]:
+    """The executed twist of each frame (F, 6: the mean over its steps; the last frame,
+    where the episode ends, has none: zero), and the largest (linear, angular) speed of the
+    steps and change of the frames' twists (from rest before the first) per second."""
+    # S - 1 steps, per_frame in each frame but the last
+    steps = loop.done[: loop.step]
+    frames_done = steps.reshape(-1, loop.per_frame, 6).mean(axis=1)
+    exec_tw = np.vstack([frames_done, np.zeros((1, 6))])
+    accel = np.diff(np.vstack([np.zeros((1, 6)), frames_done]), axis=0) / loop.settings.frame_period
+    return exec_tw, _part_norms_max(steps), _part_norms_max(accel)
+
+
+def _episode_of(loop: _EpisodeLoop, tracks_plan: bool, wall0: float) -> Episode:
+    """The :class:`Episode` ``loop`` ran and its :class:`EpisodeMetrics` (``wall0``: the
+    wall clock at the start)."""
+    settings, occlusions, desired = loop.settings, loop.occlusions, loop.desired
+    motion = _motion_of(loop)
+    times = np.array(loop.f_t)
+    features = np.array(loop.f_true)
+    reference = np.array(loop.f_ref)
     occ_frames = (
         occlusion_distances(features, occlusions) if occlusions else np.zeros((len(times), 0))
     )
     # the camera center's path length over the straight line between its two ends
+    pos = motion.positions
     straight = float(np.linalg.norm(pos[-1] - pos[0]))
     length = float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)))
     final = float(np.max(np.linalg.norm(features[-1] - desired, axis=1)))
     tracking = np.linalg.norm(features - reference, axis=-1).max(axis=-1)
-    margins = np.minimum(qs - q_min, q_max - qs).min()
-    # the executed motion: S - 1 steps, per_frame in each frame but the last (where the
-    # episode ends); the twist of a frame is its mean over the frame's steps
-    steps = done[: S - 1]
-    frames_done = steps.reshape(-1, per_frame, 6).mean(axis=1)
-    exec_tw = np.vstack([frames_done, np.zeros((1, 6))])
-    # the change of the executed twist from frame to frame, from rest before the first
-    accel = np.diff(np.vstack([np.zeros((1, 6)), frames_done]), axis=0) / settings.frame_period
-    speed = _part_norms_max(steps)
-    acceleration = _part_norms_max(accel)
+    q_min, q_max = loop.robot.q_min, loop.robot.q_max
+    margins = np.minimum(motion.qs - q_min, q_max - motion.qs).min()
+    exec_tw, speed, acceleration = _executed_twists(loop)
+    outcome = loop.outcome
     if outcome == "converged":
         # between two vision frames a mark may have left the image or entered its polygon
-        if float(border.min()) < 0.0:
+        if float(motion.border.min()) < 0.0:
             outcome = "lost"
-        elif occlusions and float(occ_all.min()) < 0.0:
+        elif occlusions and float(motion.occlusion.min()) < 0.0:
             outcome = "occluded"
     metrics = EpisodeMetrics(
         converged=bool(outcome == "converged" and final < settings.converge_px),
         final_error_px=final,
         max_tracking_error_px=float(tracking.max()) if tracks_plan else None,
-        min_border_px=float(border.min()),
-        min_occlusion_px=tuple(float(v) for v in occ_all.min(axis=0)) if occlusions else (),
+        min_border_px=float(motion.border.min()),
+        min_occlusion_px=(
+            tuple(float(v) for v in motion.occlusion.min(axis=0)) if occlusions else ()
+        ),
         camera_path_ratio=length / straight if straight > 0 else 1.0,
         joint_limit_margin_rad=float(margins),
         duration_s=float(times[-1]),
+        wall_s=time.perf_counter() - wall0,
         max_camera_speed=speed,
         max_camera_acceleration=acceleration,
-        filter_active_frames=int(_attribute(controller, "active_frames") or 0),
+        filter_active_frames=int(_attribute(loop.controller, "active_frames") or 0),
         replans=0,  # nothing is re-planned during an episode
         remeasured=0,  # new initial images before the plan: set by simulate_scene
-        wall_s=time.perf_counter() - wall0,
         outcome=outcome,
-        speed_limited_frames=twist_bound,
-        acceleration_limited_frames=acc_bound,
-        velocity_limit_steps=vel_bound,
-        position_limit_steps=pos_bound,
-        steps=S,
+        speed_limited_frames=loop.twist_bound,
+        acceleration_limited_frames=loop.acc_bound,
+        velocity_limit_steps=loop.vel_bound,
+        position_limit_steps=loop.pos_bound,
+        steps=loop.step + 1,
     )
     return Episode(
         times=times,
         features=features,
-        measured=np.array(f_meas),
+        measured=np.array(loop.f_meas),
         reference=reference,
-        twists=np.array(f_tw),
+        twists=np.array(loop.f_tw),
         occlusion_px=occ_frames,
         camera_positions=pos,
-        q=qs,
+        q=motion.qs,
         desired=np.asarray(desired, dtype=float),
         outcome=outcome,
         metrics=metrics,
