@@ -263,8 +263,15 @@ class Field:
         gc = camera_frame_points(self.centroid[None, :], ups)[0]
         return np.array([gc[0] / gc[2], gc[1] / gc[2], np.log(gc[2]), *ups[3:]])
 
-    def centered_attraction(self, ups: np.ndarray) -> np.ndarray:
-        """``-(∂f/∂Υ)^-1 (f - f*)`` (6,): the modified force (eq. 6) of ``½||f - f*||²``."""
+    def centered_jacobian(self, ups: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``∂f/∂Υ`` (6, 6) and ``f - f*`` (6,) at ``Υ`` (6,), for the centroid features.
+
+        ``∂f/∂Υ = L_f M`` (eq. 20's ``M``, :func:`velocity_jacobian`): the rows of
+        ``(x_g, y_g)`` are the point interaction matrix of eq. 9 in normalized coordinates
+        (the kernel's :func:`interaction_blocks` in pixels is its oracle in the tests; it is
+        written out here because the field's path is sensitive to the last bit of it), the
+        row of ``log Z_g`` follows from ``dZ/dt``, and ``uθ``'s is ``J_r^-1``.
+        """
         gc = camera_frame_points(self.centroid[None, :], ups)[0]
         x, y, Z = gc[0] / gc[2], gc[1] / gc[2], gc[2]
         Lf = np.zeros((6, 6))
@@ -273,7 +280,12 @@ class Field:
         Lf[2] = [0, 0, -1 / Z, -y, x, 0]
         Lf[3:, 3:] = right_jacobian_inverse(ups[3:])
         e = np.array([x, y, np.log(Z), *ups[3:]]) - self.f_goal
-        return -np.linalg.solve(Lf @ velocity_jacobian(ups), e)
+        return Lf @ velocity_jacobian(ups), e
+
+    def centered_attraction(self, ups: np.ndarray) -> np.ndarray:
+        """``-(∂f/∂Υ)^-1 (f - f*)`` (6,): the modified force (eq. 6) of ``½||f - f*||²``."""
+        J, e = self.centered_jacobian(ups)
+        return -np.linalg.solve(J, e)
 
 
 def field_of(

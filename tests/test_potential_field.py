@@ -49,6 +49,28 @@ def test_centered_attraction_is_the_modified_force_of_eq6(name):
         np.testing.assert_allclose(J @ F, -err, rtol=1e-6, atol=1e-8)
 
 
+@pytest.mark.parametrize("name", ["paper-like", "mixed-1-003"])
+def test_the_centroid_rows_of_the_centered_jacobian_are_the_kernels_point_jacobian(name):
+    """The field writes the centroid's point interaction matrix out (normalized
+    coordinates); the kernel's ``∂s/∂Υ = L M`` in pixels (``feature_jacobian``) is its
+    oracle: ``a^-1`` times the kernel's rows of the centroid's image equals them."""
+    from vsplan.planner.camera import to_camera_frame
+    from vsplan.planner.interaction_matrix import feature_jacobian
+    from vsplan.planner.parameterization import rotation_from_utheta
+
+    fld, ups0 = _field(name)
+    cam = fld.cam
+    rng = np.random.default_rng(1)
+    for lam in (1.0, 0.5, 0.0):
+        ups = lam * ups0 + rng.normal(size=6) * 0.01
+        J, _ = fld.centered_jacobian(ups)
+        R = rotation_from_utheta(ups[3:])
+        gc = to_camera_frame(fld.centroid[None, :], R, ups[:3])
+        px, z = cam.project(gc)
+        kernel = np.linalg.solve(cam.a, feature_jacobian(cam, px, z, ups))
+        np.testing.assert_allclose(J[:2], kernel, rtol=1e-10, atol=1e-12)
+
+
 def test_regression_escape_no_longer_ping_pongs():
     """mixed-1-001 with initial and desired swapped: the field went back to the Cartesian
     attraction as soon as the straight segment was feasible, although it crossed a barrier
