@@ -13,10 +13,13 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 if TYPE_CHECKING:
-    from vsplan.control.robot.simulation import EpisodeMetrics
+    from vsplan.control.experiments.evaluation import EvaluationRow
+    from vsplan.control.laws.tracking_law import Gain
+    from vsplan.control.robot.servoing import Perturbation, SceneRun
+    from vsplan.control.robot.simulation import EpisodeMetrics, SimulationSettings
 
 #: The keys of ``vsplan simulate --json``, in order: the first fourteen fields of
 #: ``EpisodeMetrics`` (``tests/test_cli.py`` checks them; the simulator is not imported here).
@@ -38,19 +41,38 @@ JSON_KEYS = (
 )
 
 
+class _Simulation(NamedTuple):
+    """What ``vsplan simulate`` runs: the scene and the settings read from its options."""
+
+    scene: dict[str, Any]
+    perturbation: Perturbation
+    settings: SimulationSettings
+    gain: Gain
+    acceleration: tuple[float, ...] | None
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from vsplan.client import PlannerError
+    simulation = _simulation_of(args)
+    if isinstance(simulation, int):
+        return simulation
+    run = _run_simulation(args, simulation)
+    if isinstance(run, int):
+        return run
+    m = run.episode.metrics
+    name = _one_line(simulation.scene.get("name", args.scene))
+    status = 0 if m.converged else 1
+    if args.plot and not _write_episode_figure(args, simulation.scene, name, run):
+        status = 1
+    _print_episode(args, name, m)
+    return status
+
+
+def _simulation_of(args: argparse.Namespace) -> _Simulation | int:
+    """The scene and the settings of ``vsplan simulate``'s options, or the exit status 2
+    (the reason printed) when a file or an option is bad."""
     from vsplan.control.laws.tracking_law import Gain
-    from vsplan.control.robot.robot import RobotError
-    from vsplan.control.robot.servoing import (
-        Perturbation,
-        PlanRefused,
-        SceneError,
-        SceneTruth,
-        simulate_scene,
-    )
+    from vsplan.control.robot.servoing import Perturbation, SceneError, SceneTruth
     from vsplan.control.robot.simulation import SimulationSettings, converge_threshold
-    from vsplan.planner import InvalidInput
 
     scene, problem = read_scene(args.scene)
     if scene is None:
@@ -73,30 +95,47 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             converge_px=converge, latency_frames=int(args.latency), max_acceleration=acceleration
         )
         gain = Gain(args.gain, adaptive=args.adaptive_gain)
-        if args.integral is not None:
-            if args.controller != "planned":
-                raise ValueError(
-                    "--integral is a gain of the planned tracker; classical IBVS has none"
-                )
-            if not (math.isfinite(args.integral) and args.integral >= 0):
-                raise ValueError(f"--integral must be a finite number >= 0, got {args.integral!r}")
+        _check_integral(args)
     except SceneError as exc:
         print(f"vsplan simulate: {_one_line(args.scene)}: {_one_line(exc)}", file=sys.stderr)
         return 2
     except (ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
         print(f"vsplan simulate: {_one_line(exc)}", file=sys.stderr)
         return 2
+    return _Simulation(scene, perturbation, settings, gain, acceleration)
+
+
+def _check_integral(args: argparse.Namespace) -> None:
+    """Raise ``ValueError`` when ``--integral`` is given to classical IBVS or is not a
+    finite number >= 0."""
+    if args.integral is None:
+        return
+    if args.controller != "planned":
+        raise ValueError("--integral is a gain of the planned tracker; classical IBVS has none")
+    if not (math.isfinite(args.integral) and args.integral >= 0):
+        raise ValueError(f"--integral must be a finite number >= 0, got {args.integral!r}")
+
+
+def _run_simulation(args: argparse.Namespace, simulation: _Simulation) -> SceneRun | int:
+    """Plan and servo the scene; the run, or the exit status (the reason printed): 1 when
+    there is no plan or the robot cannot do it, 2 when the options do not fit the scene."""
+    from vsplan.client import PlannerError
+    from vsplan.control.robot.robot import RobotError
+    from vsplan.control.robot.servoing import PlanRefused, simulate_scene
+    from vsplan.planner import InvalidInput
+
+    acceleration = simulation.acceleration
     try:
         options = (
             {} if acceleration is None else {"timing": {"max_acceleration": list(acceleration)}}
         )
-        run = simulate_scene(
-            scene,
+        return simulate_scene(
+            simulation.scene,
             controller=args.controller,
             server=args.server,
-            perturbation=perturbation,
-            settings=settings,
-            gain=gain,
+            perturbation=simulation.perturbation,
+            settings=simulation.settings,
+            gain=simulation.gain,
             interaction=args.interaction,
             plan_options=options,
             closed_loop=not args.open_loop,
@@ -120,30 +159,37 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    m = run.episode.metrics
-    name = _one_line(scene.get("name", args.scene))
-    status = 0 if m.converged else 1
-    if args.plot:
-        from vsplan.control.experiments import figures
-        from vsplan.planner.camera import Camera
 
-        zetas = [float(o["min_distance"]) for o in scene.get("occlusions") or ()]
-        try:
-            figures.episode_figure(
-                args.plot,
-                Camera.from_dict(scene["camera"]),
-                run.episode,
-                None if run.plan is None else run.plan.features,
-                zetas,
-                f"{name}: {args.controller}",
-            )
-        except (OSError, ValueError) as exc:
-            print(
-                f"vsplan simulate: cannot write the figure {_one_line(args.plot)}: "
-                f"{_one_line(exc)}",
-                file=sys.stderr,
-            )
-            status = 1
+
+def _write_episode_figure(
+    args: argparse.Namespace, scene: dict[str, Any], name: str, run: SceneRun
+) -> bool:
+    """Write the figure of the episode to ``--plot``; False (the reason printed) when it
+    cannot be written."""
+    from vsplan.control.experiments import figures
+    from vsplan.planner.camera import Camera
+
+    zetas = [float(o["min_distance"]) for o in scene.get("occlusions") or ()]
+    try:
+        figures.episode_figure(
+            args.plot,
+            Camera.from_dict(scene["camera"]),
+            run.episode,
+            None if run.plan is None else run.plan.features,
+            zetas,
+            f"{name}: {args.controller}",
+        )
+    except (OSError, ValueError) as exc:
+        print(
+            f"vsplan simulate: cannot write the figure {_one_line(args.plot)}: {_one_line(exc)}",
+            file=sys.stderr,
+        )
+        return False
+    return True
+
+
+def _print_episode(args: argparse.Namespace, name: str, m: EpisodeMetrics) -> None:
+    """The metrics of the episode: one JSON object (``--json``) or a few lines of text."""
     if args.json:
         metrics = m.to_dict()
         print(json.dumps({k: _strict(metrics[k]) for k in JSON_KEYS}, allow_nan=False))
@@ -154,7 +200,6 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             else f"{args.controller}, open loop"
         )
         _print_human(name, label, m)
-    return status
 
 
 def read_scene(path: str) -> tuple[dict[str, Any] | None, str | None]:
@@ -314,17 +359,40 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from vsplan.control.experiments.evaluation import (
-        METHODS,
-        evaluate,
-        is_scene_file,
-        progress_bar,
-        report_markdown,
-        summarise,
-    )
+    from vsplan.control.experiments.evaluation import METHODS, report_markdown, summarise
 
-    folder = Path(args.dir)
-    candidates = sorted(folder.glob("*.json")) if folder.is_dir() else []
+    paths = _evaluation_scenes(args.dir)
+    if not paths:
+        print(f"vsplan evaluate: no scene files (*.json) in {args.dir}", file=sys.stderr)
+        return 2
+    methods = args.methods or list(METHODS)
+    if (problem := _evaluate_options_problem(args, methods)) is not None:
+        print(f"vsplan evaluate: {problem}", file=sys.stderr)
+        return 2
+    bad_files = _report_unreadable(paths)
+    evaluated = _run_evaluation(args, paths, methods)
+    if evaluated is None:
+        return 1
+    rows, wall = evaluated
+    summary = summarise(rows)
+    table = report_markdown(summary, _report_header(args, len(paths), wall))
+    print(table)
+    out = Path(args.out)
+    if not _write_report(args, table, _report_document(args, methods, wall, summary, rows)):
+        return 1
+    print(f"written {out} and {out.with_suffix('.json')}")
+    if bad_files:  # the report is written, but an input was bad: say so in the exit status
+        print(f"vsplan evaluate: {bad_files} scene file(s) could not be read", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _evaluation_scenes(folder: str) -> list[Path]:
+    """The scene files (``*.json`` with ground truth) of ``folder``, sorted; the other JSON
+    files are skipped, and said so on stderr."""
+    from vsplan.control.experiments.evaluation import is_scene_file
+
+    candidates = sorted(Path(folder).glob("*.json")) if Path(folder).is_dir() else []
     paths = [p for p in candidates if is_scene_file(p)]
     if len(paths) < len(candidates):
         print(
@@ -332,16 +400,17 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             "scene ground truth",
             file=sys.stderr,
         )
-    if not paths:
-        print(f"vsplan evaluate: no scene files (*.json) in {args.dir}", file=sys.stderr)
-        return 2
-    if Path(args.out).suffix.lower() == ".json":
-        print(
-            "vsplan evaluate: --out is the Markdown report (its JSON goes beside it)",
-            file=sys.stderr,
-        )
-        return 2
-    methods = args.methods or list(METHODS)
+    return paths
+
+
+def _evaluate_options_problem(args: argparse.Namespace, methods: list[str]) -> str | None:
+    """What is wrong with the options of ``vsplan evaluate`` (None when nothing is): the
+    report's name, a method or a number out of its range, or where the report goes."""
+    from vsplan.control.experiments.evaluation import METHODS
+
+    out = Path(args.out)
+    if out.suffix.lower() == ".json":
+        return "--out is the Markdown report (its JSON goes beside it)"
     bad = [m for m in methods if m not in METHODS]
     if (
         bad
@@ -350,22 +419,32 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         or not 0 <= args.calibration_error < 0.5
         or not 0 <= args.occlusion_margin < 1e3
     ):
-        print(
-            f"vsplan evaluate: bad options (methods: {', '.join(METHODS)}; --jobs >= 1; "
-            "--noise >= 0; 0 <= --calibration-error < 0.5; --occlusion-margin >= 0)",
-            file=sys.stderr,
+        return (
+            f"bad options (methods: {', '.join(METHODS)}; --jobs >= 1; "
+            "--noise >= 0; 0 <= --calibration-error < 0.5; --occlusion-margin >= 0)"
         )
-        return 2
-    out = Path(args.out)
     problem = f"{_one_line(args.out)} is a folder" if out.is_dir() else _cannot_create(out.parent)
-    if problem is not None:
-        print(f"vsplan evaluate: --out: {problem}", file=sys.stderr)
-        return 2
+    return None if problem is None else f"--out: {problem}"
+
+
+def _report_unreadable(paths: list[Path]) -> int:
+    """How many of ``paths`` cannot be read as a scene, each said so on stderr (each is
+    still run, as a failed row of the report)."""
     bad_files = 0
-    for path in paths:  # each is still run, as a failed row of the report
+    for path in paths:
         if (problem := read_scene(str(path))[1]) is not None:
             print(f"vsplan evaluate: {problem} (a failed run)", file=sys.stderr)
             bad_files += 1
+    return bad_files
+
+
+def _run_evaluation(
+    args: argparse.Namespace, paths: list[Path], methods: list[str]
+) -> tuple[list[EvaluationRow], float] | None:
+    """Every scene with every method, and the wall time (s) it took; None (the reason
+    printed) when the evaluation broke."""
+    from vsplan.control.experiments.evaluation import evaluate, progress_bar
+
     t0 = time.perf_counter()
     try:
         rows = evaluate(
@@ -383,40 +462,52 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             f"\nvsplan evaluate: internal error: {type(exc).__name__}: {_one_line(exc)}",
             file=sys.stderr,
         )
-        return 1
-    wall = time.perf_counter() - t0
-    summary = summarise(rows)
-    header = (
-        f"# vsplan evaluate: {len(paths)} scenes of {folder}, noise {args.noise:g} px, "
+        return None
+    return rows, time.perf_counter() - t0
+
+
+def _report_header(args: argparse.Namespace, scenes: int, wall: float) -> str:
+    """The first line of the Markdown report: the scenes and the settings of the run."""
+    return (
+        f"# vsplan evaluate: {scenes} scenes of {Path(args.dir)}, noise {args.noise:g} px, "
         f"calibration error {args.calibration_error:g}, occlusion margin "
         f"{args.occlusion_margin:g} px, seed {args.seed}, {args.jobs} jobs, "
         f"{wall:.0f} s\n"
     )
-    table = report_markdown(summary, header)
-    print(table)
+
+
+def _report_document(
+    args: argparse.Namespace,
+    methods: list[str],
+    wall: float,
+    summary: list[dict[str, Any]],
+    rows: list[EvaluationRow],
+) -> dict[str, Any]:
+    """The JSON report: the settings of the run, the summary and every run."""
+    return {
+        "settings": {
+            "dir": str(Path(args.dir)),
+            "noise_px": args.noise,
+            "calibration_error": args.calibration_error,
+            "seed": args.seed,
+            "occlusion_margin_px": args.occlusion_margin,
+            "methods": methods,
+            "jobs": args.jobs,
+            "wall_s": wall,
+        },
+        "summary": summary,
+        "runs": [r.to_dict() for r in rows],
+    }
+
+
+def _write_report(args: argparse.Namespace, table: str, document: dict[str, Any]) -> bool:
+    """Write the Markdown report to ``--out`` and its JSON beside it; False (the reason
+    printed) when they cannot be written."""
+    out = Path(args.out)
     try:
         out.write_text(table + "\n")
         out.with_suffix(".json").write_text(
-            json.dumps(
-                _strict(
-                    {
-                        "settings": {
-                            "dir": str(folder),
-                            "noise_px": args.noise,
-                            "calibration_error": args.calibration_error,
-                            "seed": args.seed,
-                            "occlusion_margin_px": args.occlusion_margin,
-                            "methods": methods,
-                            "jobs": args.jobs,
-                            "wall_s": wall,
-                        },
-                        "summary": summary,
-                        "runs": [r.to_dict() for r in rows],
-                    }
-                ),
-                indent=1,
-                allow_nan=False,
-            )
+            json.dumps(_strict(document), indent=1, allow_nan=False)
         )
     except OSError as exc:
         print(
@@ -424,16 +515,19 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             f"{exc.strerror or exc}",
             file=sys.stderr,
         )
-        return 1
-    print(f"written {out} and {out.with_suffix('.json')}")
-    if bad_files:  # the report is written, but an input was bad: say so in the exit status
-        print(f"vsplan evaluate: {bad_files} scene file(s) could not be read", file=sys.stderr)
-        return 1
-    return 0
+        return False
+    return True
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``simulate``, ``demo`` and ``evaluate`` to the ``vsplan`` sub-commands."""
+    _add_simulate_parser(sub)
+    _add_demo_parser(sub)
+    _add_evaluate_parser(sub)
+
+
+def _add_simulate_parser(sub: argparse._SubParsersAction) -> None:
+    """``vsplan simulate SCENE.json``: the scene, the perturbations, the tracking, the output."""
     sp = sub.add_parser(
         "simulate",
         help="servo a scene on the simulated UR5",
@@ -442,26 +536,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         "Exit status 0 when the episode converged.",
     )
     sp.add_argument("scene", metavar="SCENE.json", help="a scene file with its ground truth")
-    sp.add_argument("--server", metavar="URL", help="plan through a running service")
+    _add_server_option(sp)
     sp.add_argument(
         "--controller",
         choices=("planned", "classical"),
         default="planned",
         help="the tracking law of the paper (default) or point-to-point IBVS",
     )
-    sp.add_argument(
-        "--noise",
-        type=float,
-        default=0.0,
-        metavar="PX",
-        help="pixel noise σ, planner inputs and every frame (default 0)",
-    )
-    sp.add_argument(
-        "--calibration-error",
-        type=float,
-        default=0.0,
-        metavar="REL",
-        help="relative error of the focal length and the principal point (default 0)",
+    _add_perturbation_options(
+        sp,
+        noise_help="pixel noise σ, planner inputs and every frame (default 0)",
+        calibration_help="relative error of the focal length and the principal point (default 0)",
     )
     sp.add_argument(
         "--depth-error",
@@ -471,6 +556,25 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="relative error of the estimate of d* (default 0)",
     )
     sp.add_argument("--latency", action="store_true", help="one frame of vision latency")
+    _add_tracking_options(sp)
+    sp.add_argument(
+        "--converge-px",
+        type=float,
+        default=None,
+        metavar="PX",
+        help="final-error threshold (default 0.5 + 2 σ)",
+    )
+    _add_seed_option(sp, "seed (>= 0) of the noise and of the calibration error's signs")
+    sp.add_argument("--plot", metavar="OUT.png", help="write a figure of the episode")
+    sp.add_argument(
+        "--json", action="store_true", help="print exactly one JSON object with the metrics"
+    )
+    sp.set_defaults(func=_cmd_simulate)
+
+
+def _add_tracking_options(sp: argparse.ArgumentParser) -> None:
+    """The options of ``vsplan simulate`` that shape the tracking: the loop, the
+    acceleration limits, the gains and classical IBVS's interaction matrix."""
     sp.add_argument(
         "--open-loop",
         action="store_true",
@@ -509,24 +613,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="desired",
         help="classical IBVS only: where L is taken (default desired)",
     )
-    sp.add_argument(
-        "--converge-px",
-        type=float,
-        default=None,
-        metavar="PX",
-        help="final-error threshold (default 0.5 + 2 σ)",
-    )
-    sp.add_argument(
-        "--seed",
-        type=int,
-        default=0,
-        help="seed (>= 0) of the noise and of the calibration error's signs",
-    )
-    sp.add_argument("--plot", metavar="OUT.png", help="write a figure of the episode")
-    sp.add_argument(
-        "--json", action="store_true", help="print exactly one JSON object with the metrics"
-    )
-    sp.set_defaults(func=_cmd_simulate)
+
+
+def _add_demo_parser(sub: argparse._SubParsersAction) -> None:
+    """``vsplan demo``: the output folder, the service, the perturbations."""
     dp = sub.add_parser(
         "demo",
         help="reproduce the paper's experiment (Figs. 5-7)",
@@ -538,19 +628,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     dp.add_argument(
         "--out", default="vsplan-demo", metavar="DIR", help="output folder (default ./vsplan-demo)"
     )
-    dp.add_argument("--server", metavar="URL", help="plan through a running service")
-    dp.add_argument(
-        "--noise", type=float, default=0.0, metavar="PX", help="pixel noise σ (default 0)"
+    _add_server_option(dp)
+    _add_perturbation_options(
+        dp,
+        noise_help="pixel noise σ (default 0)",
+        calibration_help="relative error of the intrinsics (default 0)",
     )
-    dp.add_argument(
-        "--calibration-error",
-        type=float,
-        default=0.0,
-        metavar="REL",
-        help="relative error of the intrinsics (default 0)",
-    )
-    dp.add_argument("--seed", type=int, default=0, help="seed of the noise and errors")
+    _add_seed_option(dp)
     dp.set_defaults(func=_cmd_demo)
+
+
+def _add_evaluate_parser(sub: argparse._SubParsersAction) -> None:
+    """``vsplan evaluate DIR``: the report, the workers, the perturbations, the methods."""
     ep = sub.add_parser(
         "evaluate",
         help="success rates of the planner and the baselines",
@@ -567,15 +656,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the report (and REPORT.json beside it)",
     )
     ep.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
-    ep.add_argument("--noise", type=float, default=0.0, metavar="PX", help="pixel noise σ")
-    ep.add_argument(
-        "--calibration-error",
-        type=float,
-        default=0.0,
-        metavar="REL",
-        help="relative error of the intrinsics",
+    _add_perturbation_options(
+        ep, noise_help="pixel noise σ", calibration_help="relative error of the intrinsics"
     )
-    ep.add_argument("--seed", type=int, default=0, help="seed of the noise and errors")
+    _add_seed_option(ep)
     ep.add_argument(
         "--occlusion-margin",
         type=float,
@@ -593,3 +677,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     ep.add_argument("--quiet", action="store_true", help="no progress bar")
     ep.set_defaults(func=_cmd_evaluate)
+
+
+def _add_server_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--server", metavar="URL", help="plan through a running service")
+
+
+def _add_perturbation_options(
+    parser: argparse.ArgumentParser, *, noise_help: str, calibration_help: str
+) -> None:
+    """``--noise`` (pixels) and ``--calibration-error`` (relative), both 0 by default."""
+    parser.add_argument("--noise", type=float, default=0.0, metavar="PX", help=noise_help)
+    parser.add_argument(
+        "--calibration-error",
+        type=float,
+        default=0.0,
+        metavar="REL",
+        help=calibration_help,
+    )
+
+
+def _add_seed_option(
+    parser: argparse.ArgumentParser, help_text: str = "seed of the noise and errors"
+) -> None:
+    parser.add_argument("--seed", type=int, default=0, help=help_text)

@@ -171,6 +171,24 @@ def _straight_line(
     return border, [float(v) for v in dmin]
 
 
+@dataclass(frozen=True)
+class _Draw:
+    """An accepted draw: the target, the initial pose ``(R, t)`` (``*R_c``, ``*t_c``) and its
+    rotation angle, both images, the occlusion constraint and the straight line's check."""
+
+    points: np.ndarray
+    faces: dict[str, list[int]]
+    R: np.ndarray
+    t: np.ndarray
+    angle_deg: float
+    desired: np.ndarray
+    initial: np.ndarray
+    occlusion: OcclusionConstraint
+    line_border: float  # the straight line's smallest border clearance (pixels)
+    line_occlusion: float  # and its smallest occlusion distance
+    breaks: bool  # the straight line breaks the occlusion constraint
+
+
 def generate_scene(
     rng: np.random.Generator,
     kind: str,
@@ -186,73 +204,122 @@ def generate_scene(
     cam_d = dict(DEFAULT_CAMERA if camera is None else camera)
     cam = Camera.from_dict(cam_d)
     for _ in range(max_tries):
-        points, faces = _target(rng)
-        desired, zd = cam.project_pose(points, np.eye(3), np.zeros(3))
-        if (
-            zd.min() <= 0.1
-            or border_clearances(desired, cam.width, cam.height).min() < MIN_CLEARANCE_PX
-        ):
-            continue
-        center = points.mean(axis=0)
-        # the initial camera: a viewing direction within the cone of the desired one
-        direction = rng.normal(size=3)
-        direction[2] = -abs(direction[2]) - 0.3
-        direction /= np.linalg.norm(direction)
-        if np.degrees(np.arccos(-direction[2])) > ranges.cone_deg:
-            continue
-        position = center + direction * rng.uniform(*ranges.distance_m)
-        R = _look_at(center, position, np.radians(rng.uniform(*ranges.roll_deg)))
-        angle = np.degrees(Rotation.from_matrix(R).magnitude())
-        if not ranges.rotation_deg[0] <= angle <= ranges.rotation_deg[1]:
-            continue
-        initial, zi = cam.project_pose(points, R, position)
-        if (
-            zi.min() <= 0.1
-            or border_clearances(initial, cam.width, cam.height).min() < MIN_CLEARANCE_PX
-        ):
-            continue
-        # the occlusion constraint: the face P2 (in front) may hide a mark of P1 or P3 that
-        # lies behind its plane as seen from both cameras
-        behind = _behind(points, (4, 5, 6, 7), (0, 1, 2, 3, 8, 9, 10), (np.zeros(3), position))
-        if not behind:
-            continue
-        j = int(rng.choice(behind))
-        polygon = (4, 5, 6, 7)
-        probe = [OcclusionConstraint(j, polygon, 0.0)]
-        d_ends = min(
-            float(occlusion_distances(desired, probe)[0]),
-            float(occlusion_distances(initial, probe)[0]),
-        )
-        zeta = round(0.6 * d_ends, 2)
-        if zeta < 5.0:
-            continue
-        occ = [OcclusionConstraint(j, polygon, zeta)]
-        border, d_line = _straight_line(cam, points, R, position, occ)
-        breaks = d_line[0] < zeta
-        if ranges.needs_broken_line and not breaks:
-            continue
-        return {
-            "name": name,
-            "camera": cam_d,
-            "points": points.tolist(),
-            "initial_pose": {"R": R.tolist(), "t": position.tolist()},
-            "plane": [0, 1, 2, 3],
-            "faces": faces,
-            "occlusions": [{"point": j, "polygon": list(polygon), "min_distance": zeta}],
-            "initial": initial.tolist(),
-            "desired": desired.tolist(),
-            "truth": {
-                "rotation_deg": float(angle),
-                "translation_m": float(np.linalg.norm(position)),
-                # None (null) when a mark passes behind the camera on the line
-                "straight_line_min_border_px": border if np.isfinite(border) else None,
-                "straight_line_min_occlusion_px": d_line[0] if np.isfinite(d_line[0]) else None,
-                "straight_line_leaves_image": bool(border < 0),
-                "straight_line_breaks_occlusion": bool(breaks),
-                "generator": {"kind": kind},
-            },
-        }
+        draw = _draw(rng, cam, ranges)
+        if draw is not None:
+            return _scene(draw, name, kind, cam_d)
     raise RuntimeError(f"no {kind} scene found in {max_tries} draws")
+
+
+def _draw(rng: np.random.Generator, cam: Camera, ranges: _Ranges) -> _Draw | None:
+    """One draw of a scene of ``ranges``: a target seen well from the desired camera, an
+    initial camera that sees it well too, an occlusion constraint that holds at both ends
+    and the straight line's check; None when a stage rejects it."""
+    points, faces = _target(rng)
+    desired = _clear_image(cam, points, np.eye(3), np.zeros(3))
+    if desired is None:
+        return None
+    pose = _initial_pose(rng, ranges, points.mean(axis=0))
+    if pose is None:
+        return None
+    R, position, angle = pose
+    initial = _clear_image(cam, points, R, position)
+    if initial is None:
+        return None
+    occlusion = _occlusion(rng, points, position, desired, initial)
+    if occlusion is None:
+        return None
+    border, d_line = _straight_line(cam, points, R, position, [occlusion])
+    breaks = d_line[0] < occlusion.min_distance
+    if ranges.needs_broken_line and not breaks:
+        return None
+    return _Draw(
+        points, faces, R, position, angle, desired, initial, occlusion, border, d_line[0], breaks
+    )
+
+
+def _clear_image(
+    cam: Camera, points: np.ndarray, R: np.ndarray, t: np.ndarray
+) -> np.ndarray | None:
+    """The image of ``points`` from the pose ``(R, t)``; None unless every mark is more than
+    0.1 m in front of the camera and at least ``MIN_CLEARANCE_PX`` inside the image."""
+    px, z = cam.project_pose(points, R, t)
+    if z.min() <= 0.1 or border_clearances(px, cam.width, cam.height).min() < MIN_CLEARANCE_PX:
+        return None
+    return px
+
+
+def _initial_pose(
+    rng: np.random.Generator, ranges: _Ranges, center: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """``(R, t, angle)`` of an initial camera looking at ``center``: a viewing direction
+    within the cone of the desired one, at a distance and a roll of ``ranges``, ``*R_c`` of
+    a rotation angle (degrees) in ``ranges``; None when the draw falls outside them."""
+    direction = rng.normal(size=3)
+    direction[2] = -abs(direction[2]) - 0.3
+    direction /= np.linalg.norm(direction)
+    if np.degrees(np.arccos(-direction[2])) > ranges.cone_deg:
+        return None
+    position = center + direction * rng.uniform(*ranges.distance_m)
+    R = _look_at(center, position, np.radians(rng.uniform(*ranges.roll_deg)))
+    angle = np.degrees(Rotation.from_matrix(R).magnitude())
+    if not ranges.rotation_deg[0] <= angle <= ranges.rotation_deg[1]:
+        return None
+    return R, position, angle
+
+
+def _occlusion(
+    rng: np.random.Generator,
+    points: np.ndarray,
+    position: np.ndarray,
+    desired: np.ndarray,
+    initial: np.ndarray,
+) -> OcclusionConstraint | None:
+    """The occlusion constraint: the face P2 (in front) may hide a mark of P1 or P3 that
+    lies behind its plane as seen from both cameras; ζ is 60 % of the smaller distance at
+    the ends.  None when no mark lies behind P2 or ζ would be under 5 px."""
+    polygon = (4, 5, 6, 7)
+    behind = _behind(points, polygon, (0, 1, 2, 3, 8, 9, 10), (np.zeros(3), position))
+    if not behind:
+        return None
+    j = int(rng.choice(behind))
+    probe = [OcclusionConstraint(j, polygon, 0.0)]
+    d_ends = min(
+        float(occlusion_distances(desired, probe)[0]),
+        float(occlusion_distances(initial, probe)[0]),
+    )
+    zeta = round(0.6 * d_ends, 2)
+    if zeta < 5.0:
+        return None
+    return OcclusionConstraint(j, polygon, zeta)
+
+
+def _scene(draw: _Draw, name: str, kind: str, camera: dict[str, float]) -> dict[str, Any]:
+    """The scene (``docs/scene-format.md``) of an accepted draw, with its ground truth."""
+    occ = draw.occlusion
+    border, d_line = draw.line_border, draw.line_occlusion
+    return {
+        "name": name,
+        "camera": camera,
+        "points": draw.points.tolist(),
+        "initial_pose": {"R": draw.R.tolist(), "t": draw.t.tolist()},
+        "plane": [0, 1, 2, 3],
+        "faces": draw.faces,
+        "occlusions": [
+            {"point": occ.point, "polygon": list(occ.polygon), "min_distance": occ.min_distance}
+        ],
+        "initial": draw.initial.tolist(),
+        "desired": draw.desired.tolist(),
+        "truth": {
+            "rotation_deg": float(draw.angle_deg),
+            "translation_m": float(np.linalg.norm(draw.t)),
+            # None (null) when a mark passes behind the camera on the line
+            "straight_line_min_border_px": border if np.isfinite(border) else None,
+            "straight_line_min_occlusion_px": d_line if np.isfinite(d_line) else None,
+            "straight_line_leaves_image": bool(border < 0),
+            "straight_line_breaks_occlusion": bool(draw.breaks),
+            "generator": {"kind": kind},
+        },
+    }
 
 
 def generate(count: int, seed: int, kind: str = "mixed") -> list[dict[str, Any]]:
