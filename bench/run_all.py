@@ -13,6 +13,12 @@ Prints the machine, then one row per figure:
 - the NLP's refine and rescue time (shipped scenes, solver cached);
 - the simulation's real-time factor (planned tracker, shipped scenes).
 The machine is shared and noisy: quote medians, and several runs.
+
+    python bench/run_all.py --save-baseline   # write the figures to bench/baseline.json
+    python bench/run_all.py --compare         # each figure beside the baseline's, as a ratio
+
+``--compare`` exits with 1 when a figure is more than ``REGRESSION`` (25 %) worse than the
+baseline's (slower, fewer plans/s, more memory), and prints which.
 """
 
 from __future__ import annotations
@@ -37,6 +43,44 @@ from vsplan.scenes import load, names, planner_view
 from vsplan.scenes.generator import generate
 
 HERE = Path(__file__).resolve().parent
+BASELINE = HERE / "baseline.json"
+#: A figure this much worse than the baseline's is a regression (``--compare`` exits 1).
+REGRESSION = 0.25
+
+
+class Figures:
+    """The numbers behind the table: name -> (value, unit, whether lower is better)."""
+
+    def __init__(self) -> None:
+        self.values: dict[str, tuple[float, str, bool]] = {}
+
+    def add(self, name: str, value: float, unit: str, lower_is_better: bool = True) -> None:
+        self.values[name] = (float(value), unit, lower_is_better)
+
+    def to_json(self) -> dict:
+        return {
+            k: {"value": v, "unit": u, "lower_is_better": low}
+            for k, (v, u, low) in self.values.items()
+        }
+
+    def compare(self, baseline: dict) -> list[str]:
+        """Print each figure beside the baseline's; return the regressions' lines."""
+        bad = []
+        width = max(len(k) for k in self.values)
+        print(f"\n| {'figure':{width}s} | now | baseline | ratio (>1 is worse) |")
+        print(f"|{'-' * (width + 2)}|---|---|---|")
+        for name, (value, unit, low) in self.values.items():
+            base = baseline.get(name)
+            if base is None:
+                print(f"| {name:{width}s} | {value:.4g} {unit} | - | - |")
+                continue
+            b = float(base["value"])
+            worse = (value / b if low else b / value) if b > 0 and value > 0 else 1.0
+            flag = " REGRESSION" if worse > 1.0 + REGRESSION else ""
+            print(f"| {name:{width}s} | {value:.4g} {unit} | {b:.4g} {unit} | {worse:.2f}{flag} |")
+            if flag:
+                bad.append(f"{name}: {value:.4g} {unit} against {b:.4g} {unit} ({worse:.2f}x)")
+        return bad
 
 
 def _module(name: str):
@@ -74,8 +118,20 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=30)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--json", metavar="FILE", help="also write the table as JSON")
+    ap.add_argument(
+        "--save-baseline", action="store_true", help=f"write the figures to {BASELINE.name}"
+    )
+    ap.add_argument(
+        "--compare",
+        action="store_true",
+        help=f"print each figure beside {BASELINE.name}'s; exit 1 on a regression "
+        f"beyond {REGRESSION:.0%}",
+    )
     args = ap.parse_args()
+    if args.compare and not BASELINE.exists():
+        ap.error(f"no baseline: run with --save-baseline first ({BASELINE})")
     rows: list[tuple[str, str]] = []
+    figures = Figures()
     print(
         f"machine: {platform.machine()} {platform.processor() or ''} cores={os.cpu_count()} "
         f"python={platform.python_version()} ({platform.platform()})",
@@ -97,6 +153,8 @@ def main() -> None:
                 p = plan(req)
                 times.append((time.perf_counter() - t0) * 1e3)
             methods[p.method] = methods.get(p.method, 0) + 1
+        figures.add(f"planning {kind} p50", np.percentile(times, 50), "ms")
+        figures.add(f"planning {kind} p90", np.percentile(times, 90), "ms")
         rows.append(
             (
                 f"planning in-process, {kind} ({len(reqs)} scenes x {args.repeat})",
@@ -122,6 +180,8 @@ def main() -> None:
                     t0 = time.perf_counter()
                     orjson.loads(c.post("/plan", json=req).content)
                     rt_json.append((time.perf_counter() - t0) * 1e3)
+        figures.add("HTTP round trip SDK p50", np.percentile(rt_sdk, 50), "ms")
+        figures.add("HTTP round trip JSON p50", np.percentile(rt_json, 50), "ms")
         rows.append(
             (
                 "HTTP round trip, SDK (MessagePack)",
@@ -145,10 +205,12 @@ def main() -> None:
         with ThreadPoolExecutor(8) as pool:
             done = sum(pool.map(client, range(8)))
         dt = time.perf_counter() - t0
+        figures.add("throughput 8 clients", done / dt, "plans/s", lower_is_better=False)
         rows.append(("throughput, 8 clients x 25 plans, --workers 2", f"{done / dt:.1f} plans/s"))
         pids = [proc.pid, *_children(proc.pid)]
         hwm = {pid: _vm_hwm_kb(pid) for pid in pids}
         workers = [hwm[p] for p in pids[1:]] or [0]
+        figures.add("server peak memory per worker", max(workers) / 1024, "MiB")
         rows.append(
             (
                 "server peak memory (VmHWM) under that load",
@@ -179,6 +241,8 @@ def main() -> None:
             t0 = time.perf_counter()
             optimize_camera_path(req.camera, P, start, fs, require_lower_cost=lower)
             acc.append((time.perf_counter() - t0) * 1e3)
+    figures.add("NLP refine p50", np.percentile(refine_ms, 50), "ms")
+    figures.add("NLP rescue p50", np.percentile(rescue_ms, 50), "ms")
     rows.append(
         (
             "NLP refine (shipped scenes, solver cached)",
@@ -202,6 +266,7 @@ def main() -> None:
     for n in names():
         m = simulate_scene(load(n), robot=robot).episode.metrics
         factors.append(m.duration_s / m.wall_s)
+    figures.add("simulation real-time factor", np.median(factors), "x", lower_is_better=False)
     rows.append(
         (
             "simulation real-time factor (1 kHz joints, planned tracker)",
@@ -217,6 +282,24 @@ def main() -> None:
         print(f"| {a:{width}s} | {b} |")
     if args.json:
         Path(args.json).write_text(json.dumps(dict(rows), indent=1))
+    if args.save_baseline:
+        import subprocess
+
+        commit = subprocess.run(
+            ["git", "-C", str(HERE), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        ).stdout.strip()
+        doc = {
+            "machine": f"{platform.machine()} cores={os.cpu_count()}",
+            "commit": commit,
+            **figures.to_json(),
+        }
+        BASELINE.write_text(json.dumps(doc, indent=1) + "\n")
+        print(f"written {BASELINE}")
+    if args.compare:
+        bad = figures.compare(json.loads(BASELINE.read_text()))
+        if bad:
+            print("regressions beyond " + f"{REGRESSION:.0%}:\n  " + "\n  ".join(bad))
+            raise SystemExit(1)
 
 
 if __name__ == "__main__":

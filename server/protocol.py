@@ -21,14 +21,17 @@ client that sends its request slowly (or not at all).
   see the connection closed without an answer.  Here such a connection (idle, or with a
   request's headers still arriving) is given ``SHUTDOWN_GRACE_S`` (at most the header
   timeout) for its request to begin; a request that begins is answered, with
-  ``connection: close``; an idle one is closed when the grace ends.
+  ``connection: close``; an idle one is closed when the grace ends.  Each step stays
+  bounded, so a retiring worker exits within about ``SHUTDOWN_GRACE_S`` + the header
+  timeout + the body timeout + the plan's budget.
 
 ``vsplan serve`` passes this class to uvicorn (``http=``); the timeouts are read from the
 environment once per worker process (``server/settings.py``).  It relies on these parts
 of uvicorn's ``HttpToolsProtocol`` (checked by ``tests/test_service_guards.py``
 against the installed uvicorn): the callbacks ``connection_made``, ``connection_lost``,
 ``on_message_begin``, ``on_headers_complete`` (which starts or parks the request cycle),
-``on_message_complete``, ``send_400_response`` and ``shutdown``, and the attributes
+``on_message_complete``, ``on_response_complete``, ``send_400_response`` and ``shutdown``,
+and the attributes
 ``loop``, ``transport``, ``flow``, ``cycle`` (``response_complete``, ``keep_alive``,
 ``more_body``) and ``pipeline``.
 """
@@ -114,6 +117,13 @@ class TimedHttpToolsProtocol(HttpToolsProtocol):
         self._disarm()
         super().on_message_complete()
 
+    def on_response_complete(self) -> None:
+        super().on_response_complete()
+        # a request whose headers began while the previous one was being answered had no
+        # header timer (its wait was the answer's); its time starts now
+        if self._in_headers and self._read_timer is None and not self.transport.is_closing():
+            self._arm(self._header_timeout, self._headers_too_slow)
+
     def shutdown(self) -> None:
         """Called by uvicorn when the worker begins a graceful shutdown.  A response in
         progress is finished and closes the connection (uvicorn's behavior); otherwise
@@ -123,8 +133,12 @@ class TimedHttpToolsProtocol(HttpToolsProtocol):
         if self._answering():
             super().shutdown()
             return
-        if self.transport.is_closing() or self._in_headers:
-            return  # the header timer bounds a request that has begun
+        if self.transport.is_closing():
+            return
+        if self._in_headers:  # a request has begun: the header timer bounds it
+            if self._read_timer is None:
+                self._arm(self._header_timeout, self._headers_too_slow)
+            return
         self._arm(min(SHUTDOWN_GRACE_S, self._header_timeout), self._grace_over)
 
     def _grace_over(self) -> None:

@@ -322,6 +322,56 @@ def test_an_idle_connection_of_a_retiring_worker_is_closed_after_the_grace():
     assert waited >= SHUTDOWN_GRACE_S * 0.9, waited
 
 
+@pytest.fixture
+def one_second_header_timeout(monkeypatch):
+    """The protocol's settings with ``VSPLAN_HEADER_TIMEOUT_S=1`` (read once per process:
+    the cache is cleared before and after)."""
+    from vsplan.server import protocol
+
+    monkeypatch.setenv("VSPLAN_HEADER_TIMEOUT_S", "1")
+    protocol._settings.cache_clear()
+    yield 1.0
+    protocol._settings.cache_clear()
+
+
+@pytest.mark.parametrize("retiring", [False, True])
+def test_headers_that_began_during_an_answer_are_timed_once_it_is_sent(
+    one_second_header_timeout, retiring
+):
+    """Regression: a request whose headers began while the previous one was being answered
+    had no header timer once that answer was sent (uvicorn's keep-alive timer is cancelled
+    by every byte), so a client trickling header bytes held the connection, and a retiring
+    worker waiting for it, forever.  Now the header timeout answers 408 and closes."""
+    loop, port, state, stop = _serve_protocol_in_thread(_ok_app)
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+            s.sendall(b"GET /a HTTP/1.1\r\nHost: x\r\n\r\nGET /b HTTP/1.1\r\n")
+            data = b""
+            while not data.endswith(b"ok"):
+                data += s.recv(65536)  # A's answer
+            if retiring:
+                loop.call_soon_threadsafe(lambda: [c.shutdown() for c in list(state.connections)])
+            t0 = time.monotonic()
+            s.settimeout(0.25)
+            rest = b""
+            while time.monotonic() - t0 < 8:
+                try:
+                    s.sendall(b"X")  # one header byte every 0.25 s
+                    chunk = s.recv(65536)
+                except TimeoutError:
+                    continue
+                except OSError:
+                    break
+                rest += chunk
+                if not chunk:
+                    break
+            waited = time.monotonic() - t0
+    finally:
+        stop()
+    assert waited < 4, f"still open after {waited:.1f} s"
+    assert rest.startswith(b"HTTP/1.1 408"), rest[:80]
+
+
 def test_a_worker_above_its_memory_limit_is_replaced_and_service_goes_on(tmp_path):
     """VSPLAN_RECYCLE_MIB of 1 MiB: every plan leaves its worker above it, so it asks the
     supervisor for a fresh worker, which starts (and serves) before the old one retires:
