@@ -25,9 +25,9 @@ from vsplan.control.robot.scene_placement import place_scene
 from vsplan.control.robot.servoing import (
     Perturbation,
     SceneTruth,
-    _straight_poses,
     fetch_plan,
     simulate_scene,
+    straight_poses,
 )
 from vsplan.control.robot.simulation import SimulationSettings, run_episode
 from vsplan.planner.camera import Camera
@@ -173,7 +173,7 @@ def test_a_constant_twist_moves_the_camera_by_its_exponential(robot):
     """The 1 kHz loop: q̇ = J⁺ T_c integrated for 1 s gives ``exp6(T_c)`` (no vision)."""
     scene = load_scene("mixed-1-007")
     truth = SceneTruth.from_scene(scene)
-    placement = place_scene(robot, truth.points, _straight_poses(truth.initial))
+    placement = place_scene(robot, truth.points, straight_poses(truth.initial))
     twist = np.array([0.02, -0.01, 0.03, 0.05, -0.04, 0.1])
 
     class Constant:
@@ -662,7 +662,7 @@ def test_placement_is_the_scenes_for_every_controller_and_perturbation(robot):
     # what each would get from its own path: the screw motion for classical IBVS, the
     # perturbed plan's camera path (a distorted reconstruction) -- other set-ups
     own = [
-        place_scene(robot, tr.X, _straight_poses(pin.SE3(tr.R, tr.t))),
+        place_scene(robot, tr.X, straight_poses(pin.SE3(tr.R, tr.t))),
         place_scene(
             robot,
             tr.X,
@@ -730,7 +730,7 @@ def test_the_acceleration_limit_ramps_a_step_of_the_twist(robot):
     executed motion's largest acceleration is ``(a, α)``.  Without the limit the step itself
     is the acceleration: ``|T| / T_f``."""
     truth = SceneTruth.from_scene(load_scene("mixed-1-007"))
-    placement = place_scene(robot, truth.points, _straight_poses(truth.initial))
+    placement = place_scene(robot, truth.points, straight_poses(truth.initial))
     target = np.array([0.02, -0.01, 0.02, 0.05, -0.04, 0.1])
     v, w = np.linalg.norm(target[:3]), np.linalg.norm(target[3:])  # 0.03 m/s, 0.1187 rad/s
     a, alpha, T = 0.1, 0.3, 0.04

@@ -13,7 +13,7 @@ import pytest
 
 from vsplan.control.robot import scene_placement as sp
 from vsplan.control.robot.robot import RobotError, inverse_kinematics, load_ur5
-from vsplan.control.robot.servoing import SceneTruth, _straight_poses
+from vsplan.control.robot.servoing import SceneTruth, straight_poses
 
 from conftest import load_scene
 
@@ -165,7 +165,7 @@ def test_a_path_spanning_0_8_m_at_1_3_m_from_the_target_is_placed(robot, monkeyp
 def test_a_placement_the_grid_finds_does_not_use_the_fallback(robot, monkeypatch):
     scene = load_scene("mixed-1-007")
     truth = SceneTruth.from_scene(scene)
-    poses = _straight_poses(truth.initial)
+    poses = straight_poses(truth.initial)
 
     def no_fallback(*args):
         raise AssertionError("the fallback ran although the grid found a placement")

@@ -360,7 +360,7 @@ def _path_poses(plan: EpisodePlan, d_star: float, every: int = 3) -> list[pin.SE
     return [pin.SE3(rotation_from_utheta(ups[k, 3:]), ups[k, :3] * d_star) for k in idx]
 
 
-def _straight_poses(M: pin.SE3, k: int = 40) -> list[pin.SE3]:
+def straight_poses(M: pin.SE3, k: int = 40) -> list[pin.SE3]:
     """The screw motion from ``M`` to the identity (constant twist), ``k`` poses: the
     placement's check path for classical IBVS, whose real path is unknown in advance."""
     xi = pin.log6(M)
@@ -410,11 +410,11 @@ def clean_request(truth: SceneTruth, scene: dict[str, Any]) -> dict[str, Any]:
 def placement_poses(truth: SceneTruth, scene: dict[str, Any]) -> list[pin.SE3]:
     """The camera poses ``*M_c`` a placement must make reachable: the initial pose, then
     the noise-free plan's camera path in meters (true ``d*``); the screw motion
-    (:func:`_straight_poses`) when the noise-free plan does not exist."""
+    (:func:`straight_poses`) when the noise-free plan does not exist."""
     try:
         clean = fetch_plan(clean_request(truth, scene))
     except PlanRefused:
-        return _straight_poses(truth.initial)
+        return straight_poses(truth.initial)
     return [truth.initial, *_path_poses(clean, truth.d_star(clean.plane))]
 
 
