@@ -15,9 +15,11 @@ One entry point, :func:`plan`, from a :class:`PlanRequest` (or its JSON form) to
 ``interaction_matrix``    ``L`` in pixels (eqs. 9, 20), ``∂s/∂Υ = L M``
 ``barriers``              V1 visibility, V2 self-occlusion (§3.5, eqs. 18-22)
 ``potential_field``       the modified potential field and its escape (§2, §3.4)
+``field_kernel``          the field's walk, compiled (eqs. 1, 6-8, 17-22)
 ``corner_rounding``       the field's corners rounded before the timing law
 ``path_refinement``       the CasADi NLP: smoothing and rescue with hard barriers
 ``timing_spec``           the laws, limits and report of the timing law (types, §4)
+``reachability``          TOPP-RA, compiled: the rest-to-rest law's solver
 ``timing_law``            sample times, C2 splines (§4, eq. 23), the splines checked
 ``request``               the request: strict JSON, fields, defaults, the one validator
 ``cost_model``            the work limits of a request and its time budget

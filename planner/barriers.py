@@ -22,11 +22,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .errors import PlanningFailed
-
-#: Up to this many polygon edges, one image is evaluated in plain floats (faster).
-_SCALAR_EDGES = 64
 
 
 @dataclass(frozen=True)
@@ -139,11 +137,9 @@ def visibility_potential(
 
 
 class OcclusionGeometry:
-    """The polygons of a set of occlusion constraints, flattened once for fast evaluation.
-
-    Evaluates the signed point-polygon distance (``scene-format.md``) of every constraint in
-    one vectorised pass over all polygon edges (the planner calls this at every step).
-    """
+    """The polygons of a set of occlusion constraints, flattened once into edge arrays
+    (``pt``, ``ea``, ``eb``: the constrained mark and the edge's two ends, per edge) for the
+    compiled signed point-polygon distance (``scene-format.md``, :func:`nearest_edge`)."""
 
     def __init__(self, constraints: Sequence[OcclusionConstraint]) -> None:
         self.constraints = tuple(constraints)
@@ -160,39 +156,16 @@ class OcclusionGeometry:
                 ea.append(poly[i])
                 eb.append(poly[(i + 1) % len(poly)])
                 owner.append(k)
-        self.pt = np.array(pt, dtype=int)
-        self.ea = np.array(ea, dtype=int)
-        self.eb = np.array(eb, dtype=int)
-        self.starts = np.array(starts, dtype=int)
-        self.zeta = np.array([c.min_distance for c in self.constraints])
-        self._lists = (pt, ea, eb)
-        self._bounds = [*starts, len(pt)]
+        self.pt = np.array(pt, dtype=np.int64)
+        self.ea = np.array(ea, dtype=np.int64)
+        self.eb = np.array(eb, dtype=np.int64)
+        self.starts = np.array(starts, dtype=np.int64)
+        #: constraint k owns the edges ``bounds[k]:bounds[k + 1]``
+        self.bounds = np.array([*starts, len(pt)], dtype=np.int64)
+        self.zeta = np.array([c.min_distance for c in self.constraints], dtype=float)
 
     def __len__(self) -> int:
         return len(self.constraints)
-
-    def _edges(self, px: np.ndarray):
-        """Per edge (last axis E): distance, edge parameter, offset; per constraint: inside.
-
-        px: (..., n, 2); leading axes are carried through (batches of images).
-        """
-        P = px[..., self.pt, :]
-        A = px[..., self.ea, :]
-        B = px[..., self.eb, :]
-        E = B - A
-        ee = np.einsum("...i,...i->...", E, E)
-        tau = np.einsum("...i,...i->...", P - A, E) / np.where(ee > 0, ee, 1.0)
-        np.clip(tau, 0.0, 1.0, out=tau)
-        D = P - (A + tau[..., None] * E)
-        dist = np.sqrt(np.einsum("...i,...i->...", D, D))
-        # even-odd rule: does the horizontal ray from P to +x cross the edge?
-        ay, by, py = A[..., 1], B[..., 1], P[..., 1]
-        straddle = (ay > py) != (by > py)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xc = A[..., 0] + (py - ay) * (B[..., 0] - A[..., 0]) / (by - ay)
-        cross = straddle & (xc > P[..., 0])
-        inside = (np.add.reduceat(cross.astype(int), self.starts, axis=-1) % 2) == 1
-        return dist, tau, D, inside
 
     def distances(self, pixels: np.ndarray) -> np.ndarray:
         """Signed distance (pixels) of each constraint's mark to its polygon.
@@ -200,43 +173,23 @@ class OcclusionGeometry:
         pixels: (..., n, 2) -- one image or a batch.  Returns (..., K).
         """
         px = np.asarray(pixels, dtype=float)
-        if not self.constraints:
+        K = len(self.constraints)
+        if not K:
             return np.zeros(px.shape[:-2] + (0,))
-        if px.ndim == 2 and len(self.pt) <= _SCALAR_EDGES:
-            return np.array([d for d, *_ in self._nearest_edges(px)])
-        dist, _, _, inside = self._edges(px)
-        d = np.minimum.reduceat(dist, self.starts, axis=-1)
-        return np.where(inside, -d, d)
+        flat = np.ascontiguousarray(px.reshape((-1,) + px.shape[-2:]))
+        out = np.empty((len(flat), K))
+        _distances_into(flat, self.pt, self.ea, self.eb, self.bounds, out)
+        return out.reshape(px.shape[:-2] + (K,))
 
     def _nearest_edges(self, px: np.ndarray) -> list[tuple[float, int, float, float, float]]:
-        """One image, in plain floats (faster than numpy for a few small polygons).
-
-        Per constraint: ``(signed distance, nearest edge, τ, offset x, offset y)``.
-        """
-        pts = px.tolist()
-        pt, ea, eb = self._lists
-        out = []
-        bounds = self._bounds
-        for k in range(len(bounds) - 1):
-            best, best_e, best_tau, bdx, bdy = math.inf, -1, 0.0, 0.0, 0.0
-            inside = False
-            for e in range(bounds[k], bounds[k + 1]):
-                x, y = pts[pt[e]]
-                ax, ay = pts[ea[e]]
-                bx, by = pts[eb[e]]
-                ex, ey = bx - ax, by - ay
-                ee = ex * ex + ey * ey
-                tau = ((x - ax) * ex + (y - ay) * ey) / ee if ee > 0.0 else 0.0
-                tau = 0.0 if tau < 0.0 else (1.0 if tau > 1.0 else tau)
-                dx, dy = x - ax - tau * ex, y - ay - tau * ey
-                d2 = dx * dx + dy * dy
-                if d2 < best:
-                    best, best_e, best_tau, bdx, bdy = d2, e, tau, dx, dy
-                if (ay > y) != (by > y) and ax + (y - ay) * ex / ey > x:
-                    inside = not inside
-            d = math.sqrt(best)
-            out.append((-d if inside else d, best_e, best_tau, bdx, bdy))
-        return out
+        """Per constraint, in one image (n, 2): ``(signed distance, nearest edge, τ,
+        offset x, offset y)`` (:func:`nearest_edge`)."""
+        p = np.ascontiguousarray(px, dtype=float)
+        b = self.bounds
+        return [
+            nearest_edge(p, self.pt, self.ea, self.eb, b[k], b[k + 1])
+            for k in range(len(self.constraints))
+        ]
 
     def distance_gradients(self, pixels: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         """Signed distances (K,) and, per constraint, ``∂d_k/∂s`` as an (n, 2) array.
@@ -287,6 +240,61 @@ class OcclusionGeometry:
                 grad[self.ea[e]] -= ((1.0 - tau) * gx, (1.0 - tau) * gy)
                 grad[self.eb[e]] -= (tau * gx, tau * gy)
         return total, grad, d
+
+
+@njit(cache=True)
+def nearest_edge(
+    px: np.ndarray, pt: np.ndarray, ea: np.ndarray, eb: np.ndarray, lo: int, hi: int
+) -> tuple[float, int, float, float, float]:
+    """The signed distance of a constraint whose polygon edges are ``lo:hi`` in the image
+    ``px`` (n, 2), compiled: ``(signed distance, nearest edge, τ, offset x, offset y)``
+    (pixels; the offset from the nearest boundary point to the mark), negative inside by the
+    even-odd rule (``scene-format.md``)."""
+    best, best_e, best_tau, bdx, bdy = np.inf, -1, 0.0, 0.0, 0.0
+    inside = False
+    for e in range(lo, hi):
+        x, y = px[pt[e], 0], px[pt[e], 1]
+        ax, ay = px[ea[e], 0], px[ea[e], 1]
+        bx, by = px[eb[e], 0], px[eb[e], 1]
+        ex, ey = bx - ax, by - ay
+        ee = ex * ex + ey * ey
+        tau = ((x - ax) * ex + (y - ay) * ey) / ee if ee > 0.0 else 0.0
+        tau = 0.0 if tau < 0.0 else (1.0 if tau > 1.0 else tau)
+        dx, dy = x - ax - tau * ex, y - ay - tau * ey
+        d2 = dx * dx + dy * dy
+        if d2 < best:
+            best, best_e, best_tau, bdx, bdy = d2, e, tau, dx, dy
+        if (ay > y) != (by > y) and ax + (y - ay) * ex / ey > x:
+            inside = not inside
+    d = math.sqrt(best)
+    return (-d if inside else d), best_e, best_tau, bdx, bdy
+
+
+@njit(cache=True)
+def occlusion_distances_into(
+    px: np.ndarray,
+    pt: np.ndarray,
+    ea: np.ndarray,
+    eb: np.ndarray,
+    bounds: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """Signed distances (K,) of every constraint in one image ``px`` (n, 2), into ``out``."""
+    for k in range(len(bounds) - 1):
+        out[k] = nearest_edge(px, pt, ea, eb, bounds[k], bounds[k + 1])[0]
+
+
+@njit(cache=True)
+def _distances_into(
+    px: np.ndarray,
+    pt: np.ndarray,
+    ea: np.ndarray,
+    eb: np.ndarray,
+    bounds: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    for i in range(px.shape[0]):
+        occlusion_distances_into(px[i], pt, ea, eb, bounds, out[i])
 
 
 def _profile(delta: float, width: float) -> tuple[float, float]:

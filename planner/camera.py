@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from .errors import InvalidInput, finite_number, show_names
 
@@ -46,9 +47,54 @@ def to_camera_frame(
             f"rotation (3, 3) or (N, 3, 3) with translation (3,) or (N, 3) "
             f"expected, got {R.shape} and {t.shape}"
         )
-    if R.ndim == 2:
-        return (P - t) @ R
-    return np.einsum("...ji,...nj->...ni", R, P[None, :, :] - t[..., None, :])
+    out = np.empty(R.shape[:-2] + P.shape)
+    R3 = np.ascontiguousarray(R.reshape(-1, 3, 3))
+    t3 = np.ascontiguousarray(t.reshape(-1, 3))
+    Pc = np.ascontiguousarray(P)
+    _frames_into(Pc, R3, t3, out.reshape(len(R3), len(P), 3))
+    return out
+
+
+@njit(cache=True)
+def frame_into(P: np.ndarray, R: np.ndarray, t: np.ndarray, out: np.ndarray) -> None:
+    """The frame transform, compiled: ``out[j] = R^T (P[j] - t)`` for points P (n, 3),
+    rotation ``*R_c`` (3, 3), translation ``*t_c`` (3,); out (n, 3) (the kernel of
+    :func:`to_camera_frame` and of the compiled field)."""
+    for j in range(P.shape[0]):
+        a0, a1, a2 = P[j, 0] - t[0], P[j, 1] - t[1], P[j, 2] - t[2]
+        for i in range(3):
+            out[j, i] = a0 * R[0, i] + a1 * R[1, i] + a2 * R[2, i]
+
+
+@njit(cache=True)
+def _frames_into(P: np.ndarray, R: np.ndarray, t: np.ndarray, out: np.ndarray) -> None:
+    """:func:`frame_into` for N poses: R (N, 3, 3), t (N, 3), out (N, n, 3)."""
+    for k in range(R.shape[0]):
+        frame_into(P, R[k], t[k], out[k])
+
+
+@njit(cache=True, error_model="numpy")
+def project_into(
+    X: np.ndarray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    skew: float,
+    px: np.ndarray,
+    Z: np.ndarray,
+    m: np.ndarray,
+) -> None:
+    """The projection, compiled: camera-frame points X (M, 3) -> pixels ``px`` (M, 2),
+    depths ``Z`` (M,), normalized coordinates ``m`` (M, 2), written in place (the kernel of
+    :meth:`Camera.project_normalized` and of the compiled field; ``Z = 0`` gives non-finite
+    pixels, as a division by zero does in numpy)."""
+    for j in range(X.shape[0]):
+        z = X[j, 2]
+        x, y = X[j, 0] / z, X[j, 1] / z
+        Z[j], m[j, 0], m[j, 1] = z, x, y
+        px[j, 0] = fx * x + skew * y + cx
+        px[j, 1] = fy * y + cy
 
 
 @dataclass(frozen=True)
@@ -154,12 +200,11 @@ class Camera:
     def project_normalized(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`project`, plus the normalized coordinates ``(X/Z, Y/Z)`` (..., 2)."""
         P = np.asarray(points, dtype=float)
-        Z = P[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            m = P[..., :2] / Z[..., None]
-        K = self.K
-        pixels = m @ K[:2, :2].T + K[:2, 2]
-        return pixels, Z, m
+        lead = P.shape[:-1]
+        X = np.ascontiguousarray(P.reshape(-1, 3))
+        pixels, Z, m = np.empty((len(X), 2)), np.empty(len(X)), np.empty((len(X), 2))
+        project_into(X, self.fx, self.fy, self.cx, self.cy, self.skew, pixels, Z, m)
+        return pixels.reshape(lead + (2,)), Z.reshape(lead), m.reshape(lead + (2,))
 
     # -- JSON -----------------------------------------------------------------------------
     @classmethod

@@ -14,9 +14,10 @@ checks the equivalence with the homography form of eqs. 13-15 independently.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
-from .camera import Camera, to_camera_frame
-from .parameterization import rotation_from_utheta
+from .camera import Camera, frame_into, project_into, to_camera_frame
+from .parameterization import rodrigues_into, rotation_from_utheta
 
 
 def camera_frame_points(
@@ -53,6 +54,21 @@ def image_trajectories(
     camera: intrinsics; points: (n, 3) scaled marks ``X*_j/d*``; path: (N, 6) ``Υ_k``.
     Returns ``(features (N, n, 2) pixels, rho (N, n))``.
     """
-    path = np.asarray(path, dtype=float)
-    out = [image_features(camera, points, ups) for ups in path]
-    return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
+    U = np.ascontiguousarray(path, dtype=float).reshape(-1, 6)
+    P = np.ascontiguousarray(points, dtype=float)
+    px, rho = np.empty((len(U), len(P), 2)), np.empty((len(U), len(P)))
+    c = camera
+    trajectories_into(P, U, c.fx, c.fy, c.cx, c.cy, c.skew, px, rho)
+    return px, rho
+
+
+@njit(cache=True, error_model="numpy")
+def trajectories_into(P, U, fx, fy, cx, cy, skew, px, rho):
+    """:func:`image_trajectories`, compiled: the marks P (n, 3) at the configurations U
+    (M, 6) into px (M, n, 2) and rho (M, n)."""
+    n = P.shape[0]
+    R, Xc, m = np.empty((3, 3)), np.empty((n, 3)), np.empty((n, 2))
+    for k in range(U.shape[0]):
+        rodrigues_into(U[k, 3], U[k, 4], U[k, 5], R)
+        frame_into(P, R, U[k, :3], Xc)
+        project_into(Xc, fx, fy, cx, cy, skew, px[k], rho[k], m)

@@ -9,6 +9,7 @@ camera velocity in the current camera frame (m/s, rad/s).  With ``ρ_j = Z_j/d*`
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from .camera import Camera
 from .parameterization import right_jacobian, rotation_from_utheta
@@ -24,26 +25,50 @@ def interaction_blocks(
     normalized-coordinate matrix of eq. 9 is premultiplied by ``a = [[fx, skew], [0, fy]]``.
     """
     m = camera.normalize(pixels) if normalized is None else normalized
-    x, y = m[:, 0], m[:, 1]
-    inv = 1.0 / np.asarray(rho, dtype=float)
-    fx, fy, sk = camera.fx, camera.fy, camera.skew
-    n = len(x)
-    xy, xx1, yy1 = x * y, 1.0 + x * x, 1.0 + y * y
-    S = np.empty((n, 2, 3))
-    S[:, 0, 0] = -fx * inv
-    S[:, 0, 1] = -sk * inv
-    S[:, 0, 2] = (fx * x + sk * y) * inv
-    S[:, 1, 0] = 0.0
-    S[:, 1, 1] = -fy * inv
-    S[:, 1, 2] = fy * y * inv
-    Q = np.empty((n, 2, 3))
-    Q[:, 0, 0] = fx * xy + sk * yy1
-    Q[:, 0, 1] = -fx * xx1 - sk * xy
-    Q[:, 0, 2] = fx * y - sk * x
-    Q[:, 1, 0] = fy * yy1
-    Q[:, 1, 1] = -fy * xy
-    Q[:, 1, 2] = -fy * x
-    return S.reshape(2 * n, 3), Q.reshape(2 * n, 3)
+    m = np.ascontiguousarray(m, dtype=float)
+    n = len(m)
+    S, Q = np.empty((2 * n, 3)), np.empty((2 * n, 3))
+    blocks_into(m, np.ascontiguousarray(rho, dtype=float), camera.fx, camera.fy, camera.skew, S, Q)
+    return S, Q
+
+
+@njit(cache=True)
+def blocks_into(
+    m: np.ndarray, rho: np.ndarray, fx: float, fy: float, sk: float, S: np.ndarray, Q: np.ndarray
+) -> None:
+    """The blocks ``S``, ``Q`` (2n, 3) of eq. 20, compiled, written in place, from the
+    normalized coordinates m (n, 2) and ``ρ`` (n,) (the kernel of
+    :func:`interaction_blocks` and of the compiled field)."""
+    for j in range(m.shape[0]):
+        x, y = m[j, 0], m[j, 1]
+        inv = 1.0 / rho[j]
+        xy, xx1, yy1 = x * y, 1.0 + x * x, 1.0 + y * y
+        r = 2 * j
+        S[r, 0] = -fx * inv
+        S[r, 1] = -sk * inv
+        S[r, 2] = (fx * x + sk * y) * inv
+        S[r + 1, 0] = 0.0
+        S[r + 1, 1] = -fy * inv
+        S[r + 1, 2] = fy * y * inv
+        Q[r, 0] = fx * xy + sk * yy1
+        Q[r, 1] = -fx * xx1 - sk * xy
+        Q[r, 2] = fx * y - sk * x
+        Q[r + 1, 0] = fy * yy1
+        Q[r + 1, 1] = -fy * xy
+        Q[r + 1, 2] = -fy * x
+
+
+@njit(cache=True)
+def feature_jacobian_into(
+    S: np.ndarray, Q: np.ndarray, R: np.ndarray, Jr: np.ndarray, J: np.ndarray
+) -> None:
+    """``∂s/∂Υ = [S R^T, Q J_r]`` (2n, 6), compiled, written into ``J`` (the kernel of
+    :func:`feature_jacobian` and of the compiled field): S, Q (2n, 3) of
+    :func:`blocks_into`, R ``*R_c`` (3, 3), Jr ``J_r(uθ)`` (3, 3)."""
+    for r in range(S.shape[0]):
+        for i in range(3):
+            J[r, i] = S[r, 0] * R[i, 0] + S[r, 1] * R[i, 1] + S[r, 2] * R[i, 2]
+            J[r, 3 + i] = Q[r, 0] * Jr[0, i] + Q[r, 1] * Jr[1, i] + Q[r, 2] * Jr[2, i]
 
 
 def interaction_matrix(
@@ -75,6 +100,5 @@ def feature_jacobian(
     S, Q = interaction_blocks(camera, pixels, rho, normalized)
     R = rotation_from_utheta(ups[3:]) if rotation is None else rotation
     J = np.empty((len(S), 6))
-    J[:, :3] = S @ R.T
-    J[:, 3:] = Q @ right_jacobian(ups[3:])
+    feature_jacobian_into(S, Q, np.ascontiguousarray(R), right_jacobian(ups[3:]), J)
     return J

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 _EPS = 1e-9
 
@@ -28,7 +29,15 @@ def skew(w: np.ndarray) -> np.ndarray:
 
 def rotation_from_utheta(utheta: np.ndarray) -> np.ndarray:
     """Rodrigues' formula: axis-angle ``uθ`` (3,) radians -> rotation matrix (3, 3)."""
-    wx, wy, wz = (float(c) for c in utheta)
+    R = np.empty((3, 3))
+    rodrigues_into(float(utheta[0]), float(utheta[1]), float(utheta[2]), R)
+    return R
+
+
+@njit(cache=True)
+def rodrigues_into(wx: float, wy: float, wz: float, R: np.ndarray) -> None:
+    """Rodrigues' formula, compiled: ``uθ = (wx, wy, wz)`` radians -> ``R`` (3, 3), written
+    in place (the kernel of :func:`rotation_from_utheta` and of the compiled field)."""
     t2 = wx * wx + wy * wy + wz * wz
     theta = math.sqrt(t2)
     if theta < 1e-6:  # series: exact to float precision for such angles
@@ -36,13 +45,15 @@ def rotation_from_utheta(utheta: np.ndarray) -> np.ndarray:
     else:
         a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / t2
     # I + a [w]x + b [w]x^2, written out
-    return np.array(
-        [
-            [1.0 - b * (wy * wy + wz * wz), -a * wz + b * wx * wy, a * wy + b * wx * wz],
-            [a * wz + b * wx * wy, 1.0 - b * (wx * wx + wz * wz), -a * wx + b * wy * wz],
-            [-a * wy + b * wx * wz, a * wx + b * wy * wz, 1.0 - b * (wx * wx + wy * wy)],
-        ]
-    )
+    R[0, 0] = 1.0 - b * (wy * wy + wz * wz)
+    R[0, 1] = -a * wz + b * wx * wy
+    R[0, 2] = a * wy + b * wx * wz
+    R[1, 0] = a * wz + b * wx * wy
+    R[1, 1] = 1.0 - b * (wx * wx + wz * wz)
+    R[1, 2] = -a * wx + b * wy * wz
+    R[2, 0] = -a * wy + b * wx * wz
+    R[2, 1] = a * wx + b * wy * wz
+    R[2, 2] = 1.0 - b * (wx * wx + wy * wy)
 
 
 def utheta_from_rotation(R: np.ndarray) -> np.ndarray:
@@ -87,25 +98,47 @@ def right_jacobian(utheta: np.ndarray) -> np.ndarray:
     paper's ``M`` (eq. 20, ``L_w^+``), with the sign of the first-order term that the camera
     frame requires.
     """
-    w = np.asarray(utheta, dtype=float)
-    theta = float(np.sqrt(w @ w))
-    W = skew(w)
-    if theta < 1e-5:
-        return np.eye(3) - 0.5 * W + (W @ W) / 6.0
-    a = (1.0 - np.cos(theta)) / theta**2
-    b = (theta - np.sin(theta)) / theta**3
-    return np.eye(3) - a * W + b * (W @ W)
+    J = np.empty((3, 3))
+    rotation_jacobian_into(float(utheta[0]), float(utheta[1]), float(utheta[2]), False, J)
+    return J
 
 
 def right_jacobian_inverse(utheta: np.ndarray) -> np.ndarray:
     """``J_r(uθ)^-1`` (3, 3): ``d(uθ)/dt = J_r^-1 ω`` (the IBVS ``L_w`` of Malis et al.)."""
-    w = np.asarray(utheta, dtype=float)
-    theta = float(np.sqrt(w @ w))
-    W = skew(w)
-    if theta < 1e-5:
-        return np.eye(3) + 0.5 * W + (W @ W) / 12.0
-    c = 1.0 / theta**2 - (1.0 + np.cos(theta)) / (2.0 * theta * np.sin(theta))
-    return np.eye(3) + 0.5 * W + c * (W @ W)
+    J = np.empty((3, 3))
+    rotation_jacobian_into(float(utheta[0]), float(utheta[1]), float(utheta[2]), True, J)
+    return J
+
+
+@njit(cache=True)
+def rotation_jacobian_into(wx: float, wy: float, wz: float, inverse: bool, J: np.ndarray) -> None:
+    """``J_r(uθ)`` or, with ``inverse``, ``J_r(uθ)^-1``, compiled, written into ``J`` (3, 3):
+    ``I + c1 [w]_x + c2 [w]_x²`` with ``c1 = -(1 - cos θ)/θ²``, ``c2 = (θ - sin θ)/θ³`` for
+    ``J_r`` and ``c1 = 1/2``, ``c2 = 1/θ² - (1 + cos θ)/(2 θ sin θ)`` for its inverse (their
+    series below ``θ = 1e-5``)."""
+    t2 = wx * wx + wy * wy + wz * wz
+    theta = math.sqrt(t2)
+    if inverse:
+        c1 = 0.5
+        if theta < 1e-5:
+            c2 = 1.0 / 12.0
+        else:
+            c2 = 1.0 / t2 - (1.0 + math.cos(theta)) / (2.0 * theta * math.sin(theta))
+    elif theta < 1e-5:
+        c1, c2 = -0.5, 1.0 / 6.0
+    else:
+        c1 = -(1.0 - math.cos(theta)) / t2
+        c2 = (theta - math.sin(theta)) / (t2 * theta)
+    # [w]_x² = w wᵀ - θ² I
+    J[0, 0] = 1.0 + c2 * (wx * wx - t2)
+    J[0, 1] = -c1 * wz + c2 * wx * wy
+    J[0, 2] = c1 * wy + c2 * wx * wz
+    J[1, 0] = c1 * wz + c2 * wx * wy
+    J[1, 1] = 1.0 + c2 * (wy * wy - t2)
+    J[1, 2] = -c1 * wx + c2 * wy * wz
+    J[2, 0] = -c1 * wy + c2 * wx * wz
+    J[2, 1] = c1 * wx + c2 * wy * wz
+    J[2, 2] = 1.0 + c2 * (wz * wz - t2)
 
 
 def velocity_jacobian(upsilon: np.ndarray, d_star: float = 1.0) -> np.ndarray:
@@ -132,48 +165,52 @@ def velocity_jacobian_inverse(upsilon: np.ndarray, d_star: float = 1.0) -> np.nd
 
 # -- batched forms (the timing law evaluates them at every sample) ---------------------------
 def rotations_from_utheta(utheta: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula for many vectors: ``uθ`` (N, 3) radians -> rotations (N, 3, 3).
-
-    The same map as :func:`rotation_from_utheta` (which the tests keep as its oracle)."""
-    w = np.asarray(utheta, dtype=float).reshape(-1, 3)
-    t2 = np.einsum("ij,ij->i", w, w)
-    theta = np.sqrt(t2)
-    small = theta < 1e-6
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - t2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(safe)) / np.where(small, 1.0, t2))
-    W = _skews(w)
-    return np.eye(3) + a[:, None, None] * W + b[:, None, None] * (W @ W)
+    """Rodrigues' formula for many vectors: ``uθ`` (N, 3) radians -> rotations (N, 3, 3)
+    (:func:`rodrigues_into` at each)."""
+    w = np.ascontiguousarray(utheta, dtype=float).reshape(-1, 3)
+    out = np.empty((len(w), 3, 3))
+    _rotations_into(w, out)
+    return out
 
 
 def right_jacobians(utheta: np.ndarray) -> np.ndarray:
     """:func:`right_jacobian` for many vectors: ``uθ`` (N, 3) -> ``J_r`` (N, 3, 3)."""
-    w = np.asarray(utheta, dtype=float).reshape(-1, 3)
-    t2 = np.einsum("ij,ij->i", w, w)
-    theta = np.sqrt(t2)
-    small = theta < 1e-5
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
-    b = np.where(small, 1.0 / 6.0 - t2 / 120.0, (safe - np.sin(safe)) / safe**3)
-    W = _skews(w)
-    return np.eye(3) - a[:, None, None] * W + b[:, None, None] * (W @ W)
+    w = np.ascontiguousarray(utheta, dtype=float).reshape(-1, 3)
+    out = np.empty((len(w), 3, 3))
+    _jacobians_into(w, out)
+    return out
 
 
 def camera_twists(upsilon: np.ndarray, upsilon_rate: np.ndarray, d_star: float = 1.0) -> np.ndarray:
     """``T_c = M(Υ) dΥ/dt`` (eq. 20) at many configurations: (N, 6) m/s and rad/s in the
     camera frame, for ``upsilon`` (N, 6), ``upsilon_rate`` (N, 6) 1/s and d* meters
     (:func:`velocity_jacobian` is the oracle)."""
-    U = np.asarray(upsilon, dtype=float).reshape(-1, 6)
-    Ud = np.asarray(upsilon_rate, dtype=float).reshape(-1, 6)
-    R = rotations_from_utheta(U[:, 3:])
-    v = d_star * np.einsum("nji,nj->ni", R, Ud[:, :3])  # d* R^T d(t/d*)/dt
-    w = np.einsum("nij,nj->ni", right_jacobians(U[:, 3:]), Ud[:, 3:])
-    return np.concatenate([v, w], axis=1)
+    U = np.ascontiguousarray(upsilon, dtype=float).reshape(-1, 6)
+    Ud = np.ascontiguousarray(upsilon_rate, dtype=float).reshape(-1, 6)
+    out = np.empty((len(U), 6))
+    _twists_into(U, Ud, float(d_star), out)
+    return out
 
 
-def _skews(w: np.ndarray) -> np.ndarray:
-    """``[w]_x`` for (N, 3) vectors: (N, 3, 3)."""
-    W = np.zeros((len(w), 3, 3))
-    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
-    return W
+@njit(cache=True)
+def _rotations_into(w: np.ndarray, out: np.ndarray) -> None:
+    for k in range(w.shape[0]):
+        rodrigues_into(w[k, 0], w[k, 1], w[k, 2], out[k])
+
+
+@njit(cache=True)
+def _jacobians_into(w: np.ndarray, out: np.ndarray) -> None:
+    for k in range(w.shape[0]):
+        rotation_jacobian_into(w[k, 0], w[k, 1], w[k, 2], False, out[k])
+
+
+@njit(cache=True)
+def _twists_into(U: np.ndarray, Ud: np.ndarray, d_star: float, out: np.ndarray) -> None:
+    """``out[k] = M(U[k]) Ud[k]``: ``d* R^T`` on the translation rate, ``J_r`` on uθ's."""
+    R, J = np.empty((3, 3)), np.empty((3, 3))
+    for k in range(U.shape[0]):
+        rodrigues_into(U[k, 3], U[k, 4], U[k, 5], R)
+        rotation_jacobian_into(U[k, 3], U[k, 4], U[k, 5], False, J)
+        for i in range(3):
+            out[k, i] = d_star * (R[0, i] * Ud[k, 0] + R[1, i] * Ud[k, 1] + R[2, i] * Ud[k, 2])
+            out[k, 3 + i] = J[i, 0] * Ud[k, 3] + J[i, 1] * Ud[k, 4] + J[i, 2] * Ud[k, 5]

@@ -500,3 +500,30 @@ def _plan_of(rec: Reconstruction, timed: _TimedPath, planning_ms: float) -> Plan
         method=found.method.json,
         warnings=(*rec.warnings, *found.warnings),
     )
+
+
+def warm_up() -> None:
+    """Load (or, the first time after an install, compile: a few seconds) the planner's
+    compiled code by planning a small problem with every barrier -- the service calls
+    this when a worker starts, so that no request pays for it.  Compiled code is cached on
+    disk (:mod:`.field_kernel`)."""
+    from .camera import Camera
+    from .parameterization import rotation_from_utheta
+
+    cam = Camera(fx=800.0, fy=800.0, cx=400.0, cy=300.0, width=800.0, height=600.0)
+    marks = np.array(
+        [[-0.2, -0.2, 0.0], [0.2, -0.2, 0.0], [0.2, 0.2, 0.0], [-0.2, 0.2, 0.0], [0.45, 0.0, 0.0]]
+    )
+    seen = []
+    for utheta, t in (([0.1, -0.2, 0.3], [0.15, -0.1, -1.6]), ([0.0, 0.0, 0.0], [0.0, 0.0, -1.5])):
+        px, _ = cam.project_pose(marks, rotation_from_utheta(np.array(utheta)), np.array(t))
+        seen.append(px.tolist())
+    plan(
+        {
+            "camera": cam.to_dict(),
+            "initial": seen[0],
+            "desired": seen[1],
+            "plane": [0, 1, 2, 3, 4],
+            "occlusions": [{"point": 4, "polygon": [0, 1, 2, 3], "min_distance": 5.0}],
+        }
+    )

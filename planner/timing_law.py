@@ -6,10 +6,10 @@ Two laws give the times of the path's samples (``LAWS``, :mod:`.timing_spec`):
   limits (:class:`~.timing_spec.TimingLimits`) -- camera speed and acceleration (linear
   through the estimate d̂*, angular), the image speed of every mark and the paper's path
   speed (one full step ε per frame period) -- starting and ending at rest.  It is computed
-  by toppra's reachability analysis (TOPP-RA, Pham & Pham 2018) on the path's own samples
-  as grid points; the splines are then clamped (zero velocity at both ends) and checked
-  densely, and the whole law is slowed down uniformly if interpolation overshot a limit
-  (:func:`limit_ratio`).  See ``docs/timing-law.md``.
+  by reachability analysis (TOPP-RA, Pham & Pham 2018, :mod:`.reachability`) on the
+  path's own samples as grid points; the splines are then clamped (zero velocity at both
+  ends) and checked densely, and the whole law is slowed down uniformly if interpolation
+  overshot a limit (:func:`limit_ratio`).  See ``docs/timing-law.md``.
 - ``"constant_speed"``: the paper's law.  Sample times are spaced in proportion to the
   camera displacement of each step:
 
@@ -42,7 +42,6 @@ import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any
 
 import numpy as np
 from scipy.interpolate import CubicSpline, PPoly
@@ -52,6 +51,7 @@ from .camera import Camera
 from .cost_model import UNLIMITED, Budget, check_samples, chunk_rows
 from .errors import PlanningFailed
 from .parameterization import camera_twists
+from .reachability import max_speed_profile
 from .timing_spec import BOUNDARIES, Boundary, PeakRates, TimingLimits, TimingReport, TimingSpec
 
 __all__ = [
@@ -77,7 +77,6 @@ __all__ = [
     "stretched",
     "stretched_peaks",
     "timing_law",
-    "warm_up",
     "within_limits",
 ]
 
@@ -186,13 +185,6 @@ def acceleration_polytope(k: int = 48) -> tuple[np.ndarray, float]:
     return d, float(np.abs(S @ d.T).max(axis=1).min()) - 5e-3
 
 
-def warm_up() -> None:
-    """Import the time-parameterization solver (toppra, ~0.8 s: it loads matplotlib) ahead
-    of the first plan -- the service calls this when a worker starts."""
-    import toppra.algorithm  # noqa: F401
-    import toppra.constraint  # noqa: F401
-
-
 def path_parameter(path: np.ndarray) -> np.ndarray:
     """Arc length ``σ_k`` (N,) of the piecewise-linear path (N, 6) in Υ units."""
     dU = np.linalg.norm(np.diff(np.asarray(path, dtype=float), axis=0), axis=1)
@@ -208,7 +200,7 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray, limits: TimingLim
     with ``x = σ̇²``, ``u = σ̈`` the twist is ``a(σ) σ̇`` and its rate ``a u + a' x``
     (``a = M(Υ) dΥ/dσ``, eq. 20), the image velocity ``(ds/dσ) σ̇``: the speed limits bound
     ``x``, the acceleration limits are linear in ``(u, x)`` (each norm ball written as the
-    polytope of :func:`acceleration_polytope` inside it) -- toppra's canonical linear form.
+    polytope of :func:`acceleration_polytope` inside it) -- TOPP-RA's canonical linear form.
     Then ``t(σ) = ∫ dσ / σ̇``, with ``σ̇`` the mean of its values at the ends of a grid
     interval.
     """
@@ -317,33 +309,13 @@ def _max_speed_profile(
     bounds: np.ndarray,
     x_max: np.ndarray,
 ) -> np.ndarray:
-    """``σ̇`` (G,) at the grid points, from rest to rest: TOPP-RA (toppra, the seidel
-    solver) on the constraint ``F (a u + a' x) <= g`` (rows ``F``, bounds ``g``) with
+    """``σ̇`` (G,) at the grid points, from rest to rest: TOPP-RA (:mod:`.reachability`) on
+    the constraint ``F (a u + a' x) <= g`` (rows ``F``, bounds ``g``) with
     ``0 <= x <= x_max``."""
-    import toppra
-    import toppra.algorithm
-    import toppra.constraint
-
-    xbound = np.stack([np.zeros(len(grid)), x_max], axis=1)
-
-    class _Limits(toppra.constraint.LinearConstraint):
-        def __init__(self) -> None:
-            super().__init__()
-            self.identical = True
-
-        def compute_constraint_params(
-            self, path: Any, gridpoints: np.ndarray, *args: Any, **kwargs: Any
-        ) -> tuple[np.ndarray | None, ...]:
-            return a, b, np.zeros_like(a), rows, bounds, None, xbound
-
-    class _Grid:  # the algorithm reads only the interval of the path parameter
-        path_interval = np.array([grid[0], grid[-1]])
-
-    algo = toppra.algorithm.TOPPRA([_Limits()], _Grid(), gridpoints=grid, solver_wrapper="seidel")
-    _, sd, _ = algo.compute_parameterization(0.0, 0.0)
+    sd = max_speed_profile(a @ rows.T, b @ rows.T, bounds, x_max, grid)
     if sd is None or not np.all(np.isfinite(sd)):
         raise ValueError("no parameterization of the path within the limits")
-    return np.maximum(np.asarray(sd, dtype=float), 0.0)
+    return sd
 
 
 def stretched(law: TimingLaw, k: float) -> TimingLaw:

@@ -6,7 +6,9 @@ The truth helpers use scipy's Rotation, never the planner's own rotation code.
 
 from __future__ import annotations
 
+import functools
 import json
+import math
 import shlex
 import socket
 import subprocess
@@ -84,6 +86,54 @@ def request_of(scene: dict, **overrides) -> dict:
     req = {k: scene[k] for k in ("camera", "initial", "desired", "plane", "occlusions")}
     req.update(overrides)
     return req
+
+
+@dataclass(frozen=True)
+class PlanSpeeds:
+    """In-process plan times on this machine, now: ``slow_s`` of :func:`slow_request` (the
+    best of 2) and ``fast_s`` of a quick plan (the median of 5).  The tests of what happens
+    at a time budget take their budget and their waits from these, never from a fixed
+    number of seconds: a plan's time scales with the machine and its load, their ratio
+    (hundreds) does not."""
+
+    fast_s: float
+    slow_s: float
+
+    @property
+    def budget_s(self) -> float:
+        """A budget the slow plan exceeds and the quick one keeps, by the same factor
+        (``sqrt(slow / fast)``, about 9 here)."""
+        return math.sqrt(self.fast_s * self.slow_s)
+
+
+def slow_request() -> dict:
+    """One of the slowest requests within every limit (``vsplan.scenes.stress``): 256 marks,
+    64 occlusion constraints of a 200-vertex polygon (~1 s on this 2-core machine)."""
+    from vsplan.scenes.stress import circle_request
+
+    return circle_request(step=1e-3)
+
+
+def quick_request() -> dict:
+    return request_of(load_scene("mixed-1-007"))
+
+
+@functools.cache
+def plan_speeds() -> PlanSpeeds:
+    from vsplan.planner import plan
+
+    def took(req: dict) -> float:
+        t0 = time.perf_counter()
+        plan(req)
+        return time.perf_counter() - t0
+
+    took(quick_request())  # loads the compiled code
+    fast = float(np.median([took(quick_request()) for _ in range(5)]))
+    slow = min(took(slow_request()) for _ in range(2))
+    # the property the budget tests rest on: not the machine's speed, the planner's ratio
+    # (about 80 here)
+    assert slow > 20 * fast, (slow, fast)
+    return PlanSpeeds(fast, slow)
 
 
 @pytest.fixture(params=SCENE_NAMES)

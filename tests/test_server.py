@@ -25,8 +25,11 @@ from conftest import (
     SCENE_NAMES,
     free_port,
     load_scene,
+    plan_speeds,
+    quick_request,
     request_of,
     scene_precision_px,
+    slow_request,
     start_serve,
     stop_serve,
     truth_of,
@@ -50,9 +53,11 @@ def server():
 
 @pytest.fixture(scope="module")
 def tight_server():
-    """``vsplan serve --workers 2`` with a ``BUDGET_S`` planning budget, for the tests of
-    what happens at the budget; yields its base URL."""
-    env = os.environ | {"VSPLAN_TIMEOUT_S": str(BUDGET_S), "VSPLAN_LOG_LEVEL": "warning"}
+    """``vsplan serve --workers 2`` with the planning budget of ``plan_speeds()`` (which
+    :func:`slow_request` exceeds and a quick plan keeps, both by a wide factor), for the
+    tests of what happens at the budget; yields its base URL."""
+    budget = plan_speeds().budget_s
+    env = os.environ | {"VSPLAN_TIMEOUT_S": f"{budget:.4f}", "VSPLAN_LOG_LEVEL": "warning"}
     proc, url = _start_serve(["--workers", "2"], env, subprocess.PIPE)
     yield url
     _stop(proc)
@@ -304,18 +309,9 @@ def test_domain_failure_is_422_with_reason(server, good):
     assert d["code"] == "planning_failed" and d["reason"] == "infeasible_endpoint"
 
 
-#: The server's time budget in these tests (VSPLAN_TIMEOUT_S) and the slack allowed on top
-#: of it for an answer (generous: the check must not depend on the machine's speed).
-BUDGET_S, SLACK_S = 2.0, 5.0
-
-
-def slow_request() -> dict:
-    """A request within every limit that takes far longer than the 2 s budget: paper-like
-    at a fine step with its occlusion constraint repeated 64 times (~2700 field steps, each
-    evaluating 64 polygons; the rescue NLP is above its size limit)."""
-    scene = load_scene("paper-like")
-    occ = scene["occlusions"] * (64 // len(scene["occlusions"]))
-    return request_of(scene, occlusions=occ, step=1e-3, max_iterations=100_000)
+#: The slack allowed on top of the budget for an answer (generous: the check must not
+#: depend on the machine's speed).
+SLACK_S = 5.0
 
 
 def test_timeout_is_503_and_the_worker_is_free_again(tight_server):
@@ -323,12 +319,12 @@ def test_timeout_is_503_and_the_worker_is_free_again(tight_server):
     t0 = time.perf_counter()
     r = _post(tight_server, slow)
     assert r.status_code == 503 and r.json()["detail"]["code"] == "timeout"
-    assert time.perf_counter() - t0 < BUDGET_S + SLACK_S
+    assert time.perf_counter() - t0 < plan_speeds().budget_s + SLACK_S
     with PlannerClient(tight_server) as c:
         with pytest.raises(PlanTimeout):
             c.plan_request(slow)
         # the workers plan again
-        assert c.plan_request(request_of(load_scene("mixed-1-007"))).method
+        assert c.plan_request(quick_request()).method
 
 
 def test_concurrent_clients_get_the_sequential_answers(server):
@@ -406,11 +402,11 @@ def test_cli_without_a_server_is_a_clear_error(tmp_path, capsys):
 
 
 def test_a_long_plan_does_not_block_the_event_loop(tight_server):
-    """While a worker plans (up to its 2 s budget), /health keeps answering at once."""
+    """While a worker plans (up to its budget), /health keeps answering at once."""
     slow = slow_request()
     with ThreadPoolExecutor(2) as pool:
         futures = [pool.submit(_post, tight_server, slow) for _ in range(2)]  # both busy
-        time.sleep(0.3)
+        time.sleep(plan_speeds().budget_s / 4)
         for _ in range(5):
             assert httpx.get(tight_server + "/health", timeout=5).status_code == 200
         assert all(f.result().status_code == 503 for f in futures)

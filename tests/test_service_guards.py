@@ -18,12 +18,18 @@ import httpx
 import pytest
 
 from vsplan.planner.errors import PlanningFailed
-from vsplan.scenes.stress import repeated_occlusions
 from vsplan.server import app as app_module
 from vsplan.server.app import GRACE_S, create_app
 from vsplan.server.settings import Settings
 
-from conftest import load_scene, request_of, start_serve, stop_serve
+from conftest import (
+    load_scene,
+    plan_speeds,
+    request_of,
+    slow_request,
+    start_serve,
+    stop_serve,
+)
 
 GOOD = request_of(load_scene("mixed-1-007"))
 
@@ -140,6 +146,7 @@ def _post_bytes(body: dict) -> bytes:
 
 
 def test_a_plan_whose_client_hangs_up_is_cancelled(tmp_path):
+    running = plan_speeds().slow_s / 2  # (measured before the server competes for the cores)
     log = tmp_path / "serve.log"
     env = {k: v for k, v in os.environ.items() if not k.startswith("VSPLAN_")}
     env |= {
@@ -150,8 +157,8 @@ def test_a_plan_whose_client_hangs_up_is_cancelled(tmp_path):
     with log.open("w") as err:
         proc, url = start_serve(["--workers", "1"], env, stderr=err)
         try:
-            s = _send(url, _post_bytes(repeated_occlusions("occlusion-3-013", 1e-3)))
-            time.sleep(0.5)
+            s = _send(url, _post_bytes(slow_request()))
+            time.sleep(running)  # the plan is running
             s.close()
             r = httpx.post(url + "/plan", json=GOOD, timeout=120)
             assert r.status_code == 200
@@ -169,10 +176,16 @@ def test_a_parked_pipelined_request_does_not_close_the_running_ones_connection()
     """Regression: the second request's body timer ran while it was parked behind the
     first (uvicorn pauses reading), and closed the connection under the first's answer."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("VSPLAN_")}
-    env |= {"VSPLAN_TIMEOUT_S": "3", "VSPLAN_BODY_TIMEOUT_S": "1", "VSPLAN_LOG_LEVEL": "warning"}
+    # the first plan runs past its budget (a 503), and the parked body's timer is shorter
+    budget = plan_speeds().budget_s
+    env |= {
+        "VSPLAN_TIMEOUT_S": f"{budget:.4f}",
+        "VSPLAN_BODY_TIMEOUT_S": f"{budget / 3:.4f}",
+        "VSPLAN_LOG_LEVEL": "warning",
+    }
     proc, url = start_serve(["--workers", "1"], env)
     try:
-        slow = _post_bytes(repeated_occlusions("occlusion-3-013", 1e-3))  # ~3.5 s: a 503
+        slow = _post_bytes(slow_request())
         parked = (
             b"POST /plan HTTP/1.1\r\nHost: x\r\ncontent-type: application/json\r\n"
             b'content-length: 100\r\n\r\n{"camera"'

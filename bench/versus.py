@@ -1,0 +1,119 @@
+"""Planning time of this checkout against another one, side by side in one run.
+
+    python bench/versus.py --other /path/to/other/checkout/.venv/bin/python [--repeat 5]
+
+The same requests -- the 16 shipped scenes; generated ``mixed``, ``hard`` and ``occlusion``
+scenes (``--scenes`` each, seed 1); generated occlusion scenes with 1 px of noise on the
+initial image (``noise_px: 1``, seed 2) -- are written to a file, and each interpreter
+times ``plan(request)`` (the whole call: validation, reconstruction, field, timing law
+and its checks; default options) on every one, ``--repeat`` times after one warm-up, in a
+process of its own.  The two alternate, ``--rounds`` times each, so that a change of the
+machine's load falls on both.  Prints p50 / p90 / p99 per set and interpreter, and the
+ratios other / this.  The plans are compared too: how many agree within 1e-9 px.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from vsplan.scenes import load, names, planner_view
+from vsplan.scenes.generator import generate
+
+#: Run by each interpreter: times plan() on the requests of a file, writes times and plans.
+WORKER = r"""
+import json, sys, time
+import numpy as np
+from vsplan.planner import plan
+from vsplan.planner.errors import PlanningError
+sets = json.load(open(sys.argv[1]))
+repeat = int(sys.argv[2])
+out = {}
+for name, reqs in sets.items():
+    times, plans = [], []
+    for req in reqs:
+        try:
+            p = plan(req)
+            plans.append(np.asarray(p.features).tolist())
+        except PlanningError as exc:
+            plans.append(exc.to_dict().get("reason") or exc.to_dict()["code"])
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            try:
+                plan(req)
+            except PlanningError:
+                pass
+            times.append((time.perf_counter() - t0) * 1e3)
+    out[name] = {"times": times, "plans": plans}
+json.dump(out, open(sys.argv[3], "w"))
+"""
+
+
+def request_sets(count: int) -> dict[str, list[dict]]:
+    sets = {"shipped": [planner_view(load(n)) for n in names()]}
+    for kind in ("mixed", "hard", "occlusion"):
+        sets[kind] = [planner_view(s) for s in generate(count, 1, kind)]
+    rng = np.random.default_rng(2)
+    noisy = []
+    for s in generate(count, 2, "occlusion"):
+        v = planner_view(s)
+        v["initial"] = (
+            np.asarray(v["initial"]) + rng.normal(0, 1.0, (len(v["initial"]), 2))
+        ).tolist()
+        v["noise_px"] = 1.0
+        noisy.append(v)
+    sets["occlusion, 1 px noise"] = noisy
+    return sets
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--other", required=True, help="the other checkout's Python interpreter")
+    ap.add_argument("--scenes", type=int, default=30)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=2)
+    args = ap.parse_args()
+    sets = request_sets(args.scenes)
+    runs: dict[str, list[dict]] = {"this": [], "other": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        req_file = Path(tmp) / "requests.json"
+        req_file.write_text(json.dumps(sets))
+        script = Path(tmp) / "worker.py"
+        script.write_text(WORKER)
+        for r in range(args.rounds):
+            for who, python in (("other", args.other), ("this", sys.executable)):
+                out = Path(tmp) / f"{who}-{r}.json"
+                subprocess.run(
+                    [python, str(script), str(req_file), str(args.repeat), str(out)],
+                    check=True,
+                    cwd=tmp,
+                )
+                runs[who].append(json.loads(out.read_text()))
+                print(f"round {r + 1}: {who} done", flush=True)
+    print(f"\n{'set':24s} {'':>6s} {'p50 ms':>8s} {'p90 ms':>8s} {'p99 ms':>8s}")
+    for name in sets:
+        stats = {}
+        for who in ("other", "this"):
+            t = np.concatenate([run[name]["times"] for run in runs[who]])
+            stats[who] = np.percentile(t, [50, 90, 99])
+            print(f"{name:24s} {who:>6s} " + " ".join(f"{v:8.2f}" for v in stats[who]))
+        ratio = stats["other"] / stats["this"]
+        print(f"{name:24s} {'ratio':>6s} " + " ".join(f"{v:7.1f}x" for v in ratio))
+        a, b = runs["other"][0][name]["plans"], runs["this"][0][name]["plans"]
+        same = sum(
+            (x == y)
+            if isinstance(x, str) or isinstance(y, str)
+            else (np.shape(x) == np.shape(y) and float(np.max(np.abs(np.subtract(x, y)))) <= 1e-9)
+            for x, y in zip(a, b, strict=True)
+        )
+        print(f"{'':24s} plans equal within 1e-9 px (or the same failure): {same}/{len(a)}")
+
+
+if __name__ == "__main__":
+    main()

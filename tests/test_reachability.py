@@ -1,0 +1,109 @@
+"""The compiled TOPP-RA (``planner/reachability.py``) against closed forms, its own
+constraints, and toppra (the reference implementation, a test dependency)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import toppra.algorithm
+import toppra.constraint
+
+import vsplan.planner.timing_law as TL
+from vsplan.planner.pipeline import plan
+from vsplan.planner.reachability import max_speed_profile
+from vsplan.scenes import load, planner_view
+
+
+def _double_integrator(L: float, n: int, acc: float, v_max: float, rng=None):
+    """σ̈ within ±acc, σ̇ <= v_max along [0, L] on a grid of n points (uneven with rng)."""
+    if rng is None:
+        grid = np.linspace(0.0, L, n)
+    else:
+        grid = np.concatenate([[0.0], np.sort(rng.uniform(0, L, n - 2)), [L]])
+    A = np.tile([1.0, -1.0], (n, 1))  # u <= acc, -u <= acc
+    B = np.zeros((n, 2))
+    g = np.array([acc, acc])
+    return A, B, g, np.full(n, v_max**2), grid
+
+
+@pytest.mark.parametrize("uneven", [False, True])
+@pytest.mark.parametrize("v_max", [0.5, 100.0])
+def test_a_double_integrator_gets_the_bang_bang_profile(uneven, v_max):
+    # x = σ̇² is exactly 2 acc σ under full acceleration (x_{i+1} = x_i + 2 Δ u is exact for a
+    # constant u): the time-optimal profile is min(2 acc σ, v_max², 2 acc (L - σ)) at the grid
+    # points
+    L, acc = 2.0, 0.7
+    A, B, g, x_max, grid = _double_integrator(
+        L, 201, acc, v_max, np.random.default_rng(1) if uneven else None
+    )
+    sd = max_speed_profile(A, B, g, x_max, grid)
+    want = np.sqrt(np.minimum.reduce([2 * acc * grid, x_max, 2 * acc * (L - grid)]))
+    # (exact on an uneven grid too: full braking from the end reaches 2 acc (L - σ_i) exactly)
+    np.testing.assert_allclose(sd, want, rtol=1e-9, atol=1e-12)
+
+
+def test_the_profile_keeps_every_constraint_and_starts_and_ends_at_rest():
+    rng = np.random.default_rng(5)
+    n, m = 150, 24
+    grid = np.cumsum(np.r_[0.0, rng.uniform(0.01, 0.05, n - 1)])
+    A = rng.normal(size=(n, m))
+    B = rng.normal(size=(n, m))
+    g = rng.uniform(0.5, 2.0, m)
+    x_max = rng.uniform(0.5, 2.0, n)
+    sd = max_speed_profile(A, B, g, x_max, grid)
+    assert sd is not None
+    x = sd**2
+    u = np.diff(x) / (2 * np.diff(grid))
+    assert x[0] == 0.0 and x[-1] <= 1e-12
+    assert np.all(x <= x_max * (1 + 1e-9))
+    lhs = A[:-1] * u[:, None] + B[:-1] * x[:-1, None]
+    assert np.all(lhs <= g * (1 + 1e-9) + 1e-12)
+
+
+def test_a_start_at_rest_outside_the_constraints_has_no_profile():
+    A, B, g, x_max, grid = _double_integrator(1.0, 20, 1.0, 1.0)
+    B[:, 0] = 1.0
+    g = np.array([-0.1, 1.0])  # u + x <= -0.1: not even u = 0 at rest
+    assert max_speed_profile(A, B, g, x_max, grid) is None
+
+
+def _toppra_profile(grid, a, b, rows, bounds, x_max):
+    xbound = np.stack([np.zeros(len(grid)), x_max], axis=1)
+
+    class _Limits(toppra.constraint.LinearConstraint):
+        def __init__(self):
+            super().__init__()
+            self.identical = True
+
+        def compute_constraint_params(self, path, gridpoints, *args, **kwargs):
+            return a, b, np.zeros_like(a), rows, bounds, None, xbound
+
+    class _Grid:
+        path_interval = np.array([grid[0], grid[-1]])
+
+    algo = toppra.algorithm.TOPPRA([_Limits()], _Grid(), gridpoints=grid, solver_wrapper="seidel")
+    return algo.compute_parameterization(0.0, 0.0)[1]
+
+
+@pytest.mark.parametrize("name", ["paper-like", "hard-2-001", "occlusion-3-006", "mixed-1-003"])
+def test_the_rest_to_rest_profile_is_toppras(name, monkeypatch):
+    seen = []
+    real = TL._max_speed_profile
+
+    def spy(*args):
+        seen.append(args)
+        return real(*args)
+
+    monkeypatch.setattr(TL, "_max_speed_profile", spy)
+    plan(planner_view(load(name)))
+    grid, a, b, rows, bounds, x_max = seen[0]
+    mine = real(grid, a, b, rows, bounds, x_max)
+    ref = _toppra_profile(grid, a, b, rows, bounds, x_max)
+    # toppra solves each step's LP to a tolerance (its seidel solver); the exact polygons give
+    # the same profile to a few 1e-7 of its peak, and the same duration to 1e-6
+    assert np.max(np.abs(mine - ref)) <= 5e-5 * ref.max()
+
+    def duration(sd):
+        return float(np.sum(np.diff(grid) / (0.5 * (sd[1:] + sd[:-1]))))
+
+    assert duration(mine) == pytest.approx(duration(ref), rel=1e-6)
