@@ -10,6 +10,9 @@ RUN chown vsplan:vsplan /home/vsplan/app
 USER vsplan
 # the service and the planner, without the test tools (the README's first command adds them)
 RUN python3 -m venv .venv && .venv/bin/pip install .
+# the planner's compiled code into the image (numba's disk cache), so that no container
+# start compiles it (~30 s)
+RUN .venv/bin/python -c "from vsplan.planner.pipeline import warm_up; warm_up()"
 ENV PATH="/home/vsplan/app/.venv/bin:${PATH}" VSPLAN_HOST=0.0.0.0 VSPLAN_PORT=8000
 
 EXPOSE 8000

@@ -1,6 +1,11 @@
 """Planning time of this checkout against another one, side by side in one run.
 
     python bench/versus.py --other /path/to/other/checkout/.venv/bin/python [--repeat 5]
+    python bench/versus.py --other ... --simulate   # the simulator instead
+
+With ``--simulate``: the wall time of one open-loop episode (the paper's tracking law on
+the simulated UR5, the plan included) of each shipped scene, ``--repeat`` times, and the
+real-time factor (episode duration over wall time).
 
 The same requests -- the 16 shipped scenes; generated ``mixed``, ``hard`` and ``occlusion``
 scenes (``--scenes`` each, seed 1); generated occlusion scenes with 1 px of noise on the
@@ -55,6 +60,60 @@ json.dump(out, open(sys.argv[3], "w"))
 """
 
 
+#: With --simulate: the open-loop episode of each shipped scene (older checkouts: the
+#: servoing module's old place, and open loop their only mode).
+SIM_WORKER = r"""
+import json, sys, time
+try:
+    from vsplan.control.robot.servoing import simulate_scene
+    kw = {"closed_loop": False}
+except ImportError:
+    from vsplan.control.servoing import simulate_scene
+    kw = {}
+from vsplan.scenes import load, names
+repeat = int(sys.argv[2])
+out = {}
+for name in names():
+    scene = load(name)
+    simulate_scene(scene, **kw)
+    walls, duration = [], 0.0
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        run = simulate_scene(scene, **kw)
+        walls.append(time.perf_counter() - t0)
+        m = run.episode.metrics
+        duration = (m if isinstance(m, dict) else m.to_dict())["duration_s"]
+    out[name] = {"times": [w * 1e3 for w in walls], "duration_s": duration}
+json.dump({"simulate": out}, open(sys.argv[3], "w"))
+"""
+
+
+def simulate_table(runs: dict[str, list[dict]]) -> None:
+    """Per scene: the median wall time of each interpreter, their ratio, the real-time
+    factors; then the medians over the scenes."""
+    head = ("scene", "other s", "this s", "ratio", "RT other", "RT this")
+    print("\n{:18s} {:>8s} {:>8s} {:>6s} {:>9s} {:>8s}".format(*head))
+    ratios, rt = [], {"other": [], "this": []}
+    for name in runs["this"][0]["simulate"]:
+        med = {
+            who: float(np.median(np.concatenate([r["simulate"][name]["times"] for r in runs[who]])))
+            / 1e3
+            for who in ("other", "this")
+        }
+        dur = {who: runs[who][0]["simulate"][name]["duration_s"] for who in ("other", "this")}
+        for who in rt:
+            rt[who].append(dur[who] / med[who])
+        ratios.append(med["other"] / med["this"])
+        print(
+            f"{name:18s} {med['other']:8.3f} {med['this']:8.3f} {ratios[-1]:5.1f}x "
+            f"{rt['other'][-1]:8.0f}x {rt['this'][-1]:7.0f}x"
+        )
+    print(
+        f"{'median':18s} {'':8s} {'':8s} {np.median(ratios):5.1f}x "
+        f"{np.median(rt['other']):8.0f}x {np.median(rt['this']):7.0f}x"
+    )
+
+
 def request_sets(count: int) -> dict[str, list[dict]]:
     sets = {"shipped": [planner_view(load(n)) for n in names()]}
     for kind in ("mixed", "hard", "occlusion"):
@@ -78,14 +137,15 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=30)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--simulate", action="store_true", help="time the simulator instead")
     args = ap.parse_args()
-    sets = request_sets(args.scenes)
+    sets = {} if args.simulate else request_sets(args.scenes)
     runs: dict[str, list[dict]] = {"this": [], "other": []}
     with tempfile.TemporaryDirectory() as tmp:
         req_file = Path(tmp) / "requests.json"
         req_file.write_text(json.dumps(sets))
         script = Path(tmp) / "worker.py"
-        script.write_text(WORKER)
+        script.write_text(SIM_WORKER if args.simulate else WORKER)
         for r in range(args.rounds):
             for who, python in (("other", args.other), ("this", sys.executable)):
                 out = Path(tmp) / f"{who}-{r}.json"
@@ -96,6 +156,9 @@ def main() -> None:
                 )
                 runs[who].append(json.loads(out.read_text()))
                 print(f"round {r + 1}: {who} done", flush=True)
+    if args.simulate:
+        simulate_table(runs)
+        return
     print(f"\n{'set':24s} {'':>6s} {'p50 ms':>8s} {'p90 ms':>8s} {'p99 ms':>8s}")
     for name in sets:
         stats = {}

@@ -23,6 +23,7 @@ One entry point, :func:`plan`, from a :class:`PlanRequest` (or its JSON form) to
 ``timing_law``            sample times, C2 splines (§4, eq. 23), the splines checked
 ``request``               the request: strict JSON, fields, defaults, the one validator
 ``cost_model``            the work limits of a request and its time budget
+``jit``                   numba's compiler, its disk cache keyed on every compiled module
 ``pipeline``              ``plan()``: reconstruct -> path -> timing law, in order
 ``response``              the response: ``Plan``, ``Diagnostics`` and their JSON
 ========================  ==========================================================

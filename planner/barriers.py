@@ -22,9 +22,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from .errors import PlanningFailed
+from .jit import njit
 
 
 @dataclass(frozen=True)
@@ -163,6 +163,8 @@ class OcclusionGeometry:
         #: constraint k owns the edges ``bounds[k]:bounds[k + 1]``
         self.bounds = np.array([*starts, len(pt)], dtype=np.int64)
         self.zeta = np.array([c.min_distance for c in self.constraints], dtype=float)
+        #: the largest mark index of any constraint (-1 without constraints)
+        self.top_mark = int(max([*pt, *ea, *eb], default=-1))
 
     def __len__(self) -> int:
         return len(self.constraints)
@@ -176,15 +178,27 @@ class OcclusionGeometry:
         K = len(self.constraints)
         if not K:
             return np.zeros(px.shape[:-2] + (0,))
+        self._check_marks(px)
         flat = np.ascontiguousarray(px.reshape((-1,) + px.shape[-2:]))
         out = np.empty((len(flat), K))
         _distances_into(flat, self.pt, self.ea, self.eb, self.bounds, out)
         return out.reshape(px.shape[:-2] + (K,))
 
+    def _check_marks(self, px: np.ndarray) -> None:
+        """Every constraint's marks are among the (..., n, 2) pixels (the compiled distance
+        does not check its indices)."""
+        n = px.shape[-2] if px.ndim >= 2 else 0
+        if px.ndim < 2 or px.shape[-1] != 2 or self.top_mark >= n:
+            raise ValueError(
+                f"pixels (..., n, 2) with n > {self.top_mark} expected (the constraints' "
+                f"largest mark), got {px.shape}"
+            )
+
     def _nearest_edges(self, px: np.ndarray) -> list[tuple[float, int, float, float, float]]:
         """Per constraint, in one image (n, 2): ``(signed distance, nearest edge, τ,
         offset x, offset y)`` (:func:`nearest_edge`)."""
         p = np.ascontiguousarray(px, dtype=float)
+        self._check_marks(p)
         b = self.bounds
         return [
             nearest_edge(p, self.pt, self.ea, self.eb, b[k], b[k + 1])

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from .errors import InvalidInput, finite_number, show_names
+from .jit import njit
 
 #: Bound on every intrinsic and image dimension (pixels); beyond it floats lose the geometry.
 MAX_PIXELS = 1e6
@@ -34,10 +34,10 @@ def to_camera_frame(
 ) -> np.ndarray:
     """Marks in the camera frame: ``X_c = *R_c^T (X* - *t_c)``, row-wise.
 
-    points: (n, 3) in ``F*`` (any length unit: meters, or scaled by ``d*``); rotation
-    ``*R_c`` (3, 3) or (N, 3, 3); translation ``*t_c`` (3,) or (N, 3), the unit of
-    ``points``.  Returns (n, 3), or (N, n, 3) for N poses.  Raises ``ValueError`` when
-    the rotations and translations do not pair up.
+    points: (n, 3) (or one point (3,)) in ``F*`` (any length unit: meters, or scaled by
+    ``d*``); rotation ``*R_c`` (3, 3) or (N, 3, 3); translation ``*t_c`` (3,) or (N, 3), the
+    unit of ``points``.  Returns (n, 3) (or (3,)), or (N, n, 3) (or (N, 3)) for N poses.
+    Raises ``ValueError`` when the rotations and translations do not pair up.
     """
     P = np.asarray(points, dtype=float)
     R = np.asarray(rotation, dtype=float)
@@ -47,12 +47,14 @@ def to_camera_frame(
             f"rotation (3, 3) or (N, 3, 3) with translation (3,) or (N, 3) "
             f"expected, got {R.shape} and {t.shape}"
         )
-    out = np.empty(R.shape[:-2] + P.shape)
+    if P.shape[-1:] != (3,) or P.ndim > 2:
+        raise ValueError(f"points (n, 3) or (3,) expected, got {P.shape}")
+    Pc = np.ascontiguousarray(P.reshape(-1, 3))
     R3 = np.ascontiguousarray(R.reshape(-1, 3, 3))
     t3 = np.ascontiguousarray(t.reshape(-1, 3))
-    Pc = np.ascontiguousarray(P)
-    _frames_into(Pc, R3, t3, out.reshape(len(R3), len(P), 3))
-    return out
+    out = np.empty((len(R3), len(Pc), 3))
+    _frames_into(Pc, R3, t3, out)
+    return out.reshape(R.shape[:-2] + P.shape)
 
 
 @njit(cache=True)

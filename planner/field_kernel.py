@@ -11,13 +11,15 @@ kernel's own compiled functions (:func:`~.parameterization.rodrigues_into`,
 :func:`~.interaction_matrix.blocks_into`, :func:`~.interaction_matrix.feature_jacobian_into`).
 
 The walk runs in chunks: it returns to Python every ``BUDGET_CHECK_EVERY`` steps (the time
-budget), when its sample buffers are full (they grow) and when it ends.  The slow reference
-of the same rules in numpy is kept in ``tests/field_reference.py`` as the oracle of this
-module (``tests/test_field_kernel.py``).
+budget), when its sample buffers are full (they grow), when it needs more of the escape's
+random directions (drawn in Python from the seeded generator, in order) and when it ends.
+The slow reference of the same rules in numpy is kept in ``tests/field_reference.py`` as
+the oracle of this module (``tests/test_field_kernel.py``).
 
-Compiled code is cached on disk (numba's ``cache=True``): a process loads it in
-milliseconds; the first process after an install compiles it (:func:`warm_up`, which
-``vsplan serve`` and the image build run, takes a few seconds then).
+Compiled code is cached on disk (:mod:`.jit`): a process loads it in about half a second;
+the first process after an install or a change compiles it (about 30-40 s on 2 cores):
+``vsplan serve`` does that once, in a process of its own, before its workers start
+(:func:`~.pipeline.warm_up`), and the Dockerfile at the image's build.
 """
 
 from __future__ import annotations
@@ -25,11 +27,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from .barriers import nearest_edge, occlusion_distances_into
 from .camera import frame_into, project_into
 from .interaction_matrix import blocks_into, feature_jacobian_into
+from .jit import njit
 from .parameterization import rodrigues_into, rotation_jacobian_into
 
 #: Attraction modes (the ``mode`` of the walk's state).

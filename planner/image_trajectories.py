@@ -14,9 +14,9 @@ checks the equivalence with the homography form of eqs. 13-15 independently.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from .camera import Camera, frame_into, project_into, to_camera_frame
+from .jit import njit
 from .parameterization import rodrigues_into, rotation_from_utheta
 
 

@@ -9,9 +9,9 @@ camera velocity in the current camera frame (m/s, rad/s).  With ``ρ_j = Z_j/d*`
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from .camera import Camera
+from .jit import njit
 from .parameterization import right_jacobian, rotation_from_utheta
 
 
@@ -27,12 +27,15 @@ def interaction_blocks(
     m = camera.normalize(pixels) if normalized is None else normalized
     m = np.ascontiguousarray(m, dtype=float)
     n = len(m)
+    if m.shape != (n, 2):
+        raise ValueError(f"pixels (n, 2) expected, got {np.shape(pixels)}")
+    r = np.ascontiguousarray(np.broadcast_to(np.asarray(rho, dtype=float), (n,)))
     S, Q = np.empty((2 * n, 3)), np.empty((2 * n, 3))
-    blocks_into(m, np.ascontiguousarray(rho, dtype=float), camera.fx, camera.fy, camera.skew, S, Q)
+    blocks_into(m, r, camera.fx, camera.fy, camera.skew, S, Q)
     return S, Q
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def blocks_into(
     m: np.ndarray, rho: np.ndarray, fx: float, fy: float, sk: float, S: np.ndarray, Q: np.ndarray
 ) -> None:

@@ -78,6 +78,10 @@ class FieldSettings:
     budget: Budget = UNLIMITED
     max_samples: int | None = None
 
+    def __post_init__(self) -> None:
+        if self.max_samples is not None and self.max_samples < 0:
+            raise ValueError(f"max_samples must be None or >= 0, got {self.max_samples}")
+
 
 @dataclass(frozen=True)
 class CameraPath:

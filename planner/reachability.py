@@ -19,11 +19,12 @@ implementation, is this module's oracle in ``tests/test_reachability.py``).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
-#: Relative slack of the controllable sets against rounding (an empty set is one whose
-#: bounds cross by more than this times their scale).
-SLACK = 1e-9
+from .jit import njit
+
+#: Relative slack of the controllable sets against rounding: an empty set is one whose
+#: bounds cross by more than this times their scale (the largest ``x_max``).
+SLACK = 1e-12
 
 
 @njit(cache=True)
@@ -40,8 +41,14 @@ def _clip(pu, px, n, a, b, c, qu, qx):
             qu[m], qx[m] = uk, xk
             m += 1
         if (fk < 0.0 < fj) or (fj < 0.0 < fk):
-            s = fk / (fk - fj)
-            qu[m], qx[m] = uk + s * (uj - uk), xk + s * (xj - xk)
+            # from the vertex nearer the line (the smaller |f|): its error is eps times the
+            # distance to the crossing, not to a far vertex of the box
+            if abs(fk) <= abs(fj):
+                s = fk / (fk - fj)
+                qu[m], qx[m] = uk + s * (uj - uk), xk + s * (xj - xk)
+            else:
+                s = fj / (fj - fk)
+                qu[m], qx[m] = uj + s * (uk - uj), xj + s * (xk - xj)
             m += 1
     return m
 
@@ -83,13 +90,14 @@ def controllable_sets(A, B, g, x_max, grid):
     point, g (m,) the ``γ``, x_max (G,), grid (G,) ``σ_i``.  A row of NaN from the first
     empty set on (going backwards)."""
     G = len(grid)
+    scale = max(x_max.max(), 1e-300)
     K = np.full((G, 2), np.nan)
     K[G - 1, 0], K[G - 1, 1] = 0.0, 0.0
     for i in range(G - 2, -1, -1):
         lo, hi = _controllable(
             A[i], B[i], g, x_max[i], grid[i + 1] - grid[i], K[i + 1, 0], K[i + 1, 1]
         )
-        if lo > hi + SLACK * max(1.0, abs(hi)):
+        if lo > hi + SLACK * scale:
             return K
         K[i, 0], K[i, 1] = lo, max(lo, hi)
     return K
@@ -118,14 +126,29 @@ def max_speed_profile(
     A: np.ndarray, B: np.ndarray, g: np.ndarray, x_max: np.ndarray, grid: np.ndarray
 ) -> np.ndarray | None:
     """``σ̇`` (G,) at the grid points, from rest to rest, under ``A u + B x <= g`` (A, B
-    (G, m), g (m,)) and ``0 <= x <= x_max`` (G,); None when no such motion exists (a
-    controllable set is empty, or the start at rest is not in ``K_0``)."""
+    (G, m), g (m,)) and ``0 <= x <= x_max`` (G,) on the strictly increasing grid (G,);
+    None when no such motion exists (a controllable set is empty, or the start at rest is
+    not in ``K_0``).  Raises ``ValueError`` for inconsistent shapes, a grid that is not
+    strictly increasing, non-finite constraints or a negative ``x_max``."""
     A = np.ascontiguousarray(A, dtype=float)
     B = np.ascontiguousarray(B, dtype=float)
     g = np.ascontiguousarray(g, dtype=float)
     x_max = np.ascontiguousarray(x_max, dtype=float)
     grid = np.ascontiguousarray(grid, dtype=float)
+    G = len(grid)
+    if grid.ndim != 1 or G < 2 or A.shape != B.shape or A.shape != (G, len(g)) or g.ndim != 1:
+        raise ValueError(
+            f"grid (G,) with G >= 2, A and B (G, m), g (m,) expected, got grid {grid.shape}, "
+            f"A {A.shape}, B {B.shape}, g {g.shape}"
+        )
+    if x_max.shape != (G,):
+        raise ValueError(f"x_max ({G},) expected, got {x_max.shape}")
+    if not (np.diff(grid) > 0).all():
+        raise ValueError("the grid must be strictly increasing")
+    arrays = (A, B, g, x_max, grid)
+    if not all(np.isfinite(a).all() for a in arrays) or (x_max < 0).any():
+        raise ValueError("the constraints must be finite and x_max >= 0")
     K = controllable_sets(A, B, g, x_max, grid)
-    if np.isnan(K).any() or K[0, 0] > SLACK * max(1.0, K[0, 1]):
+    if np.isnan(K).any() or K[0, 0] > SLACK * max(float(x_max.max()), 1e-300):
         return None
     return np.sqrt(forward_pass(A, B, g, grid, K))

@@ -18,7 +18,7 @@ lasts one frame period ``T``, so a constant ``ε`` gives ``t_k = k T`` as in the
 recurrence printed after eq. 22, ``Δt_{k+1} = (ε_k/ε_{k+1}) Δt_k``, is inverted: it would
 make long steps short; see ``docs/paper-notes.md``.)
 
-The splines are scipy ``CubicSpline`` objects, i.e. ``PPoly`` with coefficients
+The splines are scipy ``PPoly`` objects (:func:`interpolating_spline`) with coefficients
 ``c (4, N-1, m)``: on ``[t_i, t_{i+1}]``, ``s(t) = Σ_k c[k, i] (t - t_i)^(3-k)`` (local
 variable).  ``boundary="natural"`` (zero second derivative at both ends, the paper's
 choice) or ``"clamped"`` (zero velocity at both ends: the robot starts and stops at rest).
@@ -50,6 +50,7 @@ from .barriers import OcclusionConstraint, OcclusionGeometry, border_clearances
 from .camera import Camera
 from .cost_model import UNLIMITED, Budget, check_samples, chunk_rows
 from .errors import PlanningFailed
+from .jit import njit
 from .parameterization import camera_twists
 from .reachability import max_speed_profile
 from .timing_spec import BOUNDARIES, Boundary, PeakRates, TimingLimits, TimingReport, TimingSpec
@@ -68,6 +69,7 @@ __all__ = [
     "bernstein_bounds",
     "check_splines",
     "feasible_timing",
+    "interpolating_spline",
     "limit_ratio",
     "path_parameter",
     "peak_rates",
@@ -103,7 +105,7 @@ class TimingLaw:
     """``s*(t)`` and ``ρ(t)`` (eq. 23): ``features`` is a cubic spline of (2n,) pixels
     ``[u1, v1, u2, v2, ...]``, ``rho`` one of (n,) ``Z/d*``; ``times`` (N,) seconds;
     ``camera`` one of the (6,) ``Υ(t)`` (when the path was given), for the limits.  The
-    splines are scipy ``CubicSpline`` objects, plain ``PPoly`` once :func:`stretched`."""
+    splines are scipy ``PPoly`` objects (:func:`interpolating_spline`)."""
 
     times: np.ndarray
     features: PPoly
@@ -134,14 +136,68 @@ def timing_law(
     t = np.asarray(times, dtype=float)
     F = np.asarray(features, dtype=float)
     s = F.reshape(len(F), -1)
-    bc = "natural" if boundary == "natural" else "clamped"
-    cam = None if path is None else CubicSpline(t, np.asarray(path, dtype=float), bc_type=bc)
+    cam = None if path is None else interpolating_spline(t, path, boundary)
     return TimingLaw(
         times=t,
-        features=CubicSpline(t, s, bc_type=bc),
-        rho=CubicSpline(t, np.asarray(rho, dtype=float), bc_type=bc),
+        features=interpolating_spline(t, s, boundary),
+        rho=interpolating_spline(t, rho, boundary),
         camera=cam,
     )
+
+
+def interpolating_spline(x: np.ndarray, y: np.ndarray, boundary: Boundary) -> PPoly:
+    """The C2 cubic spline through ``(x_i, y_i)``: x (N,) strictly increasing, y (N, m);
+    ``boundary`` ``"natural"`` (zero second derivative at both ends) or ``"clamped"`` (zero
+    first derivative).  The same spline as scipy's ``CubicSpline(x, y, bc_type=boundary)``
+    (its oracle in the tests), as a ``PPoly`` (coefficients ``c (4, N-1, m)``), from a
+    compiled tridiagonal solve of the knot slopes."""
+    X = np.ascontiguousarray(x, dtype=float)
+    Y = np.ascontiguousarray(np.asarray(y, dtype=float).reshape(len(X), -1))
+    c = np.empty((4, len(X) - 1, Y.shape[1]))
+    _spline_coefficients(X, Y, boundary == "natural", c)
+    return PPoly.construct_fast(c.reshape((4, len(X) - 1) + np.shape(y)[1:]), X, True, 0)
+
+
+@njit(cache=True)
+def _spline_coefficients(x, y, natural, c):
+    """Coefficients ``c`` (4, N-1, m) of the C2 cubic through the knots: the slopes ``d``
+    solve, at every interior knot ``i``, ``Δ_i d_{i-1} + 2 (Δ_{i-1} + Δ_i) d_i +
+    Δ_{i-1} d_{i+1} = 3 (Δ_i m_{i-1} + Δ_{i-1} m_i)`` (``m``: the chord slopes) with
+    ``2 d_0 + d_1 = 3 m_0`` (natural; likewise at the end) or ``d_0 = 0`` (clamped) --
+    diagonally dominant, so the Thomas algorithm is stable; then each piece is the cubic
+    Hermite of its end values and slopes."""
+    n, cols = y.shape
+    dx = np.diff(x)
+    lower, diag, upper, rhs = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+    d, slope = np.empty(n), np.empty(n - 1)
+    for col in range(cols):
+        for i in range(n - 1):
+            slope[i] = (y[i + 1, col] - y[i, col]) / dx[i]
+        for i in range(1, n - 1):
+            lower[i], diag[i], upper[i] = dx[i], 2.0 * (dx[i - 1] + dx[i]), dx[i - 1]
+            rhs[i] = 3.0 * (dx[i] * slope[i - 1] + dx[i - 1] * slope[i])
+        if natural:
+            diag[0], upper[0], rhs[0] = 2.0, 1.0, 3.0 * slope[0]
+            lower[n - 1], diag[n - 1], rhs[n - 1] = 1.0, 2.0, 3.0 * slope[n - 2]
+        else:
+            diag[0], upper[0], rhs[0] = 1.0, 0.0, 0.0
+            lower[n - 1], diag[n - 1], rhs[n - 1] = 0.0, 1.0, 0.0
+        # forward elimination, back substitution
+        cp, dp = np.empty(n), np.empty(n)
+        cp[0], dp[0] = upper[0] / diag[0], rhs[0] / diag[0]
+        for i in range(1, n):
+            den = diag[i] - lower[i] * cp[i - 1]
+            cp[i] = upper[i] / den if i < n - 1 else 0.0
+            dp[i] = (rhs[i] - lower[i] * dp[i - 1]) / den
+        d[n - 1] = dp[n - 1]
+        for i in range(n - 2, -1, -1):
+            d[i] = dp[i] - cp[i] * d[i + 1]
+        for i in range(n - 1):
+            t = (d[i] + d[i + 1] - 2.0 * slope[i]) / dx[i]
+            c[0, i, col] = t / dx[i]
+            c[1, i, col] = (slope[i] - d[i]) / dx[i] - t
+            c[2, i, col] = d[i]
+            c[3, i, col] = y[i, col]
 
 
 def bernstein_bounds(spline: PPoly) -> tuple[np.ndarray, np.ndarray]:

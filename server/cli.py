@@ -278,6 +278,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
     from uvicorn.supervisors import Multiprocess
 
+    _compile_once()
     # every worker process builds its app from these, through the factory: nothing may
     # build it before they are set
     os.environ.update(settings.to_env())
@@ -303,6 +304,17 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         return 1
     Multiprocess(config, sockets=[sock]).run()
     return 0
+
+
+def _compile_once() -> None:
+    """The planner's compiled code onto the disk cache before the workers start, in a
+    process of its own (it exits, and its memory with it): the first start after an
+    install compiles it once (~30 s) instead of in every worker at once; later starts find
+    it cached (~1 s).  A failure here is the workers' to report."""
+    import subprocess
+
+    code = "from vsplan.planner.pipeline import warm_up; warm_up()"
+    subprocess.run([sys.executable, "-c", code], check=False)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from vsplan.planner import potential_field as pf
+from vsplan.planner.barriers import OcclusionConstraint, OcclusionGeometry
 from vsplan.planner.camera import Camera, to_camera_frame
 from vsplan.planner.cost_model import UNLIMITED, Budget
 from vsplan.planner.errors import PlanningFailed, TooExpensive
@@ -27,6 +28,7 @@ from vsplan.planner.parameterization import (
     upsilon_from_pose,
 )
 from vsplan.planner.pipeline import field_settings
+from vsplan.planner.potential_field import FieldSettings
 from vsplan.planner.reconstruction_stage import accepted_reconstruction
 from vsplan.planner.request import PlanRequest
 from vsplan.scenes import load, names, planner_view
@@ -129,6 +131,30 @@ def test_the_sample_cap_and_the_budget_stop_the_compiled_walk():
     assert exc.value.reason == "cancelled"
 
 
+class _StopAtCheck(Budget):
+    """A budget that cancels the plan at its ``n``-th check in the potential field."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__(None, threading.Event())
+        self.left = n
+
+    def check(self, stage: str, **details: object) -> None:
+        if stage == "potential field":
+            self.left -= 1
+            if self.left == 0:
+                self.cancel.set()
+        super().check(stage, **details)
+
+
+@pytest.mark.parametrize("checks", [1, 3])
+def test_the_walk_checks_its_budget_every_64_steps_from_inside(checks):
+    req, rec, ups0 = _problem("paper-like")  # 434 steps: 6 checks
+    with pytest.raises(PlanningFailed) as exc:
+        pf.plan_camera_path(req.camera, rec.points, ups0, field_settings(req, _StopAtCheck(checks)))
+    assert exc.value.reason == "cancelled" and "potential field" in exc.value.message
+    assert exc.value.details["iterations"] == 64 * checks
+
+
 @pytest.mark.parametrize("name", ["paper-like", "occlusion-3-013", "occlusion-6"])
 def test_feasible_configurations_is_the_reference_test_of_every_sample(name):
     req, rec, ups0 = _problem(name)
@@ -181,3 +207,74 @@ def test_the_compiled_transform_projection_and_jacobian_are_their_matrix_forms()
         J = feature_jacobian(cam, px, Z, ups)
         np.testing.assert_allclose(J[:, :3], S @ R.T, rtol=1e-14, atol=1e-12)
         np.testing.assert_allclose(J[:, 3:], Q @ right_jacobian(ups[3:]), rtol=1e-14, atol=1e-12)
+
+
+# -- the numpy API at the compiled kernel's boundary ------------------------------------------
+def test_the_api_checks_what_the_compiled_kernel_does_not():
+    # regression: the compiled functions do not check their indices, so the API must: a
+    # scalar ρ read past its end, a short ρ returned -inf rows, a (3,) point failed
+    cam = Camera(800.0, 800.0, 320.0, 240.0, 640, 480)
+    px = np.array([[100.0, 100.0], [200.0, 120.0], [300.0, 300.0], [400.0, 200.0]])
+    S1, Q1 = interaction_blocks(cam, px, 2.0)
+    S4, Q4 = interaction_blocks(cam, px, np.full(4, 2.0))
+    np.testing.assert_array_equal(S1, S4)
+    np.testing.assert_array_equal(Q1, Q4)
+    with pytest.raises(ValueError):
+        interaction_blocks(cam, px, np.ones(3))
+    S0, _ = interaction_blocks(cam, px, np.array([1.0, 0.0, 1.0, 1.0]))
+    assert S0[2, 0] == -np.inf  # numpy's division by zero, not an exception
+    R = rotation_from_utheta(np.array([0.1, 0.2, 0.3]))
+    one = to_camera_frame(np.array([0.1, 0.2, 1.0]), R, np.array([0.0, 0.1, -1.0]))
+    many = to_camera_frame(np.array([[0.1, 0.2, 1.0]]), R, np.array([0.0, 0.1, -1.0]))
+    assert one.shape == (3,)
+    np.testing.assert_array_equal(one, many[0])
+    geo = OcclusionGeometry([OcclusionConstraint(4, (0, 1, 2), 1.0)])
+    with pytest.raises(ValueError):
+        geo.distances(px)  # mark 4 of 4 marks
+    with pytest.raises(ValueError):
+        dataclasses.replace(FieldSettings(), max_samples=-1)
+
+
+# -- the disk cache of the compiled code -----------------------------------------------------
+def test_every_compiled_planner_function_is_cached_under_the_planners_stamp():
+    # regression: numba keys a cached function on its own file only, so the compiled walk
+    # kept a stale copy of the kernel's distance after barriers.py changed
+    import importlib
+    import pathlib
+
+    from numba.core.registry import CPUDispatcher
+
+    from vsplan.planner import jit
+
+    here = pathlib.Path(jit.__file__).parent
+    compiled = sorted(p.name for p in here.glob("*.py") if "@njit" in p.read_text())
+    assert set(compiled) <= set(jit.COMPILED_MODULES), compiled
+    seen = 0
+    for name in jit.COMPILED_MODULES:
+        module = importlib.import_module(f"vsplan.planner.{name[:-3]}")
+        for obj in vars(module).values():
+            if isinstance(obj, CPUDispatcher) and obj.__module__ == module.__name__:
+                locator = obj._cache._impl._locator
+                assert isinstance(locator, jit.InTreeLocator | jit.UserWideLocator), obj
+                assert locator.get_source_stamp()[1] == jit.planner_stamp()
+                seen += 1
+    assert seen >= 20
+
+
+def test_the_planners_stamp_changes_with_any_compiled_module(tmp_path, monkeypatch):
+    from vsplan.planner import jit
+
+    for name in jit.COMPILED_MODULES:
+        (tmp_path / name).write_bytes((jit.HERE / name).read_bytes())
+    monkeypatch.setattr(jit, "HERE", tmp_path)
+    jit.planner_stamp.cache_clear()
+    try:
+        before = jit.planner_stamp()
+        for name in ("barriers.py", "camera.py"):
+            path = tmp_path / name
+            path.write_bytes(path.read_bytes() + b"\n# changed\n")
+            jit.planner_stamp.cache_clear()
+            assert jit.planner_stamp() != before
+            before = jit.planner_stamp()
+    finally:
+        jit.planner_stamp.cache_clear()

@@ -27,7 +27,7 @@ def _double_integrator(L: float, n: int, acc: float, v_max: float, rng=None):
 
 
 @pytest.mark.parametrize("uneven", [False, True])
-@pytest.mark.parametrize("v_max", [0.5, 100.0])
+@pytest.mark.parametrize("v_max", [0.5, 100.0, 1e6, 1e8])  # 1e8: x_max 1e16 x the peak
 def test_a_double_integrator_gets_the_bang_bang_profile(uneven, v_max):
     # x = σ̇² is exactly 2 acc σ under full acceleration (x_{i+1} = x_i + 2 Δ u is exact for a
     # constant u): the time-optimal profile is min(2 acc σ, v_max², 2 acc (L - σ)) at the grid
@@ -58,6 +58,66 @@ def test_the_profile_keeps_every_constraint_and_starts_and_ends_at_rest():
     assert np.all(x <= x_max * (1 + 1e-9))
     lhs = A[:-1] * u[:, None] + B[:-1] * x[:-1, None]
     assert np.all(lhs <= g * (1 + 1e-9) + 1e-12)
+
+
+def _captured_profile_problem(request: dict):
+    seen = []
+    real = TL._max_speed_profile
+    TL._max_speed_profile = lambda *args: (seen.append(args), real(*args))[1]
+    try:
+        plan(request)
+    finally:
+        TL._max_speed_profile = real
+    grid, a, b, rows, bounds, x_max = seen[0]
+    return a @ rows.T, b @ rows.T, bounds, x_max, grid
+
+
+@pytest.mark.parametrize("acceleration", [0.5, 1e-3, 1e-6])
+@pytest.mark.parametrize("shift_px", [20.0, 0.02])
+def test_a_profile_far_below_its_speed_bound_keeps_the_acceleration_limits(shift_px, acceleration):
+    # regression: clipping the box of x <= x_max lost eps * x_max to rounding, which broke the
+    # acceleration rows by up to 9 % (or found no profile) when x_max is 1e10-1e16 x the peak
+    base = planner_view(load("mixed-1-007"))
+    request = base | {
+        "frame_period": 1e-4,
+        "step": 0.25,
+        "timing": {
+            "max_speed": [1e6, 1e6],
+            "max_image_speed": 1e6,
+            "max_acceleration": [acceleration, acceleration],
+        },
+        "initial": [[u + shift_px, v + 0.5 * shift_px] for u, v in base["desired"]],
+    }
+    A, B, g, x_max, grid = _captured_profile_problem(request)
+    sd = max_speed_profile(A, B, g, x_max, grid)
+    x = sd**2
+    u = np.diff(x) / (2 * np.diff(grid))
+    assert x_max.max() > 1e8 * x.max()  # the case in point
+    assert np.max((A[:-1] * u[:, None] + B[:-1] * x[:-1, None]) / g) <= 1 + 1e-9
+
+
+@pytest.mark.parametrize(
+    "change",
+    ["short", "B shape", "decreasing", "repeated", "inf", "negative x_max", "x_max shape"],
+)
+def test_inconsistent_constraints_are_a_value_error(change):
+    A, B, g, x_max, grid = _double_integrator(1.0, 20, 1.0, 1.0)
+    if change == "short":
+        A, B, x_max, grid = A[:1], B[:1], x_max[:1], grid[:1]
+    elif change == "B shape":
+        B = B[:, :1]
+    elif change == "decreasing":
+        grid = grid[::-1].copy()
+    elif change == "repeated":
+        grid[5] = grid[4]
+    elif change == "inf":
+        x_max[3] = np.inf
+    elif change == "negative x_max":
+        x_max[3] = -1.0
+    else:
+        x_max = x_max[:-1]
+    with pytest.raises(ValueError):
+        max_speed_profile(A, B, g, x_max, grid)
 
 
 def test_a_start_at_rest_outside_the_constraints_has_no_profile():
@@ -99,8 +159,9 @@ def test_the_rest_to_rest_profile_is_toppras(name, monkeypatch):
     grid, a, b, rows, bounds, x_max = seen[0]
     mine = real(grid, a, b, rows, bounds, x_max)
     ref = _toppra_profile(grid, a, b, rows, bounds, x_max)
-    # toppra solves each step's LP to a tolerance (its seidel solver); the exact polygons give
-    # the same profile to a few 1e-7 of its peak, and the same duration to 1e-6
+    # toppra solves each step's LP to a tolerance (its seidel solver; it keeps 1e-4 inside
+    # some rows); the exact polygons give the same profile to 1.2e-5 of its peak here, and
+    # the same duration to 1e-6
     assert np.max(np.abs(mine - ref)) <= 5e-5 * ref.max()
 
     def duration(sd):

@@ -255,3 +255,21 @@ def test_within_limits_stretches_to_the_tightest_limit():
     np.testing.assert_allclose(
         got.law.features(tau * got.law.duration), timed.law.features(tau * 2.0), atol=1e-9
     )
+
+
+@pytest.mark.parametrize("boundary", ["natural", "clamped"])
+@pytest.mark.parametrize("n", [2, 3, 4, 7, 60, 500])
+def test_the_interpolating_spline_is_scipys_cubic_spline(boundary, n):
+    from scipy.interpolate import CubicSpline
+
+    from vsplan.planner.timing_law import interpolating_spline
+
+    rng = np.random.default_rng(n)
+    x = np.cumsum(rng.uniform(0.01, 1.0, n))
+    y = rng.normal(size=(n, 3, 2)) * rng.uniform(0.1, 100.0, (1, 3, 2))
+    want, got = CubicSpline(x, y, bc_type=boundary), interpolating_spline(x, y, boundary)
+    assert got.c.shape == want.c.shape and got.extrapolate
+    xx = np.linspace(x[0] - 0.2, x[-1] + 0.2, 777)
+    for nu in range(4):
+        scale = np.abs(y).max() / np.diff(x).min() ** nu  # the size of a nu-th derivative
+        np.testing.assert_allclose(got(xx, nu), want(xx, nu), rtol=0, atol=1e-12 * scale)

@@ -33,8 +33,10 @@ class RobotError(RuntimeError):
     """The robot model cannot be loaded, or a pose cannot be reached."""
 
 
+@lru_cache(maxsize=1)
 def ur5_urdf_path() -> Path:
-    """The path of ``ur5_robot.urdf`` inside the installed ``example-robot-data``."""
+    """The path of ``ur5_robot.urdf`` inside the installed ``example-robot-data`` (found
+    once per process: listing the package's 5000 files takes ~50 ms)."""
     try:
         dist = importlib.metadata.distribution("example-robot-data")
     except importlib.metadata.PackageNotFoundError as exc:

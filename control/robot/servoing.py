@@ -65,7 +65,7 @@ from vsplan.planner.camera import Camera
 from vsplan.planner.parameterization import rotation_from_utheta
 from vsplan.planner.scaled_reconstruction import plane_through
 
-from .robot import Robot, RobotError, load_ur5
+from .robot import Robot, RobotError, ur5
 from .scene_placement import Placement, place_scene
 from .simulation import FRAME_PERIOD, Episode, SimulationSettings, run_episode
 
@@ -503,7 +503,7 @@ def simulate_scene(
         frame_period=float(request.get("frame_period", FRAME_PERIOD)),
         seed=perturbation.seed + 1,
     )
-    robot = robot or load_ur5()
+    robot = robot or ur5()
     # the robot set-up comes first, and is the scene's (not this plan's): the same for
     # every controller and perturbation
     placement = scene_placement(scene, robot, truth)

@@ -54,6 +54,7 @@ from vsplan.planner.barriers import (
 from vsplan.planner.camera import Camera
 from vsplan.planner.request import DEFAULTS
 
+from .kinematics import SerialChain, camera_kinematics, integrate_frame
 from .robot import Robot, damped_pinv_solve
 from .scene_placement import Placement
 
@@ -308,7 +309,56 @@ class _EpisodeLoop:
     def run(self) -> None:
         """Integrate the joints at ``rate_hz`` from ``q_initial`` until a frame ends the
         episode: ``q̇ = J_c⁺ T_c`` (damped least squares), scaled to the velocity limits,
-        ``q`` clamped to the position limits."""
+        ``q`` clamped to the position limits -- a vision frame's steps in one compiled call
+        (:mod:`.kinematics`) on a serial chain of revolute joints, else the Pinocchio loop
+        (:meth:`run_pinocchio`, the definition)."""
+        chain = SerialChain.of(self.robot.model, self.robot.camera_frame)
+        if chain is None:
+            self.run_pinocchio()
+            return
+        settings, dt, per_frame = self.settings, self.dt, self.per_frame
+        qs, homog, done = self.qs, self.homog, self.done
+        q_min, q_max, q_mid, q_half = self.robot.q_min, self.robot.q_max, self.q_mid, self.q_half
+        inv_vmax = 1.0 / self.robot.v_max
+        damping2 = float(settings.damping**2)
+        pl, axes, tool = chain.placements, chain.axes, chain.tool
+        M, J = np.empty((4, 4)), np.empty((6, len(chain.axes)))
+        counts = np.zeros(2, dtype=np.int64)
+        q, step = np.array(self.q_initial, dtype=float), 0
+        while True:
+            camera_kinematics(pl, axes, tool, q, M, J)
+            homog[step], qs[step] = M, q
+            if self._frame(step * dt, homog[step], q):
+                break
+            q = integrate_frame(
+                pl,
+                axes,
+                tool,
+                q,
+                J,
+                np.asarray(self.twist, dtype=float),
+                per_frame,
+                dt,
+                float(settings.rate_hz),
+                damping2,
+                inv_vmax,
+                self.near_limit,
+                q_min,
+                q_max,
+                q_mid,
+                q_half,
+                step,
+                qs,
+                homog,
+                done,
+                counts,
+            )
+            step += per_frame
+        self.step, self.vel_bound, self.pos_bound = step, int(counts[0]), int(counts[1])
+
+    def run_pinocchio(self) -> None:
+        """:meth:`run` with Pinocchio's kinematics and numpy, one step at a time (any
+        model; the reference of the compiled integration in the tests)."""
         settings, dt, per_frame = self.settings, self.dt, self.per_frame
         model, data, fid = self.robot.model, self.robot.create_data(), self.robot.camera_frame
         qs, homog, done = self.qs, self.homog, self.done

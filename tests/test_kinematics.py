@@ -1,0 +1,66 @@
+"""The compiled chain kinematics and frame integration (``control/robot/kinematics.py``)
+against Pinocchio and the Pinocchio loop of the simulator."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import vsplan.control.robot.simulation as simulation
+from vsplan.control.robot.kinematics import SerialChain
+from vsplan.control.robot.robot import ur5
+from vsplan.control.robot.servoing import simulate_scene
+
+from conftest import load_scene
+
+
+def test_the_camera_placement_and_jacobian_are_pinocchios():
+    robot = ur5()
+    chain = SerialChain.of(robot.model, robot.camera_frame)
+    assert chain is not None
+    data = robot.create_data()
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        q = rng.uniform(robot.q_min, robot.q_max)
+        oMc, J = robot.camera_kinematics(data, q)
+        M, Jc = chain.kinematics(q)
+        np.testing.assert_allclose(M, oMc.homogeneous, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(Jc, J, rtol=0, atol=1e-13)
+
+
+def test_a_model_that_is_not_a_chain_of_revolute_joints_has_no_chain():
+    model = pin.Model()
+    j = model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "base")
+    frame = model.addFrame(pin.Frame("cam", j, 0, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
+    assert SerialChain.of(model, frame) is None
+    model = pin.Model()
+    j = model.addJoint(0, pin.JointModelPZ(), pin.SE3.Identity(), "slide")
+    frame = model.addFrame(pin.Frame("cam", j, 0, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
+    assert SerialChain.of(model, frame) is None
+    model = pin.Model(ur5().model)  # a frame on an inner joint: not the end of the chain
+    inner = model.addFrame(pin.Frame("inner", 3, 0, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
+    assert SerialChain.of(model, inner) is None
+
+
+@pytest.mark.parametrize("joint_speed", [1.0, 0.1])  # 0.1: ~3000 steps at a velocity limit
+@pytest.mark.parametrize("closed_loop", [True, False])
+@pytest.mark.parametrize("name", ["paper-like", "occlusion-3-013"])
+def test_an_episode_is_the_pinocchio_loops(name, closed_loop, joint_speed, monkeypatch):
+    scene = load_scene(name)
+    robot = dataclasses.replace(ur5(), v_max=ur5().v_max * joint_speed)
+    fast = simulate_scene(scene, closed_loop=closed_loop, robot=robot).episode
+    monkeypatch.setattr(simulation._EpisodeLoop, "run", simulation._EpisodeLoop.run_pinocchio)
+    slow = simulate_scene(scene, closed_loop=closed_loop, robot=robot).episode
+    assert fast.q.shape == slow.q.shape  # the same number of steps: the same frames
+    # one Euler step's rounding (a Cholesky of our own against LAPACK's) is all that differs
+    np.testing.assert_allclose(fast.q, slow.q, rtol=0, atol=1e-12)
+    a, b = fast.metrics.to_dict(), slow.metrics.to_dict()
+    assert a["outcome"] == b["outcome"]
+    for key in ("final_error_px", "max_tracking_error_px", "min_border_px"):
+        assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-9), key
+    for key in ("velocity_limit_steps", "position_limit_steps", "steps"):
+        assert a[key] == b[key], key
+    assert (a["velocity_limit_steps"] > 0) == (joint_speed < 1.0)
