@@ -11,6 +11,7 @@ Prints the machine, then one row per figure:
   and throughput with 8 concurrent clients against ``vsplan serve --workers 2``;
 - peak resident memory (VmHWM) of the server's processes under that load;
 - the NLP's refine and rescue time (shipped scenes, solver cached);
+- the first plan and the first refine of a fresh process against the steady ones;
 - the simulation's real-time factor (planned tracker, shipped scenes).
 The machine is shared and noisy: quote medians, and several runs.
 
@@ -255,6 +256,21 @@ def main() -> None:
             f"p50 {np.percentile(rescue_ms, 50):.0f} ms, p90 {np.percentile(rescue_ms, 90):.0f} ms",
         )
     )
+    print(rows[-2], rows[-1], flush=True)
+
+    # -- a fresh process: the first plan against the steady ones (no warm-up)
+    fresh = _module("first_call").measure()
+    for key, what in (("plan", "plan()"), ("refine", "plan(refine)")):
+        first, steady = fresh[f"{key}_first_ms"], fresh[f"{key}_steady_ms"]
+        figures.add(f"fresh process first {key}", first, "ms")
+        figures.add(f"fresh process first {key} / steady", first / steady, "x")
+        rows.append(
+            (
+                f"fresh process, first {what} (paper-like), no warm-up",
+                f"{first:.0f} ms, steady p50 {steady:.0f} ms ({first / steady:.2f}x); "
+                f"import {fresh['import_ms']:.0f} ms",
+            )
+        )
     print(rows[-2], rows[-1], flush=True)
 
     # -- the simulation

@@ -178,13 +178,13 @@ class OcclusionGeometry:
         K = len(self.constraints)
         if not K:
             return np.zeros(px.shape[:-2] + (0,))
-        self._check_marks(px)
+        self.check_marks(px)
         flat = np.ascontiguousarray(px.reshape((-1,) + px.shape[-2:]))
         out = np.empty((len(flat), K))
         _distances_into(flat, self.pt, self.ea, self.eb, self.bounds, out)
         return out.reshape(px.shape[:-2] + (K,))
 
-    def _check_marks(self, px: np.ndarray) -> None:
+    def check_marks(self, px: np.ndarray) -> None:
         """Every constraint's marks are among the (..., n, 2) pixels (the compiled distance
         does not check its indices)."""
         n = px.shape[-2] if px.ndim >= 2 else 0
@@ -198,7 +198,7 @@ class OcclusionGeometry:
         """Per constraint, in one image (n, 2): ``(signed distance, nearest edge, τ,
         offset x, offset y)`` (:func:`nearest_edge`)."""
         p = np.ascontiguousarray(px, dtype=float)
-        self._check_marks(p)
+        self.check_marks(p)
         b = self.bounds
         return [
             nearest_edge(p, self.pt, self.ea, self.eb, b[k], b[k + 1])

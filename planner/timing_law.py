@@ -46,12 +46,17 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.interpolate import CubicSpline, PPoly
 
-from .barriers import OcclusionConstraint, OcclusionGeometry, border_clearances
+from .barriers import (
+    OcclusionConstraint,
+    OcclusionGeometry,
+    border_clearances,
+    occlusion_distances_into,
+)
 from .camera import Camera
-from .cost_model import UNLIMITED, Budget, check_samples, chunk_rows
+from .cost_model import UNLIMITED, Budget, check_samples
 from .errors import PlanningFailed
 from .jit import njit
-from .parameterization import camera_twists
+from .parameterization import camera_twists, rodrigues_into, rotation_jacobian_into
 from .reachability import max_speed_profile
 from .timing_spec import BOUNDARIES, Boundary, PeakRates, TimingLimits, TimingReport, TimingSpec
 
@@ -90,6 +95,8 @@ MIN_GRID_INTERVALS = 8
 LIMIT_CHECK_POINTS = 5
 #: Points per spline interval at which the occlusion constraints are verified.
 OCCLUSION_CHECK_POINTS = 16
+#: The time budget is checked every this many spline intervals of the dense check.
+CHECK_CHUNK = 256
 #: Rounds of sample insertion allowed to repair a spline that may break a constraint.
 MAX_SPLINE_REFINEMENTS = 6
 
@@ -399,32 +406,79 @@ def peak_rates(law: TimingLaw, d_star: float, points: int = LIMIT_CHECK_POINTS) 
     """
     if law.camera is None:
         raise ValueError("the law has no camera spline")
-    t = law.times
-    tau = np.linspace(0.0, 1.0, points)
-    tt = (t[:-1, None] + tau[None, :] * np.diff(t)[:, None]).ravel()
-    U, Ud, Udd = law.camera(tt), law.camera(tt, 1), law.camera(tt, 2)
-    twist = camera_twists(U, Ud, d_star)
-    # d/dt (M(Υ) Υ̇) = M Ϋ + (dM/dt) Υ̇; the second term by a central difference along Υ̇
-    eps = 1e-6 / np.maximum(np.linalg.norm(Ud, axis=1), 1e-12)
-    dM = (
-        camera_twists(U + eps[:, None] * Ud, Ud, d_star)
-        - camera_twists(U - eps[:, None] * Ud, Ud, d_star)
-    ) / (2.0 * eps[:, None])
-    acc = camera_twists(U, Udd, d_star) + dM
-    img = law.features(tt, 1)
-    img = np.linalg.norm(img.reshape(len(tt), -1, 2), axis=2)
+    t = np.ascontiguousarray(law.times, dtype=float)
+    cam = np.ascontiguousarray(law.camera.c, dtype=float).reshape(4, len(t) - 1, 6)
+    feat = np.ascontiguousarray(law.features.c, dtype=float).reshape(4, len(t) - 1, -1)
+    out = np.zeros(7)
+    _peaks_into(cam, feat, t, np.linspace(0.0, 1.0, points), float(d_star), out)
     return PeakRates(
-        speed=(
-            float(np.linalg.norm(twist[:, :3], axis=1).max()),
-            float(np.linalg.norm(twist[:, 3:], axis=1).max()),
-        ),
-        acceleration=(
-            float(np.linalg.norm(acc[:, :3], axis=1).max()),
-            float(np.linalg.norm(acc[:, 3:], axis=1).max()),
-        ),
-        image_speed=float(img.max()),
-        path_speed=float(np.linalg.norm(Ud, axis=1).max()),
+        speed=(float(out[0]), float(out[1])),
+        acceleration=(float(out[2]), float(out[3])),
+        image_speed=float(out[4]),
+        path_speed=float(out[5]),
     )
+
+
+@njit(cache=True, error_model="numpy")
+def _cubic_at(c, i, col, x):
+    """Value, first and second derivative of piece ``i`` of column ``col`` of the PPoly
+    coefficients ``c`` (4, N-1, m) at the local abscissa ``x``."""
+    c0, c1, c2, c3 = c[0, i, col], c[1, i, col], c[2, i, col], c[3, i, col]
+    return (
+        ((c0 * x + c1) * x + c2) * x + c3,
+        (3.0 * c0 * x + 2.0 * c1) * x + c2,
+        6.0 * c0 * x + 2.0 * c1,
+    )
+
+
+@njit(cache=True, error_model="numpy")
+def _peaks_into(cam, feat, t, tau, d_star, out):
+    """:func:`peak_rates` compiled: at the fractions ``tau`` of every interval, the camera
+    spline's ``Υ``, ``Υ̇``, ``Ϋ`` (``cam`` (4, N-1, 6)), the twist ``M(Υ) Υ̇`` and its rate
+    ``M Ϋ + (dM/dt) Υ̇`` (the second term by a central difference along ``Υ̇``), the image
+    speed (``feat`` (4, N-1, 2n)); ``out``: the largest linear and angular speed and
+    acceleration, image speed, path speed."""
+    U, Ud, Udd = np.empty(6), np.empty(6), np.empty(6)
+    Up, Um = np.empty(6), np.empty(6)
+    R, J = np.empty((3, 3)), np.empty((3, 3))
+    tw, twp, twm, acc = np.empty(6), np.empty(6), np.empty(6), np.empty(6)
+    m = feat.shape[2] // 2
+    for i in range(len(t) - 1):
+        h = t[i + 1] - t[i]
+        for f in tau:
+            x = f * h
+            for k in range(6):
+                U[k], Ud[k], Udd[k] = _cubic_at(cam, i, k, x)
+            nd = math.sqrt(np.sum(Ud * Ud))
+            eps = 1e-6 / max(nd, 1e-12)
+            for k in range(6):
+                Up[k] = U[k] + eps * Ud[k]
+                Um[k] = U[k] - eps * Ud[k]
+            _twist(U, Ud, d_star, R, J, tw)
+            _twist(Up, Ud, d_star, R, J, twp)
+            _twist(Um, Ud, d_star, R, J, twm)
+            _twist(U, Udd, d_star, R, J, acc)
+            for k in range(6):
+                acc[k] += (twp[k] - twm[k]) / (2.0 * eps)
+            out[0] = max(out[0], math.sqrt(tw[0] ** 2 + tw[1] ** 2 + tw[2] ** 2))
+            out[1] = max(out[1], math.sqrt(tw[3] ** 2 + tw[4] ** 2 + tw[5] ** 2))
+            out[2] = max(out[2], math.sqrt(acc[0] ** 2 + acc[1] ** 2 + acc[2] ** 2))
+            out[3] = max(out[3], math.sqrt(acc[3] ** 2 + acc[4] ** 2 + acc[5] ** 2))
+            out[5] = max(out[5], nd)
+            for j in range(m):
+                du = _cubic_at(feat, i, 2 * j, x)[1]
+                dv = _cubic_at(feat, i, 2 * j + 1, x)[1]
+                out[4] = max(out[4], math.sqrt(du * du + dv * dv))
+
+
+@njit(cache=True)
+def _twist(U, Ud, d_star, R, J, out):
+    """``M(U) Ud`` (eq. 20): ``d* R^T`` on the translation rate, ``J_r`` on uθ's."""
+    rodrigues_into(U[3], U[4], U[5], R)
+    rotation_jacobian_into(U[3], U[4], U[5], False, J)
+    for i in range(3):
+        out[i] = d_star * (R[0, i] * Ud[0] + R[1, i] * Ud[1] + R[2, i] * Ud[2])
+        out[3 + i] = J[i, 0] * Ud[3] + J[i, 1] * Ud[4] + J[i, 2] * Ud[5]
 
 
 def stretched_peaks(peaks: PeakRates, k: float) -> PeakRates:
@@ -523,8 +577,8 @@ def check_splines(
     image limits are checked) and the V2 constraints.  Image limits: the Bernstein hull of
     each cubic piece must lie in the image (a proof); occlusions: the distance (eq. 21) at
     ``OCCLUSION_CHECK_POINTS`` points per interval must be >= ζ.  Also measures the smallest
-    clearances over the samples and those points.  The intervals are checked in chunks
-    (bounded memory, :func:`~.cost_model.chunk_rows`), the budget between them.  Raises
+    clearances over the samples and those points.  The intervals are checked in chunks of
+    ``CHECK_CHUNK`` (compiled, :func:`_dense_check`), the budget between them.  Raises
     :class:`PlanningFailed` (``numerical_error``) for non-finite coefficients.
     """
     occlusions = barriers.occlusions
@@ -542,27 +596,63 @@ def check_splines(
         bad |= (lo[:, 0::2] < 0.0).any(axis=1) | (hi[:, 0::2] > camera.width).any(axis=1)
         bad |= (lo[:, 1::2] < 0.0).any(axis=1) | (hi[:, 1::2] > camera.height).any(axis=1)
     min_border = float(border_clearances(features, camera.width, camera.height).min())
-    geo = OcclusionGeometry(occlusions) if occlusions else None
-    zeta = np.array([c.min_distance for c in occlusions])
-    min_occ = geo.distances(features).min(axis=0) if geo is not None else np.zeros(0)
-    n = features.shape[1]
-    # temporaries per interval: the m check points' pixels and clearances, and the
-    # polygon-edge arrays of the distances (about 12 float64 of 2 per edge and point)
-    per_interval = len(sub) * 8 * (10 * n + 24 * (len(geo.pt) if geo is not None else 0))
-    rows = chunk_rows(per_interval)
-    for a in range(0, len(t) - 1, rows):
+    geo = OcclusionGeometry(occlusions)
+    geo.check_marks(features)
+    min_occ = geo.distances(features).min(axis=0) if occlusions else np.zeros(0)
+    c = np.ascontiguousarray(coef, dtype=float).reshape(4, len(t) - 1, -1)
+    mins = np.concatenate([[min_border], min_occ])
+    for a in range(0, len(t) - 1, CHECK_CHUNK):
         budget.check("checking the splines")
-        b = min(a + rows, len(t) - 1)
-        tt = t[a:b, None] + sub[None, :] * np.diff(t[a : b + 1])[:, None]  # (k, m)
-        dense = law.features(tt.ravel()).reshape(tt.shape + features.shape[1:])
-        min_border = min(
-            min_border, float(border_clearances(dense, camera.width, camera.height).min())
+        b = min(a + CHECK_CHUNK, len(t) - 1)
+        _dense_check(
+            c,
+            t,
+            sub,
+            a,
+            b,
+            float(camera.width),
+            float(camera.height),
+            geo.pt,
+            geo.ea,
+            geo.eb,
+            geo.bounds,
+            geo.zeta,
+            bad,
+            mins,
         )
-        if geo is not None:
-            d = geo.distances(dense)  # (k, m, K)
-            bad[a:b] |= (d < zeta).any(axis=(1, 2))
-            min_occ = np.minimum(min_occ, d.min(axis=(0, 1)))
+    min_border, min_occ = float(mins[0]), mins[1:]
     return SplineCheck(bad, min_border, tuple(float(v) for v in min_occ))
+
+
+@njit(cache=True, error_model="numpy")
+def _dense_check(c, t, sub, a, b, width, height, pt, ea, eb, bounds, zeta, bad, mins):
+    """The splines of intervals ``a:b`` at the fractions ``sub`` of each: the smallest
+    border clearance into ``mins[0]``, each occlusion constraint's smallest distance into
+    ``mins[1 + k]``, ``bad[i]`` for an interval where a distance is below its ζ.  c: the
+    features' coefficients (4, N-1, 2n); t: (N,) knots; pt, ea, eb, bounds, zeta: the
+    constraints' edge arrays (:class:`~.barriers.OcclusionGeometry`)."""
+    n = c.shape[2] // 2
+    K = len(zeta)
+    px = np.empty((n, 2))
+    d = np.empty(K)
+    for i in range(a, b):
+        h = t[i + 1] - t[i]
+        for f in sub:
+            x = f * h
+            for j in range(n):
+                for k in range(2):
+                    col = 2 * j + k
+                    px[j, k] = ((c[0, i, col] * x + c[1, i, col]) * x + c[2, i, col]) * x + c[
+                        3, i, col
+                    ]
+                u, v = px[j, 0], px[j, 1]
+                mins[0] = min(mins[0], u, width - u, v, height - v)
+            if K:
+                occlusion_distances_into(px, pt, ea, eb, bounds, d)
+                for k in range(K):
+                    mins[1 + k] = min(mins[1 + k], d[k])
+                    if d[k] < zeta[k]:
+                        bad[i] = True
 
 
 def feasible_timing(

@@ -188,7 +188,7 @@ def test_the_chunked_spline_check_equals_the_unchunked_one(monkeypatch):
     for name in ("occlusion-3-013", "paper-like", "mixed-1-004"):
         req = request_of(load_scene(name))
         whole = plan(req)
-        monkeypatch.setattr(timing_law, "chunk_rows", lambda _: 1)
+        monkeypatch.setattr(timing_law, "CHECK_CHUNK", 1)
         chunked = plan(req)
         monkeypatch.undo()
         np.testing.assert_array_equal(whole.features, chunked.features)

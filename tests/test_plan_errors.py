@@ -351,8 +351,9 @@ def test_margin_is_not_validated_when_visibility_is_off(req):
 
 
 def test_timeout_stops_planning_with_its_own_reason():
-    # about 2700 potential-field steps: far more than 0.05 s on any machine
+    # a budget over before the first check, whatever the machine's speed (the checks inside
+    # the field's walk: tests/test_field_kernel.py)
     req = request_of(load_scene("paper-like"), step=1e-3, max_iterations=100000)
     with pytest.raises(PlanningFailed) as info:
-        plan(req, timeout=0.05)
-    assert info.value.reason == "timeout" and "time budget of 0.05 s" in info.value.message
+        plan(req, timeout=1e-9)
+    assert info.value.reason == "timeout" and "time budget of 1e-09 s" in info.value.message

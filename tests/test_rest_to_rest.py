@@ -321,3 +321,40 @@ def test_the_base_clearance_warning_survives_the_rescue():
     assert p.method == "rescued"
     assert any("base clearance 0.5 px" in w for w in p.warnings)
     assert_constraints_hold(p, scene, 8)
+
+
+def _peak_rates_numpy(law, d_star, points=5):
+    """The rates of a law measured the slow way: scipy's PPoly and the batched kernel at every
+    point (the oracle of the compiled ``peak_rates``)."""
+    t = law.times
+    tau = np.linspace(0.0, 1.0, points)
+    tt = (t[:-1, None] + tau[None, :] * np.diff(t)[:, None]).ravel()
+    U, Ud, Udd = law.camera(tt), law.camera(tt, 1), law.camera(tt, 2)
+    twist = camera_twists(U, Ud, d_star)
+    eps = 1e-6 / np.maximum(np.linalg.norm(Ud, axis=1), 1e-12)
+    dM = (
+        camera_twists(U + eps[:, None] * Ud, Ud, d_star)
+        - camera_twists(U - eps[:, None] * Ud, Ud, d_star)
+    ) / (2.0 * eps[:, None])
+    acc = camera_twists(U, Udd, d_star) + dM
+    img = np.linalg.norm(law.features(tt, 1).reshape(len(tt), -1, 2), axis=2)
+    return (
+        np.linalg.norm(twist[:, :3], axis=1).max(),
+        np.linalg.norm(twist[:, 3:], axis=1).max(),
+        np.linalg.norm(acc[:, :3], axis=1).max(),
+        np.linalg.norm(acc[:, 3:], axis=1).max(),
+        img.max(),
+        np.linalg.norm(Ud, axis=1).max(),
+    )
+
+
+@pytest.mark.parametrize("name", ["paper-like", "occlusion-3-013", "mixed-1-007"])
+def test_the_compiled_peak_rates_are_the_numpy_ones(name):
+    from vsplan.planner.timing_law import peak_rates, timing_law
+
+    p = plan(request_of(load_scene(name)))
+    law = timing_law(p.times, p.features, p.rho, "clamped", path=p.camera_path)
+    got = peak_rates(law, 0.7)
+    want = _peak_rates_numpy(law, 0.7)
+    have = (*got.speed, *got.acceleration, got.image_speed, got.path_speed)
+    np.testing.assert_allclose(have, want, rtol=1e-7)
