@@ -175,7 +175,15 @@ def main() -> None:
             else (np.shape(x) == np.shape(y) and float(np.max(np.abs(np.subtract(x, y)))) <= 1e-9)
             for x, y in zip(a, b, strict=True)
         )
-        print(f"{'':24s} plans equal within 1e-9 px (or the same failure): {same}/{len(a)}")
+        outcome = sum(
+            (x == y) if isinstance(x, str) or isinstance(y, str) else True
+            for x, y in zip(a, b, strict=True)
+        )
+        planned = sum(not isinstance(y, str) for y in b)
+        print(
+            f"{'':24s} plans equal within 1e-9 px (or the same failure): {same}/{len(a)}; "
+            f"the same outcome: {outcome}/{len(a)}; planned here: {planned}/{len(b)}"
+        )
 
 
 if __name__ == "__main__":

@@ -39,7 +39,7 @@ from .errors import (
     ReconstructionFailed,
     TooExpensive,
 )
-from .pipeline import plan
+from .pipeline import plan, warm_up
 from .request import PlanRequest
 from .response import Plan
 
@@ -55,4 +55,5 @@ __all__ = [
     "ReconstructionFailed",
     "TooExpensive",
     "plan",
+    "warm_up",
 ]

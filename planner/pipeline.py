@@ -503,10 +503,10 @@ def _plan_of(rec: Reconstruction, timed: _TimedPath, planning_ms: float) -> Plan
 
 
 def warm_up() -> None:
-    """Load (or, the first time after an install, compile: a few seconds) the planner's
-    compiled code by planning a small problem with every barrier -- the service calls
-    this when a worker starts, so that no request pays for it.  Compiled code is cached on
-    disk (:mod:`.field_kernel`)."""
+    """Load the planner's compiled code (0.3-1.8 s; the first time after an install or a
+    change, compile it: 30-40 s) by planning a small problem with every barrier.  Without
+    it the first :func:`plan` of a process pays the load; the service calls it when a
+    worker starts, so that no request does.  Compiled code is cached on disk (:mod:`.jit`)."""
     from .camera import Camera
     from .parameterization import rotation_from_utheta
 

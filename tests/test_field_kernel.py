@@ -278,3 +278,25 @@ def test_the_planners_stamp_changes_with_any_compiled_module(tmp_path, monkeypat
             before = jit.planner_stamp()
     finally:
         jit.planner_stamp.cache_clear()
+
+
+# -- why plans differ from the numpy planner's ------------------------------------------------
+@pytest.mark.parametrize(
+    ("name", "chaotic"), [("occlusion-10", True), ("occlusion-4", True), ("paper-like", False)]
+)
+def test_one_ulp_of_the_start_moves_a_walk_of_many_escapes_by_pixels(name, chaotic):
+    # the compiled kernel's sums differ from numpy's (OpenBLAS) in the last bit; a walk
+    # through the centered and repulsive modes amplifies that into a different path, a walk
+    # of one escape does not (docs/performance.md)
+    req, rec, ups0 = _problem(name)
+    s = field_settings(req)
+    a = pf.plan_camera_path(req.camera, rec.points, ups0, s)
+    nudged = ups0.copy()
+    nudged[0] = np.nextafter(nudged[0], np.inf)
+    b = pf.plan_camera_path(req.camera, rec.points, nudged, s)
+    m = min(len(a.features), len(b.features))
+    moved = float(np.abs(a.features[:m] - b.features[:m]).max())
+    if chaotic:
+        assert a.escapes >= 5 and moved > 1.0
+    else:
+        assert a.escapes <= 1 and moved < 1e-9 and len(a.features) == len(b.features)
