@@ -299,14 +299,8 @@ def occlusion_distances_into(
 
 
 @njit(cache=True)
-def _distances_into(
-    px: np.ndarray,
-    pt: np.ndarray,
-    ea: np.ndarray,
-    eb: np.ndarray,
-    bounds: np.ndarray,
-    out: np.ndarray,
-) -> None:
+def _distances_into(px, pt, ea, eb, bounds, out):
+    """:func:`occlusion_distances_into` of M images px (M, n, 2) into out (M, K)."""
     for i in range(px.shape[0]):
         occlusion_distances_into(px[i], pt, ea, eb, bounds, out[i])
 

@@ -1,37 +1,8 @@
 """The potential field's walk in numpy: the slow reference of ``vsplan.planner.field_kernel``.
 
-The same rules as the compiled walk, written with the kernel's numpy functions one
-configuration at a time; ``tests/test_field_kernel.py`` requires the two to give the same
-paths bit for bit.  What follows is the field's description as the planner documents it.
-
-Camera path from the modified potential field (§2, §3.4-3.5, eqs. 1, 6-8, 17-22).
-
-The path ``Υ_0 = Υ_i, Υ_1, ..., Υ_N = 0`` follows the transition equation (eq. 1)
-
-    Υ_{k+1} = Υ_k + ε_k F(Υ_k) / ||F(Υ_k)||,   F = F_a + γ F_1s + χ F_2s
-
-with the attractive force ``F_a = -Υ`` (eq. 17) and the repulsive forces of the image
-potentials mapped through the modified-force rule (eq. 8): ``F_r = -(∂s/∂Υ)^+ ∇_s V`` with
-``∂s/∂Υ = L M`` (pixels).  The image gradients are scaled by the mean focal length so that
-the weights γ, χ are dimensionless (``docs/paper-notes.md``).
-
-Guarantees (what this module adds to the paper's rules):
-
-* **No sample violates a constraint.**  Every candidate ``Υ_{k+1}`` is checked (every mark at
-  least ``safety_px`` inside the image and in front of the camera; every occlusion distance
-  at least ``ζ + safety_px``); an infeasible candidate halves ``ε_k`` (backtracking).
-* **The goal is an equilibrium.**  A barrier whose zone of influence would contain the
-  initial or the desired image is narrowed to half the clearance there.
-* **Escape from local minima** (the paper: "a motion is executed to take out of it by
-  favoring the repulsive force").  When the Cartesian field stalls, the attraction is
-  switched to a *target-centered* potential -- built with the same modified-force rule (eq. 6)
-  on the features ``f = (x_g, y_g, log ρ_g, uθ)`` of the marks' centroid ``g``, the features
-  of 2½-D visual servoing -- which pulls the target's image toward the image of the goal
-  instead of pulling the camera center straight; the Cartesian attraction is restored as
-  soon as the straight segment to the goal is free.  If that stalls too, a short motion
-  along the repulsive force with a seeded random tangential component is made before trying
-  again.  A plan either reaches ``Υ = 0`` with every sample feasible, or raises
-  :class:`PlanningFailed` with reason ``local_minimum`` or ``max_iterations``.
+The same rules as the compiled walk (described in ``vsplan.planner.potential_field``),
+written with the kernel's numpy functions one configuration at a time;
+``tests/test_field_kernel.py`` requires the two to give the same paths bit for bit.
 """
 
 from __future__ import annotations
@@ -42,8 +13,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from vsplan.planner.barriers import (
-    OcclusionGeometry,
-    endpoint_clearances,
     visibility_potential,
 )
 from vsplan.planner.camera import Camera
@@ -57,6 +26,7 @@ from vsplan.planner.parameterization import (
     velocity_jacobian,
 )
 from vsplan.planner.potential_field import CameraPath, FieldSettings
+from vsplan.planner.potential_field import Field as planner_field
 
 CARTESIAN, CENTERED, REPULSE = "cartesian", "centered", "repulse"
 #: The time budget is checked every this many steps (and configurations checked).
@@ -88,77 +58,16 @@ class _State:
 
 
 class Field:
-    """The potentials of one request (built once per plan)."""
+    """The potentials of one request: the planner's set-up (its ``Field``: the zones
+    narrowed at the ends, the occlusion geometry), the walk's functions in numpy."""
 
-    def __init__(
-        self,
-        camera: Camera,
-        points: np.ndarray,
-        settings: FieldSettings,
-        initial_px: np.ndarray,
-        goal_px: np.ndarray,
-    ) -> None:
-        self.cam = camera
-        self.P = np.asarray(points, dtype=float)
-        self.s = settings
-        self.occ = settings.occlusions
-        self.geo = OcclusionGeometry(self.occ)
-        self.scale = 0.5 * (camera.fx + camera.fy)
-        self.warnings: list[str] = []
-        self._endpoint_zones(np.stack([initial_px, goal_px]))
-        g = self.P.mean(axis=0)
-        self.centroid = g
+    def __init__(self, z: planner_field) -> None:
+        self.cam, self.P, self.s, self.occ, self.geo = z.cam, z.P, z.s, z.occ, z.geo
+        self.scale, self.warnings, self.centroid = z.scale, list(z.warnings), z.centroid
+        self.margins, self.margin_max, self.safety = z.margins, z.margin_max, z.safety
+        self.influences, self.influences_arr = z.influences, z.influences_arr
+        self.zeta_safe = z.zeta_safe
         self.f_goal = self._centered_features(np.zeros(6))
-
-    def _endpoint_zones(self, ends: np.ndarray) -> None:
-        """Zones of influence and safety clearances that never contain an end of the path.
-
-        ends: (2, n, 2) pixels of the initial and the desired image.  A barrier acting at the
-        goal would make it a non-equilibrium (the path would stall short of it), and a safety
-        clearance larger than an end's clearance would make that end infeasible; both are
-        narrowed, per mark and image limit (V1) or per constraint (V2), to half the clearance
-        at the ends.  A constraint already broken at an end raises ``infeasible_endpoint``.
-        """
-        s = self.s
-        self.margins = np.zeros((ends.shape[1], 4))
-        self.safety = s.safety_px
-        clear, d = endpoint_clearances(
-            ends,
-            self.cam.width,
-            self.cam.height,
-            self.occ,
-            visibility=s.visibility,
-            geometry=self.geo,
-        )
-        if s.visibility:
-            clear_end = clear.min(axis=0)
-            self.margins = np.minimum(s.margin, 0.5 * clear_end)
-            self.safety = min(s.safety_px, 0.5 * float(clear_end.min()))
-            narrowed = sorted(
-                {int(j) for j in np.flatnonzero((self.margins < s.margin).any(axis=1))}
-            )
-            if narrowed:
-                self.warnings.append(
-                    f"marks {narrowed} are closer than the margin {s.margin:g} px to an image "
-                    "limit in the initial or desired image: their visibility margin was narrowed "
-                    f"to half that clearance (smallest {float(self.margins.min()):.3g} px)"
-                )
-        self.margin_max = float(self.margins.max())
-        d_end = d.min(axis=0) if len(self.occ) else np.zeros(0)  # d: (2, K)
-        influences, safety = [], []
-        for k, c in enumerate(self.occ):
-            clearance = float(d_end[k]) - c.min_distance
-            influences.append(min(c.influence, 0.5 * clearance))
-            safety.append(min(s.safety_px, 0.5 * clearance))
-            if influences[-1] < c.influence:
-                self.warnings.append(
-                    f"occlusion {k}: mark {c.point} is within min_distance + influence of its "
-                    f"polygon in the initial or desired image; influence narrowed to "
-                    f"{influences[-1]:.3g} px"
-                )
-        self.influences = tuple(influences)
-        self.influences_arr = np.array(influences)
-        self.zeta_safe = self.geo.zeta + np.array(safety)
 
     # -- geometry ----------------------------------------------------------------------
     def evaluate(self, ups: np.ndarray) -> _State:
@@ -253,47 +162,14 @@ def field_of(
 ) -> Field:
     px0, _ = camera.project(camera_frame_points(points, upsilon_initial))
     pxg, _ = camera.project(camera_frame_points(points, np.zeros(6)))
-    return Field(camera, points, settings, px0, pxg)
-
-
-def feasible_configurations(
-    camera: Camera,
-    points: np.ndarray,
-    upsilon_initial: np.ndarray,
-    settings: FieldSettings,
-    configurations: np.ndarray,
-) -> np.ndarray:
-    """Which configurations pass the test every sample of :func:`plan_camera_path` passes.
-
-    configurations: (M, 6) ``Υ``; the other arguments as for :func:`plan_camera_path` (the
-    safety clearances depend on the ends of the path).  Returns (M,) bools: every mark in
-    front of the camera, at least the safety clearance inside the image (with V1 on) and
-    from ζ of every occlusion constraint.
-    """
-    fld = field_of(camera, points, np.asarray(upsilon_initial, dtype=float), settings)
-    out = np.empty(len(configurations), dtype=bool)
-    for k, u in enumerate(configurations):
-        if k % BUDGET_CHECK_EVERY == BUDGET_CHECK_EVERY - 1:
-            settings.budget.check("checking configurations")
-        out[k] = fld.feasible(fld.evaluate(np.asarray(u, dtype=float)))
-    return out
+    return Field(planner_field(camera, points, settings, px0, pxg))
 
 
 def plan_camera_path(
     camera: Camera, points: np.ndarray, upsilon_initial: np.ndarray, settings: FieldSettings
 ) -> CameraPath:
-    """Plan the discrete camera path from ``Υ_i`` to ``Υ* = 0`` (§3.2-3.5).
-
-    camera: intrinsics and image size; points: (n, 3) scaled marks ``X*/d*`` in ``F*``;
-    upsilon_initial: (6,) ``Υ_i = [t_i/d*, (uθ)_i]``; settings: :class:`FieldSettings`.
-    Returns a :class:`CameraPath` whose every sample is feasible.
-    Raises :class:`PlanningFailed` (reason ``local_minimum``, ``max_iterations`` or
-    ``infeasible_endpoint``).
-
-    Each step (:class:`_Descent`): the goal is taken when it is within a full step and the
-    segment to it is free; else a step along the force of the current mode (eq. 1), halved
-    until its sample is feasible; then the mode follows the progress (the escape).
-    """
+    """``vsplan.planner.potential_field.plan_camera_path``, one numpy step at a time
+    (:class:`_Descent`)."""
     ups = np.asarray(upsilon_initial, dtype=float).copy()
     fld = field_of(camera, points, ups, settings)
     st = fld.evaluate(ups)
