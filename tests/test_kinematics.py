@@ -64,3 +64,16 @@ def test_an_episode_is_the_pinocchio_loops(name, closed_loop, joint_speed, monke
     for key in ("velocity_limit_steps", "position_limit_steps", "steps"):
         assert a[key] == b[key], key
     assert (a["velocity_limit_steps"] > 0) == (joint_speed < 1.0)
+
+
+def test_the_trackers_pseudo_inverse_is_numpys():
+    from vsplan.control.laws.tracking_law import pseudo_inverse
+
+    rng = np.random.default_rng(4)
+    for _ in range(100):
+        L = rng.normal(size=(int(rng.integers(6, 40)), 6)) * rng.uniform(0.1, 1000.0, 6)
+        want = np.linalg.pinv(L)
+        np.testing.assert_allclose(pseudo_inverse(L), want, rtol=0, atol=1e-12 * abs(want).max())
+    L = rng.normal(size=(8, 6))
+    L[:, 5] = L[:, 4]  # rank-deficient: the SVD's answer
+    np.testing.assert_array_equal(pseudo_inverse(L), np.linalg.pinv(L))

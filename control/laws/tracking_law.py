@@ -110,12 +110,33 @@ class Controller(Protocol):
         """(n, 2) pixels: the features the controller wants at ``t``."""
 
 
-class _Integral:
-    """The integral of a :class:`PlannedTracker`: ``current`` with the frame at ``t``,
-    ``committed`` up to the frame before; ``dt`` (s) the frame's length; ``grew``: the
-    frame at ``t`` added to it; ``held``: its growth was taken back."""
+#: Above this condition number of ``L^T L``, :func:`pseudo_inverse` takes the SVD.
+NORMAL_EQUATIONS_COND = 1e8
 
-    __slots__ = ("committed", "current", "dt", "grew", "held", "t")
+
+def pseudo_inverse(L: np.ndarray) -> np.ndarray:
+    """``L⁺`` (6, 2n) of an interaction matrix (2n, 6): ``(L^T L)^-1 L^T`` by Cholesky when
+    ``L^T L`` is well conditioned (below ``NORMAL_EQUATIONS_COND``: the normal equations
+    then lose at most 1e-8 of the SVD's accuracy, and cost a quarter of it), else
+    ``numpy.linalg.pinv`` (which the tests keep as the oracle)."""
+    A = L.T @ L
+    try:
+        C = np.linalg.cholesky(A)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(L)
+    d = np.diag(C)
+    if not (d.min() > 0.0 and (d.max() / d.min()) ** 2 < NORMAL_EQUATIONS_COND):
+        return np.linalg.pinv(L)
+    return np.linalg.solve(A, L.T)
+
+
+class _Integral:
+    """The state of a :class:`PlannedTracker`: its integral, ``current`` with the frame at
+    ``t``, ``committed`` up to the frame before; ``dt`` (s) the frame's length; ``grew``:
+    the frame at ``t`` added to it; ``held``: its growth was taken back; and the last
+    reference evaluated (``ref`` at ``ref_t``)."""
+
+    __slots__ = ("committed", "current", "dt", "grew", "held", "ref", "ref_t", "t")
 
     def __init__(self) -> None:
         self.committed = np.zeros(6)
@@ -124,6 +145,9 @@ class _Integral:
         self.grew = False
         self.held = False
         self.t: float | None = None
+        #: the last reference asked for, and its instant
+        self.ref: np.ndarray | None = None
+        self.ref_t: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -171,7 +195,14 @@ class PlannedTracker:
         object.__setattr__(self, "_state", _Integral())
 
     def reference(self, t: float) -> np.ndarray:
-        return self.plan.s(t)
+        """``s*(t)`` (n, 2) pixels, the last instant's kept (the episode asks for the
+        reference of a frame, then for its twist at the same ``t``); read-only."""
+        st = self._state
+        if st.ref_t != t or st.ref is None:
+            st.ref = self.plan.s(t)
+            st.ref.flags.writeable = False
+            st.ref_t = t
+        return st.ref
 
     @property
     def integral_twist(self) -> np.ndarray:
@@ -222,9 +253,9 @@ class PlannedTracker:
         with the reference of the instant it was taken; the feed-forward is the one of the
         frame starting at ``t``."""
         t_img = t if t_image is None else t_image
-        s_ref = self.plan.s(t)
+        s_ref = self.reference(t)
         L = interaction_matrix(self.camera, s_ref, self.plan.rho_at(t), self.d_star)
-        L_pinv = np.linalg.pinv(L)
+        L_pinv = pseudo_inverse(L)
         seen_ref = s_ref if t_img == t else self.plan.s(t_img)
         diff = np.asarray(s, dtype=float) - seen_ref
         e = L_pinv @ diff.ravel()

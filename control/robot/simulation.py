@@ -431,10 +431,10 @@ class _EpisodeLoop:
         (a mark out of the image or behind the camera), ``occluded`` (a mark inside its
         polygon: hidden), ``converged`` (within ``converge_px`` of the desired image after
         the reference's end, for ``settle_frames`` frames), ``timeout``; None: it goes on."""
-        if (
-            np.any(depth <= 0)
-            or np.min(border_clearances(px, self.camera.width, self.camera.height)) < 0
-        ):
+        u, v = px[:, 0], px[:, 1]
+        # the smallest of border_clearances(px, W, H), without its (n, 4) array
+        border = min(u.min(), v.min(), self.camera.width - u.max(), self.camera.height - v.max())
+        if np.any(depth <= 0) or border < 0:
             return "lost"
         if self.geometry is not None and np.min(self.geometry.distances(px)) < 0:
             return "occluded"
