@@ -305,6 +305,16 @@ def _distances_into(px, pt, ea, eb, bounds, out):
         occlusion_distances_into(px[i], pt, ea, eb, bounds, out[i])
 
 
+@njit(cache=True)
+def profile_slope(delta: float, width: float) -> float:
+    """``dψ_w/dδ`` of one clearance, compiled (:func:`barrier_profile`'s ``dpsi``): 0 beyond
+    the zone, ``-inf`` at or past the limit."""
+    c = min(delta, width)
+    if c > 0.0:
+        return 1.0 - (width / c) ** 2
+    return -np.inf
+
+
 def _profile(delta: float, width: float) -> tuple[float, float]:
     """``ψ_w(δ)`` and ``dψ/dδ`` for one clearance in plain floats: ``barrier_profile`` for the
     few active occlusion constraints of one image (numpy's overhead dominates there)."""

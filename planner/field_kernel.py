@@ -28,7 +28,7 @@ import math
 
 import numpy as np
 
-from .barriers import nearest_edge, occlusion_distances_into
+from .barriers import nearest_edge, occlusion_distances_into, profile_slope
 from .camera import frame_into, project_into
 from .interaction_matrix import blocks_into, feature_jacobian_into
 from .jit import njit
@@ -111,10 +111,10 @@ def image_gradient(fp, margins, px, border, occ_d, occ, g):
         gamma = fp[GAMMA]
         for j in range(px.shape[0]):
             u, v = px[j, 0], px[j, 1]
-            c0 = _profile_slope(u, margins[j, 0])
-            c1 = _profile_slope(fp[W] - u, margins[j, 1])
-            c2 = _profile_slope(v, margins[j, 2])
-            c3 = _profile_slope(fp[H] - v, margins[j, 3])
+            c0 = profile_slope(u, margins[j, 0])
+            c1 = profile_slope(fp[W] - u, margins[j, 1])
+            c2 = profile_slope(v, margins[j, 2])
+            c3 = profile_slope(fp[H] - v, margins[j, 3])
             g[j, 0] = gamma * (c0 - c1)
             g[j, 1] = gamma * (c2 - c3)
     g2 = np.zeros(g.shape)  # V2's gradient, added to V1's at the end
@@ -122,11 +122,9 @@ def image_gradient(fp, margins, px, border, occ_d, occ, g):
     for k in range(len(zeta)):
         if occ_d[k] - zeta[k] < infl[k]:
             active = occluded = True
-            delta, width = occ_d[k] - zeta[k], infl[k]
-            if delta <= 0.0:  # at or past ζ: V2 = +inf, no gradient
+            dpsi = profile_slope(occ_d[k] - zeta[k], infl[k])
+            if not math.isfinite(dpsi):  # at or past ζ: V2 = +inf, no gradient
                 continue
-            r = width / delta
-            dpsi = 1.0 - r * r
             dk, e, tau, dx, dy = nearest_edge(px, pt, ea, eb, bounds[k], bounds[k + 1])
             if dk == 0.0:
                 continue
@@ -141,16 +139,6 @@ def image_gradient(fp, margins, px, border, occ_d, occ, g):
     if occluded:
         g += g2
     return active
-
-
-@njit(cache=True)
-def _profile_slope(delta, width):
-    """``dψ_w/dδ`` (:func:`~.barriers.barrier_profile`) of one clearance: 0 beyond the
-    zone, ``-inf`` at or past the limit."""
-    c = min(delta, width)
-    if c > 0.0:
-        return 1.0 - (width / c) ** 2
-    return -np.inf
 
 
 @njit(cache=True)

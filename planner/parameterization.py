@@ -207,11 +207,21 @@ def _jacobians_into(w: np.ndarray, out: np.ndarray) -> None:
 
 @njit(cache=True)
 def _twists_into(U: np.ndarray, Ud: np.ndarray, d_star: float, out: np.ndarray) -> None:
-    """``out[k] = M(U[k]) Ud[k]``: ``d* R^T`` on the translation rate, ``J_r`` on uθ's."""
+    """``out[k] = M(U[k]) Ud[k]`` (:func:`twist_into` of every row)."""
     R, J = np.empty((3, 3)), np.empty((3, 3))
     for k in range(U.shape[0]):
-        rodrigues_into(U[k, 3], U[k, 4], U[k, 5], R)
-        rotation_jacobian_into(U[k, 3], U[k, 4], U[k, 5], False, J)
-        for i in range(3):
-            out[k, i] = d_star * (R[0, i] * Ud[k, 0] + R[1, i] * Ud[k, 1] + R[2, i] * Ud[k, 2])
-            out[k, 3 + i] = J[i, 0] * Ud[k, 3] + J[i, 1] * Ud[k, 4] + J[i, 2] * Ud[k, 5]
+        twist_into(U[k], Ud[k], d_star, R, J, out[k])
+
+
+@njit(cache=True)
+def twist_into(
+    U: np.ndarray, Ud: np.ndarray, d_star: float, R: np.ndarray, J: np.ndarray, out: np.ndarray
+) -> None:
+    """``T_c = M(Υ) dΥ/dt`` (eq. 20), compiled, into ``out`` (6,): ``d* R^T`` on the
+    translation rate, ``J_r`` on uθ's (U, Ud (6,); R, J (3, 3) scratch; the kernel of
+    :func:`camera_twists` and of the timing law's rates)."""
+    rodrigues_into(U[3], U[4], U[5], R)
+    rotation_jacobian_into(U[3], U[4], U[5], False, J)
+    for i in range(3):
+        out[i] = d_star * (R[0, i] * Ud[0] + R[1, i] * Ud[1] + R[2, i] * Ud[2])
+        out[3 + i] = J[i, 0] * Ud[3] + J[i, 1] * Ud[4] + J[i, 2] * Ud[5]

@@ -56,7 +56,7 @@ from .camera import Camera
 from .cost_model import UNLIMITED, Budget, check_samples
 from .errors import PlanningFailed
 from .jit import njit
-from .parameterization import camera_twists, rodrigues_into, rotation_jacobian_into
+from .parameterization import camera_twists, twist_into
 from .reachability import max_speed_profile
 from .timing_spec import BOUNDARIES, Boundary, PeakRates, TimingLimits, TimingReport, TimingSpec
 
@@ -454,10 +454,10 @@ def _peaks_into(cam, feat, t, tau, d_star, out):
             for k in range(6):
                 Up[k] = U[k] + eps * Ud[k]
                 Um[k] = U[k] - eps * Ud[k]
-            _twist(U, Ud, d_star, R, J, tw)
-            _twist(Up, Ud, d_star, R, J, twp)
-            _twist(Um, Ud, d_star, R, J, twm)
-            _twist(U, Udd, d_star, R, J, acc)
+            twist_into(U, Ud, d_star, R, J, tw)
+            twist_into(Up, Ud, d_star, R, J, twp)
+            twist_into(Um, Ud, d_star, R, J, twm)
+            twist_into(U, Udd, d_star, R, J, acc)
             for k in range(6):
                 acc[k] += (twp[k] - twm[k]) / (2.0 * eps)
             out[0] = max(out[0], math.sqrt(tw[0] ** 2 + tw[1] ** 2 + tw[2] ** 2))
@@ -469,16 +469,6 @@ def _peaks_into(cam, feat, t, tau, d_star, out):
                 du = _cubic_at(feat, i, 2 * j, x)[1]
                 dv = _cubic_at(feat, i, 2 * j + 1, x)[1]
                 out[4] = max(out[4], math.sqrt(du * du + dv * dv))
-
-
-@njit(cache=True)
-def _twist(U, Ud, d_star, R, J, out):
-    """``M(U) Ud`` (eq. 20): ``d* R^T`` on the translation rate, ``J_r`` on uθ's."""
-    rodrigues_into(U[3], U[4], U[5], R)
-    rotation_jacobian_into(U[3], U[4], U[5], False, J)
-    for i in range(3):
-        out[i] = d_star * (R[0, i] * Ud[0] + R[1, i] * Ud[1] + R[2, i] * Ud[2])
-        out[3 + i] = J[i, 0] * Ud[3] + J[i, 1] * Ud[4] + J[i, 2] * Ud[5]
 
 
 def stretched_peaks(peaks: PeakRates, k: float) -> PeakRates:
@@ -640,11 +630,8 @@ def _dense_check(c, t, sub, a, b, width, height, pt, ea, eb, bounds, zeta, bad, 
         for f in sub:
             x = f * h
             for j in range(n):
-                for k in range(2):
-                    col = 2 * j + k
-                    px[j, k] = ((c[0, i, col] * x + c[1, i, col]) * x + c[2, i, col]) * x + c[
-                        3, i, col
-                    ]
+                px[j, 0] = _cubic_at(c, i, 2 * j, x)[0]
+                px[j, 1] = _cubic_at(c, i, 2 * j + 1, x)[0]
                 u, v = px[j, 0], px[j, 1]
                 mins[0] = min(mins[0], u, width - u, v, height - v)
             if K:
