@@ -12,6 +12,10 @@ Starts ``vsplan serve --workers W`` on a free loopback port, then prints:
   difference, and each round trip minus the planning time the server measured for that
   very request (``diagnostics.planning_ms``) -- free of the run-to-run noise of comparing
   two separate planning runs;
+- the floor under that edge: the round trip of ``GET /health`` on the same keep-alive
+  client (HTTP, uvicorn and FastAPI with nothing to do), and, in-process, the SDK's
+  encoding of the request and decoding of the plan, the server's validation and encoding
+  (medians over the scenes);
 - the throughput (plans/s) with C concurrent clients x R requests each, cycling the scenes.
 The machine is shared and noisy: quote medians.
 """
@@ -27,14 +31,18 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
 
 import httpx
+import msgpack
 import numpy as np
 import orjson
 
-from vsplan.client import PlannerClient
+from vsplan.client import Plan, PlannerClient
+from vsplan.client.request import encode_request
 from vsplan.planner.pipeline import plan
+from vsplan.server.app import _binary_arrays, _validated
 from vsplan.server.cli import request_from_scene
 
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
@@ -65,6 +73,22 @@ def _start(workers: int) -> tuple[subprocess.Popen, str]:
             time.sleep(0.1)
     proc.kill()
     raise SystemExit("the server did not start")
+
+
+def _encoded(result) -> bytes:
+    """The server's MessagePack of a plan (``server.app._plan_document``'s encoding)."""
+    return msgpack.packb(_binary_arrays(result.to_dict(arrays=True)))
+
+
+def _decoded(payload: bytes) -> Plan:
+    """The SDK's typed Plan of a MessagePack answer (``PlannerClient.plan_request``)."""
+    return Plan.from_json(msgpack.unpackb(payload))
+
+
+def _ms(work) -> float:
+    t0 = time.perf_counter()
+    work()
+    return (time.perf_counter() - t0) * 1e3
 
 
 def main() -> None:
@@ -133,6 +157,29 @@ def main() -> None:
                 f"same-request edge (round trip - server planning_ms) p50 "
                 f"{np.percentile(same, 50):.2f} ms, p90 {np.percentile(same, 90):.2f} ms"
             )
+        with httpx.Client(base_url=url, timeout=60) as c:
+            health = [_ms(lambda: c.get("/health")) for _ in range(10 * args.repeat)]
+        parts: dict[str, list[float]] = {"sdk_encode": [], "sdk_decode": [], "validate": []}
+        parts["encode"] = []
+        for req in reqs.values():
+            body = encode_request(req)
+            result = plan(req)
+            payload = _encoded(result)
+            for key, work in (
+                ("sdk_encode", partial(encode_request, req)),
+                ("validate", partial(_validated, body)),
+                ("encode", partial(_encoded, result)),
+                ("sdk_decode", partial(_decoded, payload)),
+            ):
+                parts[key].append(float(np.median([_ms(work) for _ in range(args.repeat)])))
+        floor = {k: float(np.median(v)) for k, v in parts.items()}
+        print(
+            f"floor: GET /health round trip p50 {np.percentile(health, 50):.2f} ms; "
+            f"in-process, medians over the scenes: SDK encoding {floor['sdk_encode']:.2f} ms, "
+            f"server validation {floor['validate']:.2f} ms, server encoding "
+            f"{floor['encode']:.2f} ms, SDK decoding {floor['sdk_decode']:.2f} ms; "
+            f"sum {np.percentile(health, 50) + sum(floor.values()):.2f} ms"
+        )
         names = list(reqs)
 
         def client(k: int) -> int:

@@ -260,18 +260,25 @@ def main() -> None:
 
     # -- a fresh process: the first plan against the steady ones (no warm-up)
     fresh = _module("first_call").measure()
-    for key, what in (("plan", "plan()"), ("refine", "plan(refine)")):
+    for key, what in (
+        ("plan", "plan()"),
+        ("refine", "plan(refine) after a plan()"),
+        ("rescue", "rescue after a plan()"),
+        ("refine_cold", "plan(refine) as its first call"),
+        ("rescue_cold", "rescue as its first call"),
+    ):
         first, steady = fresh[f"{key}_first_ms"], fresh[f"{key}_steady_ms"]
-        figures.add(f"fresh process first {key}", first, "ms")
-        figures.add(f"fresh process first {key} / steady", first / steady, "x")
+        name = key.replace("_cold", " as the first call")
+        figures.add(f"fresh process first {name}", first, "ms")
+        figures.add(f"fresh process first {name} / steady", first / steady, "x")
         rows.append(
             (
                 f"fresh process, first {what} (paper-like), no warm-up",
-                f"{first:.0f} ms, steady p50 {steady:.0f} ms ({first / steady:.2f}x); "
-                f"import {fresh['import_ms']:.0f} ms",
+                f"{first:.0f} ms, steady p50 {steady:.0f} ms ({first / steady:.2f}x)"
+                + (f"; import {fresh['import_ms']:.0f} ms" if key == "plan" else ""),
             )
         )
-    print(rows[-2], rows[-1], flush=True)
+        print(rows[-1], flush=True)
 
     # -- the simulation
     from vsplan.control.robot.robot import load_ur5

@@ -39,8 +39,13 @@ response says of it (``diagnostics.refinement``, and the ``rescue`` field of a f
 rescue's error): which use of the NLP it was, the verdict, the solve.  The first and the
 last are the response contract's (:mod:`.response`), which does not depend on this module.
 
-**Caching.**  The symbolic problem and the IPOPT solver are built once per shape
-``(n, M, occlusion structure)`` and cached; everything else (marks, intrinsics, image size,
+**Derivatives.**  The rows of a knot depend on its six variables only: IPOPT's gradient,
+Jacobian and Hessian of the Lagrangian are assembled from those of one knot, mapped over
+the knots (:class:`_Solver`), instead of CasADi differentiating the problem written out
+knot by knot (``tests/refinement_reference.py``, the oracle).
+
+**Caching.**  The IPOPT solver is built once per shape ``(n, M, occlusion structure)``
+(~40 ms for 11 marks, ~4 MiB) and cached; everything else (marks, intrinsics, image size,
 margins, ζ, the ends, the weights, h_max) is a parameter, so repeated requests reuse the
 solver (``build_ms = 0``).
 """
@@ -237,9 +242,105 @@ def _budget_stop(nx: int, ng: int, npar: int) -> Any:
     return _budget_stop_class()(nx, ng, npar)
 
 
+def _knot_rotation(ca: Any, w: Any) -> Any:
+    """R (3, 3) = exp([w]x) of the knot's ``w`` (3,) by Rodrigues' formula, written without
+    cancellation near 0 (the planner's ``rotation_from_utheta``)."""
+    th = ca.sqrt(ca.dot(w, w) + 1e-18)
+    a = ca.sin(th) / th
+    half = ca.sin(th / 2) / th
+    b = 2 * half * half  # (1 - cos θ)/θ², no cancellation
+    Wx = ca.skew(w)
+    return ca.SX.eye(3) + a * Wx + b * (Wx @ Wx)
+
+
+def _knot_rows(
+    ca: Any,
+    xk: Any,
+    P: Any,
+    cam: Any,
+    margins: Any,
+    zeta: Any,
+    orient: Any,
+    *,
+    structure: tuple[tuple[int, ...], ...],
+) -> Any:
+    """The constraint rows of one knot ``Υ_k = xk`` (6,), in the order border (4 blocks of
+    ``n``: ``u >= m``, ``u <= W - m``, ``v >= m``, ``v <= H - m``, each without the division
+    by Z), depth (``n``), occlusion (one per constraint): ``5 n + K`` rows, each ``>= 0``.
+    P (n, 3) scaled marks; cam (7,) fx, fy, cx, cy, skew, W, H; margins (n, 4) px;
+    zeta (K,) px; orient (K,) +1/-1; the marks in the knot's camera frame are
+    ``R^T (P_j - t)`` (:func:`_knot_rotation`)."""
+    n = P.shape[0]
+    fx, fy, cx, cy, sk, W, H = (cam[i] for i in range(7))
+    Xc = (P - ca.repmat(xk[:3].T, n, 1)) @ _knot_rotation(ca, xk[3:])  # rows R^T (P_j - t)
+    X, Y, Z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
+    fu, fv = fx * X + sk * Y, fy * Y
+    rows = [
+        fu + (cx - margins[:, 0]) * Z,
+        -fu + (W - cx - margins[:, 1]) * Z,
+        fv + (cy - margins[:, 2]) * Z,
+        -fv + (H - cy - margins[:, 3]) * Z,
+        Z - MIN_DEPTH,
+    ]
+    if structure:
+        u, v = fu / Z + cx, fv / Z + cy
+        for q, (j, *poly) in enumerate(structure):
+            soft = _soft_distance(
+                ca, u[j], v[j], [u[i] for i in poly], [v[i] for i in poly], orient[q]
+            )
+            rows.append(soft - zeta[q])
+    return ca.vertcat(*rows)
+
+
+def _path_terms(ca: Any, x: Any, ends: Any, weights: Any, M: int) -> tuple[Any, Any]:
+    """The cost ``J`` (module docstring) and the ``M + 1`` step rows
+    ``|Υ_{k+1} - Υ_k|² - h_max² (<= 0)`` of the knots ``x`` (6 M,), with the fixed ends
+    (6, 2) and weights (2,) = (length weight, h_max)."""
+    ks = ca.horzcat(ends[:, 0], ca.reshape(x, 6, M), ends[:, 1])  # 6 x (M + 2)
+    d1 = ks[:, 1:] - ks[:, :-1]
+    d2 = ks[:, 2:] - 2 * ks[:, 1:-1] + ks[:, :-2]
+    f = ca.sumsqr(d2) * (M + 1) ** 2 + weights[0] * ca.sumsqr(d1) * (M + 1)
+    steps = ca.sum1(d1 * d1).T - weights[1] ** 2
+    return f, steps
+
+
+def ipopt_options(max_iter: int, tol: float) -> dict[str, Any]:
+    """The options of every IPOPT solve of the NLP (``casadi.nlpsol``)."""
+    return {
+        "ipopt.print_level": 0,
+        "print_time": False,
+        "ipopt.sb": "yes",
+        "ipopt.max_iter": max_iter,
+        "ipopt.tol": tol,
+        "ipopt.acceptable_tol": 1e-4,
+        "ipopt.mu_strategy": "adaptive",
+        "ipopt.max_wall_time": MAX_WALL_S,
+        # MUMPS's own scalings (its MC64 permutation, its row/column scaling) took ~40 % of
+        # a solve here and changed nothing: the same iterations, the knots within 1e-10 on
+        # the shipped scenes (IPOPT's gradient-based NLP scaling stays on)
+        "ipopt.mumps_permuting_scaling": 0,
+        "ipopt.mumps_scaling": 0,
+    }
+
+
 class _Solver:
     """IPOPT on the NLP of one shape: ``n`` marks, ``M`` knots and the occlusion structure
-    ``((point, *polygon), ...)`` (compile-time indices).  Parameters: see :meth:`pack`."""
+    ``((point, *polygon), ...)`` (compile-time indices).  Parameters: see :meth:`pack`.
+
+    The constraints of a knot depend on its six variables only, so each derivative IPOPT
+    asks for is assembled from the derivatives of *one* knot: the rows of a knot
+    (:func:`_knot_rows`), their Jacobian (``5n+K`` x 6) and the Hessian of ``λ_kᵀ g_k``
+    (6 x 6) are small SX functions, mapped over the ``M`` knots (``Function.map``) and
+    placed block-diagonally; the cost and the step rows, quadratic in the whole path, are
+    one SX function with their exact derivatives.  IPOPT gets these as its gradient,
+    Jacobian and Hessian of the Lagrangian (``grad_f``, ``jac_g``, ``hess_lag``), so that
+    CasADi does not differentiate the whole problem: a build takes ~40 ms instead of the
+    ~0.6 s of the problem written out knot by knot and differentiated as one expression
+    (``tests/refinement_reference.py``, the tests' oracle: the same values and derivatives
+    to rounding, the same iterations and solutions).
+
+    f_fn (x, p) -> J and g_fn (x, p) -> g are the problem's functions; grad_fn, jac_fn and
+    hess_fn the derivatives IPOPT uses (for the tests: finite differences, the oracle)."""
 
     def __init__(
         self, n: int, M: int, structure: tuple[tuple[int, ...], ...], max_iter: int, tol: float
@@ -249,69 +350,73 @@ class _Solver:
         t0 = time.perf_counter()
         self.n, self.M, self.structure = n, M, structure
         K = len(structure)
-        x = ca.SX.sym("x", 6 * M)
-        P = ca.SX.sym("P", n, 3)  # scaled marks X*/d*
-        cam = ca.SX.sym("cam", 7)  # fx, fy, cx, cy, skew, W, H
-        margins = ca.SX.sym("margins", n, 4)  # u >= m0, W-u >= m1, v >= m2, H-v >= m3
-        ends = ca.SX.sym("ends", 6, 2)  # Υ_0, Υ_{M+1}
-        zeta = ca.SX.sym("zeta", K)  # thresholds of the smooth distances
-        orient = ca.SX.sym("orient", K, M)  # polygon orientation (+1/-1) per knot
-        weights = ca.SX.sym("w", 2)  # length weight, h_max
-        self._parts = (P, cam, margins, ends, zeta, orient, weights)
-        p = ca.vertcat(*[ca.vec(a) for a in self._parts])
-        fx, fy, cx, cy, sk, W, H = (cam[i] for i in range(7))
-        ks = [ends[:, 0]] + [x[6 * k : 6 * k + 6] for k in range(M)] + [ends[:, 1]]
-        g = []
-        for k in range(1, M + 1):
-            t, w = ks[k][:3], ks[k][3:]
-            th = ca.sqrt(ca.dot(w, w) + 1e-18)
-            a = ca.sin(th) / th
-            half = ca.sin(th / 2) / th
-            b = 2 * half * half  # (1 - cos θ)/θ², no cancellation
-            Wx = ca.skew(w)
-            R = ca.SX.eye(3) + a * Wx + b * (Wx @ Wx)
-            Xc = (P - ca.repmat(t.T, n, 1)) @ R  # rows: R^T (P_j - t)
-            X, Y, Z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
-            fu, fv = fx * X + sk * Y, fy * Y
-            g += [
-                fu + (cx - margins[:, 0]) * Z,
-                -fu + (W - cx - margins[:, 1]) * Z,
-                fv + (cy - margins[:, 2]) * Z,
-                -fv + (H - cy - margins[:, 3]) * Z,
-                Z - MIN_DEPTH,
-            ]
-            if K:
-                u, v = fu / Z + cx, fv / Z + cy
-                for q, (j, *poly) in enumerate(structure):
-                    soft = _soft_distance(
-                        ca, u[j], v[j], [u[i] for i in poly], [v[i] for i in poly], orient[q, k - 1]
-                    )
-                    g.append(soft - zeta[q])
-        steps = [ca.sumsqr(ks[k + 1] - ks[k]) - weights[1] ** 2 for k in range(M + 1)]
-        acc = sum(ca.sumsqr(ks[k + 1] - 2 * ks[k] + ks[k - 1]) for k in range(1, M + 1))
-        energy = sum(ca.sumsqr(ks[k + 1] - ks[k]) for k in range(M + 1))
-        f = acc * (M + 1) ** 2 + weights[0] * energy * (M + 1)
-        g_all = ca.vertcat(*g, *steps)
-        n_g = g_all.shape[0]
-        # the problem's functions, for the tests (finite differences, the projection)
-        self.f_fn = ca.Function("f", [x, p], [f])
-        self.g_fn = ca.Function("g", [x, p], [g_all])
-        self.rows_per_knot = 5 * n + K
-        opts: dict[str, Any] = {
-            "ipopt.print_level": 0,
-            "print_time": False,
-            "ipopt.sb": "yes",
-            "ipopt.max_iter": max_iter,
-            "ipopt.tol": tol,
-            "ipopt.acceptable_tol": 1e-4,
-            "ipopt.mu_strategy": "adaptive",
-            "ipopt.max_wall_time": MAX_WALL_S,
-        }
-        self._stop = _budget_stop(6 * M, n_g, p.shape[0])
-        opts["iteration_callback"] = self._stop
-        self.solver = ca.nlpsol(
-            "vsplan_refine", "ipopt", {"x": x, "p": p, "f": f, "g": g_all}, opts
+        # -- one knot, symbolic (SX) -------------------------------------------------------
+        xk = ca.SX.sym("xk", 6)
+        knot_in = [
+            xk,
+            ca.SX.sym("P", n, 3),  # scaled marks X*/d*
+            ca.SX.sym("cam", 7),  # fx, fy, cx, cy, skew, W, H
+            ca.SX.sym("margins", n, 4),  # u >= m0, W-u >= m1, v >= m2, H-v >= m3
+            ca.SX.sym("zeta", K),  # thresholds of the smooth distances
+            ca.SX.sym("orient", K),  # polygon orientations (+1/-1) at this knot
+        ]
+        gk = _knot_rows(ca, xk, *knot_in[1:], structure=structure)
+        rows = gk.shape[0]
+        lam_k = ca.SX.sym("lam", rows)
+        jk = ca.densify(ca.jacobian(gk, xk))
+        hk = ca.densify(ca.hessian(ca.dot(lam_k, gk), xk)[0])
+        knot_g = ca.Function("knot_g", knot_in, [gk]).map(M, "serial")
+        knot_gj = ca.Function("knot_gj", knot_in, [gk, jk]).map(M, "serial")
+        knot_h = ca.Function("knot_h", [*knot_in, lam_k], [hk]).map(M, "serial")
+        # -- the path's cost and steps, symbolic (SX) --------------------------------------
+        xs, ends_s, w_s = ca.SX.sym("x", 6 * M), ca.SX.sym("ends", 6, 2), ca.SX.sym("w", 2)
+        f_s, steps_s = _path_terms(ca, xs, ends_s, w_s, M)
+        sigma, lam_s = ca.SX.sym("sigma"), ca.SX.sym("lam_s", M + 1)
+        path = ca.Function(
+            "path",
+            [xs, ends_s, w_s],
+            [f_s, ca.gradient(f_s, xs), steps_s, ca.jacobian(steps_s, xs)],
         )
+        path_h = ca.Function(
+            "path_h",
+            [xs, ends_s, w_s, sigma, lam_s],
+            [ca.hessian(sigma * f_s + ca.dot(lam_s, steps_s), xs)[0]],
+        )
+        # -- the whole problem (MX): the parameter vector cut into its parts ---------------
+        shapes = [(n, 3), (7, 1), (n, 4), (6, 2), (K, 1), (K, M), (2, 1)]
+        npar = sum(r * c for r, c in shapes)
+        x, p = ca.MX.sym("x", 6 * M), ca.MX.sym("p", npar)
+        parts, off = [], 0
+        for r, c in shapes:
+            parts.append(ca.reshape(p[off : off + r * c], r, c))
+            off += r * c
+        P, cam, margins, ends, zeta, orient, weights = parts
+        knots = [ca.reshape(x, 6, M), P, cam, margins, zeta, orient]
+        f, grad_f, steps, jac_steps = path(x, ends, weights)
+        g = ca.vertcat(ca.vec(knot_g(*knots)), steps)  # knot by knot, then the steps
+        g_again, jac = knot_gj(*knots)
+        jac_g = ca.vertcat(ca.diagcat(*ca.horzsplit(jac, 6)), jac_steps)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", rows * M + M + 1)
+        hess = knot_h(*knots, ca.reshape(lam_g[: rows * M], rows, M))
+        hess_l = ca.triu(
+            path_h(x, ends, weights, lam_f, lam_g[rows * M :]) + ca.diagcat(*ca.horzsplit(hess, 6))
+        )
+        self.f_fn = ca.Function("f", [x, p], [f])
+        self.g_fn = ca.Function("g", [x, p], [g])
+        self.grad_fn = ca.Function("grad_f", [x, p], [f, grad_f])
+        self.jac_fn = ca.Function("jac_g", [x, p], [ca.vertcat(ca.vec(g_again), steps), jac_g])
+        self.hess_fn = ca.Function("hess_lag", [x, p, lam_f, lam_g], [hess_l])
+        self.rows_per_knot = rows
+        n_g = g.shape[0]
+        opts = {
+            **ipopt_options(max_iter, tol),
+            "grad_f": self.grad_fn,
+            "jac_g": self.jac_fn,
+            "hess_lag": self.hess_fn,
+        }
+        self._stop = _budget_stop(6 * M, n_g, npar)
+        opts["iteration_callback"] = self._stop
+        self.solver = ca.nlpsol("vsplan_refine", "ipopt", {"x": x, "p": p, "f": f, "g": g}, opts)
         self.lbg = np.concatenate([np.zeros(n_g - (M + 1)), np.full(M + 1, -np.inf)])
         self.ubg = np.concatenate([np.full(n_g - (M + 1), np.inf), np.zeros(M + 1)])
         self.lock = threading.Lock()  # a casadi Function is not re-entrant across threads
@@ -373,7 +478,8 @@ _Shape = tuple[int, int, tuple[tuple[int, ...], ...], int, float]
 _CACHE: dict[_Shape, _Solver] = {}
 _CACHE_SIZE = 16
 #: Bound on the summed NLP sizes (``n + 2 E``, cost_model) of the cached solvers: their
-#: memory grows with it (about 1.5 MB a unit).
+#: memory grows with it (about 0.3 MiB a unit: 10 solvers of 4-13 marks and a
+#: quadrilateral, 145 units, took 42 MiB).
 _CACHE_NLP_SIZE = 2 * MAX_NLP_SIZE
 _CACHE_LOCK = threading.Lock()
 _BUILD_LOCKS: dict[_Shape, threading.Lock] = {}
@@ -426,8 +532,10 @@ def _malloc_trim() -> Callable[[int], int] | None:
 
 def _release_heap() -> None:
     """Return the heap freed by evicted solvers to the OS (glibc ``malloc_trim``): a solver's
-    build leaves hundreds of MB of freed but fragmented heap behind (measured: a worker
-    that rebuilt 11 shapes three times grew 480 -> 660 MB without it, 450 -> 480 MB with it)."""
+    build leaves freed but fragmented heap behind (measured when a build differentiated
+    the written-out problem: a worker that rebuilt 11 shapes three times grew 480 -> 660 MB
+    without it, 450 -> 480 MB with it; with the assembled derivatives, 4 cached of those
+    33 builds: 146 -> 176 MiB without it, 146 -> 172 MiB with it)."""
     import gc
 
     gc.collect()

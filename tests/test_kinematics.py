@@ -77,3 +77,8 @@ def test_the_trackers_pseudo_inverse_is_numpys():
     L = rng.normal(size=(8, 6))
     L[:, 5] = L[:, 4]  # rank-deficient: the SVD's answer
     np.testing.assert_array_equal(pseudo_inverse(L), np.linalg.pinv(L))
+    L = rng.normal(size=(8, 6)) * np.array([1, 1, 1, 1, 1, 1e-5])  # cond(L^T L) ~ 1e10
+    np.testing.assert_array_equal(pseudo_inverse(L), np.linalg.pinv(L))
+    L = rng.normal(size=(8, 6)) * np.array([1, 1, 1, 1, 1, 1e-3])  # ~ 1e6: normal equations
+    assert not np.array_equal(pseudo_inverse(L), np.linalg.pinv(L))
+    np.testing.assert_allclose(pseudo_inverse(L), np.linalg.pinv(L), rtol=1e-9, atol=0)

@@ -154,28 +154,112 @@ def test_nlp_constraints_are_the_planners_geometry(name, skew):
     np.testing.assert_allclose(steps, d, atol=1e-12)
 
 
-def test_nlp_jacobians_match_finite_differences():
-    import casadi as ca
+def _random_point(solver, knots, seed):
+    """Knots near the scene's path and positive multipliers of every row."""
+    rng = np.random.default_rng(seed)
+    x0 = knots[1:-1].ravel() + rng.normal(scale=1e-3, size=6 * KNOTS)
+    lam_g = rng.uniform(0.1, 2.0, size=solver.lbg.shape[0])
+    return x0, 0.7, lam_g
 
+
+def _full(m) -> np.ndarray:
+    return np.asarray(m.full() if hasattr(m, "full") else m, dtype=float)
+
+
+def test_nlp_derivatives_match_finite_differences():
+    """The gradient, Jacobian and Hessian that IPOPT is given (assembled from one knot's)
+    against central differences of the cost, of the rows and of the Lagrangian's gradient."""
     req, cam, P, solver, knots, *_, params = _problem("paper-like")
-    x = ca.SX.sym("x", 6 * KNOTS)
-    p = ca.SX.sym("p", params.shape[0])
-    jg = ca.Function("jg", [x, p], [ca.jacobian(solver.g_fn(x, p), x)])
-    gf = ca.Function("gf", [x, p], [ca.gradient(solver.f_fn(x, p), x)])
-    x0 = knots[1:-1].ravel() + np.random.default_rng(4).normal(scale=1e-3, size=6 * KNOTS)
-    J = np.asarray(jg(x0, params).full())
-    G = np.asarray(gf(x0, params).full()).ravel()
+    x0, lam_f, lam_g = _random_point(solver, knots, 4)
+    _, grad = solver.grad_fn(x0, params)
+    _, jac = solver.jac_fn(x0, params)
+    G, J = _full(grad).ravel(), _full(jac)
+    H = _full(solver.hess_fn(x0, params, lam_f, lam_g))
+    H = H + np.triu(H, 1).T  # the upper triangle is what IPOPT reads
+
+    def lagrangian_gradient(x):
+        _, gr = solver.grad_fn(x, params)
+        _, jc = solver.jac_fn(x, params)
+        return lam_f * _full(gr).ravel() + _full(jc).T @ lam_g
+
     h = 1e-6
     for i in np.random.default_rng(5).choice(6 * KNOTS, 12, replace=False):
         e = np.zeros(6 * KNOTS)
         e[i] = h
-        fd_g = (
-            np.asarray(solver.g_fn(x0 + e, params)).ravel()
-            - np.asarray(solver.g_fn(x0 - e, params)).ravel()
-        ) / (2 * h)
-        np.testing.assert_allclose(J[:, i], fd_g, rtol=1e-5, atol=1e-5)
+        fd_g = (_full(solver.g_fn(x0 + e, params)) - _full(solver.g_fn(x0 - e, params))).ravel()
+        np.testing.assert_allclose(J[:, i], fd_g / (2 * h), rtol=1e-5, atol=1e-5)
         fd_f = (float(solver.f_fn(x0 + e, params)) - float(solver.f_fn(x0 - e, params))) / (2 * h)
         assert G[i] == pytest.approx(fd_f, rel=1e-5, abs=1e-6)
+        fd_h = (lagrangian_gradient(x0 + e) - lagrangian_gradient(x0 - e)) / (2 * h)
+        np.testing.assert_allclose(H[:, i], fd_h, rtol=1e-5, atol=1e-4 * np.abs(H).max())
+
+
+@pytest.mark.parametrize(
+    "name, skew", [("paper-like", False), ("mixed-1-004", False), ("paper-like", True)]
+)
+def test_nlp_equals_the_written_out_problem(name, skew):
+    """Values, gradient, Jacobian and Hessian of the Lagrangian of the assembled NLP against
+    CasADi's own differentiation of the problem written out as one expression
+    (tests/refinement_reference.py), entry by entry, sparsity included."""
+    from refinement_reference import derivatives, written_out
+
+    req, cam, P, solver, knots, *_, params = _problem(name, skew)
+    ref = derivatives(written_out(len(P), KNOTS, solver.structure))
+    x0, lam_f, lam_g = _random_point(solver, knots, 6)
+    f_r, g_r, grad_r, jac_r, hess_r = (_full(a) for a in ref(x0, params, lam_f, lam_g))
+    f, g = float(solver.f_fn(x0, params)), _full(solver.g_fn(x0, params))
+    _, grad = solver.grad_fn(x0, params)
+    g_j, jac = solver.jac_fn(x0, params)
+    hess = _full(solver.hess_fn(x0, params, lam_f, lam_g))
+    assert f == pytest.approx(f_r.item(), rel=1e-12)
+    scale = np.abs(g_r).max()
+    np.testing.assert_allclose(g, g_r, rtol=1e-11, atol=1e-11 * scale)
+    np.testing.assert_allclose(_full(g_j), g_r, rtol=1e-11, atol=1e-11 * scale)
+    np.testing.assert_allclose(_full(grad), grad_r, rtol=1e-11, atol=1e-11)
+    np.testing.assert_allclose(_full(jac), jac_r, rtol=1e-9, atol=1e-10 * np.abs(jac_r).max())
+    np.testing.assert_allclose(hess, hess_r, rtol=1e-9, atol=1e-10 * np.abs(hess_r).max())
+    assert np.all(np.tril(hess, -1) == 0)  # the upper triangle only, as IPOPT reads it
+
+
+def test_ipopt_is_given_the_assembled_derivatives():
+    """The solver's Hessian, Jacobian and gradient are the assembled functions, not ones
+    CasADi would generate by differentiating the whole problem."""
+    *_, solver, _knots, _m, _z, _o, _p = _problem("paper-like")
+    for internal, ours in (
+        ("nlp_hess_l", solver.hess_fn),
+        ("nlp_jac_g", solver.jac_fn),
+        ("nlp_grad_f", solver.grad_fn),
+    ):
+        assert solver.solver.get_function(internal).name() == ours.name()
+
+
+@pytest.mark.parametrize("name", ["paper-like", "occlusion-3-013"])
+def test_solutions_equal_the_written_out_problems(name):
+    """IPOPT on the assembled NLP and on the written-out one (CasADi's derivatives), same
+    options, from the same start: the same status, iterations and knots."""
+    from refinement_reference import reference_solver, written_out
+
+    from vsplan.planner.path_refinement import (
+        RefinementSettings,
+        _knot_margins,
+        _knot_thresholds,
+        ipopt_options,
+    )
+    from vsplan.planner.pipeline import field_settings
+
+    req, cam, P, solver, knots, _, _, orient, _ = _problem(name)
+    path = plan(req).camera_path  # the refine of the scene, as solve_path poses it
+    margins = _knot_margins(cam, P, path, field_settings(req), RefinementSettings())
+    zeta = _knot_thresholds(cam, P, path, req.occlusions, RefinementSettings())
+    h_max = 2.0 * np.sum(np.linalg.norm(np.diff(knots, axis=0), axis=1)) / (KNOTS + 1)
+    params = solver.pack(cam, P, margins, knots[[0, -1]], zeta, orient, 0.1, h_max)
+    ref = reference_solver(written_out(len(P), KNOTS, solver.structure), ipopt_options(300, 1e-6))
+    x0 = knots[1:-1].ravel()
+    ours_x, status, iters, _ = solver.solve(x0, params)
+    got = ref(x0=x0, p=params, lbg=solver.lbg, ubg=solver.ubg)
+    assert status == ref.stats()["return_status"] and status == "Solve_Succeeded"
+    assert iters == ref.stats()["iter_count"]
+    np.testing.assert_allclose(ours_x, _full(got["x"]).ravel(), atol=1e-8)
 
 
 def test_the_solver_is_built_once_per_shape():

@@ -323,8 +323,17 @@ def test_timeout_is_503_and_the_worker_is_free_again(tight_server):
     with PlannerClient(tight_server) as c:
         with pytest.raises(PlanTimeout):
             c.plan_request(slow)
-        # the workers plan again
-        assert c.plan_request(quick_request()).method
+        # the workers plan again.  A busy worker answers 503 overloaded, which no attempt
+        # here survives; a quick plan that outlives the budget because the machine is
+        # loaded (seen: beyond 9x its quiet time while a Docker image was built)
+        # answers timeout, and is tried again
+        for attempt in range(5):
+            try:
+                assert c.plan_request(quick_request()).method
+                break
+            except PlanTimeout:
+                if attempt == 4:
+                    raise
 
 
 def test_concurrent_clients_get_the_sequential_answers(server):

@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
+from numba import njit
 
 from vsplan.planner.camera import Camera
 from vsplan.planner.interaction_matrix import interaction_matrix
@@ -116,18 +117,62 @@ NORMAL_EQUATIONS_COND = 1e8
 
 def pseudo_inverse(L: np.ndarray) -> np.ndarray:
     """``L⁺`` (6, 2n) of an interaction matrix (2n, 6): ``(L^T L)^-1 L^T`` by Cholesky when
-    ``L^T L`` is well conditioned (below ``NORMAL_EQUATIONS_COND``: the normal equations
-    then lose at most 1e-8 of the SVD's accuracy, and cost a quarter of it), else
-    ``numpy.linalg.pinv`` (which the tests keep as the oracle)."""
-    A = L.T @ L
-    try:
-        C = np.linalg.cholesky(A)
-    except np.linalg.LinAlgError:
-        return np.linalg.pinv(L)
-    d = np.diag(C)
-    if not (d.min() > 0.0 and (d.max() / d.min()) ** 2 < NORMAL_EQUATIONS_COND):
-        return np.linalg.pinv(L)
-    return np.linalg.solve(A, L.T)
+    ``L^T L`` is well conditioned (below ``NORMAL_EQUATIONS_COND``, estimated from the
+    Cholesky factor's diagonal: the normal equations then lose at most 1e-8 of the SVD's
+    accuracy), compiled (:func:`_normal_equations_into`); else ``numpy.linalg.pinv``
+    (which the tests keep as the oracle)."""
+    L = np.ascontiguousarray(L, dtype=float)
+    out = np.empty((6, L.shape[0]))
+    if L.ndim == 2 and L.shape[1] == 6 and _normal_equations_into(L, NORMAL_EQUATIONS_COND, out):
+        return out
+    return np.linalg.pinv(L)
+
+
+@njit(cache=True)
+def _normal_equations_into(L: np.ndarray, max_cond: float, out: np.ndarray) -> bool:
+    """``out`` (6, m) = ``(L^T L)^-1 L^T`` for ``L`` (m, 6), by the Cholesky factor of
+    ``L^T L`` and two triangular solves per column; False (``out`` unspecified) when a
+    pivot is not positive or the estimated condition ``(max/min pivot)²`` reaches
+    ``max_cond``."""
+    m = L.shape[0]
+    A = np.zeros((6, 6))
+    for i in range(6):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(m):
+                s += L[k, i] * L[k, j]
+            A[i, j] = s
+    C = np.zeros((6, 6))  # lower triangular, A = C C^T
+    for j in range(6):
+        s = A[j, j]
+        for k in range(j):
+            s -= C[j, k] * C[j, k]
+        if not s > 0.0:
+            return False
+        C[j, j] = math.sqrt(s)
+        for i in range(j + 1, 6):
+            s = A[i, j]
+            for k in range(j):
+                s -= C[i, k] * C[j, k]
+            C[i, j] = s / C[j, j]
+    lo, hi = C[0, 0], C[0, 0]
+    for j in range(1, 6):
+        lo, hi = min(lo, C[j, j]), max(hi, C[j, j])
+    if not (hi / lo) ** 2 < max_cond:
+        return False
+    y = np.empty(6)
+    for col in range(m):
+        for i in range(6):  # C y = L[col]
+            s = L[col, i]
+            for k in range(i):
+                s -= C[i, k] * y[k]
+            y[i] = s / C[i, i]
+        for i in range(5, -1, -1):  # C^T x = y
+            s = y[i]
+            for k in range(i + 1, 6):
+                s -= C[k, i] * out[k, col]
+            out[i, col] = s / C[i, i]
+    return True
 
 
 class _Integral:
