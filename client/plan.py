@@ -3,8 +3,9 @@
 Frames and units as in ``docs/api.md``: ``features`` (N, n, 2) pixels, ``rho`` (N, n)
 ``Z/d*``, ``camera_path`` (N, 6) ``[t/d*, uθ]`` of the planned frame in ``F*``, ``times``
 (N,) seconds.  ``s(t)``, ``s_dot(t)``, ``s_ddot(t)`` and ``rho_at(t)`` evaluate the C2
-splines (scipy ``PPoly``) at any time, clamped to ``[0, duration]`` (the plan holds the
-desired image after its end; the derivatives are zero outside it).
+splines (scipy ``PPoly``, also given as ``features_spline`` and ``rho_spline``) at any
+time; outside ``[0, duration]`` they hold the end images, the derivatives zero, by default
+(``outside="hold"``), or continue the end cubics as scipy does (``outside="extrapolate"``).
 """
 
 from __future__ import annotations
@@ -184,29 +185,52 @@ class Plan:
         """Seconds from the initial to the desired image."""
         return float(self.times[-1])
 
-    def _clamp(self, t: float | np.ndarray) -> np.ndarray:
-        return np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
+    @property
+    def features_spline(self) -> PPoly:
+        """``s*(t)`` as scipy's ``PPoly`` (a copy): ``c`` (4, N-1, 2n), columns u1, v1, u2,
+        v2, ..., breaks ``times``; it extrapolates its end cubics outside ``[0, T]``
+        (``extrapolate=True``), where :meth:`s` holds the end images by default."""
+        return PPoly(self._s.c.copy(), self._s.x.copy())
 
-    def s(self, t: float | np.ndarray) -> np.ndarray:
-        """``s*(t)``: pixels, shape ``t.shape + (n, 2)``."""
-        tt = self._clamp(t)
-        return self._s(tt).reshape(tt.shape + (self.n_marks, 2))
+    @property
+    def rho_spline(self) -> PPoly:
+        """``ρ*(t)`` as scipy's ``PPoly`` (a copy): ``c`` (4, N-1, n), breaks ``times``."""
+        return PPoly(self._rho.c.copy(), self._rho.x.copy())
 
-    def s_dot(self, t: float | np.ndarray) -> np.ndarray:
-        """``∂s*/∂t`` (eq. 24): pixels/s, shape ``t.shape + (n, 2)``; zero after the end."""
+    def _at(self, spline: PPoly, t: Any, order: int, outside: str) -> np.ndarray:
+        """``spline``'s ``order``-th derivative at ``t``; outside ``[0, T]`` by ``outside``:
+        ``"hold"`` the end value (derivatives 0), ``"extrapolate"`` the end cubics."""
         tt = np.asarray(t, dtype=float)
-        v = self._s.derivative()(self._clamp(tt)).reshape(tt.shape + (self.n_marks, 2))
-        after = (tt > self.duration) | (tt < 0.0)
-        return np.where(after[..., None, None], 0.0, v)
+        f = spline if order == 0 else spline.derivative(order)
+        if outside == "extrapolate":
+            return np.asarray(f(tt))
+        if outside != "hold":
+            raise ValueError(f"outside must be 'hold' or 'extrapolate', got {outside!r}")
+        v = np.asarray(f(np.clip(tt, 0.0, self.duration)))
+        if order == 0:
+            return v
+        off = (tt > self.duration) | (tt < 0.0)
+        return np.where(off.reshape(off.shape + (1,) * (v.ndim - off.ndim)), 0.0, v)
 
-    def s_ddot(self, t: float | np.ndarray) -> np.ndarray:
-        """``∂²s*/∂t²``: pixels/s², shape ``t.shape + (n, 2)``; zero before the start and
-        after the end."""
+    def s(self, t: float | np.ndarray, outside: str = "hold") -> np.ndarray:
+        """``s*(t)``: pixels, shape ``t.shape + (n, 2)``.  outside: ``"hold"`` (the
+        initial image before 0, the desired one after T: a robot that waits) or
+        ``"extrapolate"`` (scipy's, the end cubics continued)."""
         tt = np.asarray(t, dtype=float)
-        a = self._s.derivative(2)(self._clamp(tt)).reshape(tt.shape + (self.n_marks, 2))
-        after = (tt > self.duration) | (tt < 0.0)
-        return np.where(after[..., None, None], 0.0, a)
+        return self._at(self._s, tt, 0, outside).reshape(tt.shape + (self.n_marks, 2))
 
-    def rho_at(self, t: float | np.ndarray) -> np.ndarray:
-        """``ρ*(t) = Z/d*``: shape ``t.shape + (n,)``."""
-        return self._rho(self._clamp(t))
+    def s_dot(self, t: float | np.ndarray, outside: str = "hold") -> np.ndarray:
+        """``∂s*/∂t`` (eq. 24): pixels/s, shape ``t.shape + (n, 2)``; with ``"hold"`` zero
+        outside ``[0, T]``."""
+        tt = np.asarray(t, dtype=float)
+        return self._at(self._s, tt, 1, outside).reshape(tt.shape + (self.n_marks, 2))
+
+    def s_ddot(self, t: float | np.ndarray, outside: str = "hold") -> np.ndarray:
+        """``∂²s*/∂t²``: pixels/s², shape ``t.shape + (n, 2)``; with ``"hold"`` zero
+        outside ``[0, T]``."""
+        tt = np.asarray(t, dtype=float)
+        return self._at(self._s, tt, 2, outside).reshape(tt.shape + (self.n_marks, 2))
+
+    def rho_at(self, t: float | np.ndarray, outside: str = "hold") -> np.ndarray:
+        """``ρ*(t) = Z/d*``: shape ``t.shape + (n,)``; outside as for :meth:`s`."""
+        return self._at(self._rho, t, 0, outside)

@@ -70,8 +70,8 @@ def camera_from_matrix(
     }
     for name, value in (("width", width), ("height", height)):
         v = _finite(value, name)
-        if v <= 0.0:
-            raise ValueError(f"{name} must be a positive number of pixels, got {value!r}")
+        if v <= 0.0 or not v.is_integer():
+            raise ValueError(f"{name} must be a positive whole number of pixels, got {value!r}")
         out[name] = v
     return out
 

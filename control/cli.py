@@ -415,16 +415,28 @@ def _evaluate_options_problem(args: argparse.Namespace, methods: list[str]) -> s
     if (
         bad
         or args.jobs < 1
+        or (args.scheduler is not None and not _scheduler_ok(args.scheduler))
         or not 0 <= args.noise < math.inf
         or not 0 <= args.calibration_error < 0.5
         or not 0 <= args.occlusion_margin < 1e3
     ):
         return (
-            f"bad options (methods: {', '.join(METHODS)}; --jobs >= 1; "
+            f"bad options (methods: {', '.join(METHODS)}; --jobs >= 1; --scheduler local "
+            "or an address such as tcp://host:8786; "
             "--noise >= 0; 0 <= --calibration-error < 0.5; --occlusion-margin >= 0)"
         )
     problem = f"{_one_line(args.out)} is a folder" if out.is_dir() else _cannot_create(out.parent)
     return None if problem is None else f"--out: {problem}"
+
+
+def _scheduler_ok(value: str) -> bool:
+    """``local``, or a scheduler address: ``[tcp|tls|inproc|ucx]://host[:port]`` or
+    ``host:port``."""
+    import re
+
+    return value == "local" or bool(
+        re.fullmatch(r"((tcp|tls|ucx)://)?[A-Za-z0-9_.\-\[\]:]+:\d{1,5}", value)
+    )
 
 
 def _report_unreadable(paths: list[Path]) -> int:
@@ -455,7 +467,9 @@ def _run_evaluation(
             calibration_error=args.calibration_error,
             seed=args.seed,
             occlusion_margin_px=args.occlusion_margin,
-            progress=None if args.quiet else progress_bar(),
+            # a progress bar on a terminal only: no \r frames in a log or a pipe
+            progress=None if args.quiet or not sys.stderr.isatty() else progress_bar(),
+            scheduler=args.scheduler,
         )
     except Exception as exc:  # a bug or a dead worker: one line that names it
         print(
@@ -471,9 +485,18 @@ def _report_header(args: argparse.Namespace, scenes: int, wall: float) -> str:
     return (
         f"# vsplan evaluate: {scenes} scenes of {Path(args.dir)}, noise {args.noise:g} px, "
         f"calibration error {args.calibration_error:g}, occlusion margin "
-        f"{args.occlusion_margin:g} px, seed {args.seed}, {args.jobs} jobs, "
+        f"{args.occlusion_margin:g} px, seed {args.seed}, {_workers(args)}, "
         f"{wall:.0f} s\n"
     )
+
+
+def _workers(args: argparse.Namespace) -> str:
+    """What ran the evaluation, for the report."""
+    if args.scheduler is None:
+        return f"{args.jobs} jobs"
+    if args.scheduler == "local":
+        return f"a local dask cluster of {args.jobs} workers"
+    return f"the dask scheduler {args.scheduler}"
 
 
 def _report_document(
@@ -493,6 +516,7 @@ def _report_document(
             "occlusion_margin_px": args.occlusion_margin,
             "methods": methods,
             "jobs": args.jobs,
+            "scheduler": args.scheduler,
             "wall_s": wall,
         },
         "summary": summary,
@@ -655,7 +679,19 @@ def _add_evaluate_parser(sub: argparse._SubParsersAction) -> None:
         metavar="REPORT.md",
         help="the report (and REPORT.json beside it)",
     )
-    ep.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    ep.add_argument(
+        "--jobs",
+        type=int,
+        default=2,
+        help="worker processes (default 2); with --scheduler local, the cluster's workers",
+    )
+    ep.add_argument(
+        "--scheduler",
+        metavar="local|ADDRESS",
+        help="run on dask.distributed: 'local' starts a LocalCluster of --jobs workers, "
+        "an address (tcp://host:8786) connects to a running scheduler (docs/evaluation.md; "
+        "pip install 'vsplan[cluster]')",
+    )
     _add_perturbation_options(
         ep, noise_help="pixel noise σ", calibration_help="relative error of the intrinsics"
     )

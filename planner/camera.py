@@ -127,6 +127,13 @@ class Camera:
                     "coordinates or meters are not accepted)",
                     field=f"camera.{name}",
                 )
+        for name in ("width", "height"):
+            if not float(getattr(self, name)).is_integer():
+                raise InvalidInput(
+                    f"camera.{name} = {getattr(self, name):g} is not a whole number of "
+                    "pixels: the image size is the count of pixel columns (rows)",
+                    field=f"camera.{name}",
+                )
         for name in ("fx", "fy", "cx", "cy", "width", "height", "skew"):
             if abs(getattr(self, name)) > MAX_PIXELS:
                 raise InvalidInput(
@@ -207,6 +214,38 @@ class Camera:
         pixels, Z, m = np.empty((len(X), 2)), np.empty(len(X)), np.empty((len(X), 2))
         project_into(X, self.fx, self.fy, self.cx, self.cy, self.skew, pixels, Z, m)
         return pixels.reshape(lead + (2,)), Z.reshape(lead), m.reshape(lead + (2,))
+
+    @classmethod
+    def from_K(cls, K: Any, width: float, height: float) -> Camera:
+        """The camera of an OpenCV-style intrinsic matrix ``K`` (3, 3) =
+        ``[[fx, skew, cx], [0, fy, cy], [0, 0, 1]]`` (pixels; OpenCV's ``cameraMatrix``,
+        ViSP's ``vpCameraParameters::get_K()``) and the image size in pixels.  Raises
+        :class:`InvalidInput` (field ``camera``) for a K that is not 3x3 and finite, whose
+        last row is not ``[0, 0, 1]`` or whose ``K[1, 0]`` is not 0; the values are then
+        checked as any camera's."""
+        try:
+            k = np.asarray(K, dtype=float)
+        except (TypeError, ValueError):
+            raise InvalidInput("K must be a 3x3 matrix of numbers", field="camera") from None
+        if k.shape != (3, 3) or not np.all(np.isfinite(k)):
+            raise InvalidInput(
+                f"K must be a finite 3x3 intrinsic matrix, got shape {k.shape}", field="camera"
+            )
+        if not np.array_equal(k[2], [0.0, 0.0, 1.0]) or k[1, 0] != 0.0:
+            raise InvalidInput(
+                "K must be [[fx, skew, cx], [0, fy, cy], [0, 0, 1]] (divide a scaled K by "
+                f"K[2, 2]); got rows {k[1].tolist()} and {k[2].tolist()}",
+                field="camera",
+            )
+        return cls(
+            fx=float(k[0, 0]),
+            fy=float(k[1, 1]),
+            cx=float(k[0, 2]),
+            cy=float(k[1, 2]),
+            width=width,
+            height=height,
+            skew=float(k[0, 1]),
+        )
 
     # -- JSON -----------------------------------------------------------------------------
     @classmethod

@@ -316,8 +316,10 @@ def ipopt_options(max_iter: int, tol: float) -> dict[str, Any]:
         "ipopt.mu_strategy": "adaptive",
         "ipopt.max_wall_time": MAX_WALL_S,
         # MUMPS's own scalings (its MC64 permutation, its row/column scaling) took ~40 % of
-        # a solve here and changed nothing: the same iterations, the knots within 1e-10 on
-        # the shipped scenes (IPOPT's gradient-based NLP scaling stays on)
+        # a solve here; without them (IPOPT's gradient-based NLP scaling stays on) the
+        # solutions are the same, cost within 1e-6, on 79 of 80 generated refine and
+        # rescue runs and 31 of the 32 shipped ones; the others end at another local
+        # optimum (cost +4.3 % and +5.9 %), the accepted plans are the same (67 of 80)
         "ipopt.mumps_permuting_scaling": 0,
         "ipopt.mumps_scaling": 0,
     }
@@ -337,7 +339,8 @@ class _Solver:
     CasADi does not differentiate the whole problem: a build takes ~40 ms instead of the
     ~0.6 s of the problem written out knot by knot and differentiated as one expression
     (``tests/refinement_reference.py``, the tests' oracle: the same values and derivatives
-    to rounding, the same iterations and solutions).
+    to rounding; IPOPT's iterates then differ by rounding, which in this non-convex
+    problem can change an iteration count, rarely the local optimum reached).
 
     f_fn (x, p) -> J and g_fn (x, p) -> g are the problem's functions; grad_fn, jac_fn and
     hess_fn the derivatives IPOPT uses (for the tests: finite differences, the oracle)."""

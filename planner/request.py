@@ -78,7 +78,12 @@ _REQUEST_FIELDS = (
     "rescue",
     "noise_px",
     "timing",
+    "coordinates",
 )
+#: The values of the request's ``coordinates``: ``initial`` and ``desired`` in pixels (the
+#: default), or in normalized coordinates ``(x, y) = (X/Z, Y/Z)`` (ViSP's
+#: ``vpFeaturePoint``), converted to pixels with the camera (``u = fx x + skew y + cx``).
+COORDINATES = ("pixels", "normalized")
 
 
 @dataclass(frozen=True)
@@ -157,6 +162,8 @@ class PlanRequest:
         camera = Camera.from_dict(data["camera"])
         initial = _pixels(data["initial"], "initial")
         desired = _pixels(data["desired"], "desired")
+        if _coordinates(data.get("coordinates", "pixels")) == "normalized":
+            initial, desired = camera.to_pixels(initial), camera.to_pixels(desired)
         plane = data.get("plane")
         if plane is not None:
             plane = tuple(_index(i, f"plane[{k}]") for k, i in enumerate(_list(plane, "plane")))
@@ -420,6 +427,33 @@ def _validate(req: PlanRequest) -> None:
         )
 
 
+def _coordinates(value: Any) -> str:
+    if not isinstance(value, str) or value not in COORDINATES:
+        raise InvalidInput(
+            f"coordinates must be one of {', '.join(COORDINATES)}, got {show(value)}",
+            field="coordinates",
+        )
+    return value
+
+
+def _outside_hint(p: np.ndarray, cam: Camera) -> str:
+    """What marks outside the image look like, when they look like a known mistake:
+    normalized coordinates sent as pixels, or (row, column) pairs."""
+    if np.abs(p).max() <= 2.0 and min(cam.width, cam.height) > 8:
+        return (
+            "; every value is within [-2, 2]: these look like normalized coordinates "
+            "(x, y) = (X/Z, Y/Z), as ViSP's vpFeaturePoint holds them -- send pixels, or "
+            'add "coordinates": "normalized" to have them converted with the camera'
+        )
+    swapped = p[:, ::-1]
+    if border_clearances(swapped, cam.width, cam.height).min() >= 0:
+        return (
+            "; with u and v swapped every mark is inside: a mark is [u, v] = [column, row] "
+            "(ViSP's vpImagePoint(i, j) and numpy's image[i, j] are (row, column) = (v, u))"
+        )
+    return ""
+
+
 def _checked_pixels(value: Any, name: str, cam: Camera) -> np.ndarray:
     """The marks ``name`` (n, 2) pixels, finite and inside the image, as a read-only copy."""
     p = np.asarray(value, dtype=float)
@@ -431,7 +465,8 @@ def _checked_pixels(value: Any, name: str, cam: Camera) -> np.ndarray:
     if outside.size:
         j = int(outside[0])
         raise InvalidInput(
-            f"{name}[{j}] = {p[j].tolist()} lies outside the {cam.width:g}x{cam.height:g} image",
+            f"{name}[{j}] = {p[j].tolist()} lies outside the {cam.width:g}x{cam.height:g} "
+            f"image (pixels: 0 <= u <= width, 0 <= v <= height){_outside_hint(p, cam)}",
             field=f"{name}[{j}]",
         )
     p = p.copy()

@@ -759,8 +759,12 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
     """The service as an ASGI application for ``settings`` (default: from the environment):
     the FastAPI app inside the access-log and body-limit middlewares."""
     settings = Settings.from_env() if settings is None else settings
+    from .viewer import mount
+
     app = FastAPI(
         redirect_slashes=False,  # /plan/ is 404 in the one error shape, not a 307
+        docs_url=None,  # /docs and /redoc on the package's own assets (server/viewer.py)
+        redoc_url=None,
         title="vsplan",
         version=package_version(),
         description="Image-space path planning for visual servoing: camera paths that keep "
@@ -771,6 +775,7 @@ def create_app(settings: Settings | None = None) -> ASGIApp:
     )
     app.state.service = Service.of(settings)
     app.include_router(routes)
+    mount(app)
     app.openapi = lambda: openapi_document(app)  # type: ignore[method-assign]
     return AccessLog(BodyLimit(app, settings.max_body_bytes))
 

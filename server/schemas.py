@@ -12,13 +12,14 @@ like the validator) and carry its limits; the validator checks more than a schem
 
 from __future__ import annotations
 
+import json
 from typing import Annotated, Any, Literal
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from pydantic import BaseModel, ConfigDict, Field, StrictBool
 
-from vsplan.planner.camera import MIN_PIXELS
+from vsplan.planner.camera import MAX_PIXELS, MIN_PIXELS
 from vsplan.planner.request import (
     DEFAULTS,
     FRAME_PERIOD_RANGE,
@@ -47,8 +48,12 @@ class CameraModel(_Strict):
     cx: Finite = Field(description="principal point u, pixels")
     cy: Finite = Field(description="principal point v, pixels")
     skew: Finite = Field(0.0, description="skew, pixels")
-    width: Finite = Field(ge=MIN_PIXELS, description="image width, pixels (0 <= u <= width)")
-    height: Finite = Field(ge=MIN_PIXELS, description="image height, pixels (0 <= v <= height)")
+    width: int = Field(
+        ge=MIN_PIXELS, le=MAX_PIXELS, description="image width, pixels (0 <= u <= width)"
+    )
+    height: int = Field(
+        ge=MIN_PIXELS, le=MAX_PIXELS, description="image height, pixels (0 <= v <= height)"
+    )
 
 
 class VisibilityModel(_Strict):
@@ -114,12 +119,22 @@ class PlanRequestModel(_Strict):
 
     camera: CameraModel = Field(description="intrinsics and image size, pixels")
     initial: list[Pixel] = Field(
-        min_length=1, max_length=MAX_MARKS, description="the n marks in the initial image, pixels"
+        min_length=4,
+        max_length=MAX_MARKS,
+        description="the n marks in the initial image, [u, v] pixels (u along the rows, "
+        "v down the columns; or normalized (x, y) with coordinates: normalized): n >= 4 "
+        "with a plane of 4 or more marks, n >= 8 otherwise",
     )
     desired: list[Pixel] = Field(
-        min_length=1,
+        min_length=4,
         max_length=MAX_MARKS,
-        description="the same marks in the desired image, pixels",
+        description="the same n marks in the desired image, in the same order",
+    )
+    coordinates: Literal["pixels", "normalized"] = Field(
+        "pixels",
+        description="pixels: initial and desired are [u, v] pixels; normalized: they are "
+        "(x, y) = (X/Z, Y/Z) (ViSP's vpFeaturePoint), converted with the camera "
+        "(u = fx x + skew y + cx, v = fy y + cy); the response is in pixels either way",
     )
     plane: list[Index] | None = Field(
         None,
@@ -216,6 +231,8 @@ Floats3 = list[list[list[float]]] | EncodedArrayModel
 
 
 class SplineModel(BaseModel):
+    """The C2 splines of the plan in scipy's PPoly layout: ``s*(t)`` and ``rho(t)``."""
+
     breaks: Floats1 = _array("sample times, seconds")
     features_coefficients: Floats3 = _array(
         "scipy PPoly c (4, N-1, 2n): c[m, i] multiplies (t - breaks[i])**(3-m); "
@@ -225,6 +242,9 @@ class SplineModel(BaseModel):
 
 
 class ReconstructionModel(BaseModel):
+    """The scaled Euclidean reconstruction (docs/reconstruction.md): the initial camera in
+    F*, translations over d*."""
+
     rotation: list[list[float]] = Field(description="*R_i (3x3)")
     translation: list[float] = Field(description="*t_i / d*")
     normal: list[float] = Field(description="n* in F*")
@@ -238,20 +258,25 @@ class ReconstructionModel(BaseModel):
 class RefinementModel(BaseModel):
     """The CasADi NLP (docs/api.md): IPOPT's status and the smoothness cost J."""
 
-    kind: Literal["refine", "rescue"]
+    kind: Literal["refine", "rescue"] = Field(
+        description="refine: smoothing of the potential-field path (refine: true); "
+        "rescue: the NLP from the straight line after the field failed"
+    )
     accepted: bool = Field(description="its path is the plan's")
     reason: str = Field(description="why it was not accepted ('' if it was)")
     status: str = Field(description="IPOPT return status")
     success: bool = Field(description="IPOPT converged")
-    iterations: int
+    iterations: int = Field(description="IPOPT iterations")
     cost_before: float = Field(description="J of the starting path (resampled to the knots)")
     cost_after: float = Field(description="J of the solution")
-    solve_ms: float
+    solve_ms: float = Field(description="IPOPT's wall time, ms")
     build_ms: float = Field(description="building the solver, 0 when it was cached")
 
 
 class DiagnosticsModel(BaseModel):
-    iterations: int
+    """How the plan was made and how close it comes to its constraints."""
+
+    iterations: int = Field(description="potential-field steps taken (0 for a rescued path)")
     planning_ms: float = Field(description="in-process planning time, ms")
     min_border_px: float = Field(description="smallest mark-to-image-limit distance, pixels")
     min_occlusion_px: list[float] = Field(description="per occlusion, smallest distance")
@@ -275,8 +300,11 @@ class DiagnosticsModel(BaseModel):
 class PlanResponseModel(BaseModel):
     """A feasible plan (``docs/api.md``)."""
 
-    status: Literal["ok"]
-    method: Literal["potential_field", "refined", "rescued"]
+    status: Literal["ok"] = Field(description="always ok: errors have their own body")
+    method: Literal["potential_field", "refined", "rescued"] = Field(
+        description="how the camera path was obtained: the potential field, smoothed by "
+        "the NLP (refine), or the NLP from the straight line after the field failed"
+    )
     times: Floats1 = _array("(N,) seconds")
     features: Floats3 = _array("(N, n, 2) pixels")
     rho: Floats2 = _array("(N, n) Z / d*")
@@ -284,7 +312,10 @@ class PlanResponseModel(BaseModel):
     spline: SplineModel
     reconstruction: ReconstructionModel
     diagnostics: DiagnosticsModel
-    warnings: list[str]
+    warnings: list[str] = Field(
+        description="what the planner changed or noticed without refusing: a margin "
+        "narrowed at an end, an ambiguous reconstruction, a refinement not used"
+    )
 
 
 class ErrorDetailModel(BaseModel):
@@ -318,10 +349,22 @@ class ErrorDetailModel(BaseModel):
     )
     message: str = Field(description="for a person; at most ~2000 characters")
     field: str | None = Field(description="the request field at fault, e.g. 'initial[3]'")
-    reason: str | None = Field(
-        description="planning_failed: local_minimum | max_iterations | infeasible_endpoint | "
-        "spline_violation | numerical_error; timeout: timeout; overloaded: "
-        "overloaded"
+    reason: (
+        Literal[
+            "local_minimum",
+            "max_iterations",
+            "infeasible_endpoint",
+            "spline_violation",
+            "numerical_error",
+            "timeout",
+            "overloaded",
+        ]
+        | None
+    ) = Field(
+        description="planning_failed: local_minimum (the field stopped short of the goal), "
+        "max_iterations, infeasible_endpoint (an end breaks a constraint), "
+        "spline_violation (no spline keeps the constraints), numerical_error; 503 "
+        "timeout: timeout; 503 overloaded: overloaded; null for every other code"
     )
 
 
@@ -332,8 +375,8 @@ class ErrorModel(BaseModel):
 
 
 class HealthModel(BaseModel):
-    status: Literal["ok"]
-    version: str
+    status: Literal["ok"] = Field(description="the service answers")
+    version: str = Field(description="vsplan's version")
 
 
 #: The media type of a plan in MessagePack (``Accept: application/msgpack``, docs/api.md).
@@ -381,9 +424,49 @@ PLAN_REQUEST_BODY: dict[str, Any] = {
 }
 
 
+#: The small request of the documents' examples: mixed-1-007's marks with a coarse step
+#: and no occlusion constraint, whose plan has 5 samples (a real answer, short to read).
+SMALL_EXAMPLE = ("mixed-1-007", {"step": 0.25, "occlusions": []})
+
+
+def examples() -> dict[str, Any]:
+    """The examples of ``POST /plan``: requests (paper-like, with its occlusion constraint;
+    the small one), the plan of the small one, and a real 422 -- each made now, by the
+    planner and the service's own error mapping, so they cannot drift from the contract."""
+    from vsplan.planner.errors import PlanningError
+    from vsplan.planner.pipeline import plan
+    from vsplan.scenes import load, planner_view
+
+    from .app import planning_error_response
+
+    paper = planner_view(load("paper-like"))
+    name, changes = SMALL_EXAMPLE
+    small = {**planner_view(load(name)), **changes}
+    outside = {**small, "initial": [[-20.0, 100.0], *small["initial"][1:]]}
+    try:
+        plan(outside)
+    except PlanningError as exc:
+        error = json.loads(bytes(planning_error_response(exc, 0.0).body))
+    return {
+        "requests": {
+            "paper-like": {
+                "summary": "the shipped paper-like scene: 11 marks, 3 faces, one occlusion",
+                "value": paper,
+            },
+            "small": {"summary": f"{name}, a coarse step (a plan of 5 samples)", "value": small},
+        },
+        "plan": {
+            "summary": f"the plan of the small request ({name})",
+            "value": plan(small).to_dict(),
+        },
+        "error": {"summary": "a mark outside the image", "value": error},
+    }
+
+
 def openapi_document(app: FastAPI) -> dict[str, Any]:
     """The OpenAPI document of ``app`` (built once, then cached on it), with
-    ``PlanRequestModel`` and the models it uses among its component schemas."""
+    ``PlanRequestModel`` and the models it uses among its component schemas, and the
+    examples of ``POST /plan`` (:func:`examples`)."""
     if app.openapi_schema is None:
         doc = get_openapi(
             title=app.title, version=app.version, description=app.description, routes=app.routes
@@ -392,5 +475,12 @@ def openapi_document(app: FastAPI) -> dict[str, Any]:
         req = PlanRequestModel.model_json_schema(ref_template="#/components/schemas/{model}")
         schemas.update(req.pop("$defs", {}))
         schemas["PlanRequestModel"] = req
+        ex = examples()
+        post = doc["paths"]["/plan"]["post"]
+        post["requestBody"]["content"]["application/json"]["examples"] = ex["requests"]
+        post["responses"]["200"]["content"]["application/json"]["examples"] = {"small": ex["plan"]}
+        post["responses"]["422"]["content"]["application/json"]["examples"] = {
+            "outside": ex["error"]
+        }
         app.openapi_schema = doc
     return app.openapi_schema

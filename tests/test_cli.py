@@ -404,7 +404,9 @@ def test_simulate_a_refused_plan_is_no_plan_and_exit_1(tmp_path, capsys):
     assert main(["simulate", big, "--calibration-error", "0.2", "--seed", "1"]) == 1
     (line,) = _lines(capsys.readouterr().err)
     assert line.startswith("vsplan simulate: no plan: invalid_input: initial[0] = [")
-    assert line.endswith("] lies outside the 640x480 image")
+    assert line.endswith(
+        "] lies outside the 640x480 image (pixels: 0 <= u <= width, 0 <= v <= height)"
+    )
 
 
 def test_simulate_a_believed_camera_beyond_the_planners_range_is_a_bad_input(tmp_path, capsys):

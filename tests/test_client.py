@@ -344,18 +344,26 @@ def test_settings_come_from_vsplan_environment_variables():
             Settings.from_env(bad)
 
 
-def test_dockerfile_installs_the_service_without_test_tools_and_serves_on_0_0_0_0():
+def test_dockerfile_stages_and_arguments():
+    """The Dockerfile's shape (its real build and run are .ci/docker_image's): every stage
+    from ``BASE_IMAGE`` (default the slim Python 3.11 image), a ``WHEELHOUSE`` argument
+    installed with --no-index, a final stage that copies only the environment, runs as
+    ``vsplan`` and serves on 0.0.0.0 at ``VSPLAN_PORT``, no test extras anywhere."""
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
     docker = (root / "Dockerfile").read_text()
-    assert "python3 -m venv .venv && .venv/bin/pip install .\n" in docker
-    assert "[test]" not in docker and "-e " not in docker
-    # the non-root user owns the folder its venv is made in
-    assert docker.index("chown vsplan:vsplan /home/vsplan/app") < docker.index("\nUSER vsplan")
-    assert "FROM python:3.11-slim" in docker and "\nUSER vsplan" in docker
-    assert "EXPOSE 8000" in docker and "HEALTHCHECK" in docker and "/health" in docker
-    assert 'CMD ["vsplan", "serve", "--host", "0.0.0.0"]' in docker
+    lines = [ln.strip() for ln in docker.splitlines() if ln.strip() and not ln.startswith("#")]
+    froms = [ln for ln in lines if ln.startswith("FROM ")]
+    assert lines.index("ARG BASE_IMAGE=python:3.11-slim") < lines.index(froms[0])
+    assert froms == ["FROM ${BASE_IMAGE} AS build", "FROM ${BASE_IMAGE}"]
+    final = lines[lines.index(froms[1]) :]
+    assert "COPY --from=build /opt/vsplan /opt/vsplan" in final
+    assert not [ln for ln in final if ln.startswith("COPY") and "--from=build" not in ln]
+    assert final.index("USER vsplan") < final.index('CMD ["vsplan", "serve"]')
+    assert any("VSPLAN_HOST=0.0.0.0" in ln for ln in final)
+    assert "ARG WHEELHOUSE=" in lines and '--no-index --find-links "/src/$WHEELHOUSE"' in docker
+    assert "[test]" not in "\n".join(lines) and "VSPLAN_PORT" in docker.split("HEALTHCHECK")[1]
 
 
 # -- the SDK's hardening: mock transports only, no planner, no server ---------------------
@@ -1099,3 +1107,52 @@ def test_camera_from_matrix_refuses_what_is_not_an_intrinsic_matrix(K, kwargs, m
     args = {"width": 640, "height": 480} | kwargs
     with pytest.raises(ValueError, match=match):
         camera_from_matrix(K, **args)
+
+
+def _sdk_plan():
+    from vsplan.client import Plan
+    from vsplan.planner import plan
+
+    p = plan(request_of(load_scene("mixed-1-007")))
+    return p, Plan.from_json(p.to_dict())
+
+
+def test_sdk_splines_are_the_planners_ppolys():
+    from scipy.interpolate import PPoly
+
+    p, sdk = _sdk_plan()
+    s, rho = sdk.features_spline, sdk.rho_spline
+    assert isinstance(s, PPoly) and isinstance(rho, PPoly)
+    np.testing.assert_array_equal(s.c, p.timing.features.c)
+    np.testing.assert_array_equal(s.x, p.times)
+    np.testing.assert_array_equal(rho.c, p.timing.rho.c)
+    s.c[:] = 0.0  # a copy: the plan is untouched
+    assert np.abs(sdk.s(0.5)).max() > 0
+
+
+def test_sdk_evaluation_inside_and_outside_the_plan():
+    p, sdk = _sdk_plan()
+    T = sdk.duration
+    t = np.array([0.0, 0.3 * T, T])
+    np.testing.assert_allclose(sdk.s(t), p.s(t), atol=1e-12)
+    np.testing.assert_allclose(sdk.s_dot(t), p.s_dot(t), atol=1e-9)
+    np.testing.assert_allclose(sdk.s_ddot(t), p.s_ddot(t), atol=1e-6)
+    np.testing.assert_allclose(sdk.rho_at(t), p.rho_at(t), atol=1e-12)
+    n = sdk.n_marks
+    # s_ddot against central differences of s_dot (independent of the derivative PPoly)
+    h = 1e-6
+    fd = (sdk.s_dot(0.4 * T + h) - sdk.s_dot(0.4 * T - h)) / (2 * h)
+    np.testing.assert_allclose(sdk.s_ddot(0.4 * T), fd, rtol=1e-4, atol=1e-3)
+    after = np.array([T + 1.0, T + 5.0])
+    held = sdk.s(after)
+    assert held.shape == (2, n, 2)
+    np.testing.assert_allclose(held, np.broadcast_to(sdk.features[-1], held.shape), atol=1e-9)
+    assert np.all(sdk.s_dot(after) == 0) and np.all(sdk.s_ddot(-1.0) == 0)
+    ext = sdk.s(T + 1.0, outside="extrapolate")
+    np.testing.assert_allclose(ext.ravel(), sdk.features_spline(T + 1.0), atol=1e-12)
+    assert np.abs(ext - sdk.features[-1]).max() > 1e-6  # scipy's cubic goes on
+    np.testing.assert_allclose(
+        sdk.rho_at(-0.5, outside="extrapolate"), sdk.rho_spline(-0.5), atol=1e-12
+    )
+    with pytest.raises(ValueError, match="outside"):
+        sdk.s(1.0, outside="clamp")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from vsplan.planner.pipeline import plan
 from vsplan.scenes import GENERATOR_KINDS, planner_view
 from vsplan.scenes.generator import generate, write
 
-from conftest import boundary_distance_brute, truth_of
+from conftest import SCENE_FILES, boundary_distance_brute, truth_of
 
 
 @pytest.mark.parametrize("kind", GENERATOR_KINDS)
@@ -328,3 +329,113 @@ def test_a_refused_plan_is_no_plan_and_an_out_of_range_camera_a_scene_error():
         )
     (total,) = [s for s in summarise(rows) if s["kind"] == "all"]
     assert total["no_plan"] == 4 and total["no_placement"] == 0
+
+
+_COMPARED = ("scene", "method", "success", "outcome", "final_error_px", "error")
+
+
+def _compared(rows) -> list[tuple]:
+    return [tuple(r.to_dict().get(k) for k in _COMPARED) for r in rows]
+
+
+def test_a_local_dask_cluster_gives_the_rows_of_the_process_pool(tmp_path):
+    """The same pure per-scene function on a LocalCluster: the same rows, in the same
+    order, as ``jobs=2`` (an unreadable file included, read on the client)."""
+    pytest.importorskip("distributed")
+    paths = list(SCENE_FILES)[:6]
+    (tmp_path / "broken.json").write_text("{not json")
+    paths.append(tmp_path / "broken.json")
+    methods = ("ibvs_current", "planner_closed_loop")
+    pool = evaluate(paths, methods, jobs=2, noise_px=0.5, seed=3)
+    dask = evaluate(paths, methods, jobs=2, noise_px=0.5, seed=3, scheduler="local")
+    assert _compared(dask) == _compared(pool)
+    assert sum(r.success for r in dask) >= 6 and dask[-1].error.startswith("unreadable")
+
+
+def test_a_running_dask_scheduler_serves_an_address(tmp_path):
+    """``scheduler=ADDRESS``: a ``dask scheduler`` and a ``dask worker`` started as a user
+    would (docs/evaluation.md), on this machine."""
+    pytest.importorskip("distributed")
+    import shutil
+    import socket
+    import time
+
+    exe = shutil.which("dask") or str(Path(sys.executable).with_name("dask"))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    procs = [
+        subprocess.Popen(
+            [exe, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    ]
+    try:
+        time.sleep(1.0)
+        procs.append(
+            subprocess.Popen(
+                [exe, "worker", address, "--nworkers", "1", "--nthreads", "1", "--no-dashboard"],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        )
+        paths = list(SCENE_FILES)[:2]
+        got = evaluate(paths, ("straight_line",), scheduler=address)
+        want = evaluate(paths, ("straight_line",), jobs=1)
+        assert _compared(got) == _compared(want)
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+            p.wait(timeout=30)
+
+
+@pytest.mark.parametrize("value", ["cluster", "tcp://", "http://host", "host"])
+def test_cli_refuses_a_scheduler_that_is_not_one(tmp_path, value):
+    ev = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vsplan.cli",
+            "evaluate",
+            "scenes",
+            "--scheduler",
+            value,
+            "--out",
+            str(tmp_path / "r.md"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert ev.returncode == 2 and "--scheduler local or an address" in ev.stderr
+
+
+def test_no_progress_bar_frames_off_a_terminal(tmp_path):
+    """Regression: the progress bar wrote its \\r frames into a log file (stderr not a
+    terminal)."""
+    scenes = tmp_path / "s"
+    scenes.mkdir()
+    src = list(SCENE_FILES)[0]
+    (scenes / src.name).write_text(src.read_text())
+    ev = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vsplan.cli",
+            "evaluate",
+            str(scenes),
+            "--jobs",
+            "1",
+            "--methods",
+            "straight_line",
+            "--out",
+            str(tmp_path / "r.md"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert ev.returncode == 0, ev.stderr
+    assert "\r" not in ev.stderr and "eta" not in ev.stderr

@@ -82,3 +82,13 @@ def test_the_trackers_pseudo_inverse_is_numpys():
     L = rng.normal(size=(8, 6)) * np.array([1, 1, 1, 1, 1, 1e-3])  # ~ 1e6: normal equations
     assert not np.array_equal(pseudo_inverse(L), np.linalg.pinv(L))
     np.testing.assert_allclose(pseudo_inverse(L), np.linalg.pinv(L), rtol=1e-9, atol=0)
+    # regression: graded singular values in rotated axes, where the Cholesky pivots'
+    # ratio underestimated cond(L^T L) by orders (accepted 1e12, lost 4.5e-5)
+    worst = 0.0
+    for _ in range(1000):
+        U, _s, Vt = np.linalg.svd(rng.normal(size=(8, 6)), full_matrices=False)
+        s = np.sort(10.0 ** -rng.uniform(0, 7, 6))[::-1]
+        L = U @ np.diag(s) @ Vt
+        want = np.linalg.pinv(L)
+        worst = max(worst, np.abs(pseudo_inverse(L) - want).max() / np.abs(want).max())
+    assert worst < 1e-7, worst  # the pivots' ratio: 2.6e-5 on these

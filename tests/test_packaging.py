@@ -48,6 +48,9 @@ def test_wheel_contains_the_namespace_sub_packages(wheel):
         "vsplan/control/experiments/evaluation.py",
         "vsplan/client/__init__.py",
         "vsplan/scenes/paper-like.json",
+        "vsplan/server/static/viewer/index.html",
+        "vsplan/server/static/viewer/viewer.js",
+        "vsplan/server/static/viewer/viewer.css",
     ):
         assert must in names, must
     assert not any(n.startswith(("planner/", "server/", "control/", "tests/")) for n in names)

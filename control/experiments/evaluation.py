@@ -41,7 +41,7 @@ import math
 import sys
 import time
 import zlib
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -224,14 +224,19 @@ def _kind(scene: dict[str, Any]) -> str:
     return str(scene.get("name", "?")).split("-")[0]
 
 
+def _load(path: str) -> tuple[dict[str, Any] | None, str]:
+    """A scene file's contents, or None and why it cannot be read."""
+    try:
+        return json.loads(Path(path).read_text()), ""
+    except (OSError, ValueError) as exc:
+        return None, f"unreadable: {exc}"
+
+
 def _task(args: tuple[str, str, float, float, int, float]) -> EvaluationRow:
     path, method, noise, cal, seed, margin = args
-    try:
-        scene = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as exc:
-        return EvaluationRow(
-            scene=Path(path).stem, method=method, kind="?", error=f"unreadable: {exc}"[:300]
-        )
+    scene, problem = _load(path)
+    if scene is None:
+        return EvaluationRow(scene=Path(path).stem, method=method, kind="?", error=problem[:300])
     return evaluate_scene(scene, method, noise, cal, seed, margin)
 
 
@@ -255,10 +260,15 @@ def evaluate(
     seed: int = 0,
     occlusion_margin_px: float = 0.0,
     progress: Callable[[int, int, EvaluationRow], None] | None = None,
+    scheduler: str | None = None,
 ) -> list[EvaluationRow]:
-    """Every scene file x every method, on ``jobs`` processes (1: in this process).
-    Rows come back in the order of ``paths`` x ``methods`` whatever the completion order,
-    so a report is reproducible."""
+    """Every scene file x every method, on ``jobs`` processes (1: in this process), or on
+    a dask.distributed cluster: ``scheduler="local"`` starts a ``LocalCluster`` of ``jobs``
+    single-threaded worker processes, any other value is a scheduler's address
+    (``tcp://host:8786``) to connect to.  Each run is the same pure function
+    (:func:`evaluate_scene` of the scene's contents, read here, so that the workers need
+    no access to the files) whatever runs it.  Rows come back in the order of ``paths`` x
+    ``methods`` whatever the completion order, so a report is reproducible."""
     for m in methods:
         if m not in _SPEC:
             raise ValueError(f"unknown method {m!r} (methods: {', '.join(METHODS)})")
@@ -268,7 +278,12 @@ def evaluate(
         for m in methods
     ]
     rows: list[EvaluationRow | None] = [None] * len(tasks)
-    if jobs <= 1:
+    if scheduler is not None:
+        for i, row in _on_dask(tasks, scheduler, jobs):
+            rows[i] = row
+            if progress:
+                progress(sum(r is not None for r in rows), len(tasks), row)
+    elif jobs <= 1:
         for i, t in enumerate(tasks):
             rows[i] = row = _task(t)
             if progress:
@@ -281,6 +296,47 @@ def evaluate(
                 if progress:
                     progress(done, len(tasks), row)
     return [r for r in rows if r is not None]
+
+
+def _on_dask(
+    tasks: list[tuple[str, str, float, float, int, float]], scheduler: str, jobs: int
+) -> Iterator[tuple[int, EvaluationRow]]:
+    """(index, row) of each task as the cluster finishes it (:func:`evaluate`)."""
+    try:
+        from distributed import Client, LocalCluster
+        from distributed import as_completed as dask_completed
+    except ImportError:
+        raise RuntimeError(
+            "--scheduler needs dask.distributed: pip install 'vsplan[cluster]'"
+        ) from None
+    cluster = None
+    if scheduler == "local":
+        cluster = LocalCluster(
+            n_workers=max(1, jobs), threads_per_worker=1, processes=True, dashboard_address=None
+        )
+        client = Client(cluster)
+    else:
+        client = Client(scheduler, timeout="30s")
+    try:
+        futures = {}
+        for i, (path, method, *rest) in enumerate(tasks):
+            scene, problem = _load(path)
+            if scene is None:
+                yield (
+                    i,
+                    EvaluationRow(
+                        scene=Path(path).stem, method=method, kind="?", error=problem[:300]
+                    ),
+                )
+                continue
+            fut = client.submit(evaluate_scene, scene, method, *rest, pure=False)
+            futures[fut] = i
+        for fut in dask_completed(list(futures)):
+            yield futures[fut], fut.result()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
 
 
 def progress_bar(stream: Any = sys.stderr) -> Callable[[int, int, EvaluationRow], None]:

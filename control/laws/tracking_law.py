@@ -111,16 +111,18 @@ class Controller(Protocol):
         """(n, 2) pixels: the features the controller wants at ``t``."""
 
 
-#: Above this condition number of ``L^T L``, :func:`pseudo_inverse` takes the SVD.
+#: At or above this 1-norm condition number of ``L^T L``, :func:`pseudo_inverse` takes the
+#: SVD.
 NORMAL_EQUATIONS_COND = 1e8
 
 
 def pseudo_inverse(L: np.ndarray) -> np.ndarray:
     """``L⁺`` (6, 2n) of an interaction matrix (2n, 6): ``(L^T L)^-1 L^T`` by Cholesky when
-    ``L^T L`` is well conditioned (below ``NORMAL_EQUATIONS_COND``, estimated from the
-    Cholesky factor's diagonal: the normal equations then lose at most 1e-8 of the SVD's
-    accuracy), compiled (:func:`_normal_equations_into`); else ``numpy.linalg.pinv``
-    (which the tests keep as the oracle)."""
+    ``L^T L`` is well conditioned -- its 1-norm condition number, computed exactly from
+    the factor, below ``NORMAL_EQUATIONS_COND``, so its 2-norm one below 6x that and the
+    normal equations lose at most ~1e-7 (relative) against the SVD -- compiled
+    (:func:`_normal_equations_into`); else ``numpy.linalg.pinv`` (which the tests keep as
+    the oracle)."""
     L = np.ascontiguousarray(L, dtype=float)
     out = np.empty((6, L.shape[0]))
     if L.ndim == 2 and L.shape[1] == 6 and _normal_equations_into(L, NORMAL_EQUATIONS_COND, out):
@@ -130,9 +132,9 @@ def pseudo_inverse(L: np.ndarray) -> np.ndarray:
 
 @njit(cache=True)
 def _normal_equations_into(L: np.ndarray, max_cond: float, out: np.ndarray) -> bool:
-    """``out`` (6, m) = ``(L^T L)^-1 L^T`` for ``L`` (m, 6), by the Cholesky factor of
-    ``L^T L`` and two triangular solves per column; False (``out`` unspecified) when a
-    pivot is not positive or the estimated condition ``(max/min pivot)²`` reaches
+    """``out`` (6, m) = ``(L^T L)^-1 L^T`` for ``L`` (m, 6), by the Cholesky factor ``C`` of
+    ``A = L^T L`` and two triangular solves per column; False (``out`` unspecified) when a
+    pivot is not positive or ``||A||_1 ||A^-1||_1`` (``A^-1`` from ``C``) is not below
     ``max_cond``."""
     m = L.shape[0]
     A = np.zeros((6, 6))
@@ -142,6 +144,7 @@ def _normal_equations_into(L: np.ndarray, max_cond: float, out: np.ndarray) -> b
             for k in range(m):
                 s += L[k, i] * L[k, j]
             A[i, j] = s
+            A[j, i] = s
     C = np.zeros((6, 6))  # lower triangular, A = C C^T
     for j in range(6):
         s = A[j, j]
@@ -155,24 +158,40 @@ def _normal_equations_into(L: np.ndarray, max_cond: float, out: np.ndarray) -> b
             for k in range(j):
                 s -= C[i, k] * C[j, k]
             C[i, j] = s / C[j, j]
-    lo, hi = C[0, 0], C[0, 0]
-    for j in range(1, 6):
-        lo, hi = min(lo, C[j, j]), max(hi, C[j, j])
-    if not (hi / lo) ** 2 < max_cond:
+    inv = np.empty((6, 6))
+    e = np.zeros(6)
+    for col in range(6):
+        e[:] = 0.0
+        e[col] = 1.0
+        _cholesky_solve(C, e, inv[:, col])
+    norm_a, norm_inv = 0.0, 0.0
+    for j in range(6):
+        sa, si = 0.0, 0.0
+        for i in range(6):
+            sa += abs(A[i, j])
+            si += abs(inv[i, j])
+        norm_a, norm_inv = max(norm_a, sa), max(norm_inv, si)
+    if not norm_a * norm_inv < max_cond:
         return False
-    y = np.empty(6)
     for col in range(m):
-        for i in range(6):  # C y = L[col]
-            s = L[col, i]
-            for k in range(i):
-                s -= C[i, k] * y[k]
-            y[i] = s / C[i, i]
-        for i in range(5, -1, -1):  # C^T x = y
-            s = y[i]
-            for k in range(i + 1, 6):
-                s -= C[k, i] * out[k, col]
-            out[i, col] = s / C[i, i]
+        _cholesky_solve(C, L[col], out[:, col])
     return True
+
+
+@njit(cache=True)
+def _cholesky_solve(C: np.ndarray, b: np.ndarray, x: np.ndarray) -> None:
+    """``x`` (6,) = ``(C C^T)^-1 b`` for the lower-triangular ``C`` (6, 6)."""
+    y = np.empty(6)
+    for i in range(6):  # C y = b
+        s = b[i]
+        for k in range(i):
+            s -= C[i, k] * y[k]
+        y[i] = s / C[i, i]
+    for i in range(5, -1, -1):  # C^T x = y
+        s = y[i]
+        for k in range(i + 1, 6):
+            s -= C[k, i] * x[k]
+        x[i] = s / C[i, i]
 
 
 class _Integral:
