@@ -61,7 +61,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     m = run.episode.metrics
     name = _one_line(simulation.scene.get("name", args.scene))
     status = 0 if m.converged else 1
-    if args.plot and not _write_episode_figure(args, simulation.scene, name, run):
+    if args.plot and not _write_episode_figure(
+        args, simulation.scene, name, run, simulation.perturbation
+    ):
         status = 1
     _print_episode(args, name, m)
     return status
@@ -116,6 +118,31 @@ def _check_integral(args: argparse.Namespace) -> None:
         raise ValueError(f"--integral must be a finite number >= 0, got {args.integral!r}")
 
 
+def _plan_options(pairs: list[str], refine: bool) -> dict[str, Any]:
+    """The planner options of ``--plan-option KEY=VALUE`` (repeatable; VALUE read as JSON,
+    else as a string; ``timing.max_speed=[0.2,1]`` sets a nested field) and ``--refine``.
+    Raises ``ValueError`` for a pair without ``=`` or an empty key; the planner's
+    validator judges the rest."""
+    options: dict[str, Any] = {"refine": True} if refine else {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key.strip() or any(not k for k in key.split(".")):
+            raise ValueError(f"--plan-option wants KEY=VALUE (e.g. refine=true), got {pair!r}")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text
+        *parents, last = key.strip().split(".")
+        node = options
+        for k in parents:
+            child = node.setdefault(k, {})
+            if not isinstance(child, dict):
+                raise ValueError(f"--plan-option {key}: {k} is not an object")
+            node = child
+        node[last] = value
+    return options
+
+
 def _run_simulation(args: argparse.Namespace, simulation: _Simulation) -> SceneRun | int:
     """Plan and servo the scene; the run, or the exit status (the reason printed): 1 when
     there is no plan or the robot cannot do it, 2 when the options do not fit the scene."""
@@ -126,9 +153,9 @@ def _run_simulation(args: argparse.Namespace, simulation: _Simulation) -> SceneR
 
     acceleration = simulation.acceleration
     try:
-        options = (
-            {} if acceleration is None else {"timing": {"max_acceleration": list(acceleration)}}
-        )
+        options = _plan_options(args.plan_option or [], args.refine)
+        if acceleration is not None:
+            options.setdefault("timing", {})["max_acceleration"] = list(acceleration)
         return simulate_scene(
             simulation.scene,
             controller=args.controller,
@@ -162,7 +189,11 @@ def _run_simulation(args: argparse.Namespace, simulation: _Simulation) -> SceneR
 
 
 def _write_episode_figure(
-    args: argparse.Namespace, scene: dict[str, Any], name: str, run: SceneRun
+    args: argparse.Namespace,
+    scene: dict[str, Any],
+    name: str,
+    run: SceneRun,
+    perturbation: Perturbation,
 ) -> bool:
     """Write the figure of the episode to ``--plot``; False (the reason printed) when it
     cannot be written."""
@@ -170,6 +201,11 @@ def _write_episode_figure(
     from vsplan.planner.camera import Camera
 
     zetas = [float(o["min_distance"]) for o in scene.get("occlusions") or ()]
+    label = (
+        args.controller
+        if args.controller == "classical" or not args.open_loop
+        else (f"{args.controller}, open loop")
+    )
     try:
         figures.episode_figure(
             args.plot,
@@ -177,7 +213,7 @@ def _write_episode_figure(
             run.episode,
             None if run.plan is None else run.plan.features,
             zetas,
-            f"{name}: {args.controller}",
+            figures.episode_title(name, label, run.episode, perturbation.describe()),
         )
     except (OSError, ValueError) as exc:
         print(
@@ -375,7 +411,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         return 1
     rows, wall = evaluated
     summary = summarise(rows)
-    table = report_markdown(summary, _report_header(args, len(paths), wall))
+    table = report_markdown(
+        summary, _report_header(args, len(paths), wall), [r for r in rows if not r.success]
+    )
     print(table)
     out = Path(args.out)
     if not _write_report(args, table, _report_document(args, methods, wall, summary, rows)):
@@ -561,6 +599,16 @@ def _add_simulate_parser(sub: argparse._SubParsersAction) -> None:
     )
     sp.add_argument("scene", metavar="SCENE.json", help="a scene file with its ground truth")
     _add_server_option(sp)
+    sp.add_argument(
+        "--plan-option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="a field of the planning request (docs/api.md), VALUE as JSON: refine=true, "
+        "rescue=false, boundary=clamped, step=0.005, timing.max_speed=[0.2,1]; repeatable",
+    )
+    sp.add_argument(
+        "--refine", action="store_true", help="smooth the plan with the NLP (refine=true)"
+    )
     sp.add_argument(
         "--controller",
         choices=("planned", "classical"),

@@ -195,10 +195,13 @@ class Field:
                 {int(j) for j in np.flatnonzero((self.margins < s.margin).any(axis=1))}
             )
             if narrowed:
+                nearest = float(clear_end[narrowed].min())
                 self.warnings.append(
-                    f"marks {narrowed} are closer than the margin {s.margin:g} px to an image "
-                    "limit in the initial or desired image: their visibility margin was narrowed "
-                    f"to half that clearance (smallest {float(self.margins.min()):.3g} px)"
+                    f"marks {narrowed} are closer than twice the visibility margin "
+                    f"(2 x {s.margin:g} px) to an image limit in the initial or desired image "
+                    f"(the nearest {nearest:.3g} px): their margin was narrowed to half their "
+                    "clearance there, so that the barrier does not act at an end (smallest "
+                    f"margin {float(self.margins.min()):.3g} px)"
                 )
         self.margin_max = float(self.margins.max())
         d_end = d.min(axis=0) if len(self.occ) else np.zeros(0)  # d: (2, K)

@@ -558,3 +558,37 @@ def test_evaluate_planner_closed_loop_writes_the_report(tmp_path, capsys):
     assert total["no_placement"] == 0 and total["no_plan"] == 0
     assert "| all (1) | planner_closed_loop | 1/1 (100.0 %) |" in out.read_text()
     capsys.readouterr()
+
+
+def test_plan_options_parse_into_the_request_fields():
+    from vsplan.control.cli import _plan_options
+
+    got = _plan_options(
+        ["rescue=false", "boundary=clamped", "step=0.005", "timing.max_speed=[0.2, 1]"], True
+    )
+    assert got == {
+        "refine": True,
+        "rescue": False,
+        "boundary": "clamped",
+        "step": 0.005,
+        "timing": {"max_speed": [0.2, 1]},
+    }
+    for bad in ("refine", "=1", "timing..x=1"):
+        with pytest.raises(ValueError, match="KEY=VALUE"):
+            _plan_options([bad], False)
+    with pytest.raises(ValueError, match="not an object"):
+        _plan_options(["step=1", "step.x=2"], False)
+
+
+def test_simulate_passes_planner_options(capsys):
+    scene = str(SCENE_FILES[[p.stem for p in SCENE_FILES].index("paper-like")])
+    assert main(["simulate", scene, "--json"]) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert main(["simulate", scene, "--json", "--refine"]) == 0
+    refined = json.loads(capsys.readouterr().out)
+    # the NLP's smoothing shortens the camera path (2.1 -> 1.05 here)
+    assert refined["camera_path_ratio"] < 0.8 * plain["camera_path_ratio"]
+    assert main(["simulate", scene, "--plan-option", "bogus=1"]) == 1
+    assert "unknown request fields ['bogus']" in capsys.readouterr().err
+    assert main(["simulate", scene, "--plan-option", "refine"]) == 2
+    assert "KEY=VALUE" in capsys.readouterr().err

@@ -169,6 +169,14 @@ def test_evaluation_survives_bad_files_and_writes_strict_json(tmp_path):
     runs = {r["scene"]: r for r in body["runs"]}
     assert set(runs) == {"broken", "occlusion-4-000"}
     assert runs["broken"]["error"].startswith("unreadable") and not runs["broken"]["success"]
+    # the report lists every failed run with its reason (the occlusion kind is made so that
+    # the straight line breaks its constraint)
+    report = out.read_text()
+    assert "## Failed runs (2)" in report
+    assert "| broken | straight_line | error | unreadable" in report
+    assert not runs["occlusion-4-000"]["success"]
+    (line,) = [ln for ln in report.splitlines() if ln.startswith("| occlusion-4-000 |")]
+    assert "occlusion distance below its ζ" in line or "final error" in line
     # the straight line never succeeds on an occlusion scene: NaN statistics become null
     assert not runs["occlusion-4-000"]["success"]
     bad = subprocess.run(

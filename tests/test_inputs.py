@@ -102,3 +102,19 @@ def test_camera_from_K_round_trips_and_refuses_what_is_not_an_intrinsic_matrix()
     with pytest.raises(InvalidInput) as info:  # the camera's own checks
         Camera.from_K([[0.008, 0, 320], [0, 0.008, 240], [0, 0, 1]], 640, 480)
     assert "pixels" in info.value.message and info.value.details["field"] == "camera.fx"
+
+
+def test_margin_warning_says_what_happened():
+    """Regression: the warning said 'closer than the margin 40 px' of marks 50 px from a
+    limit; the margin is narrowed when a mark is closer than twice the margin."""
+    from vsplan.planner.barriers import border_clearances
+
+    req = _paper()
+    p = plan(req)
+    (w,) = [w for w in p.warnings if "visibility margin" in w]
+    ends = np.stack([req["initial"], req["desired"]])
+    clear = border_clearances(ends, 640, 480).min(axis=0)  # (n, 4) the ends' clearances
+    narrowed = sorted({int(j) for j in np.flatnonzero((clear < 80.0).any(axis=1))})
+    assert f"marks {narrowed} are closer than twice the visibility margin (2 x 40 px)" in w
+    assert f"(the nearest {clear[narrowed].min():.3g} px)" in w
+    assert clear[narrowed].min() > 40.0  # the old wording was false for this scene

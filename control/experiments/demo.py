@@ -98,9 +98,9 @@ def run_demo(
             file=progress,
             flush=True,
         )
-        _episode_figure(out, key, label, run, camera, constraints)
+        _episode_figure(out, key, label, run, camera, constraints, perturbation or Perturbation())
     print("writing figures ...", file=progress, flush=True)
-    _fig5(out / "fig5.png", scene, camera, _planned(runs["a"]))
+    _fig5(out / "fig5.png", scene, camera, _planned(runs["a"]), constraints)
     _fig6(out / "fig6.png", scene, camera, _planned(runs["b"]), constraints)
     _fig7(out / "fig7.png", camera, runs["c"], constraints)
     (out / "summary.json").write_text(json.dumps(rows, indent=2))
@@ -153,6 +153,7 @@ def _episode_figure(
     run: SceneRun,
     camera: Camera,
     constraints: list[OcclusionConstraint],
+    perturbation: Perturbation,
 ) -> None:
     """``episode-<key>.png``: the episode of one case against its plan."""
     from . import figures
@@ -163,22 +164,29 @@ def _episode_figure(
         run.episode,
         _planned(run).features,
         [c.min_distance for c in constraints],
-        f"({key}) {label}",
+        figures.episode_title(f"({key}) paper-like", label, run.episode, perturbation.describe()),
     )
 
 
-def _fig5(path: Path, scene: dict[str, Any], camera: Camera, a: EpisodePlan) -> None:
-    """Fig. 5: the initial and desired images, the planned trajectories without repulsive
-    potential (case a)."""
+def _fig5(
+    path: Path,
+    scene: dict[str, Any],
+    camera: Camera,
+    a: EpisodePlan,
+    constraints: list[OcclusionConstraint],
+) -> None:
+    """Fig. 5: the initial and desired images with the faces and the occlusion
+    constraints, the planned trajectories without repulsive potential (case a)."""
     import matplotlib.pyplot as plt
 
     from . import figures
 
     initial, desired = np.asarray(scene["initial"]), np.asarray(scene["desired"])
     faces = scene.get("faces")
+    occ = [(c.point, list(c.polygon)) for c in constraints]
     fig, ax = plt.subplots(1, 3, figsize=(16, 5))
-    figures.plot_image(ax[0], camera, initial, "(a) initial image", faces)
-    figures.plot_image(ax[1], camera, desired, "(b) desired image", faces)
+    figures.plot_image(ax[0], camera, initial, "(a) initial image", faces, occlusions=occ)
+    figures.plot_image(ax[1], camera, desired, "(b) desired image", faces, occlusions=occ)
     figures.plot_trajectories(
         ax[2], camera, a.features, "(c) planned trajectories, no repulsive potential"
     )
@@ -251,8 +259,9 @@ def _fig7(
             constraints[0].min_distance,
             f"(c) distance of mark {j} to polygon {poly}",
             label="planned",
+            style={"lw": 4.0, "alpha": 0.35, "color": "tab:blue"},
         )
-        ax[0, 2].plot(e.times, e.occlusion_px[:, 0], lw=1.0, ls=":", label="executed")
+        ax[0, 2].plot(e.times, e.occlusion_px[:, 0], lw=1.0, color="k", label="executed")
         ax[0, 2].legend(fontsize=7)
     figures.plot_errors(
         ax[1, 0], e.times, e.features - e.desired, "(d) errors in image point coordinates"

@@ -409,8 +409,13 @@ def summarise(rows: Sequence[EvaluationRow]) -> list[dict[str, Any]]:
     return out
 
 
-def report_markdown(summary: Sequence[dict[str, Any]], header: str = "") -> str:
-    """The evaluation's Markdown table (one row per kind x method)."""
+def report_markdown(
+    summary: Sequence[dict[str, Any]],
+    header: str = "",
+    failures: Sequence[EvaluationRow] = (),
+) -> str:
+    """The evaluation's Markdown table (one row per kind x method), then each failed run
+    of ``failures`` with its reason (:func:`failure_reason`)."""
 
     def f(x: float, fmt: str = ".2f") -> str:
         return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
@@ -439,4 +444,30 @@ def report_markdown(summary: Sequence[dict[str, Any]], header: str = "") -> str:
         ">= ζ along the executed motion; path ratio over the successful runs; "
         "tracking error for the planned methods."
     )
+    if failures:
+        lines += ["", f"## Failed runs ({len(failures)})", ""]
+        lines += ["| scene | method | outcome | why |", "|---|---|---|---|"]
+        for r in failures:
+            why = failure_reason(r).replace("|", "\\|").replace("\n", " ")
+            lines.append(f"| {r.scene} | {r.method} | {r.outcome} | {why} |")
     return "\n".join(lines)
+
+
+def failure_reason(row: EvaluationRow) -> str:
+    """Why a run did not succeed, in one line: its error (no plan, no placement, a bad
+    file), or what the episode broke -- not converged (its final error), a mark out of the
+    image, an occlusion distance below ζ."""
+    if row.error:
+        return row.error
+    m = row.metrics
+    if m is None:
+        return row.outcome
+    why = []
+    if not m.converged:
+        why.append(f"{m.outcome}, final error {m.final_error_px:.3g} px")
+    if row.in_view is False:
+        why.append(f"a mark left the image ({m.min_border_px:.3g} px)")
+    if row.occlusion_free is False:
+        dist = ", ".join(f"{d:.3g}" for d in m.min_occlusion_px)
+        why.append(f"an occlusion distance below its ζ (min {dist} px)")
+    return "; ".join(why) or row.outcome

@@ -219,6 +219,15 @@ class Perturbation:
         if not (isinstance(self.seed, int) and self.seed >= 0):
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
 
+    def describe(self) -> str:
+        """One line for a figure or a report: the perturbation and its seed."""
+        if not (self.noise_px or self.calibration_error or self.depth_error):
+            return f"no noise, exact calibration (seed {self.seed})"
+        return (
+            f"noise {self.noise_px:g} px, calibration error {100 * self.calibration_error:g} %, "
+            f"d* error {100 * self.depth_error:g} % (seed {self.seed})"
+        )
+
 
 @dataclass(frozen=True)
 class SceneTruth:
