@@ -131,6 +131,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.compare and not BASELINE.exists():
         ap.error(f"no baseline: run with --save-baseline first ({BASELINE})")
+    # read before this run may replace it: --compare --save-baseline compares with the
+    # old baseline, then stores this run as the new one
+    previous = json.loads(BASELINE.read_text()) if args.compare else {}
     rows: list[tuple[str, str]] = []
     figures = Figures()
     print(
@@ -305,6 +308,7 @@ def main() -> None:
         print(f"| {a:{width}s} | {b} |")
     if args.json:
         Path(args.json).write_text(json.dumps(dict(rows), indent=1))
+    bad = figures.compare(previous) if args.compare else []
     if args.save_baseline:
         import subprocess
 
@@ -318,11 +322,9 @@ def main() -> None:
         }
         BASELINE.write_text(json.dumps(doc, indent=1) + "\n")
         print(f"written {BASELINE}")
-    if args.compare:
-        bad = figures.compare(json.loads(BASELINE.read_text()))
-        if bad:
-            print("regressions beyond " + f"{REGRESSION:.0%}:\n  " + "\n  ".join(bad))
-            raise SystemExit(1)
+    if bad:
+        print("regressions beyond " + f"{REGRESSION:.0%}:\n  " + "\n  ".join(bad))
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

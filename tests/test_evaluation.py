@@ -328,7 +328,9 @@ def test_a_refused_plan_is_no_plan_and_an_out_of_range_camera_a_scene_error():
     refused = rows[0]
     assert refused.outcome == "no_plan" and not refused.success
     assert refused.error.startswith("no plan: invalid_input: initial[0] = [")
-    assert refused.error.endswith("] lies outside the 640x480 image")
+    assert refused.error.endswith(
+        "] lies outside the 640x480 image (pixels: 0 <= u <= width, 0 <= v <= height)"
+    )
     assert refused.error.count("invalid_input") == 1
     for row in rows[1:]:
         assert row.outcome == "error" and row.error == (
