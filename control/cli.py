@@ -468,13 +468,12 @@ def _evaluate_options_problem(args: argparse.Namespace, methods: list[str]) -> s
 
 
 def _scheduler_ok(value: str) -> bool:
-    """``local``, or a scheduler address: ``[tcp|tls|inproc|ucx]://host[:port]`` or
-    ``host:port``."""
+    """``local``, or a scheduler address: ``[tcp|tls|ucx]://host:port`` or ``host:port``
+    (port 1 to 65535)."""
     import re
 
-    return value == "local" or bool(
-        re.fullmatch(r"((tcp|tls|ucx)://)?[A-Za-z0-9_.\-\[\]:]+:\d{1,5}", value)
-    )
+    got = re.fullmatch(r"(?:(?:tcp|tls|ucx)://)?[A-Za-z0-9_.\-\[\]:]+:(\d{1,5})", value)
+    return value == "local" or (got is not None and 1 <= int(got.group(1)) <= 65535)
 
 
 def _report_unreadable(paths: list[Path]) -> int:
@@ -493,7 +492,7 @@ def _run_evaluation(
 ) -> tuple[list[EvaluationRow], float] | None:
     """Every scene with every method, and the wall time (s) it took; None (the reason
     printed) when the evaluation broke."""
-    from vsplan.control.experiments.evaluation import evaluate, progress_bar
+    from vsplan.control.experiments.evaluation import EvaluationError, evaluate, progress_bar
 
     t0 = time.perf_counter()
     try:
@@ -509,6 +508,9 @@ def _run_evaluation(
             progress=None if args.quiet or not sys.stderr.isatty() else progress_bar(),
             scheduler=args.scheduler,
         )
+    except EvaluationError as exc:  # the cluster is unreachable or has no worker
+        print(f"vsplan evaluate: {_one_line(exc)}", file=sys.stderr)
+        return None
     except Exception as exc:  # a bug or a dead worker: one line that names it
         print(
             f"\nvsplan evaluate: internal error: {type(exc).__name__}: {_one_line(exc)}",

@@ -130,7 +130,7 @@ class Camera:
         for name in ("width", "height"):
             if not float(getattr(self, name)).is_integer():
                 raise InvalidInput(
-                    f"camera.{name} = {getattr(self, name):g} is not a whole number of "
+                    f"camera.{name} = {getattr(self, name)!r} is not a whole number of "
                     "pixels: the image size is the count of pixel columns (rows)",
                     field=f"camera.{name}",
                 )

@@ -162,7 +162,8 @@ class PlanRequest:
         camera = Camera.from_dict(data["camera"])
         initial = _pixels(data["initial"], "initial")
         desired = _pixels(data["desired"], "desired")
-        if _coordinates(data.get("coordinates", "pixels")) == "normalized":
+        normalized = _coordinates(data.get("coordinates", "pixels")) == "normalized"
+        if normalized:
             initial, desired = camera.to_pixels(initial), camera.to_pixels(desired)
         plane = data.get("plane")
         if plane is not None:
@@ -175,25 +176,35 @@ class PlanRequest:
         timing = _timing(data.get("timing", {}))
         boundary = _boundary(data.get("boundary"), timing)
         residual = _max_residual(data, noise)
-        return cls(
-            camera=camera,
-            initial=initial,
-            desired=desired,
-            plane=plane,
-            visibility=visibility,
-            occlusions=occlusions,
-            step=_number(data.get("step", DEFAULTS["step"]), "step"),
-            frame_period=_number(
-                data.get("frame_period", DEFAULTS["frame_period"]), "frame_period"
-            ),
-            boundary=boundary,
-            max_iterations=max_it,
-            seed=seed,
-            max_residual_px=residual,
-            noise_px=noise,
-            timing=timing,
-            **flags,
-        )
+        try:
+            return cls(
+                camera=camera,
+                initial=initial,
+                desired=desired,
+                plane=plane,
+                visibility=visibility,
+                occlusions=occlusions,
+                step=_number(data.get("step", DEFAULTS["step"]), "step"),
+                frame_period=_number(
+                    data.get("frame_period", DEFAULTS["frame_period"]), "frame_period"
+                ),
+                boundary=boundary,
+                max_iterations=max_it,
+                seed=seed,
+                max_residual_px=residual,
+                noise_px=noise,
+                timing=timing,
+                **flags,
+            )
+        except InvalidInput as exc:
+            field = str(exc.details.get("field") or "")
+            if normalized and field.startswith(("initial", "desired")):
+                raise InvalidInput(
+                    exc.message + " -- pixels converted with the camera from the request's "
+                    '"coordinates": "normalized" values',
+                    **exc.details,
+                ) from None
+            raise
 
 
 def _check_request_fields(data: Any) -> None:
@@ -446,7 +457,10 @@ def _outside_hint(p: np.ndarray, cam: Camera) -> str:
             'add "coordinates": "normalized" to have them converted with the camera'
         )
     swapped = p[:, ::-1]
-    if border_clearances(swapped, cam.width, cam.height).min() >= 0:
+    # a mark a few pixels out is a near miss, not a transposition: the hint wants some mark
+    # far outside (more than a tenth of the image) that the swap brings inside
+    far = -border_clearances(p, cam.width, cam.height).min() > 0.1 * min(cam.width, cam.height)
+    if far and border_clearances(swapped, cam.width, cam.height).min() >= 0:
         return (
             "; with u and v swapped every mark is inside: a mark is [u, v] = [column, row] "
             "(ViSP's vpImagePoint(i, j) and numpy's image[i, j] are (row, column) = (v, u))"

@@ -23,16 +23,26 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 from fastapi import APIRouter, FastAPI, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from vsplan.planner.barriers import OcclusionGeometry, border_clearances
+from vsplan.planner.camera import MAX_PIXELS
+from vsplan.planner.cost_model import check_request_cost
 from vsplan.planner.errors import InvalidInput, PlanningError
 from vsplan.planner.request import PlanRequest, parse_json
 
-from .app import error_response, planning_error_response
+from .app import (
+    INLINE_BODY_BYTES,
+    _json_media,
+    error_response,
+    planning_error_response,
+    unsupported_media_response,
+)
 
 STATIC = Path(__file__).resolve().parent / "static"
 #: The most samples ``POST /viewer/constraints`` takes (a plan has at most a few thousand).
@@ -90,47 +100,70 @@ async def viewer_scene(name: str) -> Response:
 
 @routes.post("/viewer/constraints")
 async def viewer_constraints(http: Request) -> Response:
-    """``{"request": <a plan request>, "features": (N, n, 2) pixels}`` -> the constraint
+    """``{"request": <a plan request>, "features": (N, n, 2)}`` -> the constraint
     distances at each sample: ``border_px`` (N, n), each mark's smallest clearance to the
     four image limits, and ``occlusion_px`` (N, K), each occlusion constraint's signed
-    distance of its mark to its polygon (pixels; ``scene-format.md``).  The request is
-    validated by the planner's validator (422 with its codes)."""
+    distance of its mark to its polygon (pixels; ``scene-format.md``).  As ``POST /plan``:
+    415 for a Content-Type other than JSON, the request validated by the planner's
+    validator and its cost model (400/422 with their codes), the work in a worker thread
+    for a body over ``INLINE_BODY_BYTES`` (the event loop stays free)."""
+    content_type = http.headers.get("content-type")
+    if not _json_media(content_type):
+        return unsupported_media_response(content_type or "")
+    body = await http.body()
     try:
-        data = parse_json(await http.body())
-        if not isinstance(data, dict) or set(data) != {"request", "features"}:
-            raise InvalidInput("the body must be an object with 'request' and 'features'")
-        req = PlanRequest.from_dict(data["request"])
-        px = _features(data["features"], len(req.initial))
+        if len(body) <= INLINE_BODY_BYTES:
+            payload = _constraints(body)
+        else:
+            payload = await run_in_threadpool(_constraints, body)
     except PlanningError as exc:
         return planning_error_response(exc, timeout_s=0.0)
+    return Response(payload, media_type="application/json")
+
+
+def _constraints(body: bytes) -> bytes:
+    """:func:`viewer_constraints`' answer to ``body`` (JSON bytes); raises the planner's
+    errors."""
+    data = parse_json(body)
+    if not isinstance(data, dict) or set(data) != {"request", "features"}:
+        raise InvalidInput("the body must be an object with 'request' and 'features'")
+    req = PlanRequest.from_dict(data["request"])
+    check_request_cost(req)
+    px = _features(data["features"], len(req.initial))
     border = border_clearances(px, req.camera.width, req.camera.height).min(axis=-1)
     occlusion = OcclusionGeometry(req.occlusions).distances(px)
-    return JSONResponse({"border_px": border.tolist(), "occlusion_px": occlusion.tolist()})
+    return orjson.dumps(
+        {"border_px": border, "occlusion_px": occlusion}, option=orjson.OPT_SERIALIZE_NUMPY
+    )
 
 
 def _features(value: Any, n: int) -> np.ndarray:
-    """``value`` as an (N, n, 2) array of finite pixels, N <= ``MAX_VIEWER_SAMPLES``."""
+    """``value`` as an (N, n, 2) array of pixels: numbers (not booleans) within
+    ``MAX_PIXELS`` in magnitude, N <= ``MAX_VIEWER_SAMPLES``."""
+    shape_error = InvalidInput(
+        f"features must be samples of {n} [u, v] pixel pairs (the request's {n} marks)",
+        field="features",
+    )
     if not isinstance(value, list) or not 0 < len(value) <= MAX_VIEWER_SAMPLES:
         raise InvalidInput(
             f"features must be a list of 1 to {MAX_VIEWER_SAMPLES} samples", field="features"
         )
-    try:
-        px = np.asarray(value)
-    except (TypeError, ValueError):  # ragged
-        px = np.asarray(None)
-    if px.dtype.kind not in "iuf":
+    for sample in value:
+        if not isinstance(sample, list) or len(sample) != n:
+            raise shape_error
+        for pair in sample:
+            if not (
+                isinstance(pair, list)
+                and len(pair) == 2
+                and all(isinstance(x, int | float) and not isinstance(x, bool) for x in pair)
+            ):
+                raise shape_error
+    px = np.asarray(value, dtype=float)
+    if not np.all(np.abs(px) <= MAX_PIXELS):
         raise InvalidInput(
-            "features must be samples of n [u, v] pixel pairs (numbers)", field="features"
-        )
-    px = px.astype(float)
-    if px.shape != (len(value), n, 2):
-        raise InvalidInput(
-            f"features must have the shape (samples, {n}, 2) of the request's {n} marks, "
-            f"got {px.shape}",
+            f"features must be finite pixels within {MAX_PIXELS:g} in magnitude",
             field="features",
         )
-    if not np.all(np.isfinite(px)):
-        raise InvalidInput("features must be finite numbers", field="features")
     return px
 
 

@@ -401,7 +401,46 @@ def test_a_running_dask_scheduler_serves_an_address(tmp_path):
             p.wait(timeout=30)
 
 
-@pytest.mark.parametrize("value", ["cluster", "tcp://", "http://host", "host"])
+def test_a_scheduler_without_workers_is_an_error_not_a_hang():
+    """Regression: with no worker (none started, or all dead) the evaluation waited
+    forever, silently."""
+    pytest.importorskip("distributed")
+    import shutil
+    import socket
+    import time
+
+    from vsplan.control.experiments.evaluation import EvaluationError
+
+    exe = shutil.which("dask") or str(Path(sys.executable).with_name("dask"))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen(
+        [exe, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        with pytest.raises(EvaluationError, match="no worker for 3 s"):
+            evaluate(
+                list(SCENE_FILES)[:1],
+                ("straight_line",),
+                scheduler=f"tcp://127.0.0.1:{port}",
+                no_worker_s=3.0,
+            )
+        assert time.monotonic() - t0 < 60
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    with pytest.raises(EvaluationError, match="cannot reach the dask scheduler"):
+        evaluate(list(SCENE_FILES)[:1], ("straight_line",), scheduler=f"tcp://127.0.0.1:{port}")
+
+
+@pytest.mark.parametrize(
+    "value", ["cluster", "tcp://", "http://host", "host", "tcp://127.0.0.1:99999", "h:0"]
+)
 def test_cli_refuses_a_scheduler_that_is_not_one(tmp_path, value):
     ev = subprocess.run(
         [

@@ -60,13 +60,45 @@ def test_row_column_pairs_get_a_hint():
     assert "vpImagePoint" in info.value.message
 
 
-def test_a_mark_just_outside_gets_no_hint():
+@pytest.mark.parametrize("near_miss", [[-3.0, 200.0], [200.0, 483.0]])
+def test_a_mark_just_outside_gets_no_hint(near_miss):
+    """Regression: 3 px below a landscape image, the swap fitted and the hint said (row,
+    column)."""
     req = _paper()
     bad = [list(p) for p in req["initial"]]
-    bad[0] = [-3.0, 200.0]
+    bad[0] = near_miss
     with pytest.raises(InvalidInput) as info:
         PlanRequest.from_dict(dict(req, initial=bad))
     assert "swapped" not in info.value.message and "normalized" not in info.value.message
+
+
+def test_normalized_coordinates_with_skew_and_their_errors():
+    """The conversion with a skewed camera (u = fx x + skew y + cx) against K written out;
+    an error on converted marks says they were converted."""
+    req = _paper()
+    req["camera"] = dict(req["camera"], skew=12.5)
+    c = req["camera"]
+    K = np.array([[c["fx"], c["skew"], c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1.0]])
+    def normalized(px):
+        h = np.linalg.solve(K, np.column_stack([px, np.ones(len(px))]).T).T
+        return (h[:, :2] / h[:, 2:]).tolist()
+
+    norm = dict(
+        req,
+        initial=normalized(req["initial"]),
+        desired=normalized(req["desired"]),
+        coordinates="normalized",
+    )
+    got = PlanRequest.from_dict(norm)
+    np.testing.assert_allclose(got.initial, req["initial"], atol=1e-9)
+    np.testing.assert_allclose(got.desired, req["desired"], atol=1e-9)
+    far = dict(norm, initial=[[-0.5, 0.0], *norm["initial"][1:]])
+    with pytest.raises(InvalidInput) as info:
+        PlanRequest.from_dict(far)
+    assert info.value.details["field"] == "initial[0]"
+    assert 'converted with the camera from the request\'s "coordinates": "normalized"' in (
+        info.value.message
+    )
 
 
 @pytest.mark.parametrize("value", ["degrees", 1, None, ["pixels"]])

@@ -140,6 +140,38 @@ def test_viewer_constraints_refuse_what_they_cannot_measure(server, body, code, 
     assert r.status_code == 400 and r.json()["detail"]["code"] == "invalid_json"
 
 
+@pytest.mark.parametrize(
+    "features",
+    [
+        "huge",  # regression: distances overflowed to inf and the answer was a 500
+        "booleans",  # regression: [true, 3.0] was read as [1, 3]
+    ],
+)
+def test_viewer_constraints_refuse_pixels_they_cannot_be(server, features):
+    req = request_of(load_scene("paper-like"))
+    n = len(req["initial"])
+    if features == "huge":
+        px = [[[1e308 * (-1) ** j, 1e308] for j in range(n)]]
+    else:
+        px = [[[True, 3.0]] + [[1.0, 2.0]] * (n - 1)]
+    r = httpx.post(server + "/viewer/constraints", json={"request": req, "features": px})
+    assert r.status_code == 422 and r.json()["detail"]["field"] == "features", r.text
+
+
+def test_viewer_constraints_want_json_as_plan_does(server):
+    """Regression: text/plain bodies (which a web page may send without asking) were read."""
+    req = request_of(load_scene("paper-like"))
+    body = json.dumps({"request": req, "features": [req["initial"]]})
+    r = httpx.post(
+        server + "/viewer/constraints", content=body, headers={"content-type": "text/plain"}
+    )
+    assert r.status_code == 415 and r.json()["detail"]["code"] == "unsupported_media_type"
+    ok = httpx.post(
+        server + "/viewer/constraints", content=body, headers={"content-type": "application/json"}
+    )
+    assert ok.status_code == 200
+
+
 # -- in a real browser ----------------------------------------------------------------------
 needs_chromium = pytest.mark.skipif(
     CHROMIUM is None or CHROMEDRIVER is None,
@@ -275,6 +307,41 @@ def test_an_invalid_request_shows_the_services_error(server, browser):
     n = len(load_scene("mixed-1-004")["initial"])
     assert len(browser.find_elements(By.CSS_SELECTOR, "path.trajectory")) == n
     assert not browser.find_element(By.ID, "error").is_displayed()
+
+
+@needs_chromium
+def test_long_and_normalized_requests_are_drawn_in_pixels(server, browser):
+    """Regressions: a long plan's distances went over the body limit and vanished; the
+    marks of a normalized request were drawn at their normalized values (near 0)."""
+    from selenium.webdriver.common.by import By
+
+    from vsplan.planner.camera import Camera
+
+    req = request_of(load_scene("paper-like"))
+    cam = Camera.from_dict(req["camera"])
+    norm = dict(
+        req,
+        coordinates="normalized",
+        initial=cam.normalize(np.asarray(req["initial"])).tolist(),
+        desired=cam.normalize(np.asarray(req["desired"])).tolist(),
+        step=0.0015,
+    )
+    browser.get(server + "/")
+    _wait(browser, lambda: browser.find_elements(By.CSS_SELECTOR, "#scene-select option")[1:])
+    box = browser.find_element(By.ID, "request-text")
+    browser.execute_script("arguments[0].value = arguments[1]", box, json.dumps(norm))
+    browser.find_element(By.ID, "plan-text").click()
+    _wait(browser, lambda: _state(browser) in ("planned", "error"))
+    assert _state(browser) == "planned", browser.find_element(By.ID, "error").text
+    circles = np.array(
+        browser.execute_script(
+            "return [...document.querySelectorAll('#initial-marks circle')]"
+            ".map(c => [Number(c.getAttribute('cx')), Number(c.getAttribute('cy'))])"
+        )
+    )
+    np.testing.assert_allclose(circles, req["initial"], atol=1e-6)
+    assert browser.find_elements(By.CSS_SELECTOR, "#chart-dist polyline[data-series='occlusion-0']")
+    assert "distances at every" in browser.find_element(By.ID, "dist-note").text
 
 
 @needs_chromium

@@ -250,6 +250,16 @@ def is_scene_file(path: str | Path) -> bool:
     return isinstance(doc, dict) and "points" in doc and "initial_pose" in doc
 
 
+#: How long (s) an evaluation on a dask scheduler waits to reach it, and for a worker
+#: when it has none (none joined yet, or every one died): then it stops with an error.
+DASK_CONNECT_S = 10.0
+DASK_NO_WORKER_S = 60.0
+
+
+class EvaluationError(RuntimeError):
+    """The evaluation could not run: the cluster is unreachable or has no worker."""
+
+
 def evaluate(
     paths: Sequence[str | Path],
     methods: Sequence[str] = METHODS,
@@ -261,6 +271,7 @@ def evaluate(
     occlusion_margin_px: float = 0.0,
     progress: Callable[[int, int, EvaluationRow], None] | None = None,
     scheduler: str | None = None,
+    no_worker_s: float = DASK_NO_WORKER_S,
 ) -> list[EvaluationRow]:
     """Every scene file x every method, on ``jobs`` processes (1: in this process), or on
     a dask.distributed cluster: ``scheduler="local"`` starts a ``LocalCluster`` of ``jobs``
@@ -268,7 +279,9 @@ def evaluate(
     (``tcp://host:8786``) to connect to.  Each run is the same pure function
     (:func:`evaluate_scene` of the scene's contents, read here, so that the workers need
     no access to the files) whatever runs it.  Rows come back in the order of ``paths`` x
-    ``methods`` whatever the completion order, so a report is reproducible."""
+    ``methods`` whatever the completion order, so a report is reproducible.  Raises
+    :class:`EvaluationError` when the scheduler cannot be reached, or has had no worker for
+    ``no_worker_s`` seconds while runs wait."""
     for m in methods:
         if m not in _SPEC:
             raise ValueError(f"unknown method {m!r} (methods: {', '.join(METHODS)})")
@@ -279,7 +292,7 @@ def evaluate(
     ]
     rows: list[EvaluationRow | None] = [None] * len(tasks)
     if scheduler is not None:
-        for i, row in _on_dask(tasks, scheduler, jobs):
+        for i, row in _on_dask(tasks, scheduler, jobs, no_worker_s):
             rows[i] = row
             if progress:
                 progress(sum(r is not None for r in rows), len(tasks), row)
@@ -299,14 +312,18 @@ def evaluate(
 
 
 def _on_dask(
-    tasks: list[tuple[str, str, float, float, int, float]], scheduler: str, jobs: int
+    tasks: list[tuple[str, str, float, float, int, float]],
+    scheduler: str,
+    jobs: int,
+    no_worker_s: float = DASK_NO_WORKER_S,
 ) -> Iterator[tuple[int, EvaluationRow]]:
-    """(index, row) of each task as the cluster finishes it (:func:`evaluate`)."""
+    """(index, row) of each task as the cluster finishes it (:func:`evaluate`).  Raises
+    :class:`EvaluationError` when the scheduler cannot be reached within
+    ``DASK_CONNECT_S`` or has had no worker for ``no_worker_s`` while tasks wait."""
     try:
-        from distributed import Client, LocalCluster
-        from distributed import as_completed as dask_completed
+        from distributed import Client, LocalCluster, wait
     except ImportError:
-        raise RuntimeError(
+        raise EvaluationError(
             "--scheduler needs dask.distributed: pip install 'vsplan[cluster]'"
         ) from None
     cluster = None
@@ -316,7 +333,12 @@ def _on_dask(
         )
         client = Client(cluster)
     else:
-        client = Client(scheduler, timeout="30s")
+        try:
+            client = Client(scheduler, timeout=f"{DASK_CONNECT_S}s")
+        except (OSError, TimeoutError) as exc:
+            raise EvaluationError(
+                f"cannot reach the dask scheduler {scheduler} within {DASK_CONNECT_S:g} s: {exc}"
+            ) from None
     try:
         futures = {}
         for i, (path, method, *rest) in enumerate(tasks):
@@ -331,8 +353,24 @@ def _on_dask(
                 continue
             fut = client.submit(evaluate_scene, scene, method, *rest, pure=False)
             futures[fut] = i
-        for fut in dask_completed(list(futures)):
-            yield futures[fut], fut.result()
+        pending, alone_since = set(futures), None
+        while pending:
+            try:
+                done, pending = wait(pending, timeout=2.0, return_when="FIRST_COMPLETED")
+            except TimeoutError:  # nothing finished within the poll
+                done = set()
+            for fut in done:
+                yield futures[fut], fut.result()
+            if done or client.scheduler_info().get("workers"):
+                alone_since = None
+            elif alone_since is None:
+                alone_since = time.monotonic()
+            elif time.monotonic() - alone_since > no_worker_s:
+                raise EvaluationError(
+                    f"the dask scheduler {scheduler} has had no worker for {no_worker_s:g} s "
+                    f"({len(pending)} runs waiting): start one with "
+                    f"'dask worker {scheduler} --nthreads 1'"
+                )
     finally:
         client.close()
         if cluster is not None:

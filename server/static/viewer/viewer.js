@@ -7,6 +7,7 @@
   const COLORS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b",
     "#e377c2", "#7f7f7f", "#bcbd22", "#17becf"];
   const SCENE_ONLY = ["points", "truth", "faces", "initial_pose", "name"];
+  const MAX_DISTANCE_SAMPLES = 1500;
   const $ = (id) => document.getElementById(id);
   const color = (j) => COLORS[j % COLORS.length];
   const state = {
@@ -89,8 +90,8 @@
     for (let j = 0; j < flat.length / 2; j++) pts.push([flat[2 * j], flat[2 * j + 1]]);
     return pts;
   }
-  function sampleIndex(t) {
-    const times = state.plan.times;
+  function distanceIndex(t) {  // the sample of the distances at or before t
+    const times = state.distances.times;
     let lo = 0, hi = times.length - 1;
     while (lo < hi) {
       const mid = (lo + hi + 1) >> 1;
@@ -116,9 +117,9 @@
       const pts = plan.features.map((f) => f[j]);
       const d = "M" + pts.map((p) => `${p[0].toFixed(2)} ${p[1].toFixed(2)}`).join(" L");
       el("path", { d, class: "trajectory", stroke: color(j), "data-mark": j }, $("trajectories"));
-      const [ui, vi] = req.initial[j];
+      const [ui, vi] = plan.features[0][j];  // pixels, whatever the request's coordinates
       el("circle", { cx: ui, cy: vi, r, class: "mark-initial", stroke: color(j) }, $("initial-marks"));
-      const [ud, vd] = req.desired[j];
+      const [ud, vd] = plan.features[plan.features.length - 1][j];
       el("path", {
         d: `M${ud - r} ${vd} H${ud + r} M${ud} ${vd - r} V${vd + r}`,
         class: "mark-desired", stroke: color(j),
@@ -147,7 +148,7 @@
     }
     const occ = $("occlusions");
     clear(occ);
-    const k = sampleIndex(t);
+    const k = state.distances ? distanceIndex(t) : 0;
     (state.request.occlusions || []).forEach((c, q) => {
       const d = state.distances ? state.distances.occlusion_px[k][q] : null;
       const bad = d !== null && d < c.min_distance;
@@ -168,10 +169,9 @@
     }
   }
 
-  function chart(svg, series, ylabel, hlines) {
+  function chart(svg, series, ylabel, hlines, times) {
     clear(svg);
     const W = 460, H = 170, L = 52, R = 8, Tp = 8, B = 30;
-    const times = state.plan.times;
     const T = times[times.length - 1] || 1;
     let lo = Infinity, hi = -Infinity;
     for (const s of series) for (const v of s.values) if (Number.isFinite(v)) {
@@ -217,7 +217,7 @@
     for (let j = 0; j < n; j++) {
       rho.push({ name: `rho-${j}`, color: color(j), values: plan.rho.map((r) => r[j]) });
     }
-    chart($("chart-rho"), rho, "ρ = Z/d*");
+    chart($("chart-rho"), rho, "ρ = Z/d*", [], plan.times);
     const dist = [], lines = [];
     if (state.distances) {
       const b = state.distances.border_px;
@@ -232,7 +232,9 @@
         lines.push({ value: c.min_distance, color: "#d01e1e" });
       });
     }
-    chart($("chart-dist"), dist, "distance (px)", lines);
+    chart($("chart-dist"), dist, "distance (px)", lines,
+      state.distances ? state.distances.times : plan.times);
+    $("dist-note").textContent = state.distancesNote || "";
   }
 
   function showDiagnostics() {
@@ -273,8 +275,10 @@
 
   // -- planning ------------------------------------------------------------------------
   async function planRequest(request, faces, label) {
-    const body = Object.assign({}, request);
-    if ($("opt-refine").checked) body.refine = true;
+    // only an object gets the option: anything else goes as it is, for the service to judge
+    const isObject = request !== null && typeof request === "object" && !Array.isArray(request);
+    const body = isObject ? Object.assign({}, request) : request;
+    if (isObject && $("opt-refine").checked) body.refine = true;
     $("error").hidden = true;
     setState("planning");
     status(`Planning ${label}…`);
@@ -285,10 +289,25 @@
       state.plan = plan;
       state.faces = faces || {};
       state.distances = null;
+      state.distancesNote = "";
+      // at most MAX_DISTANCE_SAMPLES samples (evenly, the last kept): the charts need no
+      // more, and the body stays under the service's size limit
+      const N = plan.times.length;
+      const n = plan.features[0].length;  // ~40 bytes of JSON a mark and sample
+      const most = Math.max(2, Math.min(MAX_DISTANCE_SAMPLES, Math.floor(15000 / n)));
+      const stride = Math.max(1, Math.ceil(N / most));
+      const idx = [];
+      for (let i = 0; i < N; i += stride) idx.push(i);
+      if (idx[idx.length - 1] !== N - 1) idx.push(N - 1);
       try {
-        state.distances = await postJSON("/viewer/constraints",
-          { request: body, features: plan.features });
-      } catch (e) { /* the plan stands without its distance curves */ }
+        const d = await postJSON("/viewer/constraints",
+          { request: body, features: idx.map((i) => plan.features[i]) });
+        d.times = idx.map((i) => plan.times[i]);
+        state.distances = d;
+        if (stride > 1) state.distancesNote = `distances at every ${stride}th sample`;
+      } catch (e) {  // the plan stands; say why its distance curves are missing
+        state.distancesNote = `constraint distances not shown: ${e.message}`;
+      }
       drawStatic();
       $("time").value = 0;
       drawAt(0);
