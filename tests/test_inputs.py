@@ -79,6 +79,7 @@ def test_normalized_coordinates_with_skew_and_their_errors():
     req["camera"] = dict(req["camera"], skew=12.5)
     c = req["camera"]
     K = np.array([[c["fx"], c["skew"], c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1.0]])
+
     def normalized(px):
         h = np.linalg.solve(K, np.column_stack([px, np.ones(len(px))]).T).T
         return (h[:, :2] / h[:, 2:]).tolist()
