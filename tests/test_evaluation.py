@@ -442,23 +442,15 @@ def test_a_scheduler_without_workers_is_an_error_not_a_hang():
     "value", ["cluster", "tcp://", "http://host", "host", "tcp://127.0.0.1:99999", "h:0"]
 )
 def test_cli_refuses_a_scheduler_that_is_not_one(tmp_path, value):
-    ev = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "vsplan.cli",
-            "evaluate",
-            "scenes",
-            "--scheduler",
-            value,
-            "--out",
-            str(tmp_path / "r.md"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    ev = _vsplan("evaluate", "scenes", "--scheduler", value, "--out", str(tmp_path / "r.md"))
     assert ev.returncode == 2 and "--scheduler local or an address" in ev.stderr
+
+
+def _vsplan(*args: str) -> subprocess.CompletedProcess:
+    """``vsplan ARGS`` in a subprocess, its output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "vsplan.cli", *args], capture_output=True, text=True, timeout=300
+    )
 
 
 def test_no_progress_bar_frames_off_a_terminal(tmp_path):
@@ -468,23 +460,15 @@ def test_no_progress_bar_frames_off_a_terminal(tmp_path):
     scenes.mkdir()
     src = list(SCENE_FILES)[0]
     (scenes / src.name).write_text(src.read_text())
-    ev = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "vsplan.cli",
-            "evaluate",
-            str(scenes),
-            "--jobs",
-            "1",
-            "--methods",
-            "straight_line",
-            "--out",
-            str(tmp_path / "r.md"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
+    ev = _vsplan(
+        "evaluate",
+        str(scenes),
+        "--jobs",
+        "1",
+        "--methods",
+        "straight_line",
+        "--out",
+        str(tmp_path / "r.md"),
     )
     assert ev.returncode == 0, ev.stderr
     assert "\r" not in ev.stderr and "eta" not in ev.stderr
