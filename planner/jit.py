@@ -102,6 +102,11 @@ _register()
 
 
 def njit(*args: Any, **kwargs: Any) -> Callable[..., Any]:
-    """``numba.njit(..., cache=True)`` under the planner's stamp (module docstring)."""
+    """``numba.njit(..., cache=True, nogil=True)`` under the planner's stamp (module
+    docstring).  ``nogil``: a compiled call releases the GIL, so that a long one (a
+    potential-field walk can take a second) does not stall the other threads of the
+    process -- the service's event loop, which reads the other requests' bodies and
+    answers ``/health`` while a plan runs in a worker thread."""
     kwargs.setdefault("cache", True)
+    kwargs.setdefault("nogil", True)
     return numba.njit(*args, **kwargs)

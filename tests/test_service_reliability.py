@@ -520,8 +520,13 @@ def test_z_worker_peak_memory_is_under_the_documented_figure(server):
         refine_request(64, 32),
         refine_request(96, 16),
     ]
+    # the bodies encoded before they are sent: this server reads a body within 1 s
+    # (VSPLAN_BODY_TIMEOUT_S), and seven threads encoding up to 1 MB of JSON each at once
+    # on a loaded machine could take longer (seen once: "Server disconnected")
+    bodies = [json.dumps(b).encode() for b in heavy]
+    headers = {"content-type": "application/json"}
     with ThreadPoolExecutor(len(heavy)) as pool:
-        list(pool.map(lambda b: _post(url, b), heavy))
+        list(pool.map(lambda c: _post(url, content=c, headers=headers), bodies))
     peaks = {pid: m for pid in descendants(proc.pid) if (m := peak_mib(pid)) is not None}
     assert peaks and max(peaks.values()) < WORKER_PEAK_MIB, peaks
     for pid in peaks:  # every worker runs under the address-space limit
