@@ -201,11 +201,7 @@ def _write_episode_figure(
     from vsplan.planner.camera import Camera
 
     zetas = [float(o["min_distance"]) for o in scene.get("occlusions") or ()]
-    label = (
-        args.controller
-        if args.controller == "classical" or not args.open_loop
-        else (f"{args.controller}, open loop")
-    )
+    label = _controller_label(args)
     try:
         figures.episode_figure(
             args.plot,
@@ -230,12 +226,14 @@ def _print_episode(args: argparse.Namespace, name: str, m: EpisodeMetrics) -> No
         metrics = m.to_dict()
         print(json.dumps({k: _strict(metrics[k]) for k in JSON_KEYS}, allow_nan=False))
     else:
-        label = (
-            args.controller
-            if args.controller == "classical" or not args.open_loop
-            else f"{args.controller}, open loop"
-        )
-        _print_human(name, label, m)
+        _print_human(name, _controller_label(args), m)
+
+
+def _controller_label(args: argparse.Namespace) -> str:
+    """The controller as the report and the figure name it (``planned, open loop``)."""
+    if args.controller == "classical" or not args.open_loop:
+        return str(args.controller)
+    return f"{args.controller}, open loop"
 
 
 def read_scene(path: str) -> tuple[dict[str, Any] | None, str | None]:

@@ -475,10 +475,16 @@ def _validated(body: bytes) -> PlanRequest:
 
 
 async def _validate(body: bytes) -> PlanRequest:
-    """:func:`_validated`, in a worker thread for a body over ``INLINE_BODY_BYTES``."""
+    """:func:`_validated`, off the event loop for a large body (:func:`read_body_with`)."""
+    return await read_body_with(_validated, body)
+
+
+async def read_body_with(work: Callable[[bytes], Any], body: bytes) -> Any:
+    """``work(body)``: inline for a body of at most ``INLINE_BODY_BYTES``, else in a worker
+    thread, so that parsing a large document does not stall the event loop."""
     if len(body) <= INLINE_BODY_BYTES:
-        return _validated(body)
-    return await run_in_threadpool(_validated, body)
+        return work(body)
+    return await run_in_threadpool(work, body)
 
 
 async def _plan_watching_the_client(

@@ -25,7 +25,6 @@ from typing import Any
 import numpy as np
 import orjson
 from fastapi import APIRouter, FastAPI, Request
-from fastapi.concurrency import run_in_threadpool
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -37,10 +36,10 @@ from vsplan.planner.errors import InvalidInput, PlanningError
 from vsplan.planner.request import PlanRequest, parse_json
 
 from .app import (
-    INLINE_BODY_BYTES,
     _json_media,
     error_response,
     planning_error_response,
+    read_body_with,
     unsupported_media_response,
 )
 
@@ -106,16 +105,13 @@ async def viewer_constraints(http: Request) -> Response:
     distance of its mark to its polygon (pixels; ``scene-format.md``).  As ``POST /plan``:
     415 for a Content-Type other than JSON, the request validated by the planner's
     validator and its cost model (400/422 with their codes), the work in a worker thread
-    for a body over ``INLINE_BODY_BYTES`` (the event loop stays free)."""
+    for a large body (``read_body_with``: the event loop stays free)."""
     content_type = http.headers.get("content-type")
     if not _json_media(content_type):
         return unsupported_media_response(content_type or "")
     body = await http.body()
     try:
-        if len(body) <= INLINE_BODY_BYTES:
-            payload = _constraints(body)
-        else:
-            payload = await run_in_threadpool(_constraints, body)
+        payload = await read_body_with(_constraints, body)
     except PlanningError as exc:
         return planning_error_response(exc, timeout_s=0.0)
     return Response(payload, media_type="application/json")
