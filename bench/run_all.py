@@ -263,6 +263,8 @@ def main() -> None:
 
     # -- a fresh process: the first plan against the steady ones (no warm-up)
     fresh = _module("first_call").measure()
+    # the import loads the compiled code (planner/__init__.py): its cost, watched too
+    figures.add("fresh process import of vsplan.planner", fresh["import_ms"], "ms")
     for key, what in (
         ("plan", "plan()"),
         ("refine", "plan(refine) after a plan()"),

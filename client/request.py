@@ -129,10 +129,43 @@ def encode_request(request: Any) -> bytes:
             f"request must be a dict (the JSON of docs/api.md), got {type(request).__name__}"
         )
     try:
-        doc = plain(request, "request")
-    except RecursionError:
-        raise ValueError("request is nested too deeply to be JSON") from None
+        doc = _plain_fast(request)
+    except (_NotPlain, RecursionError):
+        # the general walk: numpy values, other numbers and mappings, or the error that
+        # names where the request is wrong
+        try:
+            doc = plain(request, "request")
+        except RecursionError:
+            raise ValueError("request is nested too deeply to be JSON") from None
     return json.dumps(doc, ensure_ascii=False, separators=(",", ":"), allow_nan=False).encode()
+
+
+class _NotPlain(Exception):
+    """Raised by :func:`_plain_fast` for anything but plain JSON values."""
+
+
+def _plain_fast(value: Any) -> Any:
+    """:func:`plain` of a request that holds only dicts with string keys, lists, tuples,
+    strings, booleans, None, ints and finite floats (a request built from JSON, or by
+    ``build_request``) -- without the paths for messages, several times faster; raises
+    :class:`_NotPlain` for anything else (then :func:`plain` decides)."""
+    kind = type(value)
+    if kind is float:
+        if value - value == 0.0:  # finite (inf - inf and NaN - NaN are NaN)
+            return value
+        raise _NotPlain
+    if kind is int or kind is str or kind is bool or value is None:
+        return value
+    if kind is list or kind is tuple:
+        return [_plain_fast(v) for v in value]
+    if kind is dict:
+        out = {}
+        for key, v in value.items():
+            if type(key) is not str:
+                raise _NotPlain
+            out[key] = _plain_fast(v)
+        return out
+    raise _NotPlain
 
 
 def plain(value: Any, path: str) -> Any:

@@ -57,3 +57,8 @@ __all__ = [
     "plan",
     "warm_up",
 ]
+
+# The compiled code is loaded when the package is imported (about 0.3 s; the first time
+# after an install or a change, compiled: 30-40 s), so that no plan() pays for it, a
+# first one included (docs/performance.md, "The disk cache").
+warm_up()

@@ -49,9 +49,11 @@ def to_camera_frame(
         )
     if P.shape[-1:] != (3,) or P.ndim > 2:
         raise ValueError(f"points (n, 3) or (3,) expected, got {P.shape}")
-    Pc = np.ascontiguousarray(P.reshape(-1, 3))
-    R3 = np.ascontiguousarray(R.reshape(-1, 3, 3))
-    t3 = np.ascontiguousarray(t.reshape(-1, 3))
+    # C-ordered and writable: a read-only array is another type to numba, compiled (and
+    # loaded) again for it
+    Pc = np.require(P.reshape(-1, 3), requirements=("C", "W"))
+    R3 = np.require(R.reshape(-1, 3, 3), requirements=("C", "W"))
+    t3 = np.require(t.reshape(-1, 3), requirements=("C", "W"))
     out = np.empty((len(R3), len(Pc), 3))
     _frames_into(Pc, R3, t3, out)
     return out.reshape(R.shape[:-2] + P.shape)

@@ -8,9 +8,10 @@ hash of every module of the planner that holds compiled code (``COMPILED_MODULES
 change to any of them recompiles all of them, once.
 
 The cache lives in ``__pycache__`` beside the sources when it is writable, else in the
-user's cache directory (numba's own two places).  A process loads the compiled code in
-about half a second (:func:`~.pipeline.warm_up`); the first process after an install or a
-change compiles it (about 30 s on 2 cores).
+user's cache directory (numba's own two places).  A process loads the compiled code when
+it imports the planner, in about half a second (:func:`~.pipeline.warm_up`, which the
+package's ``__init__`` runs); the first process after an install or a change compiles it
+(about 30 s on 2 cores).
 """
 
 from __future__ import annotations

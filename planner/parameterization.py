@@ -222,6 +222,16 @@ def twist_into(
     :func:`camera_twists` and of the timing law's rates)."""
     rodrigues_into(U[3], U[4], U[5], R)
     rotation_jacobian_into(U[3], U[4], U[5], False, J)
+    twist_at_into(R, J, Ud, d_star, out)
+
+
+@njit(cache=True)
+def twist_at_into(
+    R: np.ndarray, J: np.ndarray, Ud: np.ndarray, d_star: float, out: np.ndarray
+) -> None:
+    """``M(Υ) Ud`` (eq. 20) into ``out`` (6,), with ``R = *R_c`` and ``J = J_r`` (3, 3)
+    already at ``Υ`` (as :func:`twist_into` leaves them): two rates at one configuration
+    need one rotation and one Jacobian."""
     for i in range(3):
         out[i] = d_star * (R[0, i] * Ud[0] + R[1, i] * Ud[1] + R[2, i] * Ud[2])
         out[3 + i] = J[i, 0] * Ud[3] + J[i, 1] * Ud[4] + J[i, 2] * Ud[5]

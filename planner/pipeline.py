@@ -504,9 +504,10 @@ def _plan_of(rec: Reconstruction, timed: _TimedPath, planning_ms: float) -> Plan
 
 def warm_up() -> None:
     """Load the planner's compiled code (0.3-1.8 s; the first time after an install or a
-    change, compile it: 30-40 s) by planning a small problem with every barrier.  Without
-    it the first :func:`plan` of a process pays the load; the service calls it when a
-    worker starts, so that no request does.  Compiled code is cached on disk (:mod:`.jit`)."""
+    change, compile it: 30-40 s) by planning a small problem with every barrier.  The
+    package's ``__init__`` calls it, so that importing :mod:`vsplan.planner` pays the load
+    and no :func:`plan` does; calling it again costs one small plan (~10 ms).  Compiled
+    code is cached on disk (:mod:`.jit`)."""
     from .camera import Camera
     from .parameterization import rotation_from_utheta
 

@@ -32,10 +32,13 @@ def _clip(pu, px, n, a, b, c, qu, qx):
     """The polygon (``pu``, ``px``: its ``n`` vertices) cut by ``a u + b x <= c``, into
     ``qu``, ``qx``; returns its vertex count (Sutherland-Hodgman, one half-plane)."""
     m = 0
+    # each vertex's f once: the f of vertex k + 1 is the next step's f of vertex k
+    uj, xj = pu[0], px[0]
+    fj = a * uj + b * xj - c
     for k in range(n):
-        j = (k + 1) % n
-        uk, xk, uj, xj = pu[k], px[k], pu[j], px[j]
-        fk = a * uk + b * xk - c
+        uk, xk, fk = uj, xj, fj
+        j = k + 1 if k + 1 < n else 0
+        uj, xj = pu[j], px[j]
         fj = a * uj + b * xj - c
         if fk <= 0.0:
             qu[m], qx[m] = uk, xk
@@ -54,11 +57,25 @@ def _clip(pu, px, n, a, b, c, qu, qx):
 
 
 @njit(cache=True)
-def _controllable(alpha, beta, gamma, x_max, delta, lo, hi):
+def _bounding_box(pu, px, n):
+    """The smallest and largest ``u`` and ``x`` of the polygon's ``n`` vertices."""
+    u_lo, u_hi, x_lo, x_hi = pu[0], pu[0], px[0], px[0]
+    for k in range(1, n):
+        u_lo, u_hi = min(u_lo, pu[k]), max(u_hi, pu[k])
+        x_lo, x_hi = min(x_lo, px[k]), max(x_hi, px[k])
+    return u_lo, u_hi, x_lo, x_hi
+
+
+@njit(cache=True)
+def _controllable(alpha, beta, gamma, x_max, delta, lo, hi, work):
     """The ``x``-extent ``(min, max)`` of ``{(u, x) : α u + β x <= γ, 0 <= x <= x_max,
-    lo <= x + 2 Δ u <= hi}``; ``(1, 0)`` when it is empty."""
-    m = len(alpha) + 8
-    pu, px, qu, qx = np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    lo <= x + 2 Δ u <= hi}``; ``(1, 0)`` when it is empty.  work: (4, m + 8) scratch.
+
+    A row whose half-plane holds the polygon's bounding box is skipped (most of the ``m``
+    rows are such at a grid point): rounding is monotonic, so ``a u_k + b x_k - c`` at
+    every vertex is then ``<= 0`` as computed, and the clip would return the polygon
+    unchanged -- the result is that of clipping with every row, bit for bit."""
+    pu, px, qu, qx = work[0], work[1], work[2], work[3]
     # the box: x in [0, x_max], u from the reach constraint over that x range
     two = 2.0 * delta
     u_lo, u_hi = (lo - x_max) / two, hi / two
@@ -69,12 +86,18 @@ def _controllable(alpha, beta, gamma, x_max, delta, lo, hi):
     n = 4
     n = _clip(pu, px, n, two, 1.0, hi, qu, qx)
     n = _clip(qu, qx, n, -two, -1.0, -lo, pu, px)
+    b_ulo, b_uhi, b_xlo, b_xhi = _bounding_box(pu, px, n) if n > 0 else (0.0, 0.0, 0.0, 0.0)
     for r in range(len(alpha)):
         if n == 0:
             break
-        n = _clip(pu, px, n, alpha[r], beta[r], gamma[r], qu, qx)
+        a, b, c = alpha[r], beta[r], gamma[r]
+        if a * (b_uhi if a > 0.0 else b_ulo) + b * (b_xhi if b > 0.0 else b_xlo) - c <= 0.0:
+            continue
+        n = _clip(pu, px, n, a, b, c, qu, qx)
         pu, qu = qu, pu
         px, qx = qx, px
+        if n > 0:
+            b_ulo, b_uhi, b_xlo, b_xhi = _bounding_box(pu, px, n)
     if n == 0:
         return 1.0, 0.0
     x_lo, x_hi = np.inf, -np.inf
@@ -93,9 +116,10 @@ def controllable_sets(A, B, g, x_max, grid):
     scale = max(x_max.max(), 1e-300)
     K = np.full((G, 2), np.nan)
     K[G - 1, 0], K[G - 1, 1] = 0.0, 0.0
+    work = np.empty((4, A.shape[1] + 8))
     for i in range(G - 2, -1, -1):
         lo, hi = _controllable(
-            A[i], B[i], g, x_max[i], grid[i + 1] - grid[i], K[i + 1, 0], K[i + 1, 1]
+            A[i], B[i], g, x_max[i], grid[i + 1] - grid[i], K[i + 1, 0], K[i + 1, 1], work
         )
         if lo > hi + SLACK * scale:
             return K

@@ -11,6 +11,7 @@ excerpt of a value.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
@@ -404,12 +405,19 @@ def _index(value: Any, name: str) -> int:
 
 def _pixels(value: Any, name: str) -> np.ndarray:
     rows = _list(value, name)
-    out = np.empty((len(rows), 2))
+    pairs = []
     for j, r in enumerate(rows):
         if not isinstance(r, list | tuple) or len(r) != 2:
             raise InvalidInput(f"{name}[{j}] must be a pair [u, v] of pixels", field=f"{name}[{j}]")
-        out[j] = [_number(r[0], f"{name}[{j}][0]"), _number(r[1], f"{name}[{j}][1]")]
-    return out
+        u, v = r
+        # a finite float as it comes from JSON; anything else is judged (and named) by
+        # finite_number
+        if type(u) is not float or not math.isfinite(u):
+            u = _number(u, f"{name}[{j}][0]")
+        if type(v) is not float or not math.isfinite(v):
+            v = _number(v, f"{name}[{j}][1]")
+        pairs.append((u, v))
+    return np.array(pairs, dtype=float).reshape(len(pairs), 2)
 
 
 def _validate(req: PlanRequest) -> None:

@@ -56,7 +56,7 @@ from .camera import Camera
 from .cost_model import UNLIMITED, Budget, check_samples
 from .errors import PlanningFailed
 from .jit import njit
-from .parameterization import camera_twists, twist_into
+from .parameterization import camera_twists, twist_at_into, twist_into
 from .reachability import max_speed_profile
 from .timing_spec import BOUNDARIES, Boundary, PeakRates, TimingLimits, TimingReport, TimingSpec
 
@@ -455,9 +455,9 @@ def _peaks_into(cam, feat, t, tau, d_star, out):
                 Up[k] = U[k] + eps * Ud[k]
                 Um[k] = U[k] - eps * Ud[k]
             twist_into(U, Ud, d_star, R, J, tw)
+            twist_at_into(R, J, Udd, d_star, acc)  # R, J at U
             twist_into(Up, Ud, d_star, R, J, twp)
             twist_into(Um, Ud, d_star, R, J, twm)
-            twist_into(U, Udd, d_star, R, J, acc)
             for k in range(6):
                 acc[k] += (twp[k] - twm[k]) / (2.0 * eps)
             out[0] = max(out[0], math.sqrt(tw[0] ** 2 + tw[1] ** 2 + tw[2] ** 2))

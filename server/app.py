@@ -351,8 +351,8 @@ routes = APIRouter()
 
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-    """Each worker process's start: its logging, its settings in the log, the planner's
-    compiled code loaded (so the first plan does not pay for it)."""
+    """Each worker process's start: its logging, its settings in the log.  (The planner's
+    compiled code was loaded when this module imported the planner: no plan pays for it.)"""
     settings = app.state.service.settings
     configure_logging(settings.log_level)  # in each worker process
     log.info(
@@ -360,9 +360,6 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         package_version(),
         json.dumps(settings.__dict__, sort_keys=True),
     )
-    from vsplan.planner.pipeline import warm_up
-
-    await run_in_threadpool(warm_up)
     yield
 
 

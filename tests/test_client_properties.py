@@ -422,3 +422,41 @@ def test_a_4xx_health_answer_is_server_unavailable(status):
         with pytest.raises(ServerUnavailable) as info:
             c.health()
     assert info.value.status == status
+
+
+# -- the request's encoding: the fast walk of plain JSON values against the general one
+_json_leaves = (
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**70), 2**70)
+    | st.floats()  # NaN and infinities included: both walks must refuse them alike
+    | st.text(max_size=5)
+    | st.sampled_from([np.float64(1.5), np.int64(3), np.bool_(True), np.float32(0.1)])
+)
+_json_values = st.recursive(
+    _json_leaves,
+    lambda inner: st.lists(inner, max_size=4)
+    | st.lists(inner, max_size=3).map(tuple)
+    | st.dictionaries(st.text(max_size=3), inner, max_size=4),
+    max_leaves=20,
+)
+
+
+@FAST
+@given(st.dictionaries(st.text(max_size=3), _json_values, max_size=4))
+def test_encoding_a_request_is_the_general_walks_json_or_its_error(doc):
+    """``encode_request`` (a fast walk for plain JSON values, the general ``plain`` walk
+    otherwise) writes what ``json.dumps`` of the general walk writes, and refuses what it
+    refuses with the same error and message (naming where)."""
+    from vsplan.client.request import encode_request, plain
+
+    try:
+        expected = json.dumps(
+            plain(doc, "request"), ensure_ascii=False, separators=(",", ":"), allow_nan=False
+        ).encode()
+    except (TypeError, ValueError) as exc:
+        with pytest.raises(type(exc)) as got:
+            encode_request(doc)
+        assert str(got.value) == str(exc)
+    else:
+        assert encode_request(doc) == expected

@@ -168,3 +168,60 @@ def test_the_rest_to_rest_profile_is_toppras(name, monkeypatch):
         return float(np.sum(np.diff(grid) / (0.5 * (sd[1:] + sd[:-1]))))
 
     assert duration(mine) == pytest.approx(duration(ref), rel=1e-6)
+
+
+def _clipped_reference(pu, px, a, b, c):
+    """One Sutherland-Hodgman clip in plain Python, as the compiled module writes it (the
+    same operations in the same order: its results are bit for bit)."""
+    qu, qx, n = [], [], len(pu)
+    for k in range(n):
+        j = (k + 1) % n
+        fk = a * pu[k] + b * px[k] - c
+        fj = a * pu[j] + b * px[j] - c
+        if fk <= 0.0:
+            qu.append(pu[k])
+            qx.append(px[k])
+        if (fk < 0.0 < fj) or (fj < 0.0 < fk):
+            if abs(fk) <= abs(fj):
+                s = fk / (fk - fj)
+                qu.append(pu[k] + s * (pu[j] - pu[k]))
+                qx.append(px[k] + s * (px[j] - px[k]))
+            else:
+                s = fj / (fj - fk)
+                qu.append(pu[j] + s * (pu[k] - pu[j]))
+                qx.append(px[j] + s * (px[k] - px[j]))
+    return qu, qx
+
+
+def _controllable_reference(alpha, beta, gamma, x_max, delta, lo, hi):
+    """The x-extent of one grid point's polygon, clipped by every row in index order (the
+    slow oracle of the compiled ``_controllable``, which skips the rows that cannot cut)."""
+    two = 2.0 * delta
+    u_lo, u_hi = (lo - x_max) / two, hi / two
+    pu, px = [u_lo, u_hi, u_hi, u_lo], [0.0, 0.0, x_max, x_max]
+    pu, px = _clipped_reference(pu, px, two, 1.0, hi)
+    pu, px = _clipped_reference(pu, px, -two, -1.0, -lo)
+    for a, b, c in zip(alpha.tolist(), beta.tolist(), gamma.tolist(), strict=True):
+        if not pu:
+            break
+        pu, px = _clipped_reference(pu, px, a, b, c)
+    if not pu:
+        return 1.0, 0.0
+    return max(min(px), 0.0), max(px)
+
+
+@pytest.mark.parametrize("name", ["paper-like", "occlusion-3-006", "mixed-1-003"])
+def test_skipping_the_rows_that_cannot_cut_changes_no_bit(name):
+    """The controllable sets of a real rest-to-rest problem, against clipping each grid
+    point's polygon with all of its rows: equal bit for bit."""
+    from vsplan.planner.reachability import controllable_sets
+
+    A, B, g, x_max, grid = _captured_profile_problem(planner_view(load(name)))
+    K = controllable_sets(A, B, g, x_max, grid)
+    assert not np.isnan(K).any()
+    rng = np.random.default_rng(3)
+    for i in sorted(rng.choice(len(grid) - 1, size=min(40, len(grid) - 1), replace=False)):
+        ref = _controllable_reference(
+            A[i], B[i], g, x_max[i], grid[i + 1] - grid[i], K[i + 1, 0], K[i + 1, 1]
+        )
+        assert (K[i, 0], K[i, 1]) == (ref[0], max(ref[0], ref[1])), i
