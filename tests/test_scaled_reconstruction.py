@@ -31,7 +31,7 @@ from vsplan.planner.scaled_reconstruction import (
     reconstruct,
 )
 from vsplan.planner.scaled_reconstruction.checks import check_plane_shape
-from vsplan.planner.scaled_reconstruction.geometry import collinearity
+from vsplan.planner.scaled_reconstruction.geometry import collinearities, collinearity
 from vsplan.planner.scaled_reconstruction.homography_route import homography_route
 from vsplan.planner.scaled_reconstruction.result import residual_px
 from vsplan.planner.scaled_reconstruction.routes import dispatch
@@ -782,3 +782,19 @@ def test_noisy_plane_marks_behind_camera_are_planned() -> None:
     )
     assert p.reconstruction.method == "essential"
     assert any(w.startswith("fallback from the homography method") and why in w for w in p.warnings)
+
+
+@pytest.mark.parametrize("size", [3, 4, 11])
+def test_the_batched_collinearity_is_each_sets_own_svd(size):
+    """``collinearities`` (one batched SVD) against the singular values of each centered set
+    on its own, bit for bit: generic, nearly collinear and coincident sets."""
+    rng = np.random.default_rng(size)
+    sets = rng.uniform(0.0, 640.0, (60, size, 2))
+    sets[20:40, :, 1] = 2.0 * sets[20:40, :, 0] + 1e-7 * rng.standard_normal((20, size))
+    sets[40:45] = sets[40:45, :1]  # every mark of the set at one pixel
+    got = collinearities(sets)
+    for k, pts in enumerate(sets):
+        s = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
+        assert got[k] == (s[1] / s[0] if s[0] > 0 else 0.0), k
+        assert collinearity(pts) == got[k]
+    assert (got[20:45] < 1e-6).all() and (got[:20] > 1e-3).all()

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import DegenerateConfiguration, InvalidInput
-from .geometry import collinearity
+from .geometry import collinearities, collinearity
 from .tolerances import (
     COLLINEAR_EXACT_TOL,
     COLLINEAR_TOL,
@@ -149,29 +149,24 @@ def check_plane_shape(
     """
     near: list[str] = []
     tolerate = tolerate and len(plane) >= 4
-
-    def check(pts: np.ndarray, image: str, marks: list[int], what: str, why: str) -> None:
-        c = collinearity(pts[marks])
-        if c >= COLLINEAR_TOL:
-            return
-        if not tolerate or c < COLLINEAR_EXACT_TOL:
-            raise DegenerateConfiguration(f"{what} are collinear in the {image} image: {why}")
-        near.append(
-            f"{what} are nearly collinear in the {image} image (collinearity {c:.2g} "
-            f"< {COLLINEAR_TOL:g}): the plane homography is ill-conditioned"
-        )
-
+    triples = list(itertools.combinations(plane, 3)) if len(plane) == 4 else []
     for pts, image in ((initial, "initial"), (desired, "desired")):
-        check(
-            pts, image, list(plane), f"the plane marks {list(plane)}", "they do not define a plane"
-        )
-        if len(plane) == 4:
-            for tri in itertools.combinations(plane, 3):
-                check(
-                    pts,
-                    image,
-                    list(tri),
-                    f"three of the four plane marks, {list(tri)},",
-                    "the homography of the plane is undetermined",
-                )
+        # every set's measure at once (two batched SVDs), then judged in order
+        values = [float(collinearity(pts[list(plane)]))]
+        if triples:
+            values += collinearities(pts[np.array(triples)]).tolist()
+        for k, c in enumerate(values):
+            if c >= COLLINEAR_TOL:
+                continue
+            if k == 0:
+                what, why = f"the plane marks {list(plane)}", "they do not define a plane"
+            else:
+                what = f"three of the four plane marks, {list(triples[k - 1])},"
+                why = "the homography of the plane is undetermined"
+            if not tolerate or c < COLLINEAR_EXACT_TOL:
+                raise DegenerateConfiguration(f"{what} are collinear in the {image} image: {why}")
+            near.append(
+                f"{what} are nearly collinear in the {image} image (collinearity {c:.2g} "
+                f"< {COLLINEAR_TOL:g}): the plane homography is ill-conditioned"
+            )
     return near[0] if near else None
