@@ -37,7 +37,7 @@ COPY --from=build /opt/vsplan /opt/vsplan
 USER vsplan
 WORKDIR /home/vsplan
 # the planner's compiled code, compiled onto its disk cache (importing the planner does it)
-RUN python -c "import vsplan.planner"
+RUN python -c "import vsplan.planner.pipeline"
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 \
   CMD python -c "import os, sys, urllib.request; port = os.environ.get('VSPLAN_PORT', '8000'); sys.exit(urllib.request.urlopen(f'http://127.0.0.1:{port}/health', timeout=4).status != 200)"

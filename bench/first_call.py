@@ -1,18 +1,20 @@
-"""The first plans of a fresh Python process against the steady ones (no warm-up).
+"""The first plans of a fresh Python process against the steady ones (no call to
+``warm_up``: what the import of the planner does, and nothing else).
 
     python bench/first_call.py [--scene paper-like] [--repeat 5] [--table]
 
 In new interpreters (the compiled code on numba's disk cache, as after an install and one
 run), each figure the first call and the median of the next ``--repeat``:
 
-- two interpreters: the import of ``vsplan.planner``, the first ``plan(request)``, then
+- two interpreters: the import of ``vsplan.planner`` and its ``plan`` (which loads the
+  compiled code from the disk cache), the first ``plan(request)``, then
   the first ``plan`` with ``refine`` (its NLP's solver built for the request's shape) in
   one, the first rescue (the potential field cut short, ``max_iterations: 5``: the NLP
   from the straight line) in the other -- the NLP's own first-call cost, after the
   planner's compiled code has loaded;
 - one interpreter each whose very first call is the ``refine`` (``refine_cold``) or the
-  rescue (``rescue_cold``) request: that cost plus the load of the compiled code that
-  every first plan pays.
+  rescue (``rescue_cold``) request: that cost plus whatever of a first plan the import
+  left (the compiled code of the planner is loaded by the import).
 
 Prints one JSON object (milliseconds) and, with ``--table``, a readable line per figure.
 """

@@ -261,7 +261,7 @@ def main() -> None:
     )
     print(rows[-2], rows[-1], flush=True)
 
-    # -- a fresh process: the first plan against the steady ones (no warm-up)
+    # -- a fresh process: the first plan against the steady ones (after the import only)
     fresh = _module("first_call").measure()
     # the import loads the compiled code (planner/__init__.py): its cost, watched too
     figures.add("fresh process import of vsplan.planner", fresh["import_ms"], "ms")
@@ -278,7 +278,7 @@ def main() -> None:
         figures.add(f"fresh process first {name} / steady", first / steady, "x")
         rows.append(
             (
-                f"fresh process, first {what} (paper-like), no warm-up",
+                f"fresh process, first {what} (paper-like), after the import",
                 f"{first:.0f} ms, steady p50 {steady:.0f} ms ({first / steady:.2f}x)"
                 + (f"; import {fresh['import_ms']:.0f} ms" if key == "plan" else ""),
             )

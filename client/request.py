@@ -137,7 +137,10 @@ def encode_request(request: Any) -> bytes:
             doc = plain(request, "request")
         except RecursionError:
             raise ValueError("request is nested too deeply to be JSON") from None
-    return json.dumps(doc, ensure_ascii=False, separators=(",", ":"), allow_nan=False).encode()
+    try:
+        return json.dumps(doc, ensure_ascii=False, separators=(",", ":"), allow_nan=False).encode()
+    except RecursionError:  # json nests deeper than the walks: one frame per level too
+        raise ValueError("request is nested too deeply to be JSON") from None
 
 
 class _NotPlain(Exception):

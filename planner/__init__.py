@@ -29,6 +29,8 @@ One entry point, :func:`plan`, from a :class:`PlanRequest` (or its JSON form) to
 ========================  ==========================================================
 """
 
+from typing import TYPE_CHECKING, Any
+
 from .camera import Camera
 from .errors import (
     DegenerateConfiguration,
@@ -39,9 +41,11 @@ from .errors import (
     ReconstructionFailed,
     TooExpensive,
 )
-from .pipeline import plan, warm_up
 from .request import PlanRequest
 from .response import Plan
+
+if TYPE_CHECKING:
+    from .pipeline import plan, warm_up
 
 __all__ = [
     "Camera",
@@ -58,7 +62,14 @@ __all__ = [
     "warm_up",
 ]
 
-# The compiled code is loaded when the package is imported (about 0.3 s; the first time
-# after an install or a change, compiled: 30-40 s), so that no plan() pays for it, a
-# first one included (docs/performance.md, "The disk cache").
-warm_up()
+
+def __getattr__(name: str) -> Any:
+    """``plan`` and ``warm_up``, from :mod:`.pipeline` on first use: importing it loads the
+    planner's compiled code (about 0.3 s), which what only reads or checks a request or a
+    camera (``errors``, ``request``, ``camera``: the CLI's remote commands, the control
+    laws) does not need."""
+    if name in ("plan", "warm_up"):
+        from . import pipeline
+
+        return getattr(pipeline, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

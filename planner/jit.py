@@ -9,8 +9,8 @@ change to any of them recompiles all of them, once.
 
 The cache lives in ``__pycache__`` beside the sources when it is writable, else in the
 user's cache directory (numba's own two places).  A process loads the compiled code when
-it imports the planner, in about half a second (:func:`~.pipeline.warm_up`, which the
-package's ``__init__`` runs); the first process after an install or a change compiles it
+it imports the planner's ``plan``, in about half a second (:func:`~.pipeline.warm_up`,
+run when :mod:`.pipeline` is imported); the first process after an install or a change compiles it
 (about 30 s on 2 cores).
 """
 

@@ -18,6 +18,7 @@ time budget :mod:`.cost_model`, the response and its JSON :mod:`.response`.
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, replace
 from enum import Enum
 from typing import Any
@@ -504,10 +505,10 @@ def _plan_of(rec: Reconstruction, timed: _TimedPath, planning_ms: float) -> Plan
 
 def warm_up() -> None:
     """Load the planner's compiled code (0.3-1.8 s; the first time after an install or a
-    change, compile it: 30-40 s) by planning a small problem with every barrier.  The
-    package's ``__init__`` calls it, so that importing :mod:`vsplan.planner` pays the load
-    and no :func:`plan` does; calling it again costs one small plan (~10 ms).  Compiled
-    code is cached on disk (:mod:`.jit`)."""
+    change, compile it: 30-40 s) by planning a small problem with every barrier.  This
+    module calls it when it is imported (``from vsplan.planner import plan``), so that the
+    import pays the load and no :func:`plan` does; calling it again costs one small plan
+    (~10 ms).  Compiled code is cached on disk (:mod:`.jit`)."""
     from .camera import Camera
     from .parameterization import rotation_from_utheta
 
@@ -527,4 +528,19 @@ def warm_up() -> None:
             "plane": [0, 1, 2, 3, 4],
             "occlusions": [{"point": 4, "polygon": [0, 1, 2, 3], "min_distance": 5.0}],
         }
+    )
+
+
+# Importing this module loads the compiled code (about 0.3 s; the first time after an
+# install or a change, compiles it: 30-40 s), so that no plan() pays for it, a process's
+# first included (docs/performance.md, "The disk cache").  A failure here is reported by
+# the plan() that meets it, not by the import.
+try:
+    warm_up()
+except Exception as exc:  # noqa: BLE001 -- any failure; plan() raises it again
+    warnings.warn(
+        f"vsplan.planner could not load its compiled code at import ({exc!r}); "
+        "the first plan() will try again",
+        RuntimeWarning,
+        stacklevel=1,
     )

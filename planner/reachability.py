@@ -31,6 +31,8 @@ SLACK = 1e-12
 def _clip(pu, px, n, a, b, c, qu, qx):
     """The polygon (``pu``, ``px``: its ``n`` vertices) cut by ``a u + b x <= c``, into
     ``qu``, ``qx``; returns its vertex count (Sutherland-Hodgman, one half-plane)."""
+    if n == 0:
+        return 0
     m = 0
     # each vertex's f once: the f of vertex k + 1 is the next step's f of vertex k
     uj, xj = pu[0], px[0]

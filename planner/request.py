@@ -409,7 +409,7 @@ def _pixels(value: Any, name: str) -> np.ndarray:
     for j, r in enumerate(rows):
         if not isinstance(r, list | tuple) or len(r) != 2:
             raise InvalidInput(f"{name}[{j}] must be a pair [u, v] of pixels", field=f"{name}[{j}]")
-        u, v = r
+        u, v = r[0], r[1]
         # a finite float as it comes from JSON; anything else is judged (and named) by
         # finite_number
         if type(u) is not float or not math.isfinite(u):

@@ -313,7 +313,7 @@ def _compile_once() -> None:
     it cached (~1 s).  A failure here is the workers' to report."""
     import subprocess
 
-    code = "import vsplan.planner"  # the import loads (here: compiles) the compiled code
+    code = "import vsplan.planner.pipeline"  # its import loads (here: compiles) the code
     subprocess.run([sys.executable, "-c", code], check=False)
 
 

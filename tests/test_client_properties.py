@@ -462,3 +462,26 @@ def test_encoding_a_request_is_the_general_walks_json_or_its_error(doc):
         assert str(got.value) == str(exc)
     else:
         assert encode_request(doc) == expected
+
+
+@pytest.mark.parametrize("kind", ["list", "dict"])
+def test_a_request_nested_too_deeply_is_a_value_error_at_every_depth(kind):
+    """Around the interpreter's recursion limit (where the fast walk, the general walk and
+    json.dumps each run out at their own depth) the encoding returns bytes or raises
+    ValueError, never RecursionError."""
+    import sys
+
+    from vsplan.client.request import encode_request
+
+    limit = sys.getrecursionlimit()
+    # every depth where a walk or json.dumps may run out (a list level costs the walks one
+    # frame and json two, a dict level the walks two)
+    depths = [*range(limit // 2 - 30, limit // 2 + 30), *range(limit - 60, limit + 30)]
+    for depth in depths:
+        value: object = 1.0
+        for _ in range(depth):
+            value = [value] if kind == "list" else {"k": value}
+        try:
+            encode_request({"x": value})
+        except ValueError as exc:
+            assert "nested too deeply" in str(exc)

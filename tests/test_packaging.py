@@ -112,3 +112,43 @@ def test_the_type_checker_reads_every_sub_package_under_its_installed_name():
     for name, folder in mapping.items():
         link = links / name.split(".")[1]
         assert link.is_symlink() and link.resolve() == (ROOT / folder).resolve(), name
+
+
+IMPORT_PROBE = r"""
+import gc, json, sys
+from numba.core.registry import CPUDispatcher
+
+def signatures():
+    return {
+        f"{d.py_func.__module__}.{d.py_func.__qualname__}": {str(s) for s in d.signatures}
+        for d in gc.get_objects()
+        if isinstance(d, CPUDispatcher) and d.py_func.__module__.startswith("vsplan.")
+    }
+
+import vsplan.planner.errors, vsplan.planner.request, vsplan.planner.camera
+light = "vsplan.planner.pipeline" not in sys.modules
+from vsplan.planner import plan
+from vsplan.scenes import load, planner_view
+before = signatures()
+req = planner_view(load("paper-like"))
+for extra in ({}, {"refine": True}, {"max_iterations": 5}, {"noise_px": 1.0}):
+    plan(dict(req, **extra))
+after = signatures()
+new = {k: sorted(v - before.get(k, set())) for k, v in after.items() if v - before.get(k, set())}
+print(json.dumps({"light": light, "loaded": sum(map(len, before.values())), "new": new}))
+"""
+
+
+def test_the_import_of_plan_loads_every_compiled_function_a_plan_calls():
+    """In a fresh interpreter: importing the request's modules does not load the compiled
+    code; ``from vsplan.planner import plan`` does, for every function and signature that
+    a plan, a refine, a rescue and a plan with noise then call (none is loaded after)."""
+    import json
+
+    out = subprocess.run(
+        [sys.executable, "-c", IMPORT_PROBE], capture_output=True, text=True, check=True
+    )
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["light"], "importing errors/request/camera imported the pipeline"
+    assert got["loaded"] >= 10
+    assert got["new"] == {}

@@ -219,9 +219,47 @@ def test_skipping_the_rows_that_cannot_cut_changes_no_bit(name):
     A, B, g, x_max, grid = _captured_profile_problem(planner_view(load(name)))
     K = controllable_sets(A, B, g, x_max, grid)
     assert not np.isnan(K).any()
-    rng = np.random.default_rng(3)
-    for i in sorted(rng.choice(len(grid) - 1, size=min(40, len(grid) - 1), replace=False)):
+    for i in range(len(grid) - 1):
         ref = _controllable_reference(
             A[i], B[i], g, x_max[i], grid[i + 1] - grid[i], K[i + 1, 0], K[i + 1, 1]
         )
         assert (K[i, 0], K[i, 1]) == (ref[0], max(ref[0], ref[1])), i
+
+
+def test_skipping_rows_changes_no_bit_on_rows_through_and_near_the_vertices():
+    """One grid point's polygon, compiled against the plain-Python clip with every row, on
+    random problems whose rows pass exactly through a vertex of the box, just inside or
+    outside it, or far away, with zero and negative-zero coefficients: equal bit for bit."""
+    from vsplan.planner.reachability import _controllable
+
+    rng = np.random.default_rng(11)
+    work = np.empty((4, 40))
+    for case in range(3000):
+        x_max = float(rng.uniform(0.1, 10.0))
+        delta = float(rng.uniform(0.01, 1.0))
+        lo = float(rng.uniform(0.0, 0.5 * x_max)) if case % 3 else 0.0
+        hi = float(rng.uniform(lo, 2.0 * x_max))
+        two = 2.0 * delta
+        corners = [((lo - x_max) / two, 0.0), (hi / two, 0.0), (hi / two, x_max)]
+        m = int(rng.integers(1, 30))
+        alpha, beta, gamma = np.empty(m), np.empty(m), np.empty(m)
+        for r in range(m):
+            a, b = rng.standard_normal(2)
+            pick = rng.integers(6)
+            if pick == 0:
+                a = 0.0
+            elif pick == 1:
+                b = -0.0
+            u, x = corners[rng.integers(len(corners))]
+            c = a * u + b * x  # through a corner of the box, as computed
+            kind = rng.integers(4)
+            if kind == 1:
+                c = np.nextafter(c, np.inf)
+            elif kind == 2:
+                c = np.nextafter(c, -np.inf)
+            elif kind == 3:
+                c += float(rng.uniform(-1.0, 3.0))
+            alpha[r], beta[r], gamma[r] = a, b, c
+        got = _controllable(alpha, beta, gamma, x_max, delta, lo, hi, work)
+        ref = _controllable_reference(alpha, beta, gamma, x_max, delta, lo, hi)
+        assert got == ref, case

@@ -38,11 +38,13 @@ def dehomog(x: np.ndarray) -> np.ndarray:
 
 def collinearity(pts: np.ndarray) -> float:
     """Smallest / largest singular value of the centered pixels (n, 2); 0 means collinear."""
-    return float(collinearities(pts[None])[0])
+    s = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
+    return float(s[1] / s[0]) if s[0] > 0 else 0.0
 
 
 def collinearities(sets: np.ndarray) -> np.ndarray:
-    """:func:`collinearity` of each of ``sets`` (k, n, 2) pixels, in one batched SVD: (k,)."""
+    """:func:`collinearity` of each of ``sets`` (k, n, 2) pixels, in one batched SVD: (k,),
+    the same values bit for bit (``tests/test_scaled_reconstruction.py``)."""
     s = np.linalg.svd(sets - sets.mean(axis=1, keepdims=True), compute_uv=False)
     out = np.zeros(len(sets))
     np.divide(s[:, 1], s[:, 0], out=out, where=s[:, 0] > 0)
