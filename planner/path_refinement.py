@@ -197,6 +197,22 @@ def soft_polygon_distance(
     return float(d), np.asarray(grad).ravel()
 
 
+def preload() -> None:
+    """Import CasADi, load its IPOPT plugin and define the iteration callback's class (about
+    25 ms), so that a process's first refine or rescue pays no more than its solver's build
+    (:func:`~.pipeline.warm_up` calls it; importing this module does not)."""
+    import casadi as ca
+
+    x = ca.SX.sym("x")
+    ca.nlpsol(
+        "vsplan_preload",
+        "ipopt",
+        {"x": x, "f": x * x},
+        {"print_time": 0, "ipopt.print_level": 0, "ipopt.sb": "yes"},
+    )
+    _budget_stop_class()
+
+
 @cache
 def _budget_stop_class() -> type:
     """The class of :class:`_Solver`'s IPOPT iteration callback (built on first use, so that

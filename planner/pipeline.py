@@ -39,7 +39,7 @@ from .cost_model import (
 from .errors import PlanningFailed, TooExpensive
 from .image_trajectories import image_trajectories
 from .parameterization import upsilon_from_pose
-from .path_refinement import optimize_camera_path
+from .path_refinement import optimize_camera_path, preload
 from .potential_field import (
     CameraPath,
     FieldSettings,
@@ -505,7 +505,8 @@ def _plan_of(rec: Reconstruction, timed: _TimedPath, planning_ms: float) -> Plan
 
 def warm_up() -> None:
     """Load the planner's compiled code (0.3-1.8 s; the first time after an install or a
-    change, compile it: 30-40 s) by planning a small problem with every barrier.  This
+    change, compile it: 30-40 s) by planning a small problem with every barrier, and CasADi
+    with its IPOPT plugin (:func:`~.path_refinement.preload`, ~25 ms).  This
     module calls it when it is imported (``from vsplan.planner import plan``), so that the
     import pays the load and no :func:`plan` does; calling it again costs one small plan
     (~10 ms).  Compiled code is cached on disk (:mod:`.jit`)."""
@@ -529,6 +530,7 @@ def warm_up() -> None:
             "occlusions": [{"point": 4, "polygon": [0, 1, 2, 3], "min_distance": 5.0}],
         }
     )
+    preload()
 
 
 # Importing this module loads the compiled code (about 0.3 s; the first time after an
