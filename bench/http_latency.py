@@ -64,11 +64,17 @@ def _start(workers: int) -> tuple[subprocess.Popen, str]:
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
+    return proc, serving(proc, port)
+
+
+def serving(proc: subprocess.Popen, port: int) -> str:
+    """The URL of the server ``proc`` on 127.0.0.1:``port`` once ``GET /health`` answers
+    200 (up to 300 tries, 0.1 s apart); otherwise ``proc`` is killed and the script exits."""
     url = f"http://127.0.0.1:{port}"
     for _ in range(300):
         try:
             if httpx.get(url + "/health", timeout=1).status_code == 200:
-                return proc, url
+                return url
         except httpx.HTTPError:
             time.sleep(0.1)
     proc.kill()
