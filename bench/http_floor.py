@@ -10,7 +10,9 @@ work).  Prints, median over ``--requests`` sequential requests on one keep-alive
 
 - the SDK's round trip (``PlannerClient.plan_request``: JSON request, MessagePack plan,
   typed Plan), an httpx POST of the same encoded request asking for MessagePack (no SDK
-  work), and ``GET /health`` (HTTP, uvicorn and FastAPI with nothing to do);
+  work), the same POST answered with the JSON contract's nested lists and parsed with
+  orjson (as a client of the contract would), and ``GET /health`` (HTTP, uvicorn and
+  FastAPI with nothing to do);
 - for each, the CPU time per request of the client (this thread) and of the server
   process (``/proc/PID/stat``): the round trip is the sum of the two, the client waiting
   while the server works.
@@ -30,6 +32,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import orjson
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from http_latency import _free_port, serving  # noqa: E402 (this directory's module)
@@ -105,6 +108,7 @@ def main() -> None:
         req = planner_view(load(args.scene))
         body = encode_request(req)
         headers = {"content-type": "application/json", "accept": "application/msgpack"}
+        json_headers = {"content-type": "application/json"}
         with PlannerClient(url) as sdk, httpx.Client(base_url=url) as c:
             rows = {
                 "SDK plan_request": _measure(
@@ -112,6 +116,13 @@ def main() -> None:
                 ),
                 "httpx POST, MessagePack": _measure(
                     lambda: c.post("/plan", content=body, headers=headers), proc.pid, args.requests
+                ),
+                "httpx POST, JSON lists": _measure(
+                    lambda: orjson.loads(
+                        c.post("/plan", content=body, headers=json_headers).content
+                    ),
+                    proc.pid,
+                    args.requests,
                 ),
                 "GET /health": _measure(lambda: c.get("/health"), proc.pid, args.requests),
             }
