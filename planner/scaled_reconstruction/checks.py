@@ -151,8 +151,8 @@ def check_plane_shape(
     tolerate = tolerate and len(plane) >= 4
     triples = list(itertools.combinations(plane, 3)) if len(plane) == 4 else []
     for pts, image in ((initial, "initial"), (desired, "desired")):
-        # every set's measure at once (two batched SVDs), then judged in order
-        values = [float(collinearity(pts[list(plane)]))]
+        # the plane's measure, then its triples' in one batched SVD; judged in order
+        values = [collinearity(pts[list(plane)])]
         if triples:
             values += collinearities(pts[np.array(triples)]).tolist()
         for k, c in enumerate(values):
