@@ -128,9 +128,13 @@ class Field:
             return -np.linalg.lstsq(J, self.scale * g.ravel(), rcond=None)[0]
 
     def _centered_features(self, ups: np.ndarray) -> np.ndarray:
-        """``f = (x_g, y_g, log ρ_g, uθ)`` of the marks' centroid ``g`` at ``Υ`` (6,)."""
+        """``f = (x_g, y_g, log ρ_g, uθ)`` of the marks' centroid ``g`` at ``Υ`` (6,).
+
+        The logarithm is libm's (``math.log``), the compiled kernel's: numpy's own loop (its
+        AVX-512 one, on a CPU that has it) differs from libm in the last bit for ~0.1 % of
+        arguments, and the walk is sensitive to the last bit."""
         gc = camera_frame_points(self.centroid[None, :], ups)[0]
-        return np.array([gc[0] / gc[2], gc[1] / gc[2], np.log(gc[2]), *ups[3:]])
+        return np.array([gc[0] / gc[2], gc[1] / gc[2], math.log(gc[2]), *ups[3:]])
 
     def centered_jacobian(self, ups: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``∂f/∂Υ`` (6, 6) and ``f - f*`` (6,) at ``Υ`` (6,), for the centroid features.
@@ -148,7 +152,7 @@ class Field:
         Lf[1] = [0, -1 / Z, y / Z, 1 + y * y, -x * y, -x]
         Lf[2] = [0, 0, -1 / Z, -y, x, 0]
         Lf[3:, 3:] = right_jacobian_inverse(ups[3:])
-        e = np.array([x, y, np.log(Z), *ups[3:]]) - self.f_goal
+        e = np.array([x, y, math.log(Z), *ups[3:]]) - self.f_goal
         return Lf @ velocity_jacobian(ups), e
 
     def centered_attraction(self, ups: np.ndarray) -> np.ndarray:
