@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import Camera
-from .potential_field import FieldSettings, feasible_configurations
+from .potential_field import FieldSettings, feasible_configurations, field_of
 
 #: Standard deviation of the smoothing kernel, in samples of the path.
 ROUNDING_SAMPLES = 6.0
@@ -50,13 +50,12 @@ def smooth_path(path: np.ndarray, width: float = ROUNDING_SAMPLES) -> np.ndarray
             sign = -sign
         return base + sign * U[q]
 
-    padded = np.concatenate(
-        [
-            np.array([reflected(j) for j in range(-r, 0)]),
-            U,
-            np.array([reflected(j) for j in range(n, n + r)]),
-        ]
-    )
+    if r <= n - 1:  # one reflection each side: 2 Υ_0 - Υ_k, 2 Υ_{N-1} - Υ_k (the same values)
+        before, after = 2.0 * U[0] - U[r:0:-1], 2.0 * U[-1] - U[-2 : -r - 2 : -1]
+    else:
+        before = np.array([reflected(j) for j in range(-r, 0)])
+        after = np.array([reflected(j) for j in range(n, n + r)])
+    padded = np.concatenate([before, U, after])
     out = np.stack([np.convolve(padded[:, c], w, mode="valid") for c in range(U.shape[1])], axis=1)
     out[0], out[-1] = U[0], U[-1]
     return out
@@ -82,11 +81,12 @@ def round_corners(
     todo = np.flatnonzero(np.linalg.norm(target - U, axis=1) > 1e-12)
     todo = todo[(todo > 0) & (todo < len(U) - 1)]
     moved = np.zeros(len(U), dtype=bool)
+    field = field_of(camera, points, U[0], settings) if len(todo) else None
     for a in BLEND:
         if not len(todo):
             break
         cand = U[todo] + a * (target[todo] - U[todo])
-        ok = feasible_configurations(camera, points, U[0], settings, cand)
+        ok = feasible_configurations(camera, points, U[0], settings, cand, field=field)
         out[todo[ok]] = cand[ok]
         moved[todo[ok]] = True
         todo = todo[~ok]

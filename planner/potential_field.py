@@ -276,16 +276,18 @@ def feasible_configurations(
     upsilon_initial: np.ndarray,
     settings: FieldSettings,
     configurations: np.ndarray,
+    field: Field | None = None,
 ) -> np.ndarray:
     """Which configurations pass the test every sample of :func:`plan_camera_path` passes.
 
     configurations: (M, 6) ``Υ``; the other arguments as for :func:`plan_camera_path` (the
-    safety clearances depend on the ends of the path).  Returns (M,) bools: every mark in
-    front of the camera, at least the safety clearance inside the image (with V1 on) and
-    from ζ of every occlusion constraint.  The time budget is checked every
+    safety clearances depend on the ends of the path); field: :func:`field_of` those
+    arguments, when the caller already has it (it is built otherwise).  Returns (M,) bools:
+    every mark in front of the camera, at least the safety clearance inside the image (with
+    V1 on) and from ζ of every occlusion constraint.  The time budget is checked every
     ``BUDGET_CHECK_EVERY`` configurations.
     """
-    fld = field_of(camera, points, np.asarray(upsilon_initial, dtype=float), settings)
+    fld = field or field_of(camera, points, np.asarray(upsilon_initial, dtype=float), settings)
     U = np.asarray(configurations, dtype=float).reshape(-1, 6)
     out = np.empty(len(U), dtype=bool)
     for lo in range(0, len(U), BUDGET_CHECK_EVERY):

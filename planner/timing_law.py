@@ -76,6 +76,7 @@ __all__ = [
     "feasible_timing",
     "interpolating_spline",
     "limit_ratio",
+    "not_a_knot_coefficients",
     "path_parameter",
     "peak_rates",
     "rest_to_rest_times",
@@ -161,50 +162,100 @@ def interpolating_spline(x: np.ndarray, y: np.ndarray, boundary: Boundary) -> PP
     X = np.ascontiguousarray(x, dtype=float)
     Y = np.ascontiguousarray(np.asarray(y, dtype=float).reshape(len(X), -1))
     c = np.empty((4, len(X) - 1, Y.shape[1]))
-    _spline_coefficients(X, Y, boundary == "natural", c)
+    _spline_coefficients(X, Y, _NATURAL if boundary == "natural" else _CLAMPED, c)
     return PPoly.construct_fast(c.reshape((4, len(X) - 1) + np.shape(y)[1:]), X, True, 0)
 
 
-@njit(cache=True)
-def _spline_coefficients(x, y, natural, c):
+def not_a_knot_coefficients(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Coefficients ``c`` (4, N-1, m) of the C2 cubic through ``(x_i, y_i)`` whose third
+    derivative is continuous at the second and the next-to-last knot (not-a-knot): scipy's
+    ``CubicSpline(x, y)`` (its oracle in the tests), in scipy's PPoly convention.  x (N,)
+    strictly increasing, y (N, m).  Compiled for N >= 4 (the Thomas algorithm on the slopes,
+    :func:`_spline_coefficients`); N = 2 (a line) and N = 3 (a parabola) are scipy's."""
+    X = np.ascontiguousarray(x, dtype=float)
+    Y = np.ascontiguousarray(np.asarray(y, dtype=float).reshape(len(X), -1))
+    if len(X) < 4:
+        return np.asarray(CubicSpline(X, Y).c, dtype=float)
+    c = np.empty((4, len(X) - 1, Y.shape[1]))
+    _spline_coefficients(X, Y, _NOT_A_KNOT, c)
+    return c
+
+
+#: The end conditions of :func:`_spline_coefficients`.
+_NATURAL, _CLAMPED, _NOT_A_KNOT = 0, 1, 2
+
+
+@njit(cache=True, error_model="numpy")
+def _spline_coefficients(x, y, ends, c):
     """Coefficients ``c`` (4, N-1, m) of the C2 cubic through the knots: the slopes ``d``
     solve, at every interior knot ``i``, ``Δ_i d_{i-1} + 2 (Δ_{i-1} + Δ_i) d_i +
-    Δ_{i-1} d_{i+1} = 3 (Δ_i m_{i-1} + Δ_{i-1} m_i)`` (``m``: the chord slopes) with
-    ``2 d_0 + d_1 = 3 m_0`` (natural; likewise at the end) or ``d_0 = 0`` (clamped) --
-    diagonally dominant, so the Thomas algorithm is stable; then each piece is the cubic
-    Hermite of its end values and slopes."""
+    Δ_{i-1} d_{i+1} = 3 (Δ_i m_{i-1} + Δ_{i-1} m_i)`` (``m``: the chord slopes) with, by
+    ``ends``: ``2 d_0 + d_1 = 3 m_0`` (natural; likewise at the end), ``d_0 = 0``
+    (clamped), or the third derivative continuous at ``x_1`` (not-a-knot, N >= 4: ``Δ_1 d_0
+    + (Δ_0 + Δ_1) d_1 = (Δ_1 (3 Δ_0 + 2 Δ_1) m_0 + Δ_0² m_1) / (Δ_0 + Δ_1)``, the same at
+    ``x_{N-2}`` mirrored).  Natural and clamped are diagonally dominant, so the Thomas
+    algorithm is stable; not-a-knot's first row is not, but its elimination leaves the
+    second row's pivot ``Δ_0 + Δ_1`` and the rest dominant (the tests hold it to scipy's
+    pivoted banded solve on spacings from 1e-3 to 1e3).  The matrix is the knots' alone: its
+    elimination is done once for all the columns.  Then each piece is the cubic Hermite of
+    its end values and slopes."""
     n, cols = y.shape
     dx = np.diff(x)
-    lower, diag, upper, rhs = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
-    d, slope = np.empty(n), np.empty(n - 1)
-    for col in range(cols):
-        for i in range(n - 1):
-            slope[i] = (y[i + 1, col] - y[i, col]) / dx[i]
-        for i in range(1, n - 1):
-            lower[i], diag[i], upper[i] = dx[i], 2.0 * (dx[i - 1] + dx[i]), dx[i - 1]
-            rhs[i] = 3.0 * (dx[i] * slope[i - 1] + dx[i - 1] * slope[i])
-        if natural:
-            diag[0], upper[0], rhs[0] = 2.0, 1.0, 3.0 * slope[0]
-            lower[n - 1], diag[n - 1], rhs[n - 1] = 1.0, 2.0, 3.0 * slope[n - 2]
-        else:
-            diag[0], upper[0], rhs[0] = 1.0, 0.0, 0.0
-            lower[n - 1], diag[n - 1], rhs[n - 1] = 0.0, 1.0, 0.0
-        # forward elimination, back substitution
-        cp, dp = np.empty(n), np.empty(n)
-        cp[0], dp[0] = upper[0] / diag[0], rhs[0] / diag[0]
-        for i in range(1, n):
-            den = diag[i] - lower[i] * cp[i - 1]
-            cp[i] = upper[i] / den if i < n - 1 else 0.0
-            dp[i] = (rhs[i] - lower[i] * dp[i - 1]) / den
-        d[n - 1] = dp[n - 1]
-        for i in range(n - 2, -1, -1):
-            d[i] = dp[i] - cp[i] * d[i + 1]
-        for i in range(n - 1):
-            t = (d[i] + d[i + 1] - 2.0 * slope[i]) / dx[i]
-            c[0, i, col] = t / dx[i]
-            c[1, i, col] = (slope[i] - d[i]) / dx[i] - t
-            c[2, i, col] = d[i]
-            c[3, i, col] = y[i, col]
+    lower, diag, upper = np.zeros(n), np.zeros(n), np.zeros(n)
+    slope, rhs = np.empty((n - 1, cols)), np.empty((n, cols))
+    for i in range(n - 1):
+        for j in range(cols):
+            slope[i, j] = (y[i + 1, j] - y[i, j]) / dx[i]
+    for i in range(1, n - 1):
+        lower[i], diag[i], upper[i] = dx[i], 2.0 * (dx[i - 1] + dx[i]), dx[i - 1]
+        for j in range(cols):
+            rhs[i, j] = 3.0 * (dx[i] * slope[i - 1, j] + dx[i - 1] * slope[i, j])
+    if ends == _NATURAL:
+        diag[0], upper[0] = 2.0, 1.0
+        lower[n - 1], diag[n - 1] = 1.0, 2.0
+        for j in range(cols):
+            rhs[0, j], rhs[n - 1, j] = 3.0 * slope[0, j], 3.0 * slope[n - 2, j]
+    elif ends == _CLAMPED:
+        diag[0], upper[0] = 1.0, 0.0
+        lower[n - 1], diag[n - 1] = 0.0, 1.0
+        for j in range(cols):
+            rhs[0, j], rhs[n - 1, j] = 0.0, 0.0
+    else:
+        h0, h1 = dx[0], dx[1]
+        diag[0], upper[0] = h1, h0 + h1
+        for j in range(cols):
+            rhs[0, j] = (h1 * (3.0 * h0 + 2.0 * h1) * slope[0, j] + h0 * h0 * slope[1, j]) / (
+                h0 + h1
+            )
+        h0, h1 = dx[n - 2], dx[n - 3]  # mirrored: the last interval first
+        lower[n - 1], diag[n - 1] = h0 + h1, h1
+        for j in range(cols):
+            rhs[n - 1, j] = (
+                h1 * (3.0 * h0 + 2.0 * h1) * slope[n - 2, j] + h0 * h0 * slope[n - 3, j]
+            ) / (h0 + h1)
+    # the elimination's pivots and multipliers, common to the columns
+    cp, den = np.empty(n), np.empty(n)
+    cp[0], den[0] = upper[0] / diag[0], diag[0]
+    for i in range(1, n):
+        den[i] = diag[i] - lower[i] * cp[i - 1]
+        cp[i] = upper[i] / den[i] if i < n - 1 else 0.0
+    # forward elimination and back substitution of every column, in place: rhs -> slopes d
+    d = rhs
+    for j in range(cols):
+        d[0, j] = rhs[0, j] / den[0]
+    for i in range(1, n):
+        for j in range(cols):
+            d[i, j] = (rhs[i, j] - lower[i] * d[i - 1, j]) / den[i]
+    for i in range(n - 2, -1, -1):
+        for j in range(cols):
+            d[i, j] = d[i, j] - cp[i] * d[i + 1, j]
+    for i in range(n - 1):
+        for j in range(cols):
+            t = (d[i, j] + d[i + 1, j] - 2.0 * slope[i, j]) / dx[i]
+            c[0, i, j] = t / dx[i]
+            c[1, i, j] = (slope[i, j] - d[i, j]) / dx[i] - t
+            c[2, i, j] = d[i, j]
+            c[3, i, j] = y[i, j]
 
 
 def bernstein_bounds(spline: PPoly) -> tuple[np.ndarray, np.ndarray]:
@@ -273,7 +324,7 @@ def rest_to_rest_times(path: np.ndarray, features: np.ndarray, limits: TimingLim
     if len(U) < 2 or not (np.diff(sigma) > 0).all():
         raise ValueError("the path's samples must be distinct")
     grid, sub = _parameter_grid(sigma)
-    a, b = _twist_coefficients(CubicSpline(sigma, U), grid, limits.d_star)
+    a, b = _twist_coefficients(not_a_knot_coefficients(sigma, U), sigma, grid, limits.d_star)
     x_max = _squared_speed_bounds(a, _image_slopes(F, sigma, len(grid), sub), limits)
     rows, bounds = _acceleration_rows(limits)
     sd = _max_speed_profile(grid, a, b, rows, bounds, x_max)
@@ -297,20 +348,39 @@ def _parameter_grid(sigma: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def _twist_coefficients(
-    geo: CubicSpline, grid: np.ndarray, d_star: float
+    geo: np.ndarray, sigma: np.ndarray, grid: np.ndarray, d_star: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``a = M(Υ) dΥ/dσ`` (G, 6) at the grid points of the geometric path ``geo`` (``Υ(σ)``)
-    and its derivative ``a' = da/dσ`` (G, 6) by a central difference (one-sided at the
-    ends): the twist is ``a σ̇`` (eq. 20, d* = ``d_star``), its rate ``a σ̈ + a' σ̇²``."""
+    """``a = M(Υ) dΥ/dσ`` (G, 6) at the grid points of the geometric path ``Υ(σ)`` (the
+    PPoly coefficients ``geo`` (4, N-1, 6) on the knots ``sigma`` (N,)) and its derivative
+    ``a' = da/dσ`` (G, 6) by a central difference (one-sided at the ends): the twist is
+    ``a σ̇`` (eq. 20, d* = ``d_star``), its rate ``a σ̈ + a' σ̇²``."""
 
     def a_of(s: np.ndarray) -> np.ndarray:
-        return camera_twists(geo(s), geo(s, 1), d_star)
+        value, slope = np.empty((len(s), 6)), np.empty((len(s), 6))
+        _values_and_slopes(geo, sigma, s, value, slope)
+        return camera_twists(value, slope, d_star)
 
     a = a_of(grid)
     h = 1e-5 * float(grid[-1]) / max(1, len(grid) - 1)
     lo, hi = np.maximum(grid - h, 0.0), np.minimum(grid + h, grid[-1])
     b = (a_of(hi) - a_of(lo)) / (hi - lo)[:, None]
     return a, b
+
+
+@njit(cache=True)
+def _values_and_slopes(c, x, s, value, slope):
+    """The piecewise cubic of the PPoly coefficients ``c`` (4, N-1, m) on the breaks ``x``
+    (N,) and its first derivative at the points ``s`` (G,), into ``value`` and ``slope``
+    (G, m): each point on the piece scipy's PPoly takes (the last ``i`` with ``x_i <= s``,
+    the end pieces extended), Horner's rule on the local abscissa."""
+    last = len(x) - 2
+    for k in range(len(s)):
+        i = min(max(np.searchsorted(x, s[k], side="right") - 1, 0), last)
+        h = s[k] - x[i]
+        for j in range(c.shape[2]):
+            c0, c1, c2, c3 = c[0, i, j], c[1, i, j], c[2, i, j], c[3, i, j]
+            value[k, j] = ((c0 * h + c1) * h + c2) * h + c3
+            slope[k, j] = (3.0 * c0 * h + 2.0 * c1) * h + c2
 
 
 def _image_slopes(F: np.ndarray, sigma: np.ndarray, points: int, sub: int) -> np.ndarray:

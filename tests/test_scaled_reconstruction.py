@@ -31,7 +31,7 @@ from vsplan.planner.scaled_reconstruction import (
     reconstruct,
 )
 from vsplan.planner.scaled_reconstruction.checks import check_plane_shape
-from vsplan.planner.scaled_reconstruction.geometry import collinearities, collinearity
+from vsplan.planner.scaled_reconstruction.geometry import collinearities, collinearity, cross
 from vsplan.planner.scaled_reconstruction.homography_route import homography_route
 from vsplan.planner.scaled_reconstruction.result import residual_px
 from vsplan.planner.scaled_reconstruction.routes import dispatch
@@ -798,3 +798,21 @@ def test_the_batched_collinearity_is_each_sets_own_svd(size):
         assert got[k] == (s[1] / s[0] if s[0] > 0 else 0.0), k
         assert collinearity(pts) == got[k]
     assert (got[20:45] < 1e-6).all() and (got[:20] > 1e-3).all()
+
+
+@pytest.mark.parametrize(
+    "shapes",
+    [((3,), (3,)), ((11, 3), (11, 3)), ((11, 3), (3,)), ((3,), (5, 3)), ((2, 4, 3), (4, 3))],
+)
+def test_the_cross_product_is_numpys_bit_for_bit(shapes):
+    """``geometry.cross`` against ``np.cross`` (the oracle), broadcast both ways, on generic
+    values, values of very different sizes and exactly parallel vectors."""
+    rng = np.random.default_rng(len(shapes[0]) * 10 + len(shapes[1]))
+    a = rng.standard_normal(shapes[0]) * 10.0 ** rng.integers(-8, 8, shapes[0])
+    b = rng.standard_normal(shapes[1]) * 10.0 ** rng.integers(-8, 8, shapes[1])
+    got = cross(a, b)
+    assert got.shape == np.cross(a, b).shape
+    np.testing.assert_array_equal(got, np.cross(a, b))
+    np.testing.assert_array_equal(cross(a, 3.0 * a), np.cross(a, 3.0 * a))
+    # the right-hand rule, independently of numpy
+    np.testing.assert_array_equal(cross([1.0, 0, 0], [0, 1.0, 0]), [0.0, 0.0, 1.0])

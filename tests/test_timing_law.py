@@ -257,6 +257,36 @@ def test_within_limits_stretches_to_the_tightest_limit():
     )
 
 
+@pytest.mark.parametrize("spacing", [(0.01, 1.0), (1e-3, 1.0), (1.0, 1e3), (1e-3, 1e3)])
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 9, 60, 500])
+def test_the_not_a_knot_coefficients_are_scipys_cubic_spline(spacing, n):
+    """The geometric path's spline (compiled Thomas algorithm for N >= 4) against scipy's
+    pivoted banded solve, on knot spacings spread over up to six decades: every value and
+    first two derivatives within 1e-11 of the curve's own size."""
+    from scipy.interpolate import CubicSpline, PPoly
+
+    from vsplan.planner.timing_law import _values_and_slopes, not_a_knot_coefficients
+
+    rng = np.random.default_rng([n, int(spacing[0] * 1e3)])
+    x = np.cumsum(np.exp(rng.uniform(np.log(spacing[0]), np.log(spacing[1]), n)))
+    y = rng.normal(size=(n, 6)) * rng.uniform(0.1, 100.0, (1, 6))
+    want = CubicSpline(x, y)
+    c = not_a_knot_coefficients(x, y)
+    assert c.shape == want.c.shape == (4, n - 1, 6)
+    got = PPoly.construct_fast(c, x, True, 0)
+    xx = np.concatenate([x, np.linspace(x[0], x[-1], 777)])
+    for nu in range(3):
+        w = want(xx, nu)
+        np.testing.assert_allclose(got(xx, nu), w, rtol=0, atol=1e-11 * np.abs(w).max())
+    # the compiled evaluation: scipy's PPoly at the knots, between them and beyond the ends
+    xx = np.concatenate([xx, [x[0] - 0.5 * (x[1] - x[0]), x[-1] + 0.5 * (x[-1] - x[-2])]])
+    value, slope = np.empty((len(xx), 6)), np.empty((len(xx), 6))
+    _values_and_slopes(c, x, xx, value, slope)
+    for out, nu in ((value, 0), (slope, 1)):
+        w = got(xx, nu)
+        np.testing.assert_allclose(out, w, rtol=0, atol=1e-13 * np.abs(w).max())
+
+
 @pytest.mark.parametrize("boundary", ["natural", "clamped"])
 @pytest.mark.parametrize("n", [2, 3, 4, 7, 60, 500])
 def test_the_interpolating_spline_is_scipys_cubic_spline(boundary, n):

@@ -18,7 +18,7 @@ import numpy as np
 from ..camera import Camera, to_camera_frame
 from ..errors import DegenerateConfiguration, ReconstructionFailed
 from ..parameterization import rotation_from_utheta, skew
-from .geometry import collinearity, hartley, homog, plane_through
+from .geometry import collinearity, cross, hartley, homog, plane_through
 from .result import State
 from .tolerances import COLLINEAR_TOL, EXACT_RMS_PX
 
@@ -179,7 +179,7 @@ def state_from_points(R: np.ndarray, t: np.ndarray, X: np.ndarray, plane: tuple[
     """
     Q = X[list(plane)]
     if len(plane) == 3:
-        nrm = np.cross(Q[1] - Q[0], Q[2] - Q[0])
+        nrm = cross(Q[1] - Q[0], Q[2] - Q[0])
         nn = np.linalg.norm(nrm)
         if nn <= 1e-12 * max(np.linalg.norm(Q[1] - Q[0]), np.linalg.norm(Q[2] - Q[0])) ** 2:
             raise DegenerateConfiguration(f"the plane marks {list(plane)} are collinear in space")

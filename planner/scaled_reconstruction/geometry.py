@@ -1,8 +1,8 @@
 """Small geometric helpers shared by the routes.
 
-Homogeneous coordinates, Hartley normalization, the collinearity measure of a set of pixels,
-the least-squares plane through 3-D points, the angle between two rotations, and the boolean
-mask of the marks of a plane.
+Homogeneous coordinates, Hartley normalization, the cross product, the collinearity measure
+of a set of pixels, the least-squares plane through 3-D points, the angle between two
+rotations, and the boolean mask of the marks of a plane.
 """
 
 from __future__ import annotations
@@ -16,6 +16,20 @@ import numpy as np
 def homog(m: np.ndarray) -> np.ndarray:
     """(n, 2) -> (n, 3) by appending ones."""
     return np.column_stack([m, np.ones(len(m))])
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a × b`` of 3-vectors ``a``, ``b`` (..., 3), broadcast against each other: numpy's
+    ``np.cross`` bit for bit (the same products and differences, in the same order) without
+    its axis bookkeeping (a third of its time on the reconstruction's single vectors)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
 
 
 def hartley(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

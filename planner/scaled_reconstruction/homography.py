@@ -14,7 +14,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import DegenerateConfiguration, InvalidInput, ReconstructionFailed
-from .geometry import dehomog, hartley, homog
+from .geometry import cross, dehomog, hartley, homog
 from .tolerances import PURE_ROTATION_TOL
 
 
@@ -123,10 +123,10 @@ def decompose_homography(H: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np
     c = math.sqrt(s1 - s3)
     out: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     for u in ((a * v1 + b * v3) / c, (a * v1 - b * v3) / c):
-        N = np.cross(v2, u)
+        N = cross(v2, u)
         Hv2, Hu = Hn @ v2, Hn @ u
         Uf = np.column_stack([v2, u, N])
-        Wf = np.column_stack([Hv2, Hu, np.cross(Hv2, Hu)])
+        Wf = np.column_stack([Hv2, Hu, cross(Hv2, Hu)])
         R_ma = Wf @ Uf.T
         T = (Hn - R_ma) @ N
         for sign in (1.0, -1.0):
@@ -143,8 +143,8 @@ def parallax(
     ``ok`` is False where the mark is imaged at the epipole (kappa undetermined, set to 0).
     """
     b = R.T @ t_d
-    c1 = np.cross(mi, ms @ H.T)
-    c2 = np.cross(mi, b)
+    c1 = cross(mi, ms @ H.T)
+    c2 = cross(mi, b)
     den = np.sum(c2 * c2, axis=1)
     ok = den > 1e-24 * np.sum(mi * mi, axis=1) * max(float(b @ b), 1e-300)
     kappa = np.where(ok, -np.sum(c1 * c2, axis=1) / np.where(ok, den, 1.0), 0.0)
