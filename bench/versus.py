@@ -14,7 +14,8 @@ times ``plan(request)`` (the whole call: validation, reconstruction, field, timi
 and its checks; default options) on every one, ``--repeat`` times after one warm-up, in a
 process of its own.  The two alternate, ``--rounds`` times each, so that a change of the
 machine's load falls on both.  Prints p50 / p90 / p99 per set and interpreter, and the
-ratios other / this.  The plans are compared too: how many agree within 1e-9 px.
+ratios other / this.  The plans are compared too: how many agree within 1e-9 px, and of
+those with the same samples bit for bit, how far their sample times are apart.
 """
 
 from __future__ import annotations
@@ -41,13 +42,15 @@ sets = json.load(open(sys.argv[1]))
 repeat = int(sys.argv[2])
 out = {}
 for name, reqs in sets.items():
-    times, plans = [], []
+    times, plans, sample_times = [], [], []
     for req in reqs:
         try:
             p = plan(req)
             plans.append(np.asarray(p.features).tolist())
+            sample_times.append(np.asarray(p.times).tolist())
         except PlanningError as exc:
             plans.append(exc.to_dict().get("reason") or exc.to_dict()["code"])
+            sample_times.append(None)
         for _ in range(repeat):
             t0 = time.perf_counter()
             try:
@@ -55,7 +58,7 @@ for name, reqs in sets.items():
             except PlanningError:
                 pass
             times.append((time.perf_counter() - t0) * 1e3)
-    out[name] = {"times": times, "plans": plans}
+    out[name] = {"times": times, "plans": plans, "sample_times": sample_times}
 json.dump(out, open(sys.argv[3], "w"))
 """
 
@@ -184,6 +187,28 @@ def main() -> None:
             f"{'':24s} plans equal within 1e-9 px (or the same failure): {same}/{len(a)}; "
             f"the same outcome: {outcome}/{len(a)}; planned here: {planned}/{len(b)}"
         )
+        # the timing laws of the plans with the same samples: their times, relative to the
+        # duration (a time shift dt moves the trajectory s*(t) by up to dt times its speed)
+        rel = [
+            float(np.max(np.abs(np.subtract(ta, tb)))) / max(float(ta[-1]), 1e-300)
+            for x, y, ta, tb in zip(
+                a,
+                b,
+                runs["other"][0][name]["sample_times"],
+                runs["this"][0][name]["sample_times"],
+                strict=True,
+            )
+            if ta is not None
+            and tb is not None
+            and np.shape(x) == np.shape(y)
+            and np.array_equal(x, y)
+        ]
+        if rel:
+            print(
+                f"{'':24s} of the {len(rel)} with the same samples bit for bit, sample times "
+                f"equal within 1e-12 of the duration: {sum(r <= 1e-12 for r in rel)}; "
+                f"largest difference {max(rel):.1e} of the duration"
+            )
 
 
 if __name__ == "__main__":

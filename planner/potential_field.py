@@ -287,7 +287,11 @@ def feasible_configurations(
     V1 on) and from ζ of every occlusion constraint.  The time budget is checked every
     ``BUDGET_CHECK_EVERY`` configurations.
     """
-    fld = field or field_of(camera, points, np.asarray(upsilon_initial, dtype=float), settings)
+    fld = (
+        field
+        if field is not None
+        else field_of(camera, points, np.asarray(upsilon_initial, dtype=float), settings)
+    )
     U = np.asarray(configurations, dtype=float).reshape(-1, 6)
     out = np.empty(len(U), dtype=bool)
     for lo in range(0, len(U), BUDGET_CHECK_EVERY):

@@ -158,9 +158,9 @@ def interpolating_spline(x: np.ndarray, y: np.ndarray, boundary: Boundary) -> PP
     ``boundary`` ``"natural"`` (zero second derivative at both ends) or ``"clamped"`` (zero
     first derivative).  The same spline as scipy's ``CubicSpline(x, y, bc_type=boundary)``
     (its oracle in the tests), as a ``PPoly`` (coefficients ``c (4, N-1, m)``), from a
-    compiled tridiagonal solve of the knot slopes."""
-    X = np.ascontiguousarray(x, dtype=float)
-    Y = np.ascontiguousarray(np.asarray(y, dtype=float).reshape(len(X), -1))
+    compiled tridiagonal solve of the knot slopes.  Raises ``ValueError`` unless x is
+    strictly increasing with at least 2 knots."""
+    X, Y = _knots(x, y)
     c = np.empty((4, len(X) - 1, Y.shape[1]))
     _spline_coefficients(X, Y, _NATURAL if boundary == "natural" else _CLAMPED, c)
     return PPoly.construct_fast(c.reshape((4, len(X) - 1) + np.shape(y)[1:]), X, True, 0)
@@ -171,14 +171,23 @@ def not_a_knot_coefficients(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     derivative is continuous at the second and the next-to-last knot (not-a-knot): scipy's
     ``CubicSpline(x, y)`` (its oracle in the tests), in scipy's PPoly convention.  x (N,)
     strictly increasing, y (N, m).  Compiled for N >= 4 (the Thomas algorithm on the slopes,
-    :func:`_spline_coefficients`); N = 2 (a line) and N = 3 (a parabola) are scipy's."""
-    X = np.ascontiguousarray(x, dtype=float)
-    Y = np.ascontiguousarray(np.asarray(y, dtype=float).reshape(len(X), -1))
+    :func:`_spline_coefficients`); N = 2 (a line) and N = 3 (a parabola) are scipy's.
+    Raises ``ValueError`` unless x is strictly increasing with at least 2 knots."""
+    X, Y = _knots(x, y)
     if len(X) < 4:
         return np.asarray(CubicSpline(X, Y).c, dtype=float)
     c = np.empty((4, len(X) - 1, Y.shape[1]))
     _spline_coefficients(X, Y, _NOT_A_KNOT, c)
     return c
+
+
+def _knots(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """x (N,) and y as (N, m), contiguous float64; ``ValueError`` unless x is strictly
+    increasing with N >= 2 (the compiled solve divides by the knot spacings unchecked)."""
+    X = np.ascontiguousarray(x, dtype=float)
+    if X.ndim != 1 or len(X) < 2 or not (np.diff(X) > 0.0).all():
+        raise ValueError("the spline's knots must be at least 2, strictly increasing")
+    return X, np.ascontiguousarray(np.asarray(y, dtype=float).reshape(len(X), -1))
 
 
 #: The end conditions of :func:`_spline_coefficients`.
@@ -194,11 +203,14 @@ def _spline_coefficients(x, y, ends, c):
     (clamped), or the third derivative continuous at ``x_1`` (not-a-knot, N >= 4: ``Δ_1 d_0
     + (Δ_0 + Δ_1) d_1 = (Δ_1 (3 Δ_0 + 2 Δ_1) m_0 + Δ_0² m_1) / (Δ_0 + Δ_1)``, the same at
     ``x_{N-2}`` mirrored).  Natural and clamped are diagonally dominant, so the Thomas
-    algorithm is stable; not-a-knot's first row is not, but its elimination leaves the
-    second row's pivot ``Δ_0 + Δ_1`` and the rest dominant (the tests hold it to scipy's
-    pivoted banded solve on spacings from 1e-3 to 1e3).  The matrix is the knots' alone: its
-    elimination is done once for all the columns.  Then each piece is the cubic Hermite of
-    its end values and slopes."""
+    algorithm is stable.  Not-a-knot's first and last rows are not: the first's elimination
+    leaves the second row the pivot ``Δ_0 + Δ_1``, the interior rows stay dominant, and the
+    last pivot stays positive (at least ``Δ_{N-3} / 3`` for N >= 5; for N = 4 it shrinks
+    with the middle interval, where the problem itself is ill-conditioned and scipy's
+    pivoted solve is no closer to the exact spline).  The tests hold it to scipy's on knot
+    spacings spread over six decades.  The matrix is the knots' alone: its elimination is
+    done once for all the columns.  Then each piece is the cubic Hermite of its end values
+    and slopes.  x strictly increasing, N >= 2 (N >= 4 for not-a-knot): unchecked here."""
     n, cols = y.shape
     dx = np.diff(x)
     lower, diag, upper = np.zeros(n), np.zeros(n), np.zeros(n)

@@ -179,13 +179,12 @@ def test_smoothing_keeps_a_straight_path_and_its_ends_and_rounds_a_corner():
     assert _turning(out).max() < 15.0
 
 
-@pytest.mark.parametrize("n", [3, 4, 10, 18, 19, 20, 37, 120])
-def test_smoothing_is_the_gaussian_average_of_the_path_point_reflected_through_its_ends(n):
+@pytest.mark.parametrize("width", [6.0, 1.7])
+@pytest.mark.parametrize("n", [3, 4, 6, 7, 10, 18, 19, 20, 37, 120])
+def test_smoothing_is_the_gaussian_average_of_the_path_point_reflected_through_its_ends(n, width):
     """The oracle: the path extended by its definition (``E(j) = 2 Υ_0 - E(-j)`` before
     the start, ``2 Υ_{N-1} - E(2 (N-1) - j)`` past the end, recursively: several
     reflections when the kernel is longer than the path) and averaged term by term."""
-    from vsplan.planner.corner_rounding import ROUNDING_SAMPLES
-
     U = np.random.default_rng(n).normal(size=(n, 6))
 
     def extended(j: int) -> np.ndarray:
@@ -195,12 +194,12 @@ def test_smoothing_is_the_gaussian_average_of_the_path_point_reflected_through_i
             return 2.0 * U[-1] - extended(2 * (n - 1) - j)
         return U[j]
 
-    r = int(np.ceil(3.0 * ROUNDING_SAMPLES))
-    w = np.exp(-0.5 * (np.arange(-r, r + 1) / ROUNDING_SAMPLES) ** 2)
+    r = int(np.ceil(3.0 * width))
+    w = np.exp(-0.5 * (np.arange(-r, r + 1) / width) ** 2)
     w /= w.sum()
     want = np.array([sum(w[k] * extended(i - r + k) for k in range(2 * r + 1)) for i in range(n)])
     want[0], want[-1] = U[0], U[-1]
-    np.testing.assert_allclose(smooth_path(U), want, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(smooth_path(U, width), want, rtol=0, atol=1e-13)
 
 
 @pytest.mark.parametrize("name", ["paper-like", "occlusion-3-013", "mixed-1-006"])

@@ -816,3 +816,7 @@ def test_the_cross_product_is_numpys_bit_for_bit(shapes):
     np.testing.assert_array_equal(cross(a, 3.0 * a), np.cross(a, 3.0 * a))
     # the right-hand rule, independently of numpy
     np.testing.assert_array_equal(cross([1.0, 0, 0], [0, 1.0, 0]), [0.0, 0.0, 1.0])
+    with pytest.raises(ValueError, match="3-vectors"):
+        cross(np.ones(4), np.ones(4))
+    with pytest.raises(ValueError, match="3-vectors"):
+        cross(np.ones(2), np.ones(3))

@@ -262,10 +262,11 @@ def test_within_limits_stretches_to_the_tightest_limit():
 def test_the_not_a_knot_coefficients_are_scipys_cubic_spline(spacing, n):
     """The geometric path's spline (compiled Thomas algorithm for N >= 4) against scipy's
     pivoted banded solve, on knot spacings spread over up to six decades: every value and
-    first two derivatives within 1e-11 of the curve's own size."""
+    first two derivatives within 1e-11 of the curve's own size.  For N = 2 and 3 (scipy's
+    own fit) also the line and the parabola through the points, independently of scipy."""
     from scipy.interpolate import CubicSpline, PPoly
 
-    from vsplan.planner.timing_law import _values_and_slopes, not_a_knot_coefficients
+    from vsplan.planner.timing_law import not_a_knot_coefficients
 
     rng = np.random.default_rng([n, int(spacing[0] * 1e3)])
     x = np.cumsum(np.exp(rng.uniform(np.log(spacing[0]), np.log(spacing[1]), n)))
@@ -278,13 +279,57 @@ def test_the_not_a_knot_coefficients_are_scipys_cubic_spline(spacing, n):
     for nu in range(3):
         w = want(xx, nu)
         np.testing.assert_allclose(got(xx, nu), w, rtol=0, atol=1e-11 * np.abs(w).max())
-    # the compiled evaluation: scipy's PPoly at the knots, between them and beyond the ends
-    xx = np.concatenate([xx, [x[0] - 0.5 * (x[1] - x[0]), x[-1] + 0.5 * (x[-1] - x[-2])]])
-    value, slope = np.empty((len(xx), 6)), np.empty((len(xx), 6))
-    _values_and_slopes(c, x, xx, value, slope)
+    if n == 2:  # the line through the two points (independent of scipy)
+        np.testing.assert_allclose(c[:2], 0.0, atol=0)
+        np.testing.assert_allclose(c[2, 0], (y[1] - y[0]) / (x[1] - x[0]), rtol=1e-14)
+    if n == 3:  # the parabola through the three points
+        for col in range(6):
+            coef = np.polyfit(x - x[0], y[:, col], 2)
+            np.testing.assert_allclose(
+                got(x[0] + 0.3 * (x[2] - x[0]))[col],
+                np.polyval(coef, 0.3 * (x[2] - x[0])),
+                rtol=0,
+                atol=1e-9 * np.abs(y[:, col]).max(),
+            )
+
+
+def test_the_compiled_piecewise_evaluation_takes_scipys_piece_at_every_point():
+    """``_values_and_slopes`` against scipy's PPoly on a piecewise cubic that jumps at every
+    break (random coefficients, not a spline), so that a wrong choice of piece shows: at
+    the breaks, just beside them, between them and beyond both ends."""
+    from scipy.interpolate import PPoly
+
+    from vsplan.planner.timing_law import _values_and_slopes
+
+    rng = np.random.default_rng(5)
+    x = np.cumsum(rng.uniform(0.1, 2.0, 12))
+    c = rng.normal(size=(4, 11, 3))
+    pp = PPoly(c, x)
+    s = np.concatenate(
+        [
+            x,
+            np.nextafter(x, -np.inf),
+            np.nextafter(x, np.inf),
+            rng.uniform(x[0], x[-1], 50),
+            [x[0] - 1.0, x[-1] + 1.0],
+        ]
+    )
+    value, slope = np.empty((len(s), 3)), np.empty((len(s), 3))
+    _values_and_slopes(c, x, s, value, slope)
     for out, nu in ((value, 0), (slope, 1)):
-        w = got(xx, nu)
-        np.testing.assert_allclose(out, w, rtol=0, atol=1e-13 * np.abs(w).max())
+        w = pp(s, nu)
+        np.testing.assert_allclose(out, w, rtol=1e-13, atol=1e-13 * np.abs(w).max())
+
+
+@pytest.mark.parametrize("x", [[0.0, 1.0, 1.0, 2.0], [0.0, 2.0, 1.0, 3.0], [1.0]])
+def test_a_spline_refuses_knots_that_do_not_increase(x):
+    from vsplan.planner.timing_law import interpolating_spline, not_a_knot_coefficients
+
+    y = np.arange(len(x), dtype=float)[:, None]
+    with pytest.raises(ValueError, match="strictly increasing"):
+        interpolating_spline(np.array(x), y, "natural")
+    with pytest.raises(ValueError, match="strictly increasing"):
+        not_a_knot_coefficients(np.array(x), y)
 
 
 @pytest.mark.parametrize("boundary", ["natural", "clamped"])

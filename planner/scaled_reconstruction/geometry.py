@@ -21,8 +21,11 @@ def homog(m: np.ndarray) -> np.ndarray:
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a × b`` of 3-vectors ``a``, ``b`` (..., 3), broadcast against each other: numpy's
     ``np.cross`` bit for bit (the same products and differences, in the same order) without
-    its axis bookkeeping (a third of its time on the reconstruction's single vectors)."""
+    its axis bookkeeping (a third of its time on the reconstruction's single vectors).
+    float64 out; ``ValueError`` unless both last axes have length 3."""
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.shape[-1:] != (3,) or b.shape[-1:] != (3,):
+        raise ValueError(f"3-vectors expected, got shapes {a.shape} and {b.shape}")
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
