@@ -349,7 +349,8 @@ def signed_area(polygon: np.ndarray) -> float:
     the orientation of the vertex order (positive: counter-clockwise in (u, v) axes)."""
     p = np.asarray(polygon, dtype=float)
     u, v = p[:, 0], p[:, 1]
-    return 0.5 * float(np.sum(u * np.roll(v, -1) - np.roll(u, -1) * v))
+    nxt = np.concatenate([p[1:], p[:1]])  # each vertex's successor, cyclically
+    return 0.5 * float(np.sum(u * nxt[:, 1] - nxt[:, 0] * v))
 
 
 def occlusion_distances(

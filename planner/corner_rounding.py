@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import Camera
-from .potential_field import FieldSettings, feasible_configurations, field_of
+from .potential_field import Field, FieldSettings, feasible_configurations, field_of
 
 #: Standard deviation of the smoothing kernel, in samples of the path.
 ROUNDING_SAMPLES = 6.0
@@ -67,13 +67,15 @@ def round_corners(
     path: np.ndarray,
     settings: FieldSettings,
     width: float = ROUNDING_SAMPLES,
+    field: Field | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The path (N, 6) with its corners rounded, which samples moved (N,) bools, and which
     to keep (N,) bools: a sample that comes closer than ``1e-6 ε`` to the previous one is
     dropped (a smoothed back-and-forth); the ends are kept.
 
     camera, points (n, 3) ``X*/d*``, settings: as for the potential field (the feasibility
-    test of its samples).
+    test of its samples); field: that field, from ``path[0]`` (the one the path was planned
+    in, :attr:`~.potential_field.CameraPath.field`), built here when None.
     """
     U = np.asarray(path, dtype=float)
     target = smooth_path(U, width)
@@ -81,7 +83,8 @@ def round_corners(
     todo = np.flatnonzero(np.linalg.norm(target - U, axis=1) > 1e-12)
     todo = todo[(todo > 0) & (todo < len(U) - 1)]
     moved = np.zeros(len(U), dtype=bool)
-    field = field_of(camera, points, U[0], settings) if len(todo) else None
+    if field is None and len(todo):
+        field = field_of(camera, points, U[0], settings)
     for a in BLEND:
         if not len(todo):
             break

@@ -316,7 +316,9 @@ def _field_path(
     rounded = 0
     if req.timing.law == "rest_to_rest":
         settings.budget.check("rounding the path's corners")
-        round_path, moved, keep = round_corners(req.camera, rec.points, path, settings)
+        round_path, moved, keep = round_corners(
+            req.camera, rec.points, path, settings, field=cp.field
+        )
         rounded = int(moved.sum())
         if rounded:
             feats, rho = feats.copy(), rho.copy()

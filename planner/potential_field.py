@@ -31,7 +31,7 @@ Guarantees (what this module adds to the paper's rules):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -90,7 +90,9 @@ class CameraPath:
     path: (N, 6) ``Υ_k`` (``Υ_0 = Υ_i``, ``Υ_{N-1} = 0``); features: (N, n, 2) pixels;
     rho: (N, n) ``Z/d*``; iterations: steps taken; escapes: escape motions made;
     margin: the smallest α actually used (pixels); influences: the l actually used, one per
-    occlusion; warnings: zones narrowed because a constraint is nearly active at an end.
+    occlusion; warnings: zones narrowed because a constraint is nearly active at an end;
+    field: the :class:`Field` the path was planned in (its samples' feasibility test, for
+    what moves them afterwards), not part of the path's value.
     """
 
     path: np.ndarray
@@ -101,6 +103,7 @@ class CameraPath:
     margin: float
     influences: tuple[float, ...]
     warnings: tuple[str, ...] = ()
+    field: Field | None = field(default=None, repr=False, compare=False)
 
 
 class Field:
@@ -435,4 +438,5 @@ class _Walk:
             float(fld.margins.min()) if self.s.visibility else 0.0,
             fld.influences,
             tuple(fld.warnings),
+            fld,
         )
