@@ -2,10 +2,13 @@
 
     python bench/versus.py --other /path/to/other/checkout/.venv/bin/python [--repeat 5]
     python bench/versus.py --other ... --simulate   # the simulator instead
+    python bench/versus.py --other ... --serve      # the service's throughput and memory
 
 With ``--simulate``: the wall time of one open-loop episode (the paper's tracking law on
 the simulated UR5, the plan included) of each shipped scene, ``--repeat`` times, and the
-real-time factor (episode duration over wall time).
+real-time factor (episode duration over wall time).  With ``--serve``: each checkout's own
+``vsplan serve --workers 2`` and SDK, 8 concurrent clients x 25 plans of the shipped scenes,
+``--repeat`` times: plans/s, and the workers' peak resident memory after those runs.
 
 The same requests -- the 16 shipped scenes; generated ``mixed``, ``hard`` and ``occlusion``
 scenes (``--scenes`` each, seed 1); generated occlusion scenes with 1 px of noise on the
@@ -91,6 +94,81 @@ json.dump({"simulate": out}, open(sys.argv[3], "w"))
 """
 
 
+#: With --serve: ``vsplan serve --workers 2`` of the interpreter's own checkout, 8 SDK
+#: clients x 25 plans of the shipped scenes (after one warm-up plan of each), ``repeat``
+#: times; plans/s and the workers' peak resident memory (VmHWM, /proc) after the runs.
+SERVE_WORKER = r"""
+import json, os, socket, subprocess, sys, time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+import httpx
+from vsplan.client import PlannerClient
+from vsplan.scenes import load, names, planner_view
+reqs = [planner_view(load(n)) for n in names()]
+with socket.socket() as so:
+    so.bind(("127.0.0.1", 0))
+    port = so.getsockname()[1]
+exe = Path(sys.executable).with_name("vsplan")
+proc = subprocess.Popen(
+    [str(exe), "serve", "--port", str(port), "--workers", "2"],
+    env=os.environ | {"VSPLAN_LOG_LEVEL": "warning"},
+    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+)
+url = f"http://127.0.0.1:{port}"
+try:
+    for _ in range(600):
+        try:
+            if httpx.get(url + "/health", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            time.sleep(0.1)
+    with PlannerClient(url) as c:
+        for r in reqs:
+            c.plan_request(r)
+    def client(k):
+        with PlannerClient(url, timeout=120) as c:
+            for i in range(25):
+                c.plan_request(reqs[(k + i) % len(reqs)])
+        return 25
+    rates = []
+    for _ in range(int(sys.argv[2])):
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(8) as pool:
+            done = sum(pool.map(client, range(8)))
+        rates.append(done / (time.perf_counter() - t0))
+    peaks = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) != proc.pid:
+                continue
+            status = (stat.parent / "status").read_text()
+        except (OSError, ValueError, IndexError):
+            continue
+        hwm = [int(l.split()[1]) / 1024 for l in status.splitlines() if l.startswith("VmHWM:")]
+        if hwm and hwm[0] > 50:  # the workers (not multiprocessing's resource tracker)
+            peaks.append(hwm[0])
+finally:
+    proc.terminate()
+    proc.wait(timeout=30)
+json.dump({"serve": {"rates": rates, "peaks": sorted(peaks)}}, open(sys.argv[3], "w"))
+"""
+
+
+def serve_table(runs: dict[str, list[dict]]) -> None:
+    """Throughput and worker memory of each interpreter's service, and their ratios."""
+    print(f"\n{'':6s} {'plans/s (median of runs)':>26s} {'worker VmHWM MiB':>18s}")
+    med = {}
+    for who in ("other", "this"):
+        rates = [x for r in runs[who] for x in r["serve"]["rates"]]
+        peaks = [x for r in runs[who] for x in r["serve"]["peaks"]]
+        med[who] = float(np.median(rates))
+        print(
+            f"{who:6s} {med[who]:12.1f} ({min(rates):.0f}-{max(rates):.0f}) "
+            f"{max(peaks):12.0f} (max; {min(peaks):.0f} min)"
+        )
+    print(f"{'ratio':6s} {med['this'] / med['other']:12.2f}x (throughput this / other)")
+
+
 def simulate_table(runs: dict[str, list[dict]]) -> None:
     """Per scene: the median wall time of each interpreter, their ratio, the real-time
     factors; then the medians over the scenes."""
@@ -141,14 +219,17 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--simulate", action="store_true", help="time the simulator instead")
+    ap.add_argument(
+        "--serve", action="store_true", help="throughput and memory of the service instead"
+    )
     args = ap.parse_args()
-    sets = {} if args.simulate else request_sets(args.scenes)
+    sets = {} if args.simulate or args.serve else request_sets(args.scenes)
     runs: dict[str, list[dict]] = {"this": [], "other": []}
     with tempfile.TemporaryDirectory() as tmp:
         req_file = Path(tmp) / "requests.json"
         req_file.write_text(json.dumps(sets))
         script = Path(tmp) / "worker.py"
-        script.write_text(SIM_WORKER if args.simulate else WORKER)
+        script.write_text(SERVE_WORKER if args.serve else SIM_WORKER if args.simulate else WORKER)
         for r in range(args.rounds):
             for who, python in (("other", args.other), ("this", sys.executable)):
                 out = Path(tmp) / f"{who}-{r}.json"
@@ -161,6 +242,9 @@ def main() -> None:
                 print(f"round {r + 1}: {who} done", flush=True)
     if args.simulate:
         simulate_table(runs)
+        return
+    if args.serve:
+        serve_table(runs)
         return
     print(f"\n{'set':24s} {'':>6s} {'p50 ms':>8s} {'p90 ms':>8s} {'p99 ms':>8s}")
     for name in sets:

@@ -381,3 +381,27 @@ def test_the_compiled_peak_rates_are_the_numpy_ones(name):
     want = _peak_rates_numpy(law, 0.7)
     have = (*got.speed, *got.acceleration, got.image_speed, got.path_speed)
     np.testing.assert_allclose(have, want, rtol=1e-7)
+
+
+@pytest.mark.parametrize("name", ["paper-like", "occlusion-3-013"])
+def test_the_rounding_in_the_planned_field_is_the_rounding_in_a_field_built_again(name):
+    """``round_corners`` given the field its path was planned in (``CameraPath.field``, what
+    the pipeline passes) moves, keeps and drops the same samples, bit for bit, as when it
+    builds the field from the path's start itself."""
+    from vsplan.planner.corner_rounding import round_corners
+    from vsplan.planner.parameterization import upsilon_from_pose
+    from vsplan.planner.potential_field import plan_camera_path
+    from vsplan.planner.reconstruction_stage import accepted_reconstruction
+
+    req = PlanRequest.from_dict(request_of(load_scene(name)))
+    rec = accepted_reconstruction(req)
+    s = field_settings(req)
+    cp = plan_camera_path(
+        req.camera, rec.points, upsilon_from_pose(rec.rotation, rec.translation), s
+    )
+    assert cp.field is not None and cp.escapes >= 1  # corners to round
+    given = round_corners(req.camera, rec.points, cp.path, s, field=cp.field)
+    built = round_corners(req.camera, rec.points, cp.path, s)
+    assert given[1].any()
+    for a, b in zip(given, built, strict=True):
+        np.testing.assert_array_equal(a, b)
