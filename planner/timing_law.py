@@ -384,15 +384,13 @@ def _values_and_slopes(c, x, s, value, slope):
     """The piecewise cubic of the PPoly coefficients ``c`` (4, N-1, m) on the breaks ``x``
     (N,) and its first derivative at the points ``s`` (G,), into ``value`` and ``slope``
     (G, m): each point on the piece scipy's PPoly takes (the last ``i`` with ``x_i <= s``,
-    the end pieces extended), Horner's rule on the local abscissa."""
+    the end pieces extended), by :func:`_cubic_at` on the local abscissa."""
     last = len(x) - 2
     for k in range(len(s)):
         i = min(max(np.searchsorted(x, s[k], side="right") - 1, 0), last)
         h = s[k] - x[i]
         for j in range(c.shape[2]):
-            c0, c1, c2, c3 = c[0, i, j], c[1, i, j], c[2, i, j], c[3, i, j]
-            value[k, j] = ((c0 * h + c1) * h + c2) * h + c3
-            slope[k, j] = (3.0 * c0 * h + 2.0 * c1) * h + c2
+            value[k, j], slope[k, j], _ = _cubic_at(c, i, j, h)
 
 
 def _image_slopes(F: np.ndarray, sigma: np.ndarray, points: int, sub: int) -> np.ndarray:
